@@ -1,0 +1,165 @@
+//! Key expressions of the wakeline keyspace, built and parsed in one place.
+//!
+//! | key | payload |
+//! |---|---|
+//! | `wakeline/<robot>/all/pressure` | [`crate::PressureSample`] |
+//! | `wakeline/<robot>/all/range` | [`crate::RangeSample`] |
+//! | `wakeline/<robot>/trial` | [`crate::TrialEvent`] |
+//! | `wakeline/<robot>/estimate` | [`crate::Estimate`] |
+//! | `wakeline/<robot>/status/<service>` | [`crate::ServiceStatus`] |
+//! | `wakeline/<robot>/alive/<service>` | liveliness token |
+//! | `wakeline/storage/<node>/trials/**` | storage queryables |
+//! | `wakeline/models/<name>` | [`crate::ModelRecord`] |
+
+use std::fmt;
+
+pub const ROOT: &str = "wakeline";
+
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum KeyError {
+    #[error("invalid {what} {value:?}: use 1-64 characters of [a-z0-9_-]")]
+    InvalidName { what: &'static str, value: String },
+    #[error("key {0:?} is not a wakeline robot key")]
+    NotRobotKey(String),
+}
+
+/// Validates a path segment: robot id, service, node or model name (`[a-z0-9_-]{1,64}`).
+pub fn validate_name(what: &'static str, value: &str) -> Result<(), KeyError> {
+    let ok = !value.is_empty()
+        && value.len() <= 64
+        && value.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(KeyError::InvalidName { what, value: value.to_owned() })
+    }
+}
+
+/// A validated robot id: the robot that carries the ALL (estimates describe its leader).
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RobotId(String);
+
+impl RobotId {
+    pub fn new(id: &str) -> Result<Self, KeyError> {
+        validate_name("robot id", id)?;
+        Ok(Self(id.to_owned()))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    pub fn pressure(&self) -> String {
+        format!("{ROOT}/{}/all/pressure", self.0)
+    }
+    pub fn range(&self) -> String {
+        format!("{ROOT}/{}/all/range", self.0)
+    }
+    pub fn trial(&self) -> String {
+        format!("{ROOT}/{}/trial", self.0)
+    }
+    pub fn estimate(&self) -> String {
+        format!("{ROOT}/{}/estimate", self.0)
+    }
+    pub fn status(&self, service: &str) -> Result<String, KeyError> {
+        validate_name("service", service)?;
+        Ok(format!("{ROOT}/{}/status/{service}", self.0))
+    }
+    pub fn alive(&self, service: &str) -> Result<String, KeyError> {
+        validate_name("service", service)?;
+        Ok(format!("{ROOT}/{}/alive/{service}", self.0))
+    }
+}
+
+impl fmt::Display for RobotId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::str::FromStr for RobotId {
+    type Err = KeyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::new(s)
+    }
+}
+
+/// Which topic of a robot a key names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RobotTopic {
+    Pressure,
+    Range,
+    Trial,
+    Estimate,
+    Status(String),
+    Alive(String),
+}
+
+/// Parses `wakeline/<robot>/...` into the robot and its topic.
+pub fn parse_robot_key(key: &str) -> Result<(RobotId, RobotTopic), KeyError> {
+    let bad = || KeyError::NotRobotKey(key.to_owned());
+    let mut parts = key.split('/');
+    if parts.next() != Some(ROOT) {
+        return Err(bad());
+    }
+    let robot = RobotId::new(parts.next().ok_or_else(bad)?).map_err(|_| bad())?;
+    let rest: Vec<&str> = parts.collect();
+    let topic = match rest.as_slice() {
+        ["all", "pressure"] => RobotTopic::Pressure,
+        ["all", "range"] => RobotTopic::Range,
+        ["trial"] => RobotTopic::Trial,
+        ["estimate"] => RobotTopic::Estimate,
+        ["status", s] if validate_name("service", s).is_ok() => RobotTopic::Status((*s).to_owned()),
+        ["alive", s] if validate_name("service", s).is_ok() => RobotTopic::Alive((*s).to_owned()),
+        _ => return Err(bad()),
+    };
+    Ok((robot, topic))
+}
+
+/// Every robot's pressure samples.
+pub const ALL_PRESSURE: &str = "wakeline/*/all/pressure";
+/// Every robot's estimates.
+pub const ALL_ESTIMATES: &str = "wakeline/*/estimate";
+
+/// `wakeline/storage/<node>/trials/**` prefix for a storage node.
+pub fn storage_trials(node: &str) -> Result<String, KeyError> {
+    validate_name("storage node", node)?;
+    Ok(format!("{ROOT}/storage/{node}/trials"))
+}
+
+/// `wakeline/models/<name>`.
+pub fn model(name: &str) -> Result<String, KeyError> {
+    validate_name("model name", name)?;
+    Ok(format!("{ROOT}/models/{name}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn robot_ids_are_validated() {
+        assert!(RobotId::new("follower-1").is_ok());
+        assert!(RobotId::new("f_2").is_ok());
+        for bad in ["", "Follower", "a/b", "a*", "a b", "é", &"x".repeat(65)] {
+            assert!(RobotId::new(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn keys_round_trip() {
+        let r = RobotId::new("f1").expect("valid");
+        assert_eq!(parse_robot_key(&r.pressure()), Ok((r.clone(), RobotTopic::Pressure)));
+        assert_eq!(parse_robot_key(&r.range()), Ok((r.clone(), RobotTopic::Range)));
+        assert_eq!(parse_robot_key(&r.trial()), Ok((r.clone(), RobotTopic::Trial)));
+        assert_eq!(parse_robot_key(&r.estimate()), Ok((r.clone(), RobotTopic::Estimate)));
+        let s = r.status("edge").expect("valid");
+        assert_eq!(parse_robot_key(&s), Ok((r.clone(), RobotTopic::Status("edge".into()))));
+        let a = r.alive("edge").expect("valid");
+        assert_eq!(parse_robot_key(&a), Ok((r, RobotTopic::Alive("edge".into()))));
+        assert!(parse_robot_key("wakeline/F1/all/pressure").is_err());
+        assert!(parse_robot_key("other/f1/all/pressure").is_err());
+        assert!(parse_robot_key("wakeline/f1/all").is_err());
+        assert!(model("ref-64").is_ok() && model("Ref").is_err());
+    }
+}

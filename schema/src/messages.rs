@@ -1,0 +1,249 @@
+//! Message types of the keyspace. Field order is the wire order: never reorder, only add a new
+//! version.
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::Message;
+
+/// One MS5837 reading as delivered by the edge: the raw ADC words (so nothing is lost), the
+/// datasheet-compensated values, and the pressure debiased against the still-water baseline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SensorReading {
+    /// Raw 24-bit pressure conversion D1.
+    pub d1: u32,
+    /// Raw 24-bit temperature conversion D2.
+    pub d2: u32,
+    /// Compensated temperature, 0.01 °C.
+    pub temp_centi_c: i32,
+    /// Compensated absolute pressure, Pa (the MS5837-02BA's 0.01 mbar unit).
+    pub pressure_pa: i32,
+    /// `pressure_pa` minus this sensor's still-water baseline, Pa.
+    pub debiased_pa: f32,
+}
+
+/// One sample of the artificial lateral line: every sensor at one instant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PressureSample {
+    /// Edge sequence number: +1 per frame, jumping by the number of frames lost, so a consumer
+    /// detects loss as a jump.
+    pub seq: u64,
+    /// Incremented at every discontinuity of the device stream (board reset, reconnect): samples
+    /// of different epochs must not be joined into one window.
+    pub epoch: u32,
+    /// Device time (`micros()` unwrapped), µs since the board booted.
+    pub device_time_us: u64,
+    /// Device time mapped onto the host clock (drift-corrected), ns since the Unix epoch.
+    pub host_time_ns: u64,
+    /// Sensors in ALL order: −45°, 0°, +45°.
+    pub sensors: Vec<SensorReading>,
+    /// Whether the still-water baseline was complete when this sample was debiased.
+    pub baseline_ready: bool,
+}
+
+impl Message for PressureSample {
+    const NAME: &'static str = "PressureSample";
+    const VERSION: u32 = 1;
+}
+
+/// One laser range sample of the carriage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RangeSample {
+    pub seq: u64,
+    pub epoch: u32,
+    pub device_time_us: u64,
+    pub host_time_ns: u64,
+    /// Raw 10-bit ADC value of the HG-C1400 analog output.
+    pub adc: u16,
+    /// `200 + 400·adc/1024`, mm.
+    pub range_mm: f32,
+    /// Lateral position of the leader relative to the ALL axis, mm (`range_mm − centre`).
+    pub x_mm: f32,
+}
+
+impl Message for RangeSample {
+    const NAME: &'static str = "RangeSample";
+    const VERSION: u32 = 1;
+}
+
+/// Who produced a trial.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TrialSource {
+    /// The simulated testbed, with the seed that reproduces it byte for byte.
+    Testbed { seed: u64 },
+    /// The sliding guide's control PC in a real tank.
+    Guide,
+    /// An operator's command.
+    Operator,
+}
+
+/// The configuration of one trial (the paper's grid: y ∈ {250, 300} mm, 400–800 mm/min).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialConfig {
+    /// Longitudinal distance from the propeller to the ALL cylinder axis, mm.
+    pub y_mm: f32,
+    /// Lateral speed of the carriage, mm/min.
+    pub speed_mm_min: f32,
+    /// Number of round trips.
+    pub repetitions: u32,
+    /// Lateral travel limit, mm: passes run from −x_limit to +x_limit and back.
+    pub x_limit_mm: f32,
+    pub source: TrialSource,
+}
+
+/// Direction of a pass along the x axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Direction {
+    /// Towards +x.
+    P,
+    /// Towards −x.
+    N,
+}
+
+impl Direction {
+    pub fn index(self) -> usize {
+        match self {
+            Direction::P => 0,
+            Direction::N => 1,
+        }
+    }
+}
+
+/// What happened in a trial.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum TrialEventKind {
+    /// The trial begins with still water (the debiasing period).
+    Start,
+    /// The propeller is commanded on: the still-water baseline ends here.
+    PropellerOn,
+    /// A constant-direction pass begins (index counts passes from 0).
+    PassStart { index: u32, direction: Direction },
+    /// That pass has reached its end and the carriage dwells.
+    PassEnd { index: u32 },
+    /// The trial is over (normally, or aborted with a reason).
+    Stop { completed: bool, reason: String },
+}
+
+/// A trial event with its trial's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialEvent {
+    /// Trial id, unique per robot (the edge derives it from its boot time and a counter).
+    pub trial_id: String,
+    pub kind: TrialEventKind,
+    pub device_time_us: u64,
+    pub host_time_ns: u64,
+    pub config: TrialConfig,
+}
+
+impl Message for TrialEvent {
+    const NAME: &'static str = "TrialEvent";
+    const VERSION: u32 = 1;
+}
+
+/// One estimate of the leader's lateral state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateEstimate {
+    /// x̂ normalised to [−1, 1] over the label range.
+    pub x_norm: f32,
+    /// x̂ in mm.
+    pub x_mm: f32,
+    /// Probability of each speed class (order of the model's label specification).
+    pub speed_probs: Vec<f32>,
+    /// Probability of direction P then N.
+    pub direction_probs: Vec<f32>,
+}
+
+/// What the estimator publishes for the robot that carries the ALL (describing its leader).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// Sequence number of the last pressure sample in the window.
+    pub seq: u64,
+    /// Host time of that sample, ns since the Unix epoch.
+    pub host_time_ns: u64,
+    /// The fused estimate over time (what a controller should use).
+    pub fused: StateEstimate,
+    /// The single-window network output, kept beside it.
+    pub single: StateEstimate,
+    /// Speed classes of the label specification, mm/min.
+    pub speed_classes_mm_min: Vec<f32>,
+    pub model_id: String,
+    /// Time from the window's last sample arriving to the estimate being ready, µs.
+    pub latency_us: u32,
+}
+
+impl Message for Estimate {
+    const NAME: &'static str = "Estimate";
+    const VERSION: u32 = 1;
+}
+
+/// A named counter of a service's status.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counter {
+    pub name: String,
+    pub value: u64,
+}
+
+/// Periodic health report of a service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServiceStatus {
+    pub service: String,
+    /// Free-form node name (host or instance).
+    pub node: String,
+    pub uptime_ms: u64,
+    pub host_time_ns: u64,
+    /// Short state word, e.g. `streaming`, `reconnecting`.
+    pub state: String,
+    pub counters: Vec<Counter>,
+}
+
+impl Message for ServiceStatus {
+    const NAME: &'static str = "ServiceStatus";
+    const VERSION: u32 = 1;
+}
+
+impl ServiceStatus {
+    pub fn counter(&self, name: &str) -> Option<u64> {
+        self.counters.iter().find(|c| c.name == name).map(|c| c.value)
+    }
+}
+
+/// What a model's outputs mean.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelSpec {
+    /// x is clipped to ±x_clip_mm and normalised to [−1, 1].
+    pub x_clip_mm: f32,
+    /// Speed classes, mm/min, in output order.
+    pub speed_classes_mm_min: Vec<f32>,
+    /// Direction classes in output order (P, N).
+    pub direction_classes: Vec<String>,
+}
+
+/// The header of a model record: everything needed to check compatibility before loading weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelHeader {
+    pub name: String,
+    pub model_id: String,
+    pub created_unix_ms: u64,
+    /// Window length in samples.
+    pub sl: u32,
+    /// Input channels (sensors).
+    pub channels: u32,
+    /// Per-channel normalisation fit on the training split.
+    pub norm_mean: Vec<f32>,
+    pub norm_std: Vec<f32>,
+    pub labels: LabelSpec,
+    /// Architecture and training configuration, JSON.
+    pub config_json: String,
+}
+
+/// A model record as published on `wakeline/models/<name>`: header plus weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRecord {
+    pub header: ModelHeader,
+    /// burn record bytes.
+    pub weights: Vec<u8>,
+}
+
+impl Message for ModelRecord {
+    const NAME: &'static str = "ModelRecord";
+    const VERSION: u32 = 1;
+}
