@@ -1,1 +1,154 @@
+//! Plumbing every wakeline service shares: the zenoh flags of zenoh's own examples (`--mode`,
+//! `--connect`, `--listen`, `--no-multicast-scouting`, `--config`), turned into a session config,
+//! and tracing set-up that reads well both in a terminal and in a log file.
 
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{bail, Result};
+use clap::{Args, ValueEnum};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Mode {
+    Peer,
+    Client,
+    Router,
+}
+
+/// zenoh session flags.
+#[derive(Args, Debug, Clone, Default)]
+pub struct ZenohArgs {
+    /// zenoh mode.
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// Endpoints to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(short = 'e', long = "connect")]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(short = 'l', long = "listen")]
+    pub listen: Vec<String>,
+    /// Disable multicast scouting (recommended with explicit endpoints).
+    #[arg(long)]
+    pub no_multicast_scouting: bool,
+    /// A zenoh json5 config file; the flags above override it.
+    #[arg(short = 'c', long = "config")]
+    pub config: Option<PathBuf>,
+}
+
+impl ZenohArgs {
+    /// Loopback peer with explicit endpoints and no scouting: what tests and the local demo use.
+    pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
+        Self { mode: Some(Mode::Peer), connect, listen, no_multicast_scouting: true, config: None }
+    }
+
+    /// Builds the zenoh config.
+    pub fn config(&self) -> Result<zenoh::Config> {
+        let mut c = match &self.config {
+            Some(p) => zenoh::Config::from_file(p)
+                .map_err(|e| anyhow::anyhow!("zenoh config {}: {e}", p.display()))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |c: &mut zenoh::Config, key: &str, value: String| -> Result<()> {
+            c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
+        };
+        if let Some(m) = self.mode {
+            let m = match m {
+                Mode::Peer => "peer",
+                Mode::Client => "client",
+                Mode::Router => "router",
+            };
+            set(&mut c, "mode", format!("{m:?}"))?;
+        }
+        for e in self.connect.iter().chain(&self.listen) {
+            validate_endpoint(e)?;
+        }
+        if !self.connect.is_empty() {
+            set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        }
+        if !self.listen.is_empty() {
+            set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        }
+        if self.no_multicast_scouting {
+            set(&mut c, "scouting/multicast/enabled", "false".into())?;
+        }
+        // A missing peer must not hang start-up or teardown.
+        set(&mut c, "transport/unicast/open_timeout", "3000".into())?;
+        Ok(c)
+    }
+
+    /// Opens a session.
+    pub async fn open(&self) -> Result<zenoh::Session> {
+        let c = self.config()?;
+        zenoh::open(c).await.map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))
+    }
+}
+
+/// A clear error for an endpoint that zenoh would reject with a less helpful message.
+pub fn validate_endpoint(e: &str) -> Result<()> {
+    let Some((proto, addr)) = e.split_once('/') else {
+        bail!("endpoint {e:?}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447");
+    };
+    if proto.is_empty() || addr.is_empty() {
+        bail!("endpoint {e:?}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447");
+    }
+    Ok(())
+}
+
+/// Waits until the session sees at least `n` peers or routers (first samples are lost otherwise).
+pub async fn wait_for_peers(session: &zenoh::Session, n: usize, timeout: Duration) -> Result<()> {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let peers = session.info().peers_zid().await.count() + session.info().routers_zid().await.count();
+        if peers >= n {
+            return Ok(());
+        }
+        if tokio::time::Instant::now() >= deadline {
+            bail!("no zenoh peer after {:?} (have {peers}, want {n})", timeout);
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// Logs to stderr; `RUST_LOG` filters (default `info`, zenoh at `warn`). ANSI colours only on a
+/// terminal, so log files stay clean.
+pub fn init_tracing() {
+    use std::io::IsTerminal;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .try_init();
+}
+
+/// Nanoseconds since the Unix epoch.
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// A zenoh payload's encoding as text, for the schema codec.
+pub fn encoding_of(sample: &zenoh::sample::Sample) -> String {
+    sample.encoding().to_string()
+}
+
+/// The zenoh encoding of a wakeline message type.
+pub fn encoding<M: wakeline_schema::Message>() -> zenoh::bytes::Encoding {
+    zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM.with_schema(M::schema())
+}
+
+pub use anyhow;
+
+/// Context helper re-exported for binaries.
+pub trait ResultExt<T> {
+    fn ctx(self, what: &str) -> Result<T>;
+}
+
+impl<T, E: std::fmt::Display> ResultExt<T> for std::result::Result<T, E> {
+    fn ctx(self, what: &str) -> Result<T> {
+        self.map_err(|e| anyhow::anyhow!("{what}: {e}"))
+    }
+}

@@ -1,0 +1,111 @@
+//! Debiasing against the still-water baseline, as the seed paper does: every sensor's reading
+//! minus its mean before the propeller starts (this removes depth, atmosphere and offsets).
+//!
+//! With trial markers the baseline spans trial start → propeller on. Without them (a board that
+//! streams freely) it spans the first `fallback_samples` samples after the stream (re)starts.
+
+#[derive(Debug, Clone)]
+pub struct Baseline {
+    sum: Vec<f64>,
+    n: u64,
+    mean: Vec<f64>,
+    ready: bool,
+    /// Collect until the propeller-on marker rather than for a fixed count.
+    until_marker: bool,
+    fallback_samples: u64,
+}
+
+impl Baseline {
+    pub fn new(sensors: usize, fallback_samples: u64) -> Self {
+        Self {
+            sum: vec![0.0; sensors],
+            n: 0,
+            mean: vec![0.0; sensors],
+            ready: false,
+            until_marker: false,
+            fallback_samples: fallback_samples.max(1),
+        }
+    }
+
+    /// Trial start: still water begins; collect until the propeller starts.
+    pub fn start_trial(&mut self) {
+        let k = self.sum.len();
+        *self = Self { until_marker: true, ..Self::new(k, self.fallback_samples) };
+    }
+
+    /// The propeller starts: freeze what still water gave.
+    pub fn propeller_on(&mut self) {
+        if self.n > 0 {
+            self.ready = true;
+        }
+        self.until_marker = false;
+    }
+
+    /// Stream restart without markers: collect afresh for the fallback count.
+    pub fn restart(&mut self) {
+        if !self.until_marker {
+            let k = self.sum.len();
+            *self = Self::new(k, self.fallback_samples);
+        }
+    }
+
+    pub fn is_ready(&self) -> bool {
+        self.ready
+    }
+
+    pub fn mean(&self) -> &[f64] {
+        &self.mean
+    }
+
+    /// Feeds one sample's pressures (Pa) and writes the debiased values.
+    pub fn apply(&mut self, pressure_pa: &[i32], out: &mut [f32]) {
+        if pressure_pa.len() != self.sum.len() {
+            *self = Self::new(pressure_pa.len(), self.fallback_samples);
+        }
+        if !self.ready {
+            self.n += 1;
+            for (i, &p) in pressure_pa.iter().enumerate() {
+                self.sum[i] += f64::from(p);
+                self.mean[i] = self.sum[i] / self.n as f64;
+            }
+            if !self.until_marker && self.n >= self.fallback_samples {
+                self.ready = true;
+            }
+        }
+        for (o, (&p, m)) in out.iter_mut().zip(pressure_pa.iter().zip(&self.mean)) {
+            *o = (f64::from(p) - m) as f32;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn baseline_from_still_water_until_propeller_on() {
+        let mut b = Baseline::new(2, 1000);
+        b.start_trial();
+        let mut out = [0f32; 2];
+        for p in [100_000, 100_002, 100_004] {
+            b.apply(&[p, 50_000], &mut out);
+        }
+        assert!(!b.is_ready());
+        b.propeller_on();
+        assert!(b.is_ready());
+        b.apply(&[100_202, 50_010], &mut out);
+        assert_eq!(out, [200.0, 10.0]);
+    }
+
+    #[test]
+    fn fallback_without_markers() {
+        let mut b = Baseline::new(1, 3);
+        let mut out = [0f32; 1];
+        for p in [10, 20, 30] {
+            b.apply(&[p], &mut out);
+        }
+        assert!(b.is_ready());
+        b.apply(&[25], &mut out);
+        assert_eq!(out, [5.0]);
+    }
+}

@@ -1,0 +1,166 @@
+//! Where the bytes come from: a serial port (a real Arduino or the emulator's pty), the
+//! in-process emulator, or a recorded byte stream.
+
+use std::io::{self, Read, Write};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use wakeline_testbed::{Emulator, FaultPlan, TestbedParams};
+
+/// Baud rates the firmware supports (DESIGN: 115200 or faster).
+pub const BAUD_RATES: [u32; 8] = [115_200, 230_400, 250_000, 460_800, 500_000, 921_600, 1_000_000, 2_000_000];
+
+#[derive(Debug, Clone)]
+pub enum LinkSpec {
+    Serial { path: PathBuf, baud: u32 },
+    /// The emulated Arduino in process: `rate` simulated seconds per wall second (0 = unpaced).
+    Simulated { params: Box<TestbedParams>, seed: u64, faults: FaultPlan, rate: f64 },
+    /// A byte stream recorded with `wakeline-testbed dump`, replayed as fast as it decodes.
+    Replay { path: PathBuf },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("baud rate {0} is not supported (use one of {BAUD_RATES:?})")]
+    Baud(u32),
+    #[error("serial port {path}: {source}")]
+    Serial { path: String, source: serialport::Error },
+    #[error("{path}: {source}")]
+    File { path: String, source: io::Error },
+    #[error("simulated testbed: {0}")]
+    Sim(#[from] wakeline_testbed::params::ParamError),
+}
+
+impl LinkError {
+    /// Errors that no amount of retrying fixes.
+    pub fn is_permanent(&self) -> bool {
+        match self {
+            LinkError::Baud(_) | LinkError::Sim(_) => true,
+            LinkError::Serial { source, .. } => source.kind() == serialport::ErrorKind::InvalidInput,
+            LinkError::File { .. } => true,
+        }
+    }
+}
+
+/// An open link: read with a short timeout (`TimedOut` is not an error), `Ok(0)` at end of stream.
+pub trait Link: Read + Write + Send {}
+impl<T: Read + Write + Send> Link for T {}
+
+impl LinkSpec {
+    pub fn validate(&self) -> Result<(), LinkError> {
+        match self {
+            LinkSpec::Serial { baud, .. } if !BAUD_RATES.contains(baud) => Err(LinkError::Baud(*baud)),
+            LinkSpec::Simulated { params, .. } => Ok(params.validate()?),
+            _ => Ok(()),
+        }
+    }
+
+    pub fn open(&self) -> Result<Box<dyn Link>, LinkError> {
+        self.validate()?;
+        match self {
+            LinkSpec::Serial { path, baud } => {
+                let p = path.display().to_string();
+                let port = serialport::new(p.clone(), *baud)
+                    .timeout(Duration::from_millis(100))
+                    .open_native()
+                    .map_err(|source| LinkError::Serial { path: p, source })?;
+                Ok(Box::new(port))
+            }
+            LinkSpec::Simulated { params, seed, faults, rate } => {
+                let emu = wakeline_testbed::emulator((**params).clone(), *seed, faults.clone())?;
+                Ok(Box::new(SimLink::new(emu, *rate)))
+            }
+            LinkSpec::Replay { path } => {
+                let bytes = std::fs::read(path)
+                    .map_err(|source| LinkError::File { path: path.display().to_string(), source })?;
+                Ok(Box::new(ReplayLink { bytes, pos: 0 }))
+            }
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            LinkSpec::Serial { path, baud } => format!("serial {} @ {baud}", path.display()),
+            LinkSpec::Simulated { seed, rate, .. } => format!("simulated testbed (seed {seed}, rate {rate}×)"),
+            LinkSpec::Replay { path } => format!("replay {}", path.display()),
+        }
+    }
+}
+
+/// The emulator as a byte stream, paced like the real board.
+#[derive(Debug)]
+pub struct SimLink {
+    emu: Emulator,
+    rate: f64,
+    wall0: Instant,
+    buf: Vec<u8>,
+    pos: usize,
+}
+
+impl SimLink {
+    pub fn new(emu: Emulator, rate: f64) -> Self {
+        Self { emu, rate, wall0: Instant::now(), buf: Vec::new(), pos: 0 }
+    }
+}
+
+impl Read for SimLink {
+    fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
+        if self.pos >= self.buf.len() {
+            let Some(chunk) = self.emu.next_chunk() else { return Ok(0) };
+            if self.rate > 0.0 {
+                let due = Duration::from_secs_f64(chunk.t_s / self.rate);
+                let now = self.wall0.elapsed();
+                if due > now {
+                    let wait = due - now;
+                    if wait > Duration::from_millis(100) {
+                        // Keep reads short so the caller can notice a shutdown.
+                        std::thread::sleep(Duration::from_millis(100));
+                        self.buf = chunk.bytes;
+                        self.pos = 0;
+                        return Err(io::Error::new(io::ErrorKind::TimedOut, "no data yet"));
+                    }
+                    std::thread::sleep(wait);
+                }
+            }
+            self.buf = chunk.bytes;
+            self.pos = 0;
+        }
+        let n = (self.buf.len() - self.pos).min(out.len());
+        out[..n].copy_from_slice(&self.buf[self.pos..self.pos + n]);
+        self.pos += n;
+        Ok(n)
+    }
+}
+
+impl Write for SimLink {
+    fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+        self.emu.receive(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}
+
+struct ReplayLink {
+    bytes: Vec<u8>,
+    pos: usize,
+}
+
+impl Read for ReplayLink {
+    fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
+        let n = (self.bytes.len() - self.pos).min(out.len());
+        out[..n].copy_from_slice(&self.bytes[self.pos..self.pos + n]);
+        self.pos += n;
+        Ok(n)
+    }
+}
+
+impl Write for ReplayLink {
+    fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}

@@ -1,0 +1,75 @@
+//! Samples onto zenoh: one declared publisher per key, payloads in the frozen codec with the
+//! schema in the encoding, put synchronously from the acquisition thread.
+
+use wakeline_schema::{encode, Message, PressureSample, RangeSample, RobotId, ServiceStatus, TrialEvent};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+use crate::acquire::Sink;
+
+pub struct ZenohSink<'a> {
+    pressure: zenoh::pubsub::Publisher<'a>,
+    range: zenoh::pubsub::Publisher<'a>,
+    trial: zenoh::pubsub::Publisher<'a>,
+    status: zenoh::pubsub::Publisher<'a>,
+    /// Bytes for the device, drained by the service after each push.
+    pub commands: Vec<Vec<u8>>,
+    pub publish_errors: u64,
+}
+
+impl std::fmt::Debug for ZenohSink<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZenohSink").field("publish_errors", &self.publish_errors).finish_non_exhaustive()
+    }
+}
+
+impl<'a> ZenohSink<'a> {
+    pub async fn new(session: &zenoh::Session, robot: &RobotId, congestion: CongestionControl) -> anyhow::Result<Self> {
+        let decl = |key: String, express: bool| {
+            session
+                .declare_publisher(key)
+                .encoding(zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM)
+                .congestion_control(congestion)
+                .express(express)
+        };
+        let err = |e: zenoh::Error| anyhow::anyhow!("declaring publisher: {e}");
+        Ok(Self {
+            pressure: decl(robot.pressure(), false).await.map_err(err)?,
+            range: decl(robot.range(), false).await.map_err(err)?,
+            trial: decl(robot.trial(), true).congestion_control(CongestionControl::Block).await.map_err(err)?,
+            status: decl(robot.status("edge")?, true).await.map_err(err)?,
+            commands: Vec::new(),
+            publish_errors: 0,
+        })
+    }
+
+    fn put<M: Message>(publisher: &zenoh::pubsub::Publisher<'_>, msg: &M, errors: &mut u64) {
+        let r = publisher.put(encode(msg)).encoding(wakeline_common::encoding::<M>()).wait();
+        if let Err(e) = r {
+            *errors += 1;
+            if *errors % 1000 == 1 {
+                tracing::warn!(error = %e, errors = *errors, "publish failed");
+            }
+        }
+    }
+
+    pub fn status(&mut self, s: &ServiceStatus) {
+        Self::put(&self.status, s, &mut self.publish_errors);
+    }
+}
+
+impl Sink for ZenohSink<'_> {
+    fn pressure(&mut self, s: &PressureSample) {
+        Self::put(&self.pressure, s, &mut self.publish_errors);
+    }
+    fn range(&mut self, s: &RangeSample) {
+        Self::put(&self.range, s, &mut self.publish_errors);
+    }
+    fn trial(&mut self, e: &TrialEvent) {
+        tracing::info!(trial = %e.trial_id, kind = ?e.kind, "trial event");
+        Self::put(&self.trial, e, &mut self.publish_errors);
+    }
+    fn command(&mut self, bytes: &[u8]) {
+        self.commands.push(bytes.to_vec());
+    }
+}

@@ -1,0 +1,223 @@
+//! The edge's run loop: open the link, stream it through the acquisition onto zenoh, survive
+//! silence (stall → poke the board → reconnect) and loss (reconnect with backoff), publish status
+//! and hold a liveliness token; stop cleanly when asked.
+
+use std::io::ErrorKind;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use wakeline_schema::{Counter, RobotId, ServiceStatus};
+use zenoh::qos::CongestionControl;
+
+use crate::acquire::{AcqConfig, AcqCounters, Acquisition};
+use crate::frame::FrameCounters;
+use crate::link::LinkSpec;
+use crate::publish::ZenohSink;
+
+#[derive(Debug, Clone)]
+pub struct EdgeConfig {
+    pub robot: RobotId,
+    pub node: String,
+    pub link: LinkSpec,
+    pub laser_centre_mm: f64,
+    /// Baseline length when no trial markers arrive, samples.
+    pub fallback_baseline_samples: u64,
+    pub status_interval: Duration,
+    /// Silence after which the board is poked (PROM request) and a stall counted.
+    pub stall_timeout: Duration,
+    /// Silence after which the link is re-opened.
+    pub reconnect_after: Duration,
+    pub max_backoff: Duration,
+    pub congestion: CongestionControl,
+    /// Keep retrying when the port is missing at start-up (otherwise: a clear error and exit).
+    pub wait_for_port: bool,
+    /// Stop when the link reports end of stream (simulation, replay) instead of reconnecting.
+    pub exit_at_end: bool,
+}
+
+impl EdgeConfig {
+    pub fn new(robot: RobotId, link: LinkSpec) -> Self {
+        let exit_at_end = !matches!(link, LinkSpec::Serial { .. });
+        Self {
+            robot,
+            node: hostname(),
+            link,
+            laser_centre_mm: 400.0,
+            fallback_baseline_samples: 250,
+            status_interval: Duration::from_secs(1),
+            stall_timeout: Duration::from_secs(1),
+            reconnect_after: Duration::from_secs(5),
+            max_backoff: Duration::from_secs(5),
+            congestion: CongestionControl::Block,
+            wait_for_port: false,
+            exit_at_end,
+        }
+    }
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_owned()).unwrap_or_else(|_| "edge".into())
+}
+
+/// What a finished run saw.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EdgeReport {
+    pub frames: FrameCounters,
+    pub acq: AcqCounters,
+    pub publish_errors: u64,
+}
+
+fn status(cfg: &EdgeConfig, started: Instant, state: &str, acq: &Acquisition, publish_errors: u64) -> ServiceStatus {
+    let f = acq.frame_counters();
+    let a = acq.counters;
+    let c = |name: &str, value: u64| Counter { name: name.into(), value };
+    ServiceStatus {
+        service: "edge".into(),
+        node: cfg.node.clone(),
+        uptime_ms: started.elapsed().as_millis() as u64,
+        host_time_ns: wakeline_common::unix_ns(),
+        state: state.into(),
+        counters: vec![
+            c("bytes", f.bytes),
+            c("frames", f.frames),
+            c("samples", a.samples),
+            c("crc_errors", f.crc_errors),
+            c("cobs_errors", f.cobs_errors),
+            c("length_errors", f.length_errors),
+            c("unknown_frames", f.unknown_types),
+            c("overflows", f.overflows),
+            c("gaps", a.gaps),
+            c("lost_frames", a.lost_frames),
+            c("duplicates", a.duplicates),
+            c("resets", a.resets),
+            c("reconnects", a.reconnects),
+            c("stalls", a.stalls),
+            c("prom_errors", a.prom_errors),
+            c("uncalibrated", a.uncalibrated),
+            c("sensor_faults", a.sensor_faults),
+            c("trial_events", a.trial_events),
+            c("epoch", u64::from(a.epoch)),
+            c("publish_errors", publish_errors),
+        ],
+    }
+}
+
+/// Runs the edge until `shutdown` is set (or the stream ends, for simulation and replay).
+pub async fn run(cfg: EdgeConfig, session: &zenoh::Session, shutdown: Arc<AtomicBool>) -> Result<EdgeReport> {
+    cfg.link.validate()?;
+    let sink = ZenohSink::new(session, &cfg.robot, cfg.congestion).await?;
+    let token = session
+        .liveliness()
+        .declare_token(cfg.robot.alive("edge")?)
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring liveliness token: {e}"))?;
+    tracing::info!(robot = %cfg.robot, link = %cfg.link.describe(), "edge running");
+    let report = tokio::task::spawn_blocking(move || acquisition_loop(cfg, sink, shutdown))
+        .await
+        .map_err(|e| anyhow::anyhow!("acquisition thread failed: {e}"))??;
+    drop(token);
+    Ok(report)
+}
+
+fn sleep_unless(shutdown: &AtomicBool, d: Duration) {
+    let until = Instant::now() + d;
+    while Instant::now() < until && !shutdown.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(20).min(until.saturating_duration_since(Instant::now())));
+    }
+}
+
+fn acquisition_loop(cfg: EdgeConfig, mut sink: ZenohSink<'static>, shutdown: Arc<AtomicBool>) -> Result<EdgeReport> {
+    let mut acq = Acquisition::new(AcqConfig {
+        robot: cfg.robot.clone(),
+        laser_centre_mm: cfg.laser_centre_mm,
+        fallback_baseline_samples: cfg.fallback_baseline_samples,
+    });
+    let started = Instant::now();
+    let mut last_status = Instant::now();
+    let mut first = true;
+    let mut backoff = Duration::from_millis(100);
+    let mut buf = vec![0u8; 4096];
+    'outer: while !shutdown.load(Ordering::Relaxed) {
+        let mut link = match cfg.link.open() {
+            Ok(l) => l,
+            Err(e) if e.is_permanent() || (first && !cfg.wait_for_port) => return Err(e.into()),
+            Err(e) => {
+                tracing::warn!(error = %e, retry_in = ?backoff, "cannot open link");
+                let st = status(&cfg, started, "reconnecting", &acq, sink.publish_errors);
+                sink.status(&st);
+                sleep_unless(&shutdown, backoff);
+                backoff = (backoff * 2).min(cfg.max_backoff);
+                continue;
+            }
+        };
+        if !first {
+            acq.counters.reconnects += 1;
+            tracing::info!(reconnects = acq.counters.reconnects, "link re-opened");
+            acq.link_restarted(&mut sink);
+        }
+        first = false;
+        backoff = Duration::from_millis(100);
+        let mut last_data = Instant::now();
+        let mut stalled = false;
+        let mut state = "streaming";
+        loop {
+            if shutdown.load(Ordering::Relaxed) {
+                break 'outer;
+            }
+            match link.read(&mut buf) {
+                Ok(0) if cfg.exit_at_end => {
+                    tracing::info!("end of stream");
+                    break 'outer;
+                }
+                Ok(0) => {
+                    tracing::warn!("link closed");
+                    break;
+                }
+                Ok(n) => {
+                    acq.push(&buf[..n], wakeline_common::unix_ns(), &mut sink);
+                    last_data = Instant::now();
+                    stalled = false;
+                    state = "streaming";
+                }
+                Err(e) if matches!(e.kind(), ErrorKind::TimedOut | ErrorKind::WouldBlock | ErrorKind::Interrupted) => {
+                    let silence = last_data.elapsed();
+                    if silence > cfg.stall_timeout && !stalled {
+                        stalled = true;
+                        state = "stalled";
+                        acq.counters.stalls += 1;
+                        tracing::warn!(silence = ?silence, "no data from the board; poking it");
+                        acq.request_prom(&mut sink);
+                    }
+                    if silence > cfg.reconnect_after {
+                        tracing::warn!(silence = ?silence, "still no data; re-opening the link");
+                        break;
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "link lost");
+                    break;
+                }
+            }
+            for c in sink.commands.drain(..) {
+                if let Err(e) = link.write_all(&c) {
+                    tracing::debug!(error = %e, "command not sent");
+                }
+            }
+            if last_status.elapsed() >= cfg.status_interval {
+                last_status = Instant::now();
+                let st = status(&cfg, started, state, &acq, sink.publish_errors);
+                sink.status(&st);
+            }
+        }
+        sink.commands.clear();
+        drop(link);
+        let st = status(&cfg, started, "reconnecting", &acq, sink.publish_errors);
+        sink.status(&st);
+        sleep_unless(&shutdown, backoff);
+    }
+    let st = status(&cfg, started, "stopped", &acq, sink.publish_errors);
+    sink.status(&st);
+    Ok(EdgeReport { frames: acq.frame_counters(), acq: acq.counters, publish_errors: sink.publish_errors })
+}
