@@ -1,1 +1,227 @@
-fn main() {}
+//! `wakeline`: run the whole pipeline locally on the simulated testbed, or watch a running one.
+//!
+//! `wakeline demo` starts the services as separate processes, the way they run on robots: the
+//! testbed serves an emulated Arduino on a pseudo-terminal, the edge reads that port and publishes
+//! on loopback zenoh, and this process subscribes and shows the live data.
+
+mod monitor;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use wakeline_common::ZenohArgs;
+
+#[derive(Parser, Debug)]
+#[command(name = "wakeline", version, about = "wakeline: propeller-wake sensing with an artificial lateral line")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run testbed (pty) → edge → zenoh locally and watch the live data.
+    Demo(DemoArgs),
+    /// Watch live wakeline data on zenoh (pressure, range, trial events, status).
+    Monitor {
+        /// Key expression to watch.
+        #[arg(long, default_value = "wakeline/**")]
+        key: String,
+        /// Stop after this many seconds (default: run until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+}
+
+#[derive(clap::Args, Debug)]
+struct DemoArgs {
+    /// Simulated seconds per wall second.
+    #[arg(long, default_value_t = 10.0)]
+    rate: f64,
+    /// Propeller → cylinder distance, mm.
+    #[arg(long, default_value_t = 250.0)]
+    y: f64,
+    /// Carriage speed, mm/min.
+    #[arg(long, default_value_t = 800.0)]
+    speed: f64,
+    /// Round trips.
+    #[arg(long, default_value_t = 1)]
+    repetitions: u32,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Loopback port the edge listens on.
+    #[arg(long, default_value_t = 17447)]
+    port: u16,
+    /// Robot id.
+    #[arg(long, default_value = "follower")]
+    robot: String,
+}
+
+/// A sibling binary of this one (same build directory).
+fn sibling(name: &str) -> Result<PathBuf> {
+    let me = std::env::current_exe().context("locating this executable")?;
+    let dir = me.parent().context("executable has no directory")?;
+    let p = dir.join(name);
+    if !p.exists() {
+        bail!("{} not found next to {} (build the workspace: cargo build --release --bins)", name, me.display());
+    }
+    Ok(p)
+}
+
+struct Service {
+    name: &'static str,
+    child: Child,
+}
+
+impl Service {
+    fn spawn(name: &'static str, bin: &Path, args: &[String]) -> Result<Self> {
+        let child = Command::new(bin)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok(Self { name, child })
+    }
+
+    /// SIGTERM, so the service flushes and reports; SIGKILL if it does not stop.
+    fn stop(mut self) {
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        for _ in 0..50 {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        tracing::warn!(service = self.name, "did not stop on SIGTERM; killing");
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+async fn demo(a: DemoArgs) -> Result<()> {
+    let testbed = sibling("wakeline-testbed")?;
+    let edge = sibling("wakeline-edge")?;
+    let dir = std::env::temp_dir().join(format!("wakeline-demo-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let link = dir.join("tty");
+    let endpoint = format!("tcp/127.0.0.1:{}", a.port);
+    println!("wakeline demo: testbed (pty {}) -> edge -> zenoh {endpoint} -> this monitor", link.display());
+    println!("  trial: y = {} mm, {} mm/min, {} round trip(s), seed {}, {}x real time\n", a.y, a.speed, a.repetitions, a.seed, a.rate);
+    let mut tb = Service::spawn(
+        "testbed",
+        &testbed,
+        &[
+            "serve".into(),
+            "--link".into(),
+            link.display().to_string(),
+            "--rate".into(),
+            a.rate.to_string(),
+            "--y".into(),
+            a.y.to_string(),
+            "--speed".into(),
+            a.speed.to_string(),
+            "--repetitions".into(),
+            a.repetitions.to_string(),
+            "--seed".into(),
+            a.seed.to_string(),
+            "--start-delay".into(),
+            "1.5".into(),
+        ],
+    )?;
+    // Wait for the pty link before starting the edge.
+    for _ in 0..100 {
+        if link.exists() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let ed = Service::spawn(
+        "edge",
+        &edge,
+        &[
+            "--robot".into(),
+            a.robot.clone(),
+            "--port".into(),
+            link.display().to_string(),
+            "--mode".into(),
+            "peer".into(),
+            "--listen".into(),
+            endpoint.clone(),
+            "--no-multicast-scouting".into(),
+        ],
+    )?;
+    let z = ZenohArgs::loopback(vec![], vec![endpoint]);
+    let session = z.open().await?;
+    let mon = monitor::Monitor::start(&session, "wakeline/**").await?;
+    // Until the testbed finishes its trial (or Ctrl-C).
+    let result = loop {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => break Ok(()),
+            _ = tokio::time::sleep(Duration::from_millis(500)) => {
+                mon.print_line();
+                match tb.child.try_wait() {
+                    Ok(Some(st)) if st.success() => break Ok(()),
+                    Ok(Some(st)) => break Err(anyhow::anyhow!("testbed exited with {st}")),
+                    Ok(None) => {}
+                    Err(e) => break Err(e.into()),
+                }
+            }
+        }
+    };
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    ed.stop();
+    let _ = tb.child.kill();
+    let _ = tb.child.wait();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    mon.print_summary();
+    let _ = std::fs::remove_dir_all(&dir);
+    session.close().await.map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+    result
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Demo(a) => demo(a).await,
+        Cmd::Monitor { key, duration, zenoh } => {
+            let session = zenoh.open().await?;
+            let mon = monitor::Monitor::start(&session, &key).await?;
+            let deadline = duration.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d.max(0.0)));
+            loop {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => break,
+                    _ = tokio::time::sleep(Duration::from_millis(500)) => {
+                        mon.print_line();
+                        if deadline.is_some_and(|d| tokio::time::Instant::now() >= d) { break; }
+                    }
+                }
+            }
+            mon.print_summary();
+            session.close().await.map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+            Ok(())
+        }
+    }
+}
+
+fn main() {
+    wakeline_common::init_tracing();
+    let cli = Cli::parse();
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("wakeline: cannot start the runtime: {e}");
+            std::process::exit(1);
+        }
+    };
+    if let Err(e) = rt.block_on(run(cli)) {
+        eprintln!("wakeline: {e:#}");
+        std::process::exit(1);
+    }
+}

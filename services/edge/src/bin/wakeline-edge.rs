@@ -1,0 +1,191 @@
+//! wakeline-edge: reads the ALL Arduino over serial (or the simulated testbed) and publishes
+//! pressure, range, trial events and status on zenoh.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, ValueEnum};
+use wakeline_common::ZenohArgs;
+use wakeline_edge::link::LinkSpec;
+use wakeline_edge::service::{self, EdgeConfig};
+use wakeline_schema::RobotId;
+use wakeline_testbed::{FaultPlan, TestbedParams};
+use zenoh::qos::CongestionControl;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Congestion {
+    /// Never drop a sample; a stuck network back-pressures the edge.
+    Block,
+    /// Drop when the network is congested.
+    Drop,
+}
+
+#[derive(Parser, Debug)]
+#[command(name = "wakeline-edge", version, about = "Edge acquisition service: ALL Arduino (serial) -> MS5837 compensation -> debiasing -> zenoh")]
+struct Cli {
+    /// Robot that carries the ALL ([a-z0-9_-]).
+    #[arg(long, default_value = "follower")]
+    robot: String,
+    /// Serial port of the Arduino (or the emulator's pty link).
+    #[arg(long, conflicts_with_all = ["simulate", "replay"])]
+    port: Option<PathBuf>,
+    /// Baud rate.
+    #[arg(long, default_value_t = 115_200)]
+    baud: u32,
+    /// Use the in-process simulated testbed instead of a serial port.
+    #[arg(long)]
+    simulate: bool,
+    /// Replay a byte stream recorded with `wakeline-testbed dump`, at full speed.
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    /// Simulation: seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Simulation: propeller → cylinder distance, mm.
+    #[arg(long)]
+    y: Option<f64>,
+    /// Simulation: carriage speed, mm/min.
+    #[arg(long)]
+    speed: Option<f64>,
+    /// Simulation: round trips.
+    #[arg(long)]
+    repetitions: Option<u32>,
+    /// Simulation: simulated seconds per wall second (0 = as fast as possible).
+    #[arg(long, default_value_t = 1.0)]
+    rate: f64,
+    /// Simulation: parameter file (JSON, see `wakeline-testbed params`).
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// Simulation: faults to inject, INDEX:KIND,... (corrupt|truncate|noise|reset).
+    #[arg(long, default_value = "")]
+    faults: String,
+    /// Laser range at x = 0, mm.
+    #[arg(long, default_value_t = 400.0)]
+    laser_centre: f64,
+    /// Baseline length when the stream carries no trial markers, s (at 50 Hz).
+    #[arg(long, default_value_t = 5.0)]
+    baseline_s: f64,
+    /// Status period, s.
+    #[arg(long, default_value_t = 1.0)]
+    status_interval: f64,
+    /// Silence before the board is poked, s.
+    #[arg(long, default_value_t = 1.0)]
+    stall_timeout: f64,
+    /// Silence before the port is re-opened, s.
+    #[arg(long, default_value_t = 5.0)]
+    reconnect_after: f64,
+    /// Keep retrying if the port is missing at start-up.
+    #[arg(long)]
+    wait_for_port: bool,
+    /// What zenoh does under congestion.
+    #[arg(long, value_enum, default_value = "block")]
+    congestion: Congestion,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+fn secs(name: &str, v: f64) -> Result<Duration> {
+    if !(v.is_finite() && v > 0.0) {
+        bail!("--{name} must be a positive number of seconds, got {v}");
+    }
+    Ok(Duration::from_secs_f64(v))
+}
+
+fn config(cli: &Cli) -> Result<EdgeConfig> {
+    let robot = RobotId::new(&cli.robot)?;
+    let link = if cli.simulate {
+        let mut p: TestbedParams = match &cli.params {
+            Some(path) => serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?)
+                .with_context(|| format!("parsing {}", path.display()))?,
+            None => TestbedParams::default(),
+        };
+        if let Some(y) = cli.y {
+            p.trial.y_mm = y;
+        }
+        if let Some(v) = cli.speed {
+            p.trial.speed_mm_min = v;
+        }
+        if let Some(r) = cli.repetitions {
+            p.trial.repetitions = r;
+        }
+        if !(cli.rate >= 0.0 && cli.rate.is_finite()) {
+            bail!("--rate must be a non-negative number");
+        }
+        let faults = FaultPlan::parse(&cli.faults).map_err(anyhow::Error::msg)?;
+        LinkSpec::Simulated { params: Box::new(p), seed: cli.seed, faults, rate: cli.rate }
+    } else if let Some(path) = &cli.replay {
+        LinkSpec::Replay { path: path.clone() }
+    } else if let Some(path) = &cli.port {
+        LinkSpec::Serial { path: path.clone(), baud: cli.baud }
+    } else {
+        bail!("say where the data comes from: --port PATH, --simulate or --replay FILE");
+    };
+    link.validate()?;
+    let mut cfg = EdgeConfig::new(robot, link);
+    cfg.laser_centre_mm = cli.laser_centre;
+    cfg.fallback_baseline_samples = (secs("baseline-s", cli.baseline_s)?.as_secs_f64() * 50.0).round() as u64;
+    cfg.status_interval = secs("status-interval", cli.status_interval)?;
+    cfg.stall_timeout = secs("stall-timeout", cli.stall_timeout)?;
+    cfg.reconnect_after = secs("reconnect-after", cli.reconnect_after)?;
+    cfg.wait_for_port = cli.wait_for_port;
+    cfg.congestion = match cli.congestion {
+        Congestion::Block => CongestionControl::Block,
+        Congestion::Drop => CongestionControl::Drop,
+    };
+    Ok(cfg)
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    let cfg = config(&cli)?;
+    let session = cli.zenoh.open().await?;
+    let shutdown = Arc::new(AtomicBool::new(false));
+    {
+        let shutdown = shutdown.clone();
+        tokio::spawn(async move {
+            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!(error = %e, "cannot watch SIGTERM");
+                    return;
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            tracing::info!("shutting down");
+            shutdown.store(true, Ordering::Relaxed);
+        });
+    }
+    let report = service::run(cfg, &session, shutdown).await?;
+    tracing::info!(
+        frames = report.frames.frames,
+        samples = report.acq.samples,
+        corrupt = report.frames.corrupt(),
+        lost = report.acq.lost_frames,
+        resets = report.acq.resets,
+        reconnects = report.acq.reconnects,
+        "edge stopped"
+    );
+    session.close().await.map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+    Ok(())
+}
+
+fn main() {
+    wakeline_common::init_tracing();
+    let cli = Cli::parse();
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("wakeline-edge: cannot start the runtime: {e}");
+            std::process::exit(1);
+        }
+    };
+    if let Err(e) = rt.block_on(run(cli)) {
+        eprintln!("wakeline-edge: {e:#}");
+        std::process::exit(1);
+    }
+}
