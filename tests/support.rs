@@ -1,1 +1,79 @@
+//! Helpers for the workspace integration tests: loopback zenoh sessions on per-test ports and a
+//! collecting subscriber.
 
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use wakeline_common::ZenohArgs;
+use wakeline_schema::{decode_with_encoding, Message};
+
+/// Loopback port for a test: distinct per test name and per process, so parallel tests and
+/// parallel CI runs do not collide.
+pub fn port(offset: u16) -> u16 {
+    20_000 + ((std::process::id() % 1000) as u16) * 20 + offset
+}
+
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A peer session listening on `port`.
+pub async fn listener(port: u16) -> zenoh::Session {
+    ZenohArgs::loopback(vec![endpoint(port)], vec![]).open().await.expect("open listening session")
+}
+
+/// A peer session connected to `port`, waiting until the link is up.
+pub async fn connector(port: u16) -> zenoh::Session {
+    let s = ZenohArgs::loopback(vec![], vec![endpoint(port)]).open().await.expect("open connecting session");
+    wakeline_common::wait_for_peers(&s, 1, Duration::from_secs(10)).await.expect("peer connected");
+    s
+}
+
+/// Collects every decodable message of type M on a key expression; counts the rest.
+#[derive(Debug)]
+pub struct Collector<M> {
+    pub items: Arc<Mutex<Vec<M>>>,
+    pub malformed: Arc<Mutex<u64>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl<M: Message + Send + 'static> Collector<M> {
+    pub async fn new(session: &zenoh::Session, key: &str) -> Self {
+        let items = Arc::new(Mutex::new(Vec::new()));
+        let malformed = Arc::new(Mutex::new(0));
+        let (i, m) = (items.clone(), malformed.clone());
+        let sub = session
+            .declare_subscriber(key.to_owned())
+            .callback(move |s| match decode_with_encoding::<M>(&s.encoding().to_string(), &s.payload().to_bytes()) {
+                Ok(v) => i.lock().expect("lock").push(v),
+                Err(_) => *m.lock().expect("lock") += 1,
+            })
+            .await
+            .expect("subscribe");
+        Self { items, malformed, _sub: sub }
+    }
+
+    pub fn len(&self) -> usize {
+        self.items.lock().expect("lock").len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn take(&self) -> Vec<M> {
+        std::mem::take(&mut *self.items.lock().expect("lock"))
+    }
+}
+
+/// Polls `cond` every 20 ms until it holds or `timeout` passes.
+pub async fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let deadline = tokio::time::Instant::now() + timeout;
+    while tokio::time::Instant::now() < deadline {
+        if cond() {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    cond()
+}

@@ -1,0 +1,66 @@
+"""The Python decoder reads the golden byte vectors written by the Rust codec."""
+
+import json
+import math
+import pathlib
+
+import pytest
+
+import wakeline_schema as ws
+
+GOLDEN = pathlib.Path(__file__).resolve().parents[2] / "schema" / "golden"
+
+
+def close(a, b, path="value"):
+    if isinstance(b, float):
+        assert isinstance(a, float), f"{path}: {a!r} vs {b!r}"
+        assert math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9), f"{path}: {a} vs {b}"
+    elif isinstance(b, dict):
+        assert isinstance(a, dict) and set(a) == set(b), f"{path}: keys {sorted(a)} vs {sorted(b)}"
+        for k in b:
+            close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(b, list):
+        assert isinstance(a, list) and len(a) == len(b), f"{path}: {a!r} vs {b!r}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            close(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, f"{path}: {a!r} vs {b!r}"
+
+
+def golden_files():
+    files = sorted(GOLDEN.glob("*.bin"))
+    assert len(files) >= 8, f"golden vectors missing in {GOLDEN}"
+    return files
+
+
+@pytest.mark.parametrize("path", golden_files(), ids=lambda p: p.stem)
+def test_golden_vector_decodes_to_its_json(path):
+    expected = json.loads(path.with_suffix(".json").read_text())
+    name, msg = ws.decode_sample(expected["encoding"], path.read_bytes())
+    assert name == expected["encoding"].rsplit(".v", 1)[0].split("wakeline.", 1)[1]
+    close(msg, expected["value"])
+
+
+def test_truncated_and_trailing_bytes_are_errors():
+    raw = (GOLDEN / "PressureSample.bin").read_bytes()
+    for cut in range(len(raw)):
+        with pytest.raises(ws.DecodeError):
+            ws.decode("PressureSample", raw[:cut])
+    with pytest.raises(ws.DecodeError):
+        ws.decode("PressureSample", raw + b"\x00")
+
+
+def test_unknown_types_and_versions_are_errors():
+    raw = (GOLDEN / "RangeSample.bin").read_bytes()
+    with pytest.raises(ws.DecodeError):
+        ws.decode_sample("application/octet-stream;wakeline.RangeSample.v2", raw)
+    with pytest.raises(ws.DecodeError):
+        ws.decode_sample("application/octet-stream;wakeline.Nope.v1", raw)
+    with pytest.raises(ws.DecodeError):
+        ws.decode_sample("text/plain", raw)
+
+
+def test_huge_length_prefix_is_an_error_not_an_allocation():
+    bad = (1 << 62).to_bytes(8, "little") + b"edge"
+    with pytest.raises(ws.DecodeError):
+        ws.decode("ServiceStatus", bad)
