@@ -19,13 +19,21 @@ pub fn endpoint(port: u16) -> String {
 
 /// A peer session listening on `port`.
 pub async fn listener(port: u16) -> zenoh::Session {
-    ZenohArgs::loopback(vec![endpoint(port)], vec![]).open().await.expect("open listening session")
+    ZenohArgs::loopback(vec![endpoint(port)], vec![])
+        .open()
+        .await
+        .expect("open listening session")
 }
 
 /// A peer session connected to `port`, waiting until the link is up.
 pub async fn connector(port: u16) -> zenoh::Session {
-    let s = ZenohArgs::loopback(vec![], vec![endpoint(port)]).open().await.expect("open connecting session");
-    wakeline_common::wait_for_peers(&s, 1, Duration::from_secs(10)).await.expect("peer connected");
+    let s = ZenohArgs::loopback(vec![], vec![endpoint(port)])
+        .open()
+        .await
+        .expect("open connecting session");
+    wakeline_common::wait_for_peers(&s, 1, Duration::from_secs(10))
+        .await
+        .expect("peer connected");
     s
 }
 
@@ -44,13 +52,20 @@ impl<M: Message + Send + 'static> Collector<M> {
         let (i, m) = (items.clone(), malformed.clone());
         let sub = session
             .declare_subscriber(key.to_owned())
-            .callback(move |s| match decode_with_encoding::<M>(&s.encoding().to_string(), &s.payload().to_bytes()) {
-                Ok(v) => i.lock().expect("lock").push(v),
-                Err(_) => *m.lock().expect("lock") += 1,
+            .callback(move |s| {
+                match decode_with_encoding::<M>(&s.encoding().to_string(), &s.payload().to_bytes())
+                {
+                    Ok(v) => i.lock().expect("lock").push(v),
+                    Err(_) => *m.lock().expect("lock") += 1,
+                }
             })
             .await
             .expect("subscribe");
-        Self { items, malformed, _sub: sub }
+        Self {
+            items,
+            malformed,
+            _sub: sub,
+        }
     }
 
     pub fn len(&self) -> usize {

@@ -15,7 +15,11 @@ use clap::{Parser, Subcommand};
 use wakeline_common::ZenohArgs;
 
 #[derive(Parser, Debug)]
-#[command(name = "wakeline", version, about = "wakeline: propeller-wake sensing with an artificial lateral line")]
+#[command(
+    name = "wakeline",
+    version,
+    about = "wakeline: propeller-wake sensing with an artificial lateral line"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -68,7 +72,11 @@ fn sibling(name: &str) -> Result<PathBuf> {
     let dir = me.parent().context("executable has no directory")?;
     let p = dir.join(name);
     if !p.exists() {
-        bail!("{} not found next to {} (build the workspace: cargo build --release --bins)", name, me.display());
+        bail!(
+            "{} not found next to {} (build the workspace: cargo build --release --bins)",
+            name,
+            me.display()
+        );
     }
     Ok(p)
 }
@@ -113,8 +121,14 @@ async fn demo(a: DemoArgs) -> Result<()> {
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let link = dir.join("tty");
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
-    println!("wakeline demo: testbed (pty {}) -> edge -> zenoh {endpoint} -> this monitor", link.display());
-    println!("  trial: y = {} mm, {} mm/min, {} round trip(s), seed {}, {}x real time\n", a.y, a.speed, a.repetitions, a.seed, a.rate);
+    println!(
+        "wakeline demo: testbed (pty {}) -> edge -> zenoh {endpoint} -> this monitor",
+        link.display()
+    );
+    println!(
+        "  trial: y = {} mm, {} mm/min, {} round trip(s), seed {}, {}x real time\n",
+        a.y, a.speed, a.repetitions, a.seed, a.rate
+    );
     let mut tb = Service::spawn(
         "testbed",
         &testbed,
@@ -183,17 +197,25 @@ async fn demo(a: DemoArgs) -> Result<()> {
     tokio::time::sleep(Duration::from_millis(300)).await;
     mon.print_summary();
     let _ = std::fs::remove_dir_all(&dir);
-    session.close().await.map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
     result
 }
 
 async fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Demo(a) => demo(a).await,
-        Cmd::Monitor { key, duration, zenoh } => {
+        Cmd::Monitor {
+            key,
+            duration,
+            zenoh,
+        } => {
             let session = zenoh.open().await?;
             let mon = monitor::Monitor::start(&session, &key).await?;
-            let deadline = duration.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d.max(0.0)));
+            let deadline =
+                duration.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d.max(0.0)));
             loop {
                 tokio::select! {
                     _ = tokio::signal::ctrl_c() => break,
@@ -204,7 +226,10 @@ async fn run(cli: Cli) -> Result<()> {
                 }
             }
             mon.print_summary();
-            session.close().await.map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+            session
+                .close()
+                .await
+                .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
             Ok(())
         }
     }
@@ -213,7 +238,10 @@ async fn run(cli: Cli) -> Result<()> {
 fn main() {
     wakeline_common::init_tracing();
     let cli = Cli::parse();
-    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("wakeline: cannot start the runtime: {e}");

@@ -7,7 +7,9 @@ use std::time::Instant;
 
 use anyhow::Result;
 use wakeline_schema::keys::{parse_robot_key, RobotTopic};
-use wakeline_schema::{decode_with_encoding, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind};
+use wakeline_schema::{
+    decode_with_encoding, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
+};
 
 #[derive(Debug, Default)]
 struct RobotView {
@@ -43,25 +45,29 @@ impl Monitor {
         let sub = session
             .declare_subscriber(key.to_owned())
             .callback(move |s| {
-                let Ok((robot, topic)) = parse_robot_key(s.key_expr().as_str()) else { return };
+                let Ok((robot, topic)) = parse_robot_key(s.key_expr().as_str()) else {
+                    return;
+                };
                 let enc = s.encoding().to_string();
                 let bytes = s.payload().to_bytes();
                 let Ok(mut view) = v.lock() else { return };
                 let mut bad = false;
                 let r = view.robots.entry(robot.to_string()).or_default();
                 match topic {
-                    RobotTopic::Pressure => match decode_with_encoding::<PressureSample>(&enc, &bytes) {
-                        Ok(p) => {
-                            if r.last_seq.is_some_and(|l| p.seq != l + 1) {
-                                r.seq_jumps += 1;
+                    RobotTopic::Pressure => {
+                        match decode_with_encoding::<PressureSample>(&enc, &bytes) {
+                            Ok(p) => {
+                                if r.last_seq.is_some_and(|l| p.seq != l + 1) {
+                                    r.seq_jumps += 1;
+                                }
+                                r.last_seq = Some(p.seq);
+                                r.samples += 1;
+                                r.pressure = p.sensors.iter().map(|x| x.debiased_pa).collect();
+                                r.baseline_ready = p.baseline_ready;
                             }
-                            r.last_seq = Some(p.seq);
-                            r.samples += 1;
-                            r.pressure = p.sensors.iter().map(|x| x.debiased_pa).collect();
-                            r.baseline_ready = p.baseline_ready;
+                            Err(_) => bad = true,
                         }
-                        Err(_) => bad = true,
-                    },
+                    }
                     RobotTopic::Range => match decode_with_encoding::<RangeSample>(&enc, &bytes) {
                         Ok(x) => r.x_mm = x.x_mm,
                         Err(_) => bad = true,
@@ -73,17 +79,29 @@ impl Monitor {
                             r.pass = match e.kind {
                                 TrialEventKind::Start => "still water".into(),
                                 TrialEventKind::PropellerOn => "propeller on".into(),
-                                TrialEventKind::PassStart { index, direction } => format!("pass {index} {direction:?}"),
-                                TrialEventKind::PassEnd { index } => format!("dwell after pass {index}"),
-                                TrialEventKind::Stop { completed, .. } => if completed { "done".into() } else { "aborted".into() },
+                                TrialEventKind::PassStart { index, direction } => {
+                                    format!("pass {index} {direction:?}")
+                                }
+                                TrialEventKind::PassEnd { index } => {
+                                    format!("dwell after pass {index}")
+                                }
+                                TrialEventKind::Stop { completed, .. } => {
+                                    if completed {
+                                        "done".into()
+                                    } else {
+                                        "aborted".into()
+                                    }
+                                }
                             };
                         }
                         Err(_) => bad = true,
                     },
-                    RobotTopic::Status(_) => match decode_with_encoding::<ServiceStatus>(&enc, &bytes) {
-                        Ok(st) => r.status = Some(st),
-                        Err(_) => bad = true,
-                    },
+                    RobotTopic::Status(_) => {
+                        match decode_with_encoding::<ServiceStatus>(&enc, &bytes) {
+                            Ok(st) => r.status = Some(st),
+                            Err(_) => bad = true,
+                        }
+                    }
                     _ => {}
                 }
                 if bad {
@@ -96,7 +114,9 @@ impl Monitor {
     }
 
     pub fn print_line(&self) {
-        let Ok(mut view) = self.view.lock() else { return };
+        let Ok(mut view) = self.view.lock() else {
+            return;
+        };
         if view.robots.is_empty() {
             println!("waiting for data ...");
         }

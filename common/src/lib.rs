@@ -38,7 +38,13 @@ pub struct ZenohArgs {
 impl ZenohArgs {
     /// Loopback peer with explicit endpoints and no scouting: what tests and the local demo use.
     pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
-        Self { mode: Some(Mode::Peer), connect, listen, no_multicast_scouting: true, config: None }
+        Self {
+            mode: Some(Mode::Peer),
+            connect,
+            listen,
+            no_multicast_scouting: true,
+            config: None,
+        }
     }
 
     /// Builds the zenoh config.
@@ -49,7 +55,8 @@ impl ZenohArgs {
             None => zenoh::Config::default(),
         };
         let set = |c: &mut zenoh::Config, key: &str, value: String| -> Result<()> {
-            c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
+            c.insert_json5(key, &value)
+                .map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
         };
         if let Some(m) = self.mode {
             let m = match m {
@@ -63,10 +70,18 @@ impl ZenohArgs {
             validate_endpoint(e)?;
         }
         if !self.connect.is_empty() {
-            set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+            set(
+                &mut c,
+                "connect/endpoints",
+                serde_json::to_string(&self.connect)?,
+            )?;
         }
         if !self.listen.is_empty() {
-            set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+            set(
+                &mut c,
+                "listen/endpoints",
+                serde_json::to_string(&self.listen)?,
+            )?;
         }
         if self.no_multicast_scouting {
             set(&mut c, "scouting/multicast/enabled", "false".into())?;
@@ -79,7 +94,9 @@ impl ZenohArgs {
     /// Opens a session.
     pub async fn open(&self) -> Result<zenoh::Session> {
         let c = self.config()?;
-        zenoh::open(c).await.map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))
+        zenoh::open(c)
+            .await
+            .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))
     }
 }
 
@@ -98,7 +115,8 @@ pub fn validate_endpoint(e: &str) -> Result<()> {
 pub async fn wait_for_peers(session: &zenoh::Session, n: usize, timeout: Duration) -> Result<()> {
     let deadline = tokio::time::Instant::now() + timeout;
     loop {
-        let peers = session.info().peers_zid().await.count() + session.info().routers_zid().await.count();
+        let peers =
+            session.info().peers_zid().await.count() + session.info().routers_zid().await.count();
         if peers >= n {
             return Ok(());
         }

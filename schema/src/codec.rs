@@ -35,9 +35,17 @@ pub enum DecodeError {
     #[error("payload is a wakeline.{got}, expected a wakeline.{expected}")]
     WrongType { expected: &'static str, got: String },
     #[error("wakeline.{name} version {got} is not supported (this build reads v{supported})")]
-    UnsupportedVersion { name: &'static str, got: String, supported: u32 },
+    UnsupportedVersion {
+        name: &'static str,
+        got: String,
+        supported: u32,
+    },
     #[error("malformed wakeline.{name} payload ({len} bytes): {reason}")]
-    Malformed { name: &'static str, len: usize, reason: String },
+    Malformed {
+        name: &'static str,
+        len: usize,
+        reason: String,
+    },
 }
 
 fn options() -> impl Options {
@@ -59,11 +67,13 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
 
 /// Decodes a message, rejecting truncated, oversized and trailing bytes.
 pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
-    options().deserialize(bytes).map_err(|e| DecodeError::Malformed {
-        name: M::NAME,
-        len: bytes.len(),
-        reason: e.to_string(),
-    })
+    options()
+        .deserialize(bytes)
+        .map_err(|e| DecodeError::Malformed {
+            name: M::NAME,
+            len: bytes.len(),
+            reason: e.to_string(),
+        })
 }
 
 /// The full zenoh encoding string of a message type.
@@ -93,7 +103,10 @@ pub fn check_encoding<M: Message>(encoding: &str) -> Result<(), DecodeError> {
     let (name, version) =
         parse_encoding(encoding).ok_or_else(|| DecodeError::NotWakeline(encoding.to_owned()))?;
     if name != M::NAME {
-        return Err(DecodeError::WrongType { expected: M::NAME, got: name.to_owned() });
+        return Err(DecodeError::WrongType {
+            expected: M::NAME,
+            got: name.to_owned(),
+        });
     }
     if version != M::VERSION.to_string() {
         return Err(DecodeError::UnsupportedVersion {

@@ -27,11 +27,16 @@ pub enum KeyError {
 pub fn validate_name(what: &'static str, value: &str) -> Result<(), KeyError> {
     let ok = !value.is_empty()
         && value.len() <= 64
-        && value.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
+        && value
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
     if ok {
         Ok(())
     } else {
-        Err(KeyError::InvalidName { what, value: value.to_owned() })
+        Err(KeyError::InvalidName {
+            what,
+            value: value.to_owned(),
+        })
     }
 }
 
@@ -149,14 +154,32 @@ mod tests {
     #[test]
     fn keys_round_trip() {
         let r = RobotId::new("f1").expect("valid");
-        assert_eq!(parse_robot_key(&r.pressure()), Ok((r.clone(), RobotTopic::Pressure)));
-        assert_eq!(parse_robot_key(&r.range()), Ok((r.clone(), RobotTopic::Range)));
-        assert_eq!(parse_robot_key(&r.trial()), Ok((r.clone(), RobotTopic::Trial)));
-        assert_eq!(parse_robot_key(&r.estimate()), Ok((r.clone(), RobotTopic::Estimate)));
+        assert_eq!(
+            parse_robot_key(&r.pressure()),
+            Ok((r.clone(), RobotTopic::Pressure))
+        );
+        assert_eq!(
+            parse_robot_key(&r.range()),
+            Ok((r.clone(), RobotTopic::Range))
+        );
+        assert_eq!(
+            parse_robot_key(&r.trial()),
+            Ok((r.clone(), RobotTopic::Trial))
+        );
+        assert_eq!(
+            parse_robot_key(&r.estimate()),
+            Ok((r.clone(), RobotTopic::Estimate))
+        );
         let s = r.status("edge").expect("valid");
-        assert_eq!(parse_robot_key(&s), Ok((r.clone(), RobotTopic::Status("edge".into()))));
+        assert_eq!(
+            parse_robot_key(&s),
+            Ok((r.clone(), RobotTopic::Status("edge".into())))
+        );
         let a = r.alive("edge").expect("valid");
-        assert_eq!(parse_robot_key(&a), Ok((r, RobotTopic::Alive("edge".into()))));
+        assert_eq!(
+            parse_robot_key(&a),
+            Ok((r, RobotTopic::Alive("edge".into())))
+        );
         assert!(parse_robot_key("wakeline/F1/all/pressure").is_err());
         assert!(parse_robot_key("other/f1/all/pressure").is_err());
         assert!(parse_robot_key("wakeline/f1/all").is_err());

@@ -202,7 +202,10 @@ impl Message for ServiceStatus {
 
 impl ServiceStatus {
     pub fn counter(&self, name: &str) -> Option<u64> {
-        self.counters.iter().find(|c| c.name == name).map(|c| c.value)
+        self.counters
+            .iter()
+            .find(|c| c.name == name)
+            .map(|c| c.value)
     }
 }
 

@@ -111,7 +111,11 @@ pub fn crc16(data: &[u8]) -> u16 {
     for &b in data {
         crc ^= u16::from(b) << 8;
         for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 { (crc << 1) ^ 0x1021 } else { crc << 1 };
+            crc = if crc & 0x8000 != 0 {
+                (crc << 1) ^ 0x1021
+            } else {
+                crc << 1
+            };
         }
     }
     crc
@@ -238,7 +242,10 @@ impl DeviceFrame {
     /// Parses a decoded body (after COBS, CRC already stripped and checked).
     pub fn parse_body(body: &[u8]) -> Result<Self, FrameError> {
         let (&kind, p) = body.split_first().ok_or(FrameError::TooShort(0))?;
-        let bad = || FrameError::BadLength { kind, len: body.len() };
+        let bad = || FrameError::BadLength {
+            kind,
+            len: body.len(),
+        };
         let u16_at = |i: usize| u16::from_le_bytes([p[i], p[i + 1]]);
         let u24_at = |i: usize| u32::from_le_bytes([p[i], p[i + 1], p[i + 2], 0]);
         let u32_at = |i: usize| u32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]]);
@@ -251,7 +258,9 @@ impl DeviceFrame {
                 if n > MAX_SENSORS || p.len() != 7 + 6 * n + 3 {
                     return Err(bad());
                 }
-                let d = (0..n).map(|i| (u24_at(7 + 6 * i), u24_at(10 + 6 * i))).collect();
+                let d = (0..n)
+                    .map(|i| (u24_at(7 + 6 * i), u24_at(10 + 6 * i)))
+                    .collect();
                 let tail = 7 + 6 * n;
                 Ok(DeviceFrame::Sample(RawSample {
                     counter: u16_at(0),
@@ -269,7 +278,10 @@ impl DeviceFrame {
                 for (i, w) in words.iter_mut().enumerate() {
                     *w = u16_at(1 + 2 * i);
                 }
-                Ok(DeviceFrame::Prom(PromFrame { sensor: p[0], words }))
+                Ok(DeviceFrame::Prom(PromFrame {
+                    sensor: p[0],
+                    words,
+                }))
             }
             TYPE_HELLO => {
                 if p.len() != 9 {
@@ -385,8 +397,16 @@ mod tests {
     fn frames_round_trip() {
         let frames = [
             sample(),
-            DeviceFrame::Prom(PromFrame { sensor: 2, words: [0, 46372, 43981, 29059, 27842, 31553, 28165] }),
-            DeviceFrame::Hello(Hello { firmware_version: 3, sensors: 3, osr: 4096, period_us: 20_000 }),
+            DeviceFrame::Prom(PromFrame {
+                sensor: 2,
+                words: [0, 46372, 43981, 29059, 27842, 31553, 28165],
+            }),
+            DeviceFrame::Hello(Hello {
+                firmware_version: 3,
+                sensors: 3,
+                osr: 4096,
+                period_us: 20_000,
+            }),
             DeviceFrame::Trial(TrialMarker {
                 kind: MARKER_PASS_START,
                 pass_index: 7,
@@ -406,7 +426,8 @@ mod tests {
             assert_eq!(wire.last(), Some(&0));
             assert!(!wire[..wire.len() - 1].contains(&0));
             assert!(wire.len() <= MAX_FRAME_BYTES);
-            let back = DeviceFrame::decode_chunk(&wire[..wire.len() - 1], &mut scratch).expect("decodes");
+            let back =
+                DeviceFrame::decode_chunk(&wire[..wire.len() - 1], &mut scratch).expect("decodes");
             assert_eq!(back, f);
         }
     }

@@ -18,7 +18,9 @@ fn config() -> TrialConfig {
         speed_mm_min: 600.0,
         repetitions: 10,
         x_limit_mm: 175.0,
-        source: TrialSource::Testbed { seed: 0xDEAD_BEEF_0000_0042 },
+        source: TrialSource::Testbed {
+            seed: 0xDEAD_BEEF_0000_0042,
+        },
     }
 }
 
@@ -49,9 +51,27 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                 device_time_us: 4_294_967_296 + 17,
                 host_time_ns: 1_765_000_000_123_456_789,
                 sensors: vec![
-                    SensorReading { d1: 6465444, d2: 8077636, temp_centi_c: 2000, pressure_pa: 110002, debiased_pa: -3.5 },
-                    SensorReading { d1: 1, d2: 16_777_215, temp_centi_c: -4000, pressure_pa: 30000, debiased_pa: 0.0 },
-                    SensorReading { d1: 7_000_000, d2: 8_000_000, temp_centi_c: 1812, pressure_pa: 105123, debiased_pa: 187.25 },
+                    SensorReading {
+                        d1: 6465444,
+                        d2: 8077636,
+                        temp_centi_c: 2000,
+                        pressure_pa: 110002,
+                        debiased_pa: -3.5,
+                    },
+                    SensorReading {
+                        d1: 1,
+                        d2: 16_777_215,
+                        temp_centi_c: -4000,
+                        pressure_pa: 30000,
+                        debiased_pa: 0.0,
+                    },
+                    SensorReading {
+                        d1: 7_000_000,
+                        d2: 8_000_000,
+                        temp_centi_c: 1812,
+                        pressure_pa: 105123,
+                        debiased_pa: 187.25,
+                    },
                 ],
                 baseline_ready: true,
             },
@@ -82,20 +102,32 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
             "TrialEvent-pass",
             TrialEvent {
                 trial_id: "f1-000001".into(),
-                kind: TrialEventKind::PassStart { index: 3, direction: Direction::N },
+                kind: TrialEventKind::PassStart {
+                    index: 3,
+                    direction: Direction::N,
+                },
                 device_time_us: 3,
                 host_time_ns: 4,
-                config: TrialConfig { source: TrialSource::Guide, ..config() },
+                config: TrialConfig {
+                    source: TrialSource::Guide,
+                    ..config()
+                },
             },
         ),
         ex(
             "TrialEvent-stop",
             TrialEvent {
                 trial_id: "f1-000001".into(),
-                kind: TrialEventKind::Stop { completed: false, reason: "operator abort: ü".into() },
+                kind: TrialEventKind::Stop {
+                    completed: false,
+                    reason: "operator abort: ü".into(),
+                },
                 device_time_us: 5,
                 host_time_ns: 6,
-                config: TrialConfig { source: TrialSource::Operator, ..config() },
+                config: TrialConfig {
+                    source: TrialSource::Operator,
+                    ..config()
+                },
             },
         ),
         ex(
@@ -119,8 +151,14 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                 host_time_ns: 7,
                 state: "streaming".into(),
                 counters: vec![
-                    Counter { name: "frames".into(), value: 3050 },
-                    Counter { name: "crc_errors".into(), value: 2 },
+                    Counter {
+                        name: "frames".into(),
+                        value: 3050,
+                    },
+                    Counter {
+                        name: "crc_errors".into(),
+                        value: 2,
+                    },
                 ],
             },
         ),
@@ -162,10 +200,18 @@ fn golden_vectors_match_checked_in_files() {
             std::fs::write(&js, &pretty).expect("write golden json");
             continue;
         }
-        let on_disk = std::fs::read(&bin)
-            .unwrap_or_else(|e| panic!("{}: {e} (run with WAKELINE_BLESS=1 to create)", bin.display()));
-        assert_eq!(on_disk, bytes, "{stem}: the wire layout changed; that needs a new message version");
-        let on_disk_json = std::fs::read_to_string(&js).unwrap_or_else(|e| panic!("{}: {e}", js.display()));
+        let on_disk = std::fs::read(&bin).unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (run with WAKELINE_BLESS=1 to create)",
+                bin.display()
+            )
+        });
+        assert_eq!(
+            on_disk, bytes,
+            "{stem}: the wire layout changed; that needs a new message version"
+        );
+        let on_disk_json =
+            std::fs::read_to_string(&js).unwrap_or_else(|e| panic!("{}: {e}", js.display()));
         assert_eq!(on_disk_json, pretty, "{stem}: JSON rendering changed");
     }
 }
@@ -187,13 +233,19 @@ fn examples_round_trip_and_check_encoding() {
     assert_eq!(back.adc, 4);
     assert!(matches!(
         decode_with_encoding::<PressureSample>(&enc, &b),
-        Err(DecodeError::WrongType { expected: "PressureSample", .. })
+        Err(DecodeError::WrongType {
+            expected: "PressureSample",
+            ..
+        })
     ));
     assert!(matches!(
         decode_with_encoding::<RangeSample>("application/octet-stream;wakeline.RangeSample.v9", &b),
         Err(DecodeError::UnsupportedVersion { .. })
     ));
-    assert!(matches!(decode_with_encoding::<RangeSample>("text/plain", &b), Err(DecodeError::NotWakeline(_))));
+    assert!(matches!(
+        decode_with_encoding::<RangeSample>("text/plain", &b),
+        Err(DecodeError::NotWakeline(_))
+    ));
     // Truncated and trailing bytes are rejected, not misread.
     assert!(decode::<RangeSample>(&b[..b.len() - 1]).is_err());
     let mut long = b.clone();
@@ -208,7 +260,13 @@ fn huge_length_prefix_is_rejected_without_allocating() {
     b.extend_from_slice(&(1u64 << 62).to_le_bytes());
     b.extend_from_slice(b"edge");
     let err = decode::<ServiceStatus>(&b).expect_err("must fail");
-    assert!(matches!(err, DecodeError::Malformed { name: "ServiceStatus", .. }));
+    assert!(matches!(
+        err,
+        DecodeError::Malformed {
+            name: "ServiceStatus",
+            ..
+        }
+    ));
 }
 
 mod fuzz {

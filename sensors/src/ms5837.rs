@@ -43,7 +43,11 @@ pub fn crc4(words: &[u16; 7]) -> u8 {
             n_rem ^= n_prom[cnt >> 1] >> 8;
         }
         for _ in 0..8 {
-            n_rem = if n_rem & 0x8000 != 0 { (n_rem << 1) ^ 0x3000 } else { n_rem << 1 };
+            n_rem = if n_rem & 0x8000 != 0 {
+                (n_rem << 1) ^ 0x3000
+            } else {
+                n_rem << 1
+            };
         }
     }
     ((n_rem >> 12) & 0x000F) as u8
@@ -91,7 +95,11 @@ impl Prom {
         // Second order (MS5837-02BA): only below 20 °C.
         let (ti, offi, sensi) = if temp < 2000 {
             let t = temp - 2000;
-            (11 * dt * dt / (1i64 << 35), 31 * t * t / (1 << 3), 63 * t * t / (1 << 5))
+            (
+                11 * dt * dt / (1i64 << 35),
+                31 * t * t / (1 << 3),
+                63 * t * t / (1 << 5),
+            )
         } else {
             (0, 0, 0)
         };
@@ -111,10 +119,16 @@ impl Prom {
         let mut dt = (target - 2000.0) / k;
         for _ in 0..4 {
             let temp1 = 2000.0 + dt * k;
-            let ti = if temp1 < 2000.0 { 11.0 * dt * dt / 2f64.powi(35) } else { 0.0 };
+            let ti = if temp1 < 2000.0 {
+                11.0 * dt * dt / 2f64.powi(35)
+            } else {
+                0.0
+            };
             dt = (target + ti - 2000.0) / k;
         }
-        let d2 = (self.c(5) as f64 * 256.0 + dt).round().clamp(0.0, 16_777_215.0) as u32;
+        let d2 = (self.c(5) as f64 * 256.0 + dt)
+            .round()
+            .clamp(0.0, 16_777_215.0) as u32;
         // Pressure: with the integer intermediate terms of this D2, solve for D1.
         let dt_i = i64::from(d2) - self.c(5) * 256;
         let temp = 2000 + dt_i * self.c(6) / (1 << 23);

@@ -1,10 +1,10 @@
 //! Frames → messages: MS5837 compensation, counter and clock unwrapping, debiasing, trial
 //! bookkeeping. Pure logic (no I/O), so every fault path is unit-testable.
 
-use wakeline_schema::serial::{self, DeviceFrame, FrameError, RawSample, TrialMarker};
+use wakeline_schema::serial::{self, DeviceFrame, RawSample, TrialMarker};
 use wakeline_schema::{
-    Direction, PressureSample, RangeSample, RobotId, SensorReading, TrialConfig, TrialEvent, TrialEventKind,
-    TrialSource,
+    Direction, PressureSample, RangeSample, RobotId, SensorReading, TrialConfig, TrialEvent,
+    TrialEventKind, TrialSource,
 };
 use wakeline_sensors::{laser, ms5837::Prom};
 
@@ -59,7 +59,7 @@ pub struct AcqConfig {
 pub struct Acquisition {
     cfg: AcqConfig,
     decoder: FrameDecoder,
-    pending: Vec<Result<DeviceFrame, FrameError>>,
+    pending: Vec<DeviceFrame>,
     proms: Vec<Option<Prom>>,
     counter: Unwrapper<16>,
     micros: Unwrapper<32>,
@@ -139,11 +139,10 @@ impl Acquisition {
     /// Feeds bytes that arrived at `host_ns`.
     pub fn push(&mut self, bytes: &[u8], host_ns: u64, sink: &mut impl Sink) {
         let mut pending = std::mem::take(&mut self.pending);
-        self.decoder.push(bytes, |r| pending.push(r));
-        for r in pending.drain(..) {
-            if let Ok(frame) = r {
-                self.handle(frame, host_ns, sink);
-            }
+        // Corrupt chunks are already counted by the decoder; only frames go on.
+        self.decoder.push(bytes, |r| pending.extend(r.ok()));
+        for frame in pending.drain(..) {
+            self.handle(frame, host_ns, sink);
         }
         self.pending = pending;
     }
@@ -157,9 +156,18 @@ impl Acquisition {
                 }
                 self.new_epoch();
                 self.proms = vec![None; usize::from(h.sensors).clamp(1, serial::MAX_SENSORS)];
-                tracing::info!(firmware = h.firmware_version, sensors = h.sensors, osr = h.osr, period_us = h.period_us, "board hello");
+                tracing::info!(
+                    firmware = h.firmware_version,
+                    sensors = h.sensors,
+                    osr = h.osr,
+                    period_us = h.period_us,
+                    "board hello"
+                );
             }
-            DeviceFrame::Prom(p) => match (Prom::new(p.words), self.proms.get_mut(usize::from(p.sensor))) {
+            DeviceFrame::Prom(p) => match (
+                Prom::new(p.words),
+                self.proms.get_mut(usize::from(p.sensor)),
+            ) {
                 (Ok(prom), Some(slot)) => *slot = Some(prom),
                 (Ok(_), None) => self.counters.prom_errors += 1,
                 (Err(e), _) => {
@@ -201,7 +209,10 @@ impl Acquisition {
                 self.counters.resets += 1;
                 self.new_epoch();
                 let _ = self.counter.push(u64::from(s.counter));
-                self.micros.push(u64::from(s.micros)).map(|x| x.0).unwrap_or(0)
+                self.micros
+                    .push(u64::from(s.micros))
+                    .map(|x| x.0)
+                    .unwrap_or(0)
             }
         };
         self.last_micros_raw = s.micros;
@@ -225,9 +236,18 @@ impl Acquisition {
         let mut pressures = [0i32; serial::MAX_SENSORS];
         let mut readings = Vec::with_capacity(s.d.len());
         for (i, (&(d1, d2), prom)) in s.d.iter().zip(&self.proms).enumerate() {
-            let (temp, p) = prom.as_ref().map(|p| p.compensate(d1, d2)).unwrap_or((0, 0));
+            let (temp, p) = prom
+                .as_ref()
+                .map(|p| p.compensate(d1, d2))
+                .unwrap_or((0, 0));
             pressures[i] = p;
-            readings.push(SensorReading { d1, d2, temp_centi_c: temp, pressure_pa: p, debiased_pa: 0.0 });
+            readings.push(SensorReading {
+                d1,
+                d2,
+                temp_centi_c: temp,
+                pressure_pa: p,
+                debiased_pa: 0.0,
+            });
         }
         let n = readings.len();
         self.debiased.resize(n, 0.0);
@@ -274,11 +294,23 @@ impl Acquisition {
             serial::MARKER_PROPELLER_ON => TrialEventKind::PropellerOn,
             serial::MARKER_PASS_START => TrialEventKind::PassStart {
                 index: u32::from(m.pass_index),
-                direction: if m.direction == 0 { Direction::P } else { Direction::N },
+                direction: if m.direction == 0 {
+                    Direction::P
+                } else {
+                    Direction::N
+                },
             },
-            serial::MARKER_PASS_END => TrialEventKind::PassEnd { index: u32::from(m.pass_index) },
-            serial::MARKER_STOP_COMPLETED => TrialEventKind::Stop { completed: true, reason: "completed".into() },
-            serial::MARKER_STOP_ABORTED => TrialEventKind::Stop { completed: false, reason: "aborted by the guide".into() },
+            serial::MARKER_PASS_END => TrialEventKind::PassEnd {
+                index: u32::from(m.pass_index),
+            },
+            serial::MARKER_STOP_COMPLETED => TrialEventKind::Stop {
+                completed: true,
+                reason: "completed".into(),
+            },
+            serial::MARKER_STOP_ABORTED => TrialEventKind::Stop {
+                completed: false,
+                reason: "aborted by the guide".into(),
+            },
             other => {
                 tracing::warn!(kind = other, "unknown trial marker ignored");
                 return;
@@ -287,7 +319,10 @@ impl Acquisition {
         match kind {
             TrialEventKind::Start => {
                 self.trials_started += 1;
-                let id = format!("{}-{}-{:04}", self.cfg.robot, self.boot_unix_s, self.trials_started);
+                let id = format!(
+                    "{}-{}-{:04}",
+                    self.cfg.robot, self.boot_unix_s, self.trials_started
+                );
                 self.trial = Some((id, config.clone()));
                 self.baseline.start_trial();
             }
@@ -297,7 +332,10 @@ impl Acquisition {
         if self.trial.is_none() {
             // Joined mid-trial: give it an id anyway so its events group together.
             self.trials_started += 1;
-            let id = format!("{}-{}-{:04}-joined", self.cfg.robot, self.boot_unix_s, self.trials_started);
+            let id = format!(
+                "{}-{}-{:04}-joined",
+                self.cfg.robot, self.boot_unix_s, self.trials_started
+            );
             self.trial = Some((id, config.clone()));
         }
         let trial_id = self.trial.as_ref().map(|t| t.0.clone()).unwrap_or_default();
@@ -305,10 +343,20 @@ impl Acquisition {
         let delta = i64::from(m.micros.wrapping_sub(self.last_micros_raw) as i32);
         let last = self.micros_value();
         let device_time_us = (last as i64 + delta).max(0) as u64;
-        let host_time_ns = if self.seen_data { self.clock.map(device_time_us) } else { host_ns };
+        let host_time_ns = if self.seen_data {
+            self.clock.map(device_time_us)
+        } else {
+            host_ns
+        };
         self.counters.trial_events += 1;
         let stop = matches!(kind, TrialEventKind::Stop { .. });
-        sink.trial(&TrialEvent { trial_id, kind, device_time_us, host_time_ns, config });
+        sink.trial(&TrialEvent {
+            trial_id,
+            kind,
+            device_time_us,
+            host_time_ns,
+            config,
+        });
         if stop {
             self.trial = None;
         }
@@ -316,7 +364,9 @@ impl Acquisition {
 
     fn micros_value(&self) -> u64 {
         let mut u = self.micros.clone();
-        u.push(u64::from(self.last_micros_raw)).map(|x| x.0).unwrap_or(0)
+        u.push(u64::from(self.last_micros_raw))
+            .map(|x| x.0)
+            .unwrap_or(0)
     }
 }
 
@@ -369,7 +419,8 @@ mod tests {
 
     /// Runs a whole emulated trial through the acquisition, returning what was sent and received.
     fn run(faults: &str) -> (Vec<wakeline_testbed::SentSample>, VecSink, Acquisition) {
-        let mut emu = emulator(params(), 3, FaultPlan::parse(faults).expect("plan")).expect("valid");
+        let mut emu =
+            emulator(params(), 3, FaultPlan::parse(faults).expect("plan")).expect("valid");
         let mut a = acq();
         let mut sink = VecSink::default();
         let mut sent = Vec::new();
@@ -396,19 +447,40 @@ mod tests {
         }
         // seq is contiguous through the counter and micros wrap-arounds.
         assert!(sink.pressure.windows(2).all(|w| w[1].seq == w[0].seq + 1));
-        assert!(sink.pressure.windows(2).all(|w| w[1].device_time_us > w[0].device_time_us));
-        assert!(sink.pressure.windows(2).all(|w| w[1].host_time_ns >= w[0].host_time_ns));
+        assert!(sink
+            .pressure
+            .windows(2)
+            .all(|w| w[1].device_time_us > w[0].device_time_us));
+        assert!(sink
+            .pressure
+            .windows(2)
+            .all(|w| w[1].host_time_ns >= w[0].host_time_ns));
         assert_eq!(a.counters.epoch, 0);
         assert_eq!(a.counters.lost_frames, 0);
         assert_eq!(a.frame_counters().corrupt(), 0);
         // Trial events: start, propeller on, two passes, stop.
-        let kinds: Vec<_> = sink.trial.iter().map(|e| std::mem::discriminant(&e.kind)).collect();
+        let kinds: Vec<_> = sink
+            .trial
+            .iter()
+            .map(|e| std::mem::discriminant(&e.kind))
+            .collect();
         assert_eq!(kinds.len(), 2 + 4 + 1);
-        assert!(sink.trial.iter().all(|e| e.trial_id == sink.trial[0].trial_id));
+        assert!(sink
+            .trial
+            .iter()
+            .all(|e| e.trial_id == sink.trial[0].trial_id));
         // Debiased: still water averages to ~0 and the baseline is ready once the propeller starts.
-        let still: Vec<f32> = sink.pressure.iter().take(90).map(|p| p.sensors[1].debiased_pa).collect();
+        let still: Vec<f32> = sink
+            .pressure
+            .iter()
+            .take(90)
+            .map(|p| p.sensors[1].debiased_pa)
+            .collect();
         assert!(still.iter().map(|v| v.abs()).sum::<f32>() / still.len() as f32 <= 5.0);
-        assert!(!sink.pressure[10].baseline_ready && sink.pressure.last().is_some_and(|p| p.baseline_ready));
+        assert!(
+            !sink.pressure[10].baseline_ready
+                && sink.pressure.last().is_some_and(|p| p.baseline_ready)
+        );
         // Range within one ADC step plus laser noise of the truth.
         for (s, r) in sent.iter().zip(&sink.range) {
             assert!((f64::from(r.x_mm) - s.truth.x_mm).abs() < 5.0);
@@ -425,13 +497,24 @@ mod tests {
         assert_eq!(a.counters.resets, 1);
         assert_eq!(a.counters.epoch, 1);
         let intact = sent.iter().filter(|s| s.intact).count();
-        assert_eq!(sink.pressure.len(), intact, "every intact frame delivered, nothing else");
+        assert_eq!(
+            sink.pressure.len(),
+            intact,
+            "every intact frame delivered, nothing else"
+        );
         assert_eq!(sent.len() - intact, 4);
         // Losses before the reset show up as counter gaps; the reset itself is a new epoch.
         assert_eq!(a.counters.lost_frames, 4);
         assert!(sink.pressure.windows(2).all(|w| w[1].seq > w[0].seq));
-        let e1 = sink.pressure.iter().position(|p| p.epoch == 1).expect("epoch 1");
-        assert!(sink.pressure[e1].device_time_us < sink.pressure[e1 - 1].device_time_us, "micros restarted");
+        let e1 = sink
+            .pressure
+            .iter()
+            .position(|p| p.epoch == 1)
+            .expect("epoch 1");
+        assert!(
+            sink.pressure[e1].device_time_us < sink.pressure[e1 - 1].device_time_us,
+            "micros restarted"
+        );
     }
 
     #[test]

@@ -64,7 +64,10 @@ pub struct ClockMap {
 
 impl ClockMap {
     pub fn new() -> Self {
-        Self { rate: 1000.0, ..Default::default() }
+        Self {
+            rate: 1000.0,
+            ..Default::default()
+        }
     }
 
     pub fn reset(&mut self) {
@@ -111,7 +114,10 @@ impl ClockMap {
             }
             return;
         }
-        let (sx, sy) = self.witnesses.iter().fold((0.0, 0.0), |a, w| (a.0 + w.0, a.1 + w.1));
+        let (sx, sy) = self
+            .witnesses
+            .iter()
+            .fold((0.0, 0.0), |a, w| (a.0 + w.0, a.1 + w.1));
         let (mx, my) = (sx / n, sy / n);
         let (mut sxx, mut sxy) = (0.0, 0.0);
         for &(x, y) in &self.witnesses {
@@ -121,14 +127,20 @@ impl ClockMap {
         let mut rate = if sxx > 0.0 { sxy / sxx } else { 1000.0 };
         rate = rate.clamp(1000.0 * (1.0 - MAX_SKEW), 1000.0 * (1.0 + MAX_SKEW));
         // Put the line under every witness (lower envelope), not through their middle.
-        let lowest = self.witnesses.iter().map(|&(x, y)| y - rate * x).fold(f64::INFINITY, f64::min);
+        let lowest = self
+            .witnesses
+            .iter()
+            .map(|&(x, y)| y - rate * x)
+            .fold(f64::INFINITY, f64::min);
         self.rate = rate;
         self.intercept = lowest;
     }
 
     /// Maps a device time with the current fit; never goes backwards.
     pub fn map(&mut self, device_us: u64) -> u64 {
-        let Some((d0, h0)) = self.origin else { return 0 };
+        let Some((d0, h0)) = self.origin else {
+            return 0;
+        };
         let d = device_us.saturating_sub(d0) as f64;
         let t = (h0 as f64 + self.intercept + self.rate * d).max(0.0) as u64;
         let t = t.max(self.last_out);
@@ -194,7 +206,15 @@ mod tests {
                 worst_late = worst_late.max((mapped - true_host).abs());
             }
         }
-        assert!((m.skew_ppm() - 150.0).abs() < 20.0, "skew {} ppm", m.skew_ppm());
-        assert!(worst_late < 1.0e6, "mapped time off by {} µs", worst_late / 1e3);
+        assert!(
+            (m.skew_ppm() - 150.0).abs() < 20.0,
+            "skew {} ppm",
+            m.skew_ppm()
+        );
+        assert!(
+            worst_late < 1.0e6,
+            "mapped time off by {} µs",
+            worst_late / 1e3
+        );
     }
 }

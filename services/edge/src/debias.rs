@@ -30,7 +30,10 @@ impl Baseline {
     /// Trial start: still water begins; collect until the propeller starts.
     pub fn start_trial(&mut self) {
         let k = self.sum.len();
-        *self = Self { until_marker: true, ..Self::new(k, self.fallback_samples) };
+        *self = Self {
+            until_marker: true,
+            ..Self::new(k, self.fallback_samples)
+        };
     }
 
     /// The propeller starts: freeze what still water gave.

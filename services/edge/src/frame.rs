@@ -19,7 +19,11 @@ pub struct FrameCounters {
 impl FrameCounters {
     /// Chunks that were not frames, whatever the reason.
     pub fn corrupt(&self) -> u64 {
-        self.cobs_errors + self.crc_errors + self.length_errors + self.unknown_types + self.overflows
+        self.cobs_errors
+            + self.crc_errors
+            + self.length_errors
+            + self.unknown_types
+            + self.overflows
     }
 }
 
@@ -34,7 +38,11 @@ pub struct FrameDecoder {
 
 impl FrameDecoder {
     pub fn new() -> Self {
-        Self { buf: Vec::with_capacity(MAX_FRAME_BYTES), scratch: Vec::with_capacity(MAX_FRAME_BYTES), ..Default::default() }
+        Self {
+            buf: Vec::with_capacity(MAX_FRAME_BYTES),
+            scratch: Vec::with_capacity(MAX_FRAME_BYTES),
+            ..Default::default()
+        }
     }
 
     /// Drops any partial frame (after a reconnect the old bytes belong to nothing).
@@ -120,7 +128,13 @@ mod tests {
     use wakeline_schema::serial::{Hello, RawSample};
 
     fn sample(counter: u16) -> DeviceFrame {
-        DeviceFrame::Sample(RawSample { counter, micros: 7, d: vec![(1, 2), (3, 4), (5, 6)], laser_adc: 512, flags: 0 })
+        DeviceFrame::Sample(RawSample {
+            counter,
+            micros: 7,
+            d: vec![(1, 2), (3, 4), (5, 6)],
+            laser_adc: 512,
+            flags: 0,
+        })
     }
 
     fn decode_all(bytes: &[u8], split: usize) -> (Vec<DeviceFrame>, FrameCounters) {
@@ -164,7 +178,15 @@ mod tests {
         wire.extend(vec![0xAB; 600]); // line noise longer than any frame
         wire.push(0);
         wire.extend(sample(4).encode());
-        wire.extend(DeviceFrame::Hello(Hello { firmware_version: 1, sensors: 3, osr: 4096, period_us: 20000 }).encode());
+        wire.extend(
+            DeviceFrame::Hello(Hello {
+                firmware_version: 1,
+                sensors: 3,
+                osr: 4096,
+                period_us: 20000,
+            })
+            .encode(),
+        );
         let (f, c) = decode_all(&wire, 5);
         assert_eq!(f.len(), 3, "{f:?}");
         assert!(matches!(f[0], DeviceFrame::Sample(ref s) if s.counter == 0));

@@ -8,15 +8,27 @@ use std::time::{Duration, Instant};
 use wakeline_testbed::{Emulator, FaultPlan, TestbedParams};
 
 /// Baud rates the firmware supports (DESIGN: 115200 or faster).
-pub const BAUD_RATES: [u32; 8] = [115_200, 230_400, 250_000, 460_800, 500_000, 921_600, 1_000_000, 2_000_000];
+pub const BAUD_RATES: [u32; 8] = [
+    115_200, 230_400, 250_000, 460_800, 500_000, 921_600, 1_000_000, 2_000_000,
+];
 
 #[derive(Debug, Clone)]
 pub enum LinkSpec {
-    Serial { path: PathBuf, baud: u32 },
+    Serial {
+        path: PathBuf,
+        baud: u32,
+    },
     /// The emulated Arduino in process: `rate` simulated seconds per wall second (0 = unpaced).
-    Simulated { params: Box<TestbedParams>, seed: u64, faults: FaultPlan, rate: f64 },
+    Simulated {
+        params: Box<TestbedParams>,
+        seed: u64,
+        faults: FaultPlan,
+        rate: f64,
+    },
     /// A byte stream recorded with `wakeline-testbed dump`, replayed as fast as it decodes.
-    Replay { path: PathBuf },
+    Replay {
+        path: PathBuf,
+    },
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -24,7 +36,10 @@ pub enum LinkError {
     #[error("baud rate {0} is not supported (use one of {BAUD_RATES:?})")]
     Baud(u32),
     #[error("serial port {path}: {source}")]
-    Serial { path: String, source: serialport::Error },
+    Serial {
+        path: String,
+        source: serialport::Error,
+    },
     #[error("{path}: {source}")]
     File { path: String, source: io::Error },
     #[error("simulated testbed: {0}")]
@@ -36,7 +51,9 @@ impl LinkError {
     pub fn is_permanent(&self) -> bool {
         match self {
             LinkError::Baud(_) | LinkError::Sim(_) => true,
-            LinkError::Serial { source, .. } => source.kind() == serialport::ErrorKind::InvalidInput,
+            LinkError::Serial { source, .. } => {
+                source.kind() == serialport::ErrorKind::InvalidInput
+            }
             LinkError::File { .. } => true,
         }
     }
@@ -49,7 +66,9 @@ impl<T: Read + Write + Send> Link for T {}
 impl LinkSpec {
     pub fn validate(&self) -> Result<(), LinkError> {
         match self {
-            LinkSpec::Serial { baud, .. } if !BAUD_RATES.contains(baud) => Err(LinkError::Baud(*baud)),
+            LinkSpec::Serial { baud, .. } if !BAUD_RATES.contains(baud) => {
+                Err(LinkError::Baud(*baud))
+            }
             LinkSpec::Simulated { params, .. } => Ok(params.validate()?),
             _ => Ok(()),
         }
@@ -66,13 +85,20 @@ impl LinkSpec {
                     .map_err(|source| LinkError::Serial { path: p, source })?;
                 Ok(Box::new(port))
             }
-            LinkSpec::Simulated { params, seed, faults, rate } => {
+            LinkSpec::Simulated {
+                params,
+                seed,
+                faults,
+                rate,
+            } => {
                 let emu = wakeline_testbed::emulator((**params).clone(), *seed, faults.clone())?;
                 Ok(Box::new(SimLink::new(emu, *rate)))
             }
             LinkSpec::Replay { path } => {
-                let bytes = std::fs::read(path)
-                    .map_err(|source| LinkError::File { path: path.display().to_string(), source })?;
+                let bytes = std::fs::read(path).map_err(|source| LinkError::File {
+                    path: path.display().to_string(),
+                    source,
+                })?;
                 Ok(Box::new(ReplayLink { bytes, pos: 0 }))
             }
         }
@@ -81,7 +107,9 @@ impl LinkSpec {
     pub fn describe(&self) -> String {
         match self {
             LinkSpec::Serial { path, baud } => format!("serial {} @ {baud}", path.display()),
-            LinkSpec::Simulated { seed, rate, .. } => format!("simulated testbed (seed {seed}, rate {rate}×)"),
+            LinkSpec::Simulated { seed, rate, .. } => {
+                format!("simulated testbed (seed {seed}, rate {rate}×)")
+            }
             LinkSpec::Replay { path } => format!("replay {}", path.display()),
         }
     }
@@ -99,14 +127,22 @@ pub struct SimLink {
 
 impl SimLink {
     pub fn new(emu: Emulator, rate: f64) -> Self {
-        Self { emu, rate, wall0: Instant::now(), buf: Vec::new(), pos: 0 }
+        Self {
+            emu,
+            rate,
+            wall0: Instant::now(),
+            buf: Vec::new(),
+            pos: 0,
+        }
     }
 }
 
 impl Read for SimLink {
     fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
         if self.pos >= self.buf.len() {
-            let Some(chunk) = self.emu.next_chunk() else { return Ok(0) };
+            let Some(chunk) = self.emu.next_chunk() else {
+                return Ok(0);
+            };
             if self.rate > 0.0 {
                 let due = Duration::from_secs_f64(chunk.t_s / self.rate);
                 let now = self.wall0.elapsed();

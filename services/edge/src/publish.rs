@@ -1,7 +1,9 @@
 //! Samples onto zenoh: one declared publisher per key, payloads in the frozen codec with the
 //! schema in the encoding, put synchronously from the acquisition thread.
 
-use wakeline_schema::{encode, Message, PressureSample, RangeSample, RobotId, ServiceStatus, TrialEvent};
+use wakeline_schema::{
+    encode, Message, PressureSample, RangeSample, RobotId, ServiceStatus, TrialEvent,
+};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -19,12 +21,18 @@ pub struct ZenohSink<'a> {
 
 impl std::fmt::Debug for ZenohSink<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ZenohSink").field("publish_errors", &self.publish_errors).finish_non_exhaustive()
+        f.debug_struct("ZenohSink")
+            .field("publish_errors", &self.publish_errors)
+            .finish_non_exhaustive()
     }
 }
 
 impl<'a> ZenohSink<'a> {
-    pub async fn new(session: &zenoh::Session, robot: &RobotId, congestion: CongestionControl) -> anyhow::Result<Self> {
+    pub async fn new(
+        session: &zenoh::Session,
+        robot: &RobotId,
+        congestion: CongestionControl,
+    ) -> anyhow::Result<Self> {
         let decl = |key: String, express: bool| {
             session
                 .declare_publisher(key)
@@ -36,7 +44,10 @@ impl<'a> ZenohSink<'a> {
         Ok(Self {
             pressure: decl(robot.pressure(), false).await.map_err(err)?,
             range: decl(robot.range(), false).await.map_err(err)?,
-            trial: decl(robot.trial(), true).congestion_control(CongestionControl::Block).await.map_err(err)?,
+            trial: decl(robot.trial(), true)
+                .congestion_control(CongestionControl::Block)
+                .await
+                .map_err(err)?,
             status: decl(robot.status("edge")?, true).await.map_err(err)?,
             commands: Vec::new(),
             publish_errors: 0,
@@ -44,7 +55,10 @@ impl<'a> ZenohSink<'a> {
     }
 
     fn put<M: Message>(publisher: &zenoh::pubsub::Publisher<'_>, msg: &M, errors: &mut u64) {
-        let r = publisher.put(encode(msg)).encoding(wakeline_common::encoding::<M>()).wait();
+        let r = publisher
+            .put(encode(msg))
+            .encoding(wakeline_common::encoding::<M>())
+            .wait();
         if let Err(e) = r {
             *errors += 1;
             if *errors % 1000 == 1 {

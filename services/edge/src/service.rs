@@ -58,7 +58,9 @@ impl EdgeConfig {
 }
 
 fn hostname() -> String {
-    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_owned()).unwrap_or_else(|_| "edge".into())
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_else(|_| "edge".into())
 }
 
 /// What a finished run saw.
@@ -69,10 +71,19 @@ pub struct EdgeReport {
     pub publish_errors: u64,
 }
 
-fn status(cfg: &EdgeConfig, started: Instant, state: &str, acq: &Acquisition, publish_errors: u64) -> ServiceStatus {
+fn status(
+    cfg: &EdgeConfig,
+    started: Instant,
+    state: &str,
+    acq: &Acquisition,
+    publish_errors: u64,
+) -> ServiceStatus {
     let f = acq.frame_counters();
     let a = acq.counters;
-    let c = |name: &str, value: u64| Counter { name: name.into(), value };
+    let c = |name: &str, value: u64| Counter {
+        name: name.into(),
+        value,
+    };
     ServiceStatus {
         service: "edge".into(),
         node: cfg.node.clone(),
@@ -105,7 +116,11 @@ fn status(cfg: &EdgeConfig, started: Instant, state: &str, acq: &Acquisition, pu
 }
 
 /// Runs the edge until `shutdown` is set (or the stream ends, for simulation and replay).
-pub async fn run(cfg: EdgeConfig, session: &zenoh::Session, shutdown: Arc<AtomicBool>) -> Result<EdgeReport> {
+pub async fn run(
+    cfg: EdgeConfig,
+    session: &zenoh::Session,
+    shutdown: Arc<AtomicBool>,
+) -> Result<EdgeReport> {
     cfg.link.validate()?;
     let sink = ZenohSink::new(session, &cfg.robot, cfg.congestion).await?;
     let token = session
@@ -124,11 +139,17 @@ pub async fn run(cfg: EdgeConfig, session: &zenoh::Session, shutdown: Arc<Atomic
 fn sleep_unless(shutdown: &AtomicBool, d: Duration) {
     let until = Instant::now() + d;
     while Instant::now() < until && !shutdown.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(20).min(until.saturating_duration_since(Instant::now())));
+        std::thread::sleep(
+            Duration::from_millis(20).min(until.saturating_duration_since(Instant::now())),
+        );
     }
 }
 
-fn acquisition_loop(cfg: EdgeConfig, mut sink: ZenohSink<'static>, shutdown: Arc<AtomicBool>) -> Result<EdgeReport> {
+fn acquisition_loop(
+    cfg: EdgeConfig,
+    mut sink: ZenohSink<'static>,
+    shutdown: Arc<AtomicBool>,
+) -> Result<EdgeReport> {
     let mut acq = Acquisition::new(AcqConfig {
         robot: cfg.robot.clone(),
         laser_centre_mm: cfg.laser_centre_mm,
@@ -181,7 +202,12 @@ fn acquisition_loop(cfg: EdgeConfig, mut sink: ZenohSink<'static>, shutdown: Arc
                     stalled = false;
                     state = "streaming";
                 }
-                Err(e) if matches!(e.kind(), ErrorKind::TimedOut | ErrorKind::WouldBlock | ErrorKind::Interrupted) => {
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        ErrorKind::TimedOut | ErrorKind::WouldBlock | ErrorKind::Interrupted
+                    ) =>
+                {
                     let silence = last_data.elapsed();
                     if silence > cfg.stall_timeout && !stalled {
                         stalled = true;
@@ -219,5 +245,9 @@ fn acquisition_loop(cfg: EdgeConfig, mut sink: ZenohSink<'static>, shutdown: Arc
     }
     let st = status(&cfg, started, "stopped", &acq, sink.publish_errors);
     sink.status(&st);
-    Ok(EdgeReport { frames: acq.frame_counters(), acq: acq.counters, publish_errors: sink.publish_errors })
+    Ok(EdgeReport {
+        frames: acq.frame_counters(),
+        acq: acq.counters,
+        publish_errors: sink.publish_errors,
+    })
 }

@@ -25,14 +25,20 @@ fn edge(args: &[&str]) -> (i32, String) {
         std::thread::sleep(Duration::from_millis(20));
     }
     let out = child.wait_with_output().expect("output");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
 fn missing_port_is_one_clear_line() {
     let (code, err) = edge(&["--port", "/dev/does-not-exist-wakeline"]);
     assert_eq!(code, 1);
-    assert!(err.contains("serial port /dev/does-not-exist-wakeline"), "{err}");
+    assert!(
+        err.contains("serial port /dev/does-not-exist-wakeline"),
+        "{err}"
+    );
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(!err.contains("panicked"));
 }
@@ -51,14 +57,20 @@ fn bad_robot_id_and_missing_source_are_rejected() {
     assert!(err.contains("invalid robot id"), "{err}");
     let (code, err) = edge(&[]);
     assert_eq!(code, 1);
-    assert!(err.contains("--port PATH, --simulate or --replay FILE"), "{err}");
+    assert!(
+        err.contains("--port PATH, --simulate or --replay FILE"),
+        "{err}"
+    );
 }
 
 #[test]
 fn bad_zenoh_config_is_rejected() {
     let (code, err) = edge(&["--simulate", "--config", "/nonexistent/zenoh.json5"]);
     assert_eq!(code, 1);
-    assert!(err.contains("zenoh config /nonexistent/zenoh.json5"), "{err}");
+    assert!(
+        err.contains("zenoh config /nonexistent/zenoh.json5"),
+        "{err}"
+    );
     let (code, err) = edge(&["--simulate", "--listen", "nonsense"]);
     assert_eq!(code, 1);
     assert!(err.contains("endpoint \"nonsense\""), "{err}");

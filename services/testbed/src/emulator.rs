@@ -33,8 +33,13 @@ impl FaultPlan {
     pub fn parse(s: &str) -> Result<Self, String> {
         let mut plan = BTreeMap::new();
         for item in s.split(',').filter(|x| !x.trim().is_empty()) {
-            let (i, k) = item.split_once(':').ok_or_else(|| format!("fault {item:?}: expected INDEX:KIND"))?;
-            let i: u64 = i.trim().parse().map_err(|_| format!("fault {item:?}: bad frame index"))?;
+            let (i, k) = item
+                .split_once(':')
+                .ok_or_else(|| format!("fault {item:?}: expected INDEX:KIND"))?;
+            let i: u64 = i
+                .trim()
+                .parse()
+                .map_err(|_| format!("fault {item:?}: bad frame index"))?;
             let k = match k.trim() {
                 "corrupt" => Fault::Corrupt,
                 "truncate" => Fault::Truncate,
@@ -83,7 +88,14 @@ pub struct Emulator {
 impl Emulator {
     pub fn new(fw: Firmware, faults: FaultPlan) -> Self {
         let seed = fw.simulator().seed();
-        Self { fw, faults, rng: Rng::fork(seed, 99), scratch: Vec::with_capacity(64), samples: 0, swallow_next: false }
+        Self {
+            fw,
+            faults,
+            rng: Rng::fork(seed, 99),
+            scratch: Vec::with_capacity(64),
+            samples: 0,
+            swallow_next: false,
+        }
     }
 
     pub fn firmware(&self) -> &Firmware {
@@ -107,7 +119,7 @@ impl Emulator {
             self.faults.0.remove(&self.samples);
             self.fw.reset();
         }
-        let Emitted { t_s, frame, truth } = self.fw.next()?;
+        let Emitted { t_s, frame, truth } = self.fw.next_frame()?;
         let mut bytes = Vec::new();
         let mut sample = None;
         let swallowed = std::mem::take(&mut self.swallow_next);
@@ -141,10 +153,21 @@ impl Emulator {
                 }
                 _ => {}
             }
-            sample = Some(SentSample { index, counter: raw.counter, micros: raw.micros, truth, intact });
+            sample = Some(SentSample {
+                index,
+                counter: raw.counter,
+                micros: raw.micros,
+                truth,
+                intact,
+            });
         }
         bytes.extend_from_slice(&wire);
-        Some(Chunk { t_s, bytes, sample, frame })
+        Some(Chunk {
+            t_s,
+            bytes,
+            sample,
+            frame,
+        })
     }
 }
 
@@ -173,10 +196,17 @@ mod tests {
             all
         };
         let mut e = emulator("");
-        let first: Vec<DeviceFrame> = (0..4).filter_map(|_| e.next_chunk()).map(|c| c.frame).collect();
+        let first: Vec<DeviceFrame> = (0..4)
+            .filter_map(|_| e.next_chunk())
+            .map(|c| c.frame)
+            .collect();
         assert!(matches!(first[0], DeviceFrame::Hello(_)));
         assert!(first[1..].iter().all(|f| matches!(f, DeviceFrame::Prom(_))));
-        assert_eq!(collect(emulator("")), collect(emulator("")), "same seed, same bytes");
+        assert_eq!(
+            collect(emulator("")),
+            collect(emulator("")),
+            "same seed, same bytes"
+        );
     }
 
     #[test]

@@ -52,10 +52,22 @@ pub struct Firmware {
 impl Firmware {
     pub fn new(sim: Simulator) -> Self {
         let sp = &sim.params().sensors;
-        let clock = DeviceClock { boot_t_s: 0.0, micros_at_boot: sp.micros_at_boot, rate: 1.0 + sp.clock_ppm * 1e-6 };
+        let clock = DeviceClock {
+            boot_t_s: 0.0,
+            micros_at_boot: sp.micros_at_boot,
+            rate: 1.0 + sp.clock_ppm * 1e-6,
+        };
         let counter = sp.counter_at_boot;
         let markers = sim.markers().into_iter().collect();
-        let mut fw = Self { sim, markers, queue: VecDeque::new(), counter, clock, cmd_buf: Vec::new(), boots: 0 };
+        let mut fw = Self {
+            sim,
+            markers,
+            queue: VecDeque::new(),
+            counter,
+            clock,
+            cmd_buf: Vec::new(),
+            boots: 0,
+        };
         fw.boot(0.0);
         fw
     }
@@ -89,7 +101,10 @@ impl Firmware {
         for (i, p) in self.sim.proms().iter().enumerate() {
             self.queue.push_back(Emitted {
                 t_s: t,
-                frame: DeviceFrame::Prom(PromFrame { sensor: i as u8, words: p.words }),
+                frame: DeviceFrame::Prom(PromFrame {
+                    sensor: i as u8,
+                    words: p.words,
+                }),
                 truth: None,
             });
         }
@@ -127,9 +142,11 @@ impl Firmware {
         let (kind, pass_index, direction) = match m {
             Marker::Start => (serial::MARKER_START, 0, 0),
             Marker::PropellerOn => (serial::MARKER_PROPELLER_ON, 0, 0),
-            Marker::PassStart { index, direction } => {
-                (serial::MARKER_PASS_START, index as u16, u8::from(direction == Direction::N))
-            }
+            Marker::PassStart { index, direction } => (
+                serial::MARKER_PASS_START,
+                index as u16,
+                u8::from(direction == Direction::N),
+            ),
             Marker::PassEnd { index } => (serial::MARKER_PASS_END, index as u16, 0),
             Marker::Stop => (serial::MARKER_STOP_COMPLETED, 0, 0),
         };
@@ -148,7 +165,7 @@ impl Firmware {
     }
 
     /// The next frame, or `None` when the trial is over.
-    pub fn next(&mut self) -> Option<Emitted> {
+    pub fn next_frame(&mut self) -> Option<Emitted> {
         if let Some(e) = self.queue.pop_front() {
             return Some(e);
         }
@@ -157,13 +174,21 @@ impl Firmware {
             if tm <= t || self.sim.finished() {
                 self.markers.pop_front();
                 let tm = tm.min(t);
-                return Some(Emitted { t_s: tm, frame: DeviceFrame::Trial(self.marker_frame(tm, m)), truth: None });
+                return Some(Emitted {
+                    t_s: tm,
+                    frame: DeviceFrame::Trial(self.marker_frame(tm, m)),
+                    truth: None,
+                });
             }
         }
         let cycle = self.sim.step()?;
         let micros = self.clock.micros(cycle.truth.t_s);
         let raw = Simulator::raw_sample(&cycle, self.counter, micros);
         self.counter = self.counter.wrapping_add(1);
-        Some(Emitted { t_s: cycle.truth.t_s, frame: DeviceFrame::Sample(raw), truth: Some(cycle.truth) })
+        Some(Emitted {
+            t_s: cycle.truth.t_s,
+            frame: DeviceFrame::Sample(raw),
+            truth: Some(cycle.truth),
+        })
     }
 }

@@ -69,7 +69,19 @@ impl Timeline {
         let t_first = propeller_on_s + p.trial.spinup_s;
         let passes = 2 * p.trial.repetitions;
         let end_s = t_first + f64::from(passes) * (t_pass + p.guide.dwell_s) + p.trial.tail_s;
-        Self { l, v, a, t_acc, d_acc, t_pass, dwell: p.guide.dwell_s, t_first, passes, propeller_on_s, end_s }
+        Self {
+            l,
+            v,
+            a,
+            t_acc,
+            d_acc,
+            t_pass,
+            dwell: p.guide.dwell_s,
+            t_first,
+            passes,
+            propeller_on_s,
+            end_s,
+        }
     }
 
     /// Duration of one pass, s.
@@ -83,10 +95,19 @@ impl Timeline {
 
     /// All markers in time order.
     pub fn markers(&self) -> Vec<(f64, Marker)> {
-        let mut m = vec![(0.0, Marker::Start), (self.propeller_on_s, Marker::PropellerOn)];
+        let mut m = vec![
+            (0.0, Marker::Start),
+            (self.propeller_on_s, Marker::PropellerOn),
+        ];
         for k in 0..self.passes {
             let t0 = self.t_first + f64::from(k) * (self.t_pass + self.dwell);
-            m.push((t0, Marker::PassStart { index: k, direction: direction_of(k) }));
+            m.push((
+                t0,
+                Marker::PassStart {
+                    index: k,
+                    direction: direction_of(k),
+                },
+            ));
             m.push((t0 + self.t_pass, Marker::PassEnd { index: k }));
         }
         m.push((self.end_s, Marker::Stop));
@@ -95,15 +116,31 @@ impl Timeline {
 
     /// Carriage state at trial time t (s).
     pub fn carriage(&self, t: f64) -> Carriage {
-        let parked = |phase| Carriage { x_mm: -self.l, v_mm_s: 0.0, phase, pass: None, direction: None };
+        let parked = |phase| Carriage {
+            x_mm: -self.l,
+            v_mm_s: 0.0,
+            phase,
+            pass: None,
+            direction: None,
+        };
         if t < self.t_first {
             return parked(Phase::Parked);
         }
         let cycle = self.t_pass + self.dwell;
         let k = ((t - self.t_first) / cycle).floor();
         if k >= f64::from(self.passes) {
-            let end = if self.passes % 2 == 0 { -self.l } else { self.l };
-            return Carriage { x_mm: end, v_mm_s: 0.0, phase: Phase::Finished, pass: None, direction: None };
+            let end = if self.passes % 2 == 0 {
+                -self.l
+            } else {
+                self.l
+            };
+            return Carriage {
+                x_mm: end,
+                v_mm_s: 0.0,
+                phase: Phase::Finished,
+                pass: None,
+                direction: None,
+            };
         }
         let k = k as u32;
         let tau = t - self.t_first - f64::from(k) * cycle;
@@ -115,12 +152,26 @@ impl Timeline {
         } else if tau < self.t_acc {
             (0.5 * self.a * tau * tau, self.a * tau, Phase::Accelerating)
         } else if tau <= self.t_pass - self.t_acc {
-            (self.d_acc + self.v * (tau - self.t_acc), self.v, Phase::Cruising)
+            (
+                self.d_acc + self.v * (tau - self.t_acc),
+                self.v,
+                Phase::Cruising,
+            )
         } else {
             let r = self.t_pass - tau;
-            (2.0 * self.l - 0.5 * self.a * r * r, self.a * r, Phase::Decelerating)
+            (
+                2.0 * self.l - 0.5 * self.a * r * r,
+                self.a * r,
+                Phase::Decelerating,
+            )
         };
-        Carriage { x_mm: start + sign * s, v_mm_s: sign * v, phase, pass: Some(k), direction: Some(dir) }
+        Carriage {
+            x_mm: start + sign * s,
+            v_mm_s: sign * v,
+            phase,
+            pass: Some(k),
+            direction: Some(dir),
+        }
     }
 }
 
@@ -166,14 +217,24 @@ mod tests {
     #[test]
     fn directions_alternate() {
         let tl = Timeline::new(&TestbedParams::default());
-        let mid = |k: u32| tl.markers().iter().find_map(|(t, m)| match m {
-            Marker::PassStart { index, .. } if *index == k => Some(*t + tl.pass_duration() / 2.0),
-            _ => None,
-        });
+        let mid = |k: u32| {
+            tl.markers().iter().find_map(|(t, m)| match m {
+                Marker::PassStart { index, .. } if *index == k => {
+                    Some(*t + tl.pass_duration() / 2.0)
+                }
+                _ => None,
+            })
+        };
         let c0 = tl.carriage(mid(0).expect("pass 0"));
         let c1 = tl.carriage(mid(1).expect("pass 1"));
-        assert_eq!((c0.direction, c1.direction), (Some(Direction::P), Some(Direction::N)));
+        assert_eq!(
+            (c0.direction, c1.direction),
+            (Some(Direction::P), Some(Direction::N))
+        );
         assert!(c0.v_mm_s > 0.0 && c1.v_mm_s < 0.0);
-        assert!(c0.x_mm.abs() < 1.0 && c1.x_mm.abs() < 1.0, "mid-pass is near the axis");
+        assert!(
+            c0.x_mm.abs() < 1.0 && c1.x_mm.abs() < 1.0,
+            "mid-pass is near the axis"
+        );
     }
 }

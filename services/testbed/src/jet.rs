@@ -30,7 +30,13 @@ impl Jet {
         let s = jet.spread_rate;
         let c_mom = (LN2 / 2.0).sqrt() * u_w * d0;
         let y_cap = ((c_mom / u_w - d0 / 2.0) / s).max(0.0);
-        Self { u_w, d0, s, c_mom, y_cap }
+        Self {
+            u_w,
+            d0,
+            s,
+            c_mom,
+            y_cap,
+        }
     }
 
     /// Half-velocity radius at distance y (m).
@@ -56,7 +62,9 @@ impl Jet {
             return y / self.u_w;
         }
         let near = self.y_cap / self.u_w;
-        let far = (self.d0 / 2.0 * (y - self.y_cap) + self.s / 2.0 * (y * y - self.y_cap * self.y_cap)) / self.c_mom;
+        let far = (self.d0 / 2.0 * (y - self.y_cap)
+            + self.s / 2.0 * (y * y - self.y_cap * self.y_cap))
+            / self.c_mom;
         near + far
     }
 }
@@ -114,7 +122,9 @@ mod tests {
         // Numerical check of the closed form.
         let n = 100_000;
         let dy = 0.25 / n as f64;
-        let num: f64 = (0..n).map(|i| dy / j.centreline((i as f64 + 0.5) * dy)).sum();
+        let num: f64 = (0..n)
+            .map(|i| dy / j.centreline((i as f64 + 0.5) * dy))
+            .sum();
         assert!((num - t).abs() < 1e-6, "{num} vs {t}");
     }
 

@@ -20,6 +20,13 @@ pub use params::TestbedParams;
 pub use sim::{Simulator, Truth};
 
 /// A ready-to-run emulator for one trial.
-pub fn emulator(params: TestbedParams, seed: u64, faults: FaultPlan) -> Result<Emulator, params::ParamError> {
-    Ok(Emulator::new(Firmware::new(Simulator::new(params, seed)?), faults))
+pub fn emulator(
+    params: TestbedParams,
+    seed: u64,
+    faults: FaultPlan,
+) -> Result<Emulator, params::ParamError> {
+    Ok(Emulator::new(
+        Firmware::new(Simulator::new(params, seed)?),
+        faults,
+    ))
 }

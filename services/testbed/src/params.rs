@@ -24,7 +24,13 @@ pub struct PropellerParams {
 
 impl Default for PropellerParams {
     fn default() -> Self {
-        Self { diameter_m: 0.076, blades: 3, rev_per_s: 20.0, thrust_coeff: 0.3, spinup_tau_s: 0.4 }
+        Self {
+            diameter_m: 0.076,
+            blades: 3,
+            rev_per_s: 20.0,
+            thrust_coeff: 0.3,
+            spinup_tau_s: 0.4,
+        }
     }
 }
 
@@ -200,7 +206,10 @@ pub struct LaserParams {
 
 impl Default for LaserParams {
     fn default() -> Self {
-        Self { noise_mm: 0.75, centre_mm: 400.0 }
+        Self {
+            noise_mm: 0.75,
+            centre_mm: 400.0,
+        }
     }
 }
 
@@ -219,7 +228,11 @@ pub struct GuideParams {
 
 impl Default for GuideParams {
     fn default() -> Self {
-        Self { x_limit_mm: 175.0, accel_mm_s2: 20.0, dwell_s: 2.0 }
+        Self {
+            x_limit_mm: 175.0,
+            accel_mm_s2: 20.0,
+            dwell_s: 2.0,
+        }
     }
 }
 
@@ -243,7 +256,14 @@ pub struct TrialParams {
 
 impl Default for TrialParams {
     fn default() -> Self {
-        Self { y_mm: 250.0, speed_mm_min: 600.0, repetitions: 10, still_water_s: 10.0, spinup_s: 5.0, tail_s: 1.0 }
+        Self {
+            y_mm: 250.0,
+            speed_mm_min: 600.0,
+            repetitions: 10,
+            still_water_s: 10.0,
+            spinup_s: 5.0,
+            tail_s: 1.0,
+        }
     }
 }
 
@@ -272,7 +292,12 @@ pub struct ParamError {
 impl TestbedParams {
     /// Checks ranges so that the simulation never divides by zero or runs forever.
     pub fn validate(&self) -> Result<(), ParamError> {
-        let err = |name, why: &str| Err(ParamError { name, why: why.to_owned() });
+        let err = |name, why: &str| {
+            Err(ParamError {
+                name,
+                why: why.to_owned(),
+            })
+        };
         let positive: [(&'static str, f64); 12] = [
             ("propeller.diameter_m", self.propeller.diameter_m),
             ("propeller.rev_per_s", self.propeller.rev_per_s),
@@ -316,24 +341,44 @@ impl TestbedParams {
         if n == 0 || n > wakeline_schema::serial::MAX_SENSORS {
             return err("cylinder.sensor_angles_deg", "needs 1 to 8 sensors");
         }
-        if self.cylinder.sensor_angles_deg.iter().any(|a| !(a.abs() < 90.0)) {
-            return err("cylinder.sensor_angles_deg", "sensors must face the propeller (|angle| < 90°)");
+        if self
+            .cylinder
+            .sensor_angles_deg
+            .iter()
+            .any(|a| !a.is_finite() || a.abs() >= 90.0)
+        {
+            return err(
+                "cylinder.sensor_angles_deg",
+                "sensors must face the propeller (|angle| < 90°)",
+            );
         }
         let Some(tc) = wakeline_sensors::ms5837::conversion_time_s(self.sensors.osr) else {
-            return err("sensors.osr", "must be one of 256, 512, 1024, 2048, 4096, 8192");
+            return err(
+                "sensors.osr",
+                "must be one of 256, 512, 1024, 2048, 4096, 8192",
+            );
         };
         let cycle = 2.0 * tc + n as f64 * self.sensors.stagger_s;
         if self.sensors.frame_period_s < cycle {
             return err(
                 "sensors.frame_period_s",
-                &format!("is shorter than one D1+D2 conversion cycle at this OSR ({:.2} ms)", cycle * 1e3),
+                &format!(
+                    "is shorter than one D1+D2 conversion cycle at this OSR ({:.2} ms)",
+                    cycle * 1e3
+                ),
             );
         }
         if self.trial.y_mm <= self.cylinder.radius_m * 1e3 + 10.0 || self.trial.y_mm > 2000.0 {
-            return err("trial.y_mm", "must place the cylinder 10 mm to 2 m downstream");
+            return err(
+                "trial.y_mm",
+                "must place the cylinder 10 mm to 2 m downstream",
+            );
         }
         if !(self.guide.x_limit_mm > 0.0 && self.guide.x_limit_mm <= 200.0) {
-            return err("guide.x_limit_mm", "must lie in (0, 200] (the laser spans ±200 mm)");
+            return err(
+                "guide.x_limit_mm",
+                "must lie in (0, 200] (the laser spans ±200 mm)",
+            );
         }
         if self.trial.repetitions == 0 || self.trial.repetitions > 1000 {
             return err("trial.repetitions", "must lie in 1..=1000");

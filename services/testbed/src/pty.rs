@@ -43,7 +43,10 @@ pub enum ServeError {
     #[error("cannot create a pseudo-terminal: {0}")]
     Pty(#[from] serialport::Error),
     #[error("cannot create the link {path}: {source}")]
-    Link { path: PathBuf, source: std::io::Error },
+    Link {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 struct Port {
@@ -54,16 +57,26 @@ struct Port {
 
 fn plug(link: &Path) -> Result<Port, ServeError> {
     let (mut master, slave) = TTYPort::pair()?;
-    master.set_timeout(Duration::from_millis(50))?;
+    master.set_timeout(Duration::from_millis(200))?;
     let name = slave.name().unwrap_or_default();
     let _ = std::fs::remove_file(link);
-    std::os::unix::fs::symlink(&name, link).map_err(|source| ServeError::Link { path: link.to_owned(), source })?;
+    std::os::unix::fs::symlink(&name, link).map_err(|source| ServeError::Link {
+        path: link.to_owned(),
+        source,
+    })?;
     tracing::info!(link = %link.display(), pty = %name, "emulated Arduino plugged in");
-    Ok(Port { master, _slave: slave })
+    Ok(Port {
+        master,
+        _slave: slave,
+    })
 }
 
 /// Streams the emulator's bytes onto a pty until the trial ends or `stop` returns true.
-pub fn serve(mut emu: Emulator, opts: &ServeOptions, stop: &dyn Fn() -> bool) -> Result<ServeReport, ServeError> {
+pub fn serve(
+    mut emu: Emulator,
+    opts: &ServeOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<ServeReport, ServeError> {
     let mut port = Some(plug(&opts.link)?);
     std::thread::sleep(opts.start_delay);
     let wall0 = Instant::now();

@@ -6,9 +6,16 @@ use std::path::Path;
 #[derive(Debug, thiserror::Error)]
 pub enum CsvError {
     #[error("cannot read {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path}:{line}: {why}")]
-    Parse { path: String, line: usize, why: String },
+    Parse {
+        path: String,
+        line: usize,
+        why: String,
+    },
 }
 
 /// One recording: pressures in Pa per sensor, laser mm, label per row.
@@ -22,22 +29,35 @@ pub struct Recording {
 impl Recording {
     /// The leading still-water rows (label 0 before the first non-zero label).
     pub fn leading_idle(&self) -> usize {
-        self.label.iter().position(|&l| l != 0).unwrap_or(self.label.len())
+        self.label
+            .iter()
+            .position(|&l| l != 0)
+            .unwrap_or(self.label.len())
     }
 }
 
 /// Reads `,0,1,2,3,4` CSV: index, three pressures (mbar), laser (mm), label.
 pub fn read_leg_kick(path: &Path) -> Result<Recording, CsvError> {
     let p = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| CsvError::Io { path: p.clone(), source })?;
-    let mut rec = Recording { pressure_pa: vec![Vec::new(); 3], ..Default::default() };
+    let text = std::fs::read_to_string(path).map_err(|source| CsvError::Io {
+        path: p.clone(),
+        source,
+    })?;
+    let mut rec = Recording {
+        pressure_pa: vec![Vec::new(); 3],
+        ..Default::default()
+    };
     for (i, line) in text.lines().enumerate().skip(1) {
         if line.trim().is_empty() {
             continue;
         }
         let f: Vec<&str> = line.split(',').collect();
         if f.len() != 6 {
-            return Err(CsvError::Parse { path: p, line: i + 1, why: format!("expected 6 fields, got {}", f.len()) });
+            return Err(CsvError::Parse {
+                path: p,
+                line: i + 1,
+                why: format!("expected 6 fields, got {}", f.len()),
+            });
         }
         let num = |k: usize| -> Result<f64, CsvError> {
             f[k].trim().parse::<f64>().map_err(|_| CsvError::Parse {

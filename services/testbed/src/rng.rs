@@ -18,7 +18,12 @@ fn splitmix64(state: &mut u64) -> u64 {
 impl Rng {
     pub fn new(seed: u64) -> Self {
         let mut st = seed;
-        let s = [splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st)];
+        let s = [
+            splitmix64(&mut st),
+            splitmix64(&mut st),
+            splitmix64(&mut st),
+            splitmix64(&mut st),
+        ];
         Self { s, spare: None }
     }
 
@@ -72,7 +77,10 @@ pub struct Ou {
 
 impl Ou {
     pub fn new(rng: &mut Rng, tau: f64) -> Self {
-        Self { value: rng.normal(), tau }
+        Self {
+            value: rng.normal(),
+            tau,
+        }
     }
 
     pub fn set_tau(&mut self, tau: f64) {
@@ -131,6 +139,9 @@ mod tests {
         }
         let rho = sxy / sxx;
         let want = (-dt / 0.5f64).exp();
-        assert!((rho - want).abs() < 0.01, "lag-1 autocorrelation {rho} vs {want}");
+        assert!(
+            (rho - want).abs() < 0.01,
+            "lag-1 autocorrelation {rho} vs {want}"
+        );
     }
 }

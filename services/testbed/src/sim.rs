@@ -83,7 +83,10 @@ pub struct Simulator {
 
 impl std::fmt::Debug for Simulator {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Simulator").field("seed", &self.seed).field("frame", &self.frame).finish_non_exhaustive()
+        f.debug_struct("Simulator")
+            .field("seed", &self.seed)
+            .field("frame", &self.frame)
+            .finish_non_exhaustive()
     }
 }
 
@@ -101,7 +104,13 @@ impl Simulator {
             .map(|deg| {
                 let th = deg.to_radians();
                 let ys = y - r * th.cos();
-                SensorGeom { x: r * th.sin(), y: ys, cp: cp_subcritical(th), delay: jet.transport_delay(ys), side: deg.signum() }
+                SensorGeom {
+                    x: r * th.sin(),
+                    y: ys,
+                    cp: cp_subcritical(th),
+                    delay: jet.transport_delay(ys),
+                    side: deg.signum(),
+                }
             })
             .collect();
         let n = geom.len();
@@ -112,14 +121,20 @@ impl Simulator {
                 let base = [46372.0, 43981.0, 29059.0, 27842.0, 31553.0, 28165.0];
                 let mut c = [0u16; 6];
                 for (ci, b) in c.iter_mut().zip(base) {
-                    *ci = (b * (1.0 + 0.02 * setup.normal())).round().clamp(1.0, 65535.0) as u16;
+                    *ci = (b * (1.0 + 0.02 * setup.normal()))
+                        .round()
+                        .clamp(1.0, 65535.0) as u16;
                 }
                 ms5837::Prom::with_crc(c, (setup.next_u64() & 0x0FFF) as u16)
             })
             .collect();
-        let offsets = (0..n).map(|_| p.sensors.offset_rms_pa * setup.normal()).collect();
+        let offsets = (0..n)
+            .map(|_| p.sensors.offset_rms_pa * setup.normal())
+            .collect();
         let temp_offsets = (0..n).map(|_| 0.1 * setup.normal()).collect();
-        let bp_phase = (0..n).map(|_| std::f64::consts::TAU * setup.uniform()).collect();
+        let bp_phase = (0..n)
+            .map(|_| std::f64::consts::TAU * setup.uniform())
+            .collect();
         let slosh_phase0 = std::f64::consts::TAU * setup.uniform();
         let conv_s = ms5837::conversion_time_s(p.sensors.osr).unwrap_or(0.00861);
         let mut rng = Rng::fork(seed, 2);
@@ -128,7 +143,9 @@ impl Simulator {
         let own = (0..n).map(|_| Ou::new(&mut rng, t_l)).collect();
         let common = Ou::new(&mut rng, t_l);
         let meander = Ou::new(&mut rng, p.jet.meander_tau_s);
-        let drift = (0..n).map(|_| Ou::new(&mut rng, p.tank.drift_tau_s)).collect();
+        let drift = (0..n)
+            .map(|_| Ou::new(&mut rng, p.tank.drift_tau_s))
+            .collect();
         let temp = Ou::new(&mut rng, 300.0);
         Ok(Self {
             p,
@@ -223,20 +240,31 @@ impl Simulator {
         let y_cyl = self.p.trial.y_mm * 1e-3;
         let b_cyl = self.jet.half_width(y_cyl);
         let meander_m = jp.meander_frac * b_cyl * self.meander.step(&mut self.rng, dt);
-        let temp_c = self.p.tank.water_temp_c + self.p.tank.temp_wander_c * self.temp.step(&mut self.rng, dt);
+        let temp_c = self.p.tank.water_temp_c
+            + self.p.tank.temp_wander_c * self.temp.step(&mut self.rng, dt);
         let slosh = self.p.tank.slosh_amp_pa
             * (std::f64::consts::TAU * self.p.tank.slosh_hz * t + self.slosh_phase0).sin();
 
         // Vortex shedding of the cylinder, driven by the approach velocity on its axis.
-        let u_cyl = self.mean_velocity(0.0, y_cyl - self.p.cylinder.radius_m, self.jet.transport_delay(y_cyl), t, meander_m);
+        let u_cyl = self.mean_velocity(
+            0.0,
+            y_cyl - self.p.cylinder.radius_m,
+            self.jet.transport_delay(y_cyl),
+            t,
+            meander_m,
+        );
         let f_shed = self.p.cylinder.strouhal * u_cyl / (2.0 * self.p.cylinder.radius_m);
         let diffusion = std::f64::consts::TAU * self.p.cylinder.shedding_bandwidth * f_shed;
-        self.shed_phase += std::f64::consts::TAU * f_shed * dt + (2.0 * diffusion * dt).sqrt() * self.rng.normal();
+        self.shed_phase +=
+            std::f64::consts::TAU * f_shed * dt + (2.0 * diffusion * dt).sqrt() * self.rng.normal();
         let q_cyl = 0.5 * rho * u_cyl * u_cyl;
         let shed_amp = std::f64::consts::SQRT_2 * self.p.cylinder.shedding_cp_rms * q_cyl;
 
         // Blade-passing pulsation, averaged over the conversion window (a sinc attenuation).
-        let omega_bp = std::f64::consts::TAU * f64::from(self.p.propeller.blades) * self.p.propeller.rev_per_s * self.rate(t);
+        let omega_bp = std::f64::consts::TAU
+            * f64::from(self.p.propeller.blades)
+            * self.p.propeller.rev_per_s
+            * self.rate(t);
         let half = 0.5 * omega_bp * self.conv_s;
         let sinc = if half > 1e-9 { half.sin() / half } else { 1.0 };
 
@@ -250,9 +278,14 @@ impl Simulator {
         let gap = period - self.conv_s + sub_dt;
         let mut common = [0.0; SUBSAMPLES];
         for (s, c) in common.iter_mut().enumerate() {
-            *c = self.common.step(&mut self.rng, if s == 0 { gap } else { sub_dt });
+            *c = self
+                .common
+                .step(&mut self.rng, if s == 0 { gap } else { sub_dt });
         }
-        let (wc, wo) = (jp.sensor_correlation.sqrt(), (1.0 - jp.sensor_correlation).sqrt());
+        let (wc, wo) = (
+            jp.sensor_correlation.sqrt(),
+            (1.0 - jp.sensor_correlation).sqrt(),
+        );
 
         let n = self.geom.len();
         let mut pressure = Vec::with_capacity(n);
@@ -269,7 +302,8 @@ impl Simulator {
             for (s, c) in common.iter().enumerate() {
                 let ts = t0 + (s as f64 + 0.5) * sub_dt;
                 let u = self.mean_velocity(g.x, g.y, g.delay, ts, meander_m);
-                let axis_r = (g.x - (self.timeline.carriage(ts - g.delay).x_mm * 1e-3 + meander_m)) / b;
+                let axis_r =
+                    (g.x - (self.timeline.carriage(ts - g.delay).x_mm * 1e-3 + meander_m)) / b;
                 let ti = jp.ti_core + (jp.ti_shear - jp.ti_core) * (1.0 - (-axis_r * axis_r).exp());
                 let own = self.own[i].step(&mut self.rng, if s == 0 { gap } else { sub_dt });
                 let turb = ti * (wc * c + wo * own);
@@ -295,7 +329,8 @@ impl Simulator {
         // Laser, read at the end of the cycle.
         let t_laser = t + 2.0 * self.conv_s;
         let car: Carriage = self.timeline.carriage(t_laser);
-        let range_mm = self.p.laser.centre_mm + car.x_mm + self.p.laser.noise_mm * self.rng.normal();
+        let range_mm =
+            self.p.laser.centre_mm + car.x_mm + self.p.laser.noise_mm * self.rng.normal();
         let laser_adc = laser::mm_to_adc(range_mm);
 
         let now = self.timeline.carriage(t);
@@ -320,7 +355,13 @@ impl Simulator {
 
     /// A raw sample frame from a cycle, with the firmware's counter and clock.
     pub fn raw_sample(cycle: &Cycle, counter: u16, micros: u32) -> RawSample {
-        RawSample { counter, micros, d: cycle.d.clone(), laser_adc: cycle.laser_adc, flags: 0 }
+        RawSample {
+            counter,
+            micros,
+            d: cycle.d.clone(),
+            laser_adc: cycle.laser_adc,
+            flags: 0,
+        }
     }
 }
 
@@ -340,7 +381,10 @@ mod tests {
     fn same_seed_same_output() {
         let run = |seed| {
             let mut s = Simulator::new(short(), seed).expect("valid");
-            (0..2000).filter_map(|_| s.step()).map(|c| c.d).collect::<Vec<_>>()
+            (0..2000)
+                .filter_map(|_| s.step())
+                .map(|c| c.d)
+                .collect::<Vec<_>>()
         };
         assert_eq!(run(5), run(5));
         assert_ne!(run(5), run(6));
@@ -354,7 +398,10 @@ mod tests {
             let Some(c) = s.step() else { break };
             for (i, &(d1, d2)) in c.d.iter().enumerate() {
                 let (_, p) = proms[i].compensate(d1, d2);
-                assert!((f64::from(p) - c.truth.pressure_pa[i]).abs() <= 1.0, "sensor {i}");
+                assert!(
+                    (f64::from(p) - c.truth.pressure_pa[i]).abs() <= 1.0,
+                    "sensor {i}"
+                );
             }
         }
     }
@@ -376,7 +423,11 @@ mod tests {
         }
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
         assert!(still.iter().all(|&q| q == 0.0));
-        assert!(mean(&on_axis) > 150.0, "stagnation q on axis {}", mean(&on_axis));
+        assert!(
+            mean(&on_axis) > 150.0,
+            "stagnation q on axis {}",
+            mean(&on_axis)
+        );
         assert!(mean(&far) < 0.05 * mean(&on_axis));
     }
 }

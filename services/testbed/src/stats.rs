@@ -57,7 +57,9 @@ mod tests {
     #[test]
     fn noise_estimate_ignores_a_trend() {
         let mut r = Rng::new(4);
-        let v: Vec<f64> = (0..20_000).map(|i| 3.0 * r.normal() + 0.01 * i as f64).collect();
+        let v: Vec<f64> = (0..20_000)
+            .map(|i| 3.0 * r.normal() + 0.01 * i as f64)
+            .collect();
         let n = noise_rms(&v);
         assert!((n - 3.0).abs() < 0.1, "{n}");
         let (_, change) = drift(&v, 50);

@@ -24,7 +24,11 @@ enum Congestion {
 }
 
 #[derive(Parser, Debug)]
-#[command(name = "wakeline-edge", version, about = "Edge acquisition service: ALL Arduino (serial) -> MS5837 compensation -> debiasing -> zenoh")]
+#[command(
+    name = "wakeline-edge",
+    version,
+    about = "Edge acquisition service: ALL Arduino (serial) -> MS5837 compensation -> debiasing -> zenoh"
+)]
 struct Cli {
     /// Robot that carries the ALL ([a-z0-9_-]).
     #[arg(long, default_value = "follower")]
@@ -98,8 +102,11 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
     let robot = RobotId::new(&cli.robot)?;
     let link = if cli.simulate {
         let mut p: TestbedParams = match &cli.params {
-            Some(path) => serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?)
-                .with_context(|| format!("parsing {}", path.display()))?,
+            Some(path) => serde_json::from_str(
+                &std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?,
+            )
+            .with_context(|| format!("parsing {}", path.display()))?,
             None => TestbedParams::default(),
         };
         if let Some(y) = cli.y {
@@ -115,18 +122,27 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
             bail!("--rate must be a non-negative number");
         }
         let faults = FaultPlan::parse(&cli.faults).map_err(anyhow::Error::msg)?;
-        LinkSpec::Simulated { params: Box::new(p), seed: cli.seed, faults, rate: cli.rate }
+        LinkSpec::Simulated {
+            params: Box::new(p),
+            seed: cli.seed,
+            faults,
+            rate: cli.rate,
+        }
     } else if let Some(path) = &cli.replay {
         LinkSpec::Replay { path: path.clone() }
     } else if let Some(path) = &cli.port {
-        LinkSpec::Serial { path: path.clone(), baud: cli.baud }
+        LinkSpec::Serial {
+            path: path.clone(),
+            baud: cli.baud,
+        }
     } else {
         bail!("say where the data comes from: --port PATH, --simulate or --replay FILE");
     };
     link.validate()?;
     let mut cfg = EdgeConfig::new(robot, link);
     cfg.laser_centre_mm = cli.laser_centre;
-    cfg.fallback_baseline_samples = (secs("baseline-s", cli.baseline_s)?.as_secs_f64() * 50.0).round() as u64;
+    cfg.fallback_baseline_samples =
+        (secs("baseline-s", cli.baseline_s)?.as_secs_f64() * 50.0).round() as u64;
     cfg.status_interval = secs("status-interval", cli.status_interval)?;
     cfg.stall_timeout = secs("stall-timeout", cli.stall_timeout)?;
     cfg.reconnect_after = secs("reconnect-after", cli.reconnect_after)?;
@@ -141,17 +157,24 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
 async fn run(cli: Cli) -> Result<()> {
     let cfg = config(&cli)?;
     let session = cli.zenoh.open().await?;
+    if !cli.zenoh.connect.is_empty() {
+        // Samples put before the link is up are lost; give the peer a moment.
+        if let Err(e) = wakeline_common::wait_for_peers(&session, 1, Duration::from_secs(5)).await {
+            tracing::warn!(error = %e, "publishing anyway");
+        }
+    }
     let shutdown = Arc::new(AtomicBool::new(false));
     {
         let shutdown = shutdown.clone();
         tokio::spawn(async move {
-            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(e) => {
-                    tracing::warn!(error = %e, "cannot watch SIGTERM");
-                    return;
-                }
-            };
+            let mut term =
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "cannot watch SIGTERM");
+                        return;
+                    }
+                };
             tokio::select! {
                 _ = tokio::signal::ctrl_c() => {}
                 _ = term.recv() => {}
@@ -170,14 +193,20 @@ async fn run(cli: Cli) -> Result<()> {
         reconnects = report.acq.reconnects,
         "edge stopped"
     );
-    session.close().await.map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
     Ok(())
 }
 
 fn main() {
     wakeline_common::init_tracing();
     let cli = Cli::parse();
-    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("wakeline-edge: cannot start the runtime: {e}");

@@ -13,7 +13,11 @@ use wakeline_testbed::pty::{self, ServeOptions};
 use wakeline_testbed::{emulator, realdata, stats, FaultPlan, TestbedParams};
 
 #[derive(Parser, Debug)]
-#[command(name = "wakeline-testbed", version, about = "Simulated tank of the wakeline testbed: propeller wake, ALL sensors, sliding guide and an Arduino emulator")]
+#[command(
+    name = "wakeline-testbed",
+    version,
+    about = "Simulated tank of the wakeline testbed: propeller wake, ALL sensors, sliding guide and an Arduino emulator"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -79,8 +83,10 @@ impl TrialArgs {
     fn params(&self) -> Result<TestbedParams> {
         let mut p: TestbedParams = match &self.params {
             Some(path) => {
-                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                serde_json::from_str(&text)
+                    .with_context(|| format!("parsing {}", path.display()))?
             }
             None => TestbedParams::default(),
         };
@@ -132,7 +138,9 @@ struct ServeArgs {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
@@ -141,7 +149,10 @@ fn main() -> Result<()> {
         Cmd::Plot { trial, out } => plot_trial(&trial, &out),
         Cmd::Compare { data, seed } => compare(&data, seed),
         Cmd::Params => {
-            println!("{}", serde_json::to_string_pretty(&TestbedParams::default())?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&TestbedParams::default())?
+            );
             Ok(())
         }
     }
@@ -179,7 +190,11 @@ fn dump(t: &TrialArgs, out: &PathBuf) -> Result<()> {
         bytes.extend_from_slice(&c.bytes);
     }
     std::fs::write(out, &bytes).with_context(|| format!("writing {}", out.display()))?;
-    println!("wrote {} ({} bytes, {frames} frames, {samples} samples)", out.display(), bytes.len());
+    println!(
+        "wrote {} ({} bytes, {frames} frames, {samples} samples)",
+        out.display(),
+        bytes.len()
+    );
     Ok(())
 }
 
@@ -200,7 +215,14 @@ fn trace(t: &TrialArgs) -> Result<Trace> {
     let mut emu = t.emulator()?;
     let n = p.cylinder.sensor_angles_deg.len();
     let mut proms: Vec<Option<Prom>> = vec![None; n];
-    let mut tr = Trace { t: vec![], x: vec![], p: vec![vec![]; n], still: vec![vec![]; n], mean_dyn: vec![vec![]; n], phase: vec![] };
+    let mut tr = Trace {
+        t: vec![],
+        x: vec![],
+        p: vec![vec![]; n],
+        still: vec![vec![]; n],
+        mean_dyn: vec![vec![]; n],
+        phase: vec![],
+    };
     while let Some(c) = emu.next_chunk() {
         match (&c.frame, c.sample) {
             (DeviceFrame::Prom(pf), _) => {
@@ -238,7 +260,9 @@ fn trace(t: &TrialArgs) -> Result<Trace> {
 fn plot_trial(t: &TrialArgs, out: &PathBuf) -> Result<()> {
     let p = t.params()?;
     let tr = trace(t)?;
-    let colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf"];
+    let colours = [
+        "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
+    ];
     let series = |v: &Vec<Vec<f64>>, what: &str| {
         v.iter()
             .enumerate()
@@ -250,19 +274,35 @@ fn plot_trial(t: &TrialArgs, out: &PathBuf) -> Result<()> {
             .collect::<Vec<_>>()
     };
     let panels = [
-        Panel { title: "carriage (propeller) lateral position x".into(), unit: "mm".into(), series: vec![Series { label: "x".into(), colour: "#000", y: tr.x.clone() }] },
-        Panel { title: "debiased pressure, as the edge computes it (raw, 50 Hz)".into(), unit: "Pa".into(), series: series(&tr.p, "sensor") },
+        Panel {
+            title: "carriage (propeller) lateral position x".into(),
+            unit: "mm".into(),
+            series: vec![Series {
+                label: "x".into(),
+                colour: "#000",
+                y: tr.x.clone(),
+            }],
+        },
+        Panel {
+            title: "debiased pressure, as the edge computes it (raw, 50 Hz)".into(),
+            unit: "Pa".into(),
+            series: series(&tr.p, "sensor"),
+        },
         Panel {
             title: "debiased pressure, 1 s moving average".into(),
             unit: "Pa".into(),
-            series: series(&tr.p.iter().map(|v| stats::moving_average(v, 50)).collect(), "sensor"),
+            series: series(
+                &tr.p.iter().map(|v| stats::moving_average(v, 50)).collect(),
+                "sensor",
+            ),
         },
     ];
     let title = format!(
         "simulated trial: y = {} mm, {} mm/min, {} round trips, seed {}",
         p.trial.y_mm, p.trial.speed_mm_min, p.trial.repetitions, t.seed
     );
-    std::fs::write(out, plot::render(&title, &tr.t, &panels)).with_context(|| format!("writing {}", out.display()))?;
+    std::fs::write(out, plot::render(&title, &tr.t, &panels))
+        .with_context(|| format!("writing {}", out.display()))?;
     println!("wrote {}", out.display());
     Ok(())
 }
@@ -289,16 +329,41 @@ fn compare(data: &PathBuf, seed: u64) -> Result<()> {
         for (s, v) in rec.pressure_pa.iter().enumerate() {
             let v = &v[..k];
             let (ds, dc) = stats::drift(v, 50);
-            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            println!("| real {name} | {} | {} | {:.2} | {:.1} | {:+.1} |", s + 1, v.len(), stats::noise_rms(v), ds, dc);
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            println!(
+                "| real {name} | {} | {} | {:.2} | {:.1} | {:+.1} |",
+                s + 1,
+                v.len(),
+                stats::noise_rms(v),
+                ds,
+                dc
+            );
         }
     }
     for sd in [seed, seed + 1] {
-        let t = TrialArgs { seed: sd, y: None, speed: None, repetitions: Some(1), still_water: None, params: None, faults: String::new() };
+        let t = TrialArgs {
+            seed: sd,
+            y: None,
+            speed: None,
+            repetitions: Some(1),
+            still_water: None,
+            params: None,
+            faults: String::new(),
+        };
         let tr = trace(&t)?;
         for (s, v) in tr.still.iter().enumerate() {
             let (ds, dc) = stats::drift(v, 50);
-            println!("| simulated seed {sd} | {} | {} | {:.2} | {:.1} | {:+.1} |", s + 1, v.len(), stats::noise_rms(v), ds, dc);
+            println!(
+                "| simulated seed {sd} | {} | {} | {:.2} | {:.1} | {:+.1} |",
+                s + 1,
+                v.len(),
+                stats::noise_rms(v),
+                ds,
+                dc
+            );
         }
     }
 
@@ -307,15 +372,35 @@ fn compare(data: &PathBuf, seed: u64) -> Result<()> {
     println!("| y [mm] | sensor | peak debiased (1 s avg) [Pa] | min debiased (1 s avg) [Pa] | peak mean ½ρU²Cp [Pa] |");
     println!("|---|---|---|---|---|");
     for y in [250.0, 300.0] {
-        let t = TrialArgs { seed, y: Some(y), speed: None, repetitions: Some(1), still_water: None, params: None, faults: String::new() };
+        let t = TrialArgs {
+            seed,
+            y: Some(y),
+            speed: None,
+            repetitions: Some(1),
+            still_water: None,
+            params: None,
+            faults: String::new(),
+        };
         let tr = trace(&t)?;
         for i in 0..tr.p.len() {
             let avg = stats::moving_average(&tr.p[i], 50);
-            let mask: Vec<f64> = avg.iter().zip(&tr.phase).filter(|(_, ph)| **ph != Phase::Parked).map(|(v, _)| *v).collect();
+            let mask: Vec<f64> = avg
+                .iter()
+                .zip(&tr.phase)
+                .filter(|(_, ph)| **ph != Phase::Parked)
+                .map(|(v, _)| *v)
+                .collect();
             let hi = mask.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let lo = mask.iter().cloned().fold(f64::INFINITY, f64::min);
-            let md = tr.mean_dyn[i].iter().cloned().fold(0.0, |a: f64, b: f64| if b.abs() > a.abs() { b } else { a });
-            println!("| {y} | {:+.0}° | {hi:.1} | {lo:.1} | {md:.1} |", p.cylinder.sensor_angles_deg[i]);
+            let md =
+                tr.mean_dyn[i]
+                    .iter()
+                    .cloned()
+                    .fold(0.0, |a: f64, b: f64| if b.abs() > a.abs() { b } else { a });
+            println!(
+                "| {y} | {:+.0}° | {hi:.1} | {lo:.1} | {md:.1} |",
+                p.cylinder.sensor_angles_deg[i]
+            );
         }
     }
 
