@@ -291,6 +291,32 @@ async fn corrupt_bytes_reset_and_unplug_are_survived_and_counted() {
     assert_eq!(e.acq.reconnects, 1, "{:?}", e.acq);
     assert!(e.acq.lost_frames >= 4, "{:?}", e.acq);
     assert!(e.acq.epoch >= 2);
+    // The still-water baseline survives the reset and the reconnect (both happen with the wake
+    // running): every delivered sample is debiased against the same still-water mean.
+    let still: Vec<&PressureSample> = r
+        .pressure
+        .iter()
+        .zip(&intact)
+        .filter(|(_, s)| s.truth.t_s < 2.0)
+        .map(|(p, _)| p)
+        .collect();
+    for i in 0..3 {
+        let base = still
+            .iter()
+            .map(|p| f64::from(p.sensors[i].pressure_pa))
+            .sum::<f64>()
+            / still.len() as f64;
+        for p in r.pressure.iter().filter(|p| p.baseline_ready) {
+            let want = f64::from(p.sensors[i].pressure_pa) - base;
+            assert!(
+                (f64::from(p.sensors[i].debiased_pa) - want).abs() < 0.01,
+                "epoch {} seq {}: debiased {} vs {want}",
+                p.epoch,
+                p.seq,
+                p.sensors[i].debiased_pa
+            );
+        }
+    }
     // seq never goes backwards and epochs mark the discontinuities.
     assert!(r
         .pressure

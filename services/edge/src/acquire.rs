@@ -64,6 +64,8 @@ pub struct Acquisition {
     counter: Unwrapper<16>,
     micros: Unwrapper<32>,
     last_micros_raw: u32,
+    /// Unwrapped device time of the last sample, µs.
+    last_device_us: u64,
     clock: ClockMap,
     baseline: Baseline,
     seq: Option<u64>,
@@ -87,6 +89,7 @@ impl Acquisition {
             counter: Unwrapper::default(),
             micros: Unwrapper::default(),
             last_micros_raw: 0,
+            last_device_us: 0,
             clock: ClockMap::new(),
             baseline: Baseline::new(3, fallback),
             seq: None,
@@ -133,7 +136,6 @@ impl Acquisition {
         self.micros.reset();
         self.clock.reset();
         self.fresh_epoch = true;
-        self.baseline.restart();
     }
 
     /// Feeds bytes that arrived at `host_ns`.
@@ -216,6 +218,7 @@ impl Acquisition {
             }
         };
         self.last_micros_raw = s.micros;
+        self.last_device_us = device_us;
         if step > 1 && !self.fresh_epoch {
             self.counters.gaps += 1;
             self.counters.lost_frames += step - 1;
@@ -341,8 +344,7 @@ impl Acquisition {
         let trial_id = self.trial.as_ref().map(|t| t.0.clone()).unwrap_or_default();
         // The marker's micros is near the last sample's: unwrap it relative to that.
         let delta = i64::from(m.micros.wrapping_sub(self.last_micros_raw) as i32);
-        let last = self.micros_value();
-        let device_time_us = (last as i64 + delta).max(0) as u64;
+        let device_time_us = (self.last_device_us as i64 + delta).max(0) as u64;
         let host_time_ns = if self.seen_data {
             self.clock.map(device_time_us)
         } else {
@@ -360,13 +362,6 @@ impl Acquisition {
         if stop {
             self.trial = None;
         }
-    }
-
-    fn micros_value(&self) -> u64 {
-        let mut u = self.micros.clone();
-        u.push(u64::from(self.last_micros_raw))
-            .map(|x| x.0)
-            .unwrap_or(0)
     }
 }
 

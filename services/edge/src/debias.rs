@@ -2,7 +2,9 @@
 //! minus its mean before the propeller starts (this removes depth, atmosphere and offsets).
 //!
 //! With trial markers the baseline spans trial start → propeller on. Without them (a board that
-//! streams freely) it spans the first `fallback_samples` samples after the stream (re)starts.
+//! streams freely) it spans the first `fallback_samples` samples. The baseline belongs to the
+//! sensors, not to the stream: a board reset or reconnect keeps it (the wake may be running then,
+//! so re-collecting would bake the wake into the baseline); the next trial start renews it.
 
 #[derive(Debug, Clone)]
 pub struct Baseline {
@@ -42,14 +44,6 @@ impl Baseline {
             self.ready = true;
         }
         self.until_marker = false;
-    }
-
-    /// Stream restart without markers: collect afresh for the fallback count.
-    pub fn restart(&mut self) {
-        if !self.until_marker {
-            let k = self.sum.len();
-            *self = Self::new(k, self.fallback_samples);
-        }
     }
 
     pub fn is_ready(&self) -> bool {

@@ -123,6 +123,8 @@ pub struct SimLink {
     wall0: Instant,
     buf: Vec<u8>,
     pos: usize,
+    /// Wall time at which the buffered chunk is due.
+    due: Option<Duration>,
 }
 
 impl SimLink {
@@ -133,6 +135,7 @@ impl SimLink {
             wall0: Instant::now(),
             buf: Vec::new(),
             pos: 0,
+            due: None,
         }
     }
 }
@@ -143,23 +146,22 @@ impl Read for SimLink {
             let Some(chunk) = self.emu.next_chunk() else {
                 return Ok(0);
             };
-            if self.rate > 0.0 {
-                let due = Duration::from_secs_f64(chunk.t_s / self.rate);
-                let now = self.wall0.elapsed();
-                if due > now {
-                    let wait = due - now;
-                    if wait > Duration::from_millis(100) {
-                        // Keep reads short so the caller can notice a shutdown.
-                        std::thread::sleep(Duration::from_millis(100));
-                        self.buf = chunk.bytes;
-                        self.pos = 0;
-                        return Err(io::Error::new(io::ErrorKind::TimedOut, "no data yet"));
-                    }
-                    std::thread::sleep(wait);
-                }
-            }
             self.buf = chunk.bytes;
             self.pos = 0;
+            self.due = (self.rate > 0.0).then(|| Duration::from_secs_f64(chunk.t_s / self.rate));
+        }
+        if let Some(due) = self.due {
+            let now = self.wall0.elapsed();
+            if due > now {
+                let wait = due - now;
+                if wait > Duration::from_millis(100) {
+                    // Keep reads short so the caller can notice a shutdown.
+                    std::thread::sleep(Duration::from_millis(100));
+                    return Err(io::Error::new(io::ErrorKind::TimedOut, "no data yet"));
+                }
+                std::thread::sleep(wait);
+            }
+            self.due = None;
         }
         let n = (self.buf.len() - self.pos).min(out.len());
         out[..n].copy_from_slice(&self.buf[self.pos..self.pos + n]);
