@@ -175,10 +175,12 @@ async fn demo(a: DemoArgs) -> Result<()> {
     let z = ZenohArgs::loopback(vec![], vec![endpoint]);
     let session = z.open().await?;
     let mon = monitor::Monitor::start(&session, "wakeline/**").await?;
-    // Until the testbed finishes its trial (or Ctrl-C).
+    // Until the testbed finishes its trial (or Ctrl-C / SIGTERM).
+    let stop = wakeline_common::shutdown_signal();
+    tokio::pin!(stop);
     let result = loop {
         tokio::select! {
-            _ = tokio::signal::ctrl_c() => break Ok(()),
+            _ = &mut stop => break Ok(()),
             _ = tokio::time::sleep(Duration::from_millis(500)) => {
                 mon.print_line();
                 match tb.child.try_wait() {
@@ -216,9 +218,11 @@ async fn run(cli: Cli) -> Result<()> {
             let mon = monitor::Monitor::start(&session, &key).await?;
             let deadline =
                 duration.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d.max(0.0)));
+            let stop = wakeline_common::shutdown_signal();
+            tokio::pin!(stop);
             loop {
                 tokio::select! {
-                    _ = tokio::signal::ctrl_c() => break,
+                    _ = &mut stop => break,
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {
                         mon.print_line();
                         if deadline.is_some_and(|d| tokio::time::Instant::now() >= d) { break; }
@@ -236,20 +240,5 @@ async fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() {
-    wakeline_common::init_tracing();
-    let cli = Cli::parse();
-    let rt = match tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-    {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("wakeline: cannot start the runtime: {e}");
-            std::process::exit(1);
-        }
-    };
-    if let Err(e) = rt.block_on(run(cli)) {
-        eprintln!("wakeline: {e:#}");
-        std::process::exit(1);
-    }
+    wakeline_common::run_main("wakeline", run(Cli::parse()));
 }

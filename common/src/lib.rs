@@ -140,6 +140,43 @@ pub fn init_tracing() {
         .try_init();
 }
 
+/// The `main` of every async wakeline binary: tracing, a multi-threaded runtime (zenoh needs
+/// one), and errors as one line on stderr with exit status 1.
+pub fn run_main(name: &str, fut: impl std::future::Future<Output = Result<()>>) {
+    init_tracing();
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("{name}: cannot start the runtime: {e}");
+            std::process::exit(1);
+        }
+    };
+    if let Err(e) = rt.block_on(fut) {
+        eprintln!("{name}: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM (systemd, `kill`), so every service stops cleanly on
+/// either.
+pub async fn shutdown_signal() {
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot watch SIGTERM; Ctrl-C only");
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
 /// Nanoseconds since the Unix epoch.
 pub fn unix_ns() -> u64 {
     std::time::SystemTime::now()

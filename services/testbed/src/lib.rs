@@ -2,6 +2,7 @@
 //! sensors, the sliding guide, the laser, and an Arduino emulator that speaks the real serial
 //! protocol (over a pseudo-terminal or in process). Same seed, same bytes.
 
+pub mod cli;
 pub mod emulator;
 pub mod firmware;
 pub mod guide;

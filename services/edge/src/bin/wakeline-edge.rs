@@ -6,13 +6,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Parser, ValueEnum};
 use wakeline_common::ZenohArgs;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self, EdgeConfig};
 use wakeline_schema::RobotId;
-use wakeline_testbed::{FaultPlan, TestbedParams};
+use wakeline_testbed::cli::TrialArgs;
 use zenoh::qos::CongestionControl;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -45,27 +45,12 @@ struct Cli {
     /// Replay a byte stream recorded with `wakeline-testbed dump`, at full speed.
     #[arg(long)]
     replay: Option<PathBuf>,
-    /// Simulation: seed.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Simulation: propeller → cylinder distance, mm.
-    #[arg(long)]
-    y: Option<f64>,
-    /// Simulation: carriage speed, mm/min.
-    #[arg(long)]
-    speed: Option<f64>,
-    /// Simulation: round trips.
-    #[arg(long)]
-    repetitions: Option<u32>,
     /// Simulation: simulated seconds per wall second (0 = as fast as possible).
     #[arg(long, default_value_t = 1.0)]
     rate: f64,
-    /// Simulation: parameter file (JSON, see `wakeline-testbed params`).
-    #[arg(long)]
-    params: Option<PathBuf>,
-    /// Simulation: faults to inject, INDEX:KIND,... (corrupt|truncate|noise|reset).
-    #[arg(long, default_value = "")]
-    faults: String,
+    /// Simulation: the trial (used with --simulate).
+    #[command(flatten)]
+    trial: TrialArgs,
     /// Laser range at x = 0, mm.
     #[arg(long, default_value_t = 400.0)]
     laser_centre: f64,
@@ -101,31 +86,13 @@ fn secs(name: &str, v: f64) -> Result<Duration> {
 fn config(cli: &Cli) -> Result<EdgeConfig> {
     let robot = RobotId::new(&cli.robot)?;
     let link = if cli.simulate {
-        let mut p: TestbedParams = match &cli.params {
-            Some(path) => serde_json::from_str(
-                &std::fs::read_to_string(path)
-                    .with_context(|| format!("reading {}", path.display()))?,
-            )
-            .with_context(|| format!("parsing {}", path.display()))?,
-            None => TestbedParams::default(),
-        };
-        if let Some(y) = cli.y {
-            p.trial.y_mm = y;
-        }
-        if let Some(v) = cli.speed {
-            p.trial.speed_mm_min = v;
-        }
-        if let Some(r) = cli.repetitions {
-            p.trial.repetitions = r;
-        }
         if !(cli.rate >= 0.0 && cli.rate.is_finite()) {
             bail!("--rate must be a non-negative number");
         }
-        let faults = FaultPlan::parse(&cli.faults).map_err(anyhow::Error::msg)?;
         LinkSpec::Simulated {
-            params: Box::new(p),
-            seed: cli.seed,
-            faults,
+            params: Box::new(cli.trial.params()?),
+            seed: cli.trial.seed,
+            faults: cli.trial.faults()?,
             rate: cli.rate,
         }
     } else if let Some(path) = &cli.replay {
@@ -167,18 +134,7 @@ async fn run(cli: Cli) -> Result<()> {
     {
         let shutdown = shutdown.clone();
         tokio::spawn(async move {
-            let mut term =
-                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        tracing::warn!(error = %e, "cannot watch SIGTERM");
-                        return;
-                    }
-                };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
+            wakeline_common::shutdown_signal().await;
             tracing::info!("shutting down");
             shutdown.store(true, Ordering::Relaxed);
         });
@@ -201,20 +157,5 @@ async fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() {
-    wakeline_common::init_tracing();
-    let cli = Cli::parse();
-    let rt = match tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-    {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("wakeline-edge: cannot start the runtime: {e}");
-            std::process::exit(1);
-        }
-    };
-    if let Err(e) = rt.block_on(run(cli)) {
-        eprintln!("wakeline-edge: {e:#}");
-        std::process::exit(1);
-    }
+    wakeline_common::run_main("wakeline-edge", run(Cli::parse()));
 }

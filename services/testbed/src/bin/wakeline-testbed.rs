@@ -7,10 +7,11 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use wakeline_schema::serial::DeviceFrame;
 use wakeline_sensors::ms5837::Prom;
+use wakeline_testbed::cli::TrialArgs;
 use wakeline_testbed::guide::Phase;
 use wakeline_testbed::plot::{self, Panel, Series};
 use wakeline_testbed::pty::{self, ServeOptions};
-use wakeline_testbed::{emulator, realdata, stats, FaultPlan, TestbedParams};
+use wakeline_testbed::{realdata, stats, TestbedParams};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -52,64 +53,6 @@ enum Cmd {
     },
     /// Print the default parameters as JSON (edit and pass back with --params).
     Params,
-}
-
-#[derive(Args, Debug, Clone)]
-struct TrialArgs {
-    /// Seed: same seed, same bytes.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Distance propeller → cylinder axis, mm (paper: 250 or 300).
-    #[arg(long)]
-    y: Option<f64>,
-    /// Carriage speed, mm/min (paper: 400–800).
-    #[arg(long)]
-    speed: Option<f64>,
-    /// Round trips (paper: 10).
-    #[arg(long)]
-    repetitions: Option<u32>,
-    /// Still water before the propeller starts, s.
-    #[arg(long)]
-    still_water: Option<f64>,
-    /// JSON file overriding any parameter (see `params`).
-    #[arg(long)]
-    params: Option<PathBuf>,
-    /// Faults to inject, `INDEX:KIND,...` with KIND corrupt|truncate|noise|reset (sample index).
-    #[arg(long, default_value = "")]
-    faults: String,
-}
-
-impl TrialArgs {
-    fn params(&self) -> Result<TestbedParams> {
-        let mut p: TestbedParams = match &self.params {
-            Some(path) => {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("reading {}", path.display()))?;
-                serde_json::from_str(&text)
-                    .with_context(|| format!("parsing {}", path.display()))?
-            }
-            None => TestbedParams::default(),
-        };
-        if let Some(y) = self.y {
-            p.trial.y_mm = y;
-        }
-        if let Some(v) = self.speed {
-            p.trial.speed_mm_min = v;
-        }
-        if let Some(r) = self.repetitions {
-            p.trial.repetitions = r;
-        }
-        if let Some(s) = self.still_water {
-            p.trial.still_water_s = s;
-        }
-        p.validate()?;
-        Ok(p)
-    }
-
-    fn emulator(&self) -> Result<wakeline_testbed::Emulator> {
-        let faults = FaultPlan::parse(&self.faults).map_err(anyhow::Error::msg)?;
-        Ok(emulator(self.params()?, self.seed, faults)?)
-    }
 }
 
 #[derive(Args, Debug)]
@@ -344,15 +287,7 @@ fn compare(data: &PathBuf, seed: u64) -> Result<()> {
         }
     }
     for sd in [seed, seed + 1] {
-        let t = TrialArgs {
-            seed: sd,
-            y: None,
-            speed: None,
-            repetitions: Some(1),
-            still_water: None,
-            params: None,
-            faults: String::new(),
-        };
+        let t = TrialArgs::with(sd, None, Some(1));
         let tr = trace(&t)?;
         for (s, v) in tr.still.iter().enumerate() {
             let (ds, dc) = stats::drift(v, 50);
@@ -372,15 +307,7 @@ fn compare(data: &PathBuf, seed: u64) -> Result<()> {
     println!("| y [mm] | sensor | peak debiased (1 s avg) [Pa] | min debiased (1 s avg) [Pa] | peak mean ½ρU²Cp [Pa] |");
     println!("|---|---|---|---|---|");
     for y in [250.0, 300.0] {
-        let t = TrialArgs {
-            seed,
-            y: Some(y),
-            speed: None,
-            repetitions: Some(1),
-            still_water: None,
-            params: None,
-            faults: String::new(),
-        };
+        let t = TrialArgs::with(seed, Some(y), Some(1));
         let tr = trace(&t)?;
         for i in 0..tr.p.len() {
             let avg = stats::moving_average(&tr.p[i], 50);
