@@ -71,6 +71,8 @@ pub struct Acquisition {
     seq: Option<u64>,
     fresh_epoch: bool,
     seen_data: bool,
+    /// A hello announced the sensor count (otherwise it is learnt from the stream).
+    seen_hello: bool,
     trial: Option<(String, TrialConfig)>,
     trials_started: u64,
     boot_unix_s: u64,
@@ -95,6 +97,7 @@ impl Acquisition {
             seq: None,
             fresh_epoch: true,
             seen_data: false,
+            seen_hello: false,
             trial: None,
             trials_started: 0,
             boot_unix_s: wakeline_common::unix_ns() / 1_000_000_000,
@@ -157,6 +160,7 @@ impl Acquisition {
                     tracing::warn!(resets = self.counters.resets, "board reset");
                 }
                 self.new_epoch();
+                self.seen_hello = true;
                 self.proms = vec![None; usize::from(h.sensors).clamp(1, serial::MAX_SENSORS)];
                 tracing::info!(
                     firmware = h.firmware_version,
@@ -166,24 +170,42 @@ impl Acquisition {
                     "board hello"
                 );
             }
-            DeviceFrame::Prom(p) => match (
-                Prom::new(p.words),
-                self.proms.get_mut(usize::from(p.sensor)),
-            ) {
-                (Ok(prom), Some(slot)) => *slot = Some(prom),
-                (Ok(_), None) => self.counters.prom_errors += 1,
-                (Err(e), _) => {
-                    self.counters.prom_errors += 1;
-                    tracing::warn!(sensor = p.sensor, error = %e, "bad PROM; requesting it again");
-                    self.request_prom(sink);
+            DeviceFrame::Prom(p) => {
+                // Joined without a hello: learn the sensor count from the PROMs themselves.
+                let idx = usize::from(p.sensor);
+                if idx >= self.proms.len() && idx < serial::MAX_SENSORS && !self.seen_hello {
+                    self.proms.resize(idx + 1, None);
                 }
-            },
+                self.prom(p, sink);
+            }
             DeviceFrame::Sample(s) => self.sample(s, host_ns, sink),
             DeviceFrame::Trial(m) => self.marker(m, host_ns, sink),
         }
     }
 
+    fn prom(&mut self, p: serial::PromFrame, sink: &mut impl Sink) {
+        match (
+            Prom::new(p.words),
+            self.proms.get_mut(usize::from(p.sensor)),
+        ) {
+            (Ok(prom), Some(slot)) => *slot = Some(prom),
+            (Ok(_), None) => self.counters.prom_errors += 1,
+            (Err(e), _) => {
+                self.counters.prom_errors += 1;
+                tracing::warn!(sensor = p.sensor, error = %e, "bad PROM; requesting it again");
+                self.request_prom(sink);
+            }
+        }
+    }
+
     fn sample(&mut self, s: RawSample, host_ns: u64, sink: &mut impl Sink) {
+        if s.d.len() != self.proms.len()
+            && !self.seen_hello
+            && (1..=serial::MAX_SENSORS).contains(&s.d.len())
+        {
+            // Joined without a hello: the samples say how many sensors there are.
+            self.proms.resize(s.d.len(), None);
+        }
         if s.d.len() != self.proms.len() || !self.calibrated() {
             self.counters.uncalibrated += 1;
             if self.counters.uncalibrated % 50 == 1 {
@@ -514,10 +536,18 @@ mod tests {
 
     #[test]
     fn joining_mid_stream_requests_the_prom() {
-        let mut emu = emulator(params(), 4, FaultPlan::default()).expect("valid");
+        joins_mid_stream(params());
+        let mut four = params();
+        four.cylinder.sensor_angles_deg = vec![-60.0, -20.0, 20.0, 60.0];
+        joins_mid_stream(four);
+    }
+
+    fn joins_mid_stream(p: TestbedParams) {
+        let n = p.cylinder.sensor_angles_deg.len();
+        let mut emu = emulator(p, 4, FaultPlan::default()).expect("valid");
         // Skip the hello and PROM frames: the edge starts after the board booted.
         let mut skipped = 0;
-        while skipped < 4 {
+        while skipped < 1 + n {
             emu.next_chunk();
             skipped += 1;
         }
@@ -533,5 +563,6 @@ mod tests {
         assert!(a.calibrated());
         assert!(a.counters.uncalibrated >= 1 && a.counters.uncalibrated < 5);
         assert!(sink.pressure.len() > 190);
+        assert!(sink.pressure.iter().all(|p| p.sensors.len() == n));
     }
 }
