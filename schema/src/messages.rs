@@ -8,6 +8,7 @@ use crate::codec::Message;
 /// One MS5837 reading as delivered by the edge: the raw ADC words (so nothing is lost), the
 /// datasheet-compensated values, and the pressure debiased against the still-water baseline.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct SensorReading {
     /// Raw 24-bit pressure conversion D1.
     pub d1: u32,
@@ -23,6 +24,7 @@ pub struct SensorReading {
 
 /// One sample of the artificial lateral line: every sensor at one instant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct PressureSample {
     /// Edge sequence number: +1 per frame, jumping by the number of frames lost, so a consumer
     /// detects loss as a jump.
@@ -47,6 +49,7 @@ impl Message for PressureSample {
 
 /// One laser range sample of the carriage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct RangeSample {
     pub seq: u64,
     pub epoch: u32,
@@ -67,6 +70,7 @@ impl Message for RangeSample {
 
 /// Who produced a trial.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub enum TrialSource {
     /// The simulated testbed, with the seed that reproduces it byte for byte.
     Testbed { seed: u64 },
@@ -78,6 +82,7 @@ pub enum TrialSource {
 
 /// The configuration of one trial (the paper's grid: y ∈ {250, 300} mm, 400–800 mm/min).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct TrialConfig {
     /// Longitudinal distance from the propeller to the ALL cylinder axis, mm.
     pub y_mm: f32,
@@ -92,6 +97,7 @@ pub struct TrialConfig {
 
 /// Direction of a pass along the x axis.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub enum Direction {
     /// Towards +x.
     P,
@@ -110,6 +116,7 @@ impl Direction {
 
 /// What happened in a trial.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub enum TrialEventKind {
     /// The trial begins with still water (the debiasing period).
     Start,
@@ -125,6 +132,7 @@ pub enum TrialEventKind {
 
 /// A trial event with its trial's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct TrialEvent {
     /// Trial id, unique per robot (the edge derives it from its boot time and a counter).
     pub trial_id: String,
@@ -141,6 +149,7 @@ impl Message for TrialEvent {
 
 /// One estimate of the leader's lateral state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct StateEstimate {
     /// x̂ normalised to [−1, 1] over the label range.
     pub x_norm: f32,
@@ -154,6 +163,7 @@ pub struct StateEstimate {
 
 /// What the estimator publishes for the robot that carries the ALL (describing its leader).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct Estimate {
     /// Sequence number of the last pressure sample in the window.
     pub seq: u64,
@@ -177,6 +187,7 @@ impl Message for Estimate {
 
 /// A named counter of a service's status.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct Counter {
     pub name: String,
     pub value: u64,
@@ -184,6 +195,7 @@ pub struct Counter {
 
 /// Periodic health report of a service.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct ServiceStatus {
     pub service: String,
     /// Free-form node name (host or instance).
@@ -211,6 +223,7 @@ impl ServiceStatus {
 
 /// What a model's outputs mean.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct LabelSpec {
     /// x is clipped to ±x_clip_mm and normalised to [−1, 1].
     pub x_clip_mm: f32,
@@ -222,6 +235,7 @@ pub struct LabelSpec {
 
 /// The header of a model record: everything needed to check compatibility before loading weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct ModelHeader {
     pub name: String,
     pub model_id: String,
@@ -240,6 +254,7 @@ pub struct ModelHeader {
 
 /// A model record as published on `wakeline/models/<name>`: header plus weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct ModelRecord {
     pub header: ModelHeader,
     /// burn record bytes.

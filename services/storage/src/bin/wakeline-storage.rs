@@ -1,0 +1,338 @@
+//! wakeline-storage: records every trial to MCAP and serves the index and trial contents over
+//! zenoh; lists, inspects, exports and replays stored trials.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use wakeline_common::ZenohArgs;
+use wakeline_schema::{PressureSample, RangeSample};
+use wakeline_storage::index::{self, TrialEntry};
+use wakeline_storage::read::{self, StoredMessage};
+use wakeline_storage::service::{self, StorageConfig};
+use zenoh::Wait;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "wakeline-storage",
+    version,
+    about = "Trial recording to MCAP, served over zenoh; list, inspect, export and replay trials"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Record the keyspace into DIR (one MCAP file per trial) and serve it.
+    Run {
+        /// Storage directory.
+        #[arg(long, default_value = "wakeline-data")]
+        dir: PathBuf,
+        /// Node name in `wakeline/storage/<node>/trials/**`.
+        #[arg(long, default_value = "lab")]
+        node: String,
+        /// Key expressions to record (repeatable; default: sensors, trials, estimates, status).
+        #[arg(long = "key")]
+        keys: Vec<String>,
+        /// Flush interval, s (at most 1).
+        #[arg(long, default_value_t = 0.5)]
+        flush: f64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// List the trials in DIR, or those a remote storage serves (--remote NODE).
+    List {
+        #[arg(long, default_value = "wakeline-data")]
+        dir: PathBuf,
+        /// Ask a running storage node over zenoh instead of reading DIR.
+        #[arg(long)]
+        remote: Option<String>,
+        /// Only this robot.
+        #[arg(long)]
+        robot: Option<String>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// Channels, encodings, counts and metadata of a trial file.
+    Inspect { file: PathBuf },
+    /// Pressure and range of a trial as CSV (one row per sample, joined on seq).
+    Export {
+        file: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Publish a stored trial onto zenoh at its original timing (or --rate times faster; 0 = unpaced).
+    Replay {
+        file: PathBuf,
+        #[arg(long, default_value_t = 1.0)]
+        rate: f64,
+        /// Publish under this robot id instead of the recorded one.
+        #[arg(long)]
+        robot: Option<String>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+}
+
+fn print_entries(entries: &[TrialEntry]) {
+    println!(
+        "{:<10} {:<34} {:<10} {:>9} {:>9} {:>10}  config",
+        "robot", "trial", "status", "messages", "seconds", "bytes"
+    );
+    for e in entries {
+        let secs = e.end_ns.saturating_sub(e.start_ns) as f64 / 1e9;
+        let cfg = e
+            .config
+            .as_ref()
+            .map(|c| {
+                format!(
+                    "y {} mm, {} mm/min, {} reps",
+                    c.y_mm, c.speed_mm_min, c.repetitions
+                )
+            })
+            .unwrap_or_default();
+        println!(
+            "{:<10} {:<34} {:<10} {:>9} {:>9.1} {:>10}  {cfg}",
+            e.robot,
+            e.name,
+            format!("{:?}", e.status).to_lowercase(),
+            e.messages,
+            secs,
+            e.bytes
+        );
+        if let Some(err) = &e.error {
+            println!("           error: {err}");
+        }
+    }
+}
+
+fn read_file(path: &Path) -> Result<Vec<StoredMessage>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    read::messages(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Run {
+            dir,
+            node,
+            keys,
+            flush,
+            zenoh,
+        } => {
+            if !(flush > 0.0 && flush.is_finite()) {
+                bail!("--flush must be a positive number of seconds");
+            }
+            let mut cfg = StorageConfig::new(dir);
+            cfg.node = node;
+            if !keys.is_empty() {
+                cfg.keys = keys;
+            }
+            cfg.flush_interval = Duration::from_secs_f64(flush.min(1.0));
+            let session = zenoh.open().await?;
+            let shutdown = Arc::new(AtomicBool::new(false));
+            {
+                let s = shutdown.clone();
+                tokio::spawn(async move {
+                    wakeline_common::shutdown_signal().await;
+                    tracing::info!("shutting down: finishing open files");
+                    s.store(true, Ordering::Relaxed);
+                });
+            }
+            let report = service::run(cfg, &session, shutdown).await?;
+            println!("{}", serde_json::to_string(&report.counters)?);
+            session
+                .close()
+                .await
+                .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+            Ok(())
+        }
+        Cmd::List {
+            dir,
+            remote,
+            robot,
+            zenoh,
+        } => {
+            let entries: Vec<TrialEntry> = match remote {
+                None => index::scan(&dir),
+                Some(node) => {
+                    let session = zenoh.open().await?;
+                    let key = format!("{}/index", wakeline_schema::keys::storage_trials(&node)?);
+                    let params = robot
+                        .as_ref()
+                        .map(|r| format!("robot={r}"))
+                        .unwrap_or_default();
+                    let replies = session
+                        .get(format!("{key}?{params}"))
+                        .timeout(Duration::from_secs(5))
+                        .await
+                        .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+                    let reply = replies
+                        .recv_async()
+                        .await
+                        .map_err(|_| anyhow::anyhow!("no storage node {node:?} answered"))?;
+                    let sample = reply.result().map_err(|e| {
+                        anyhow::anyhow!("{}", String::from_utf8_lossy(&e.payload().to_bytes()))
+                    })?;
+                    serde_json::from_slice(&sample.payload().to_bytes())
+                        .context("parsing the index")?
+                }
+            };
+            let entries: Vec<TrialEntry> = entries
+                .into_iter()
+                .filter(|e| robot.as_ref().is_none_or(|r| &e.robot == r))
+                .collect();
+            print_entries(&entries);
+            Ok(())
+        }
+        Cmd::Inspect { file } => {
+            let root = file
+                .parent()
+                .and_then(Path::parent)
+                .unwrap_or(Path::new("."));
+            let e = index::read_entry(root, &file);
+            print_entries(std::slice::from_ref(&e));
+            println!("\nchannels:");
+            for c in &e.channels {
+                println!(
+                    "  {:<36} {:<14} {:<26} {:>8} messages",
+                    c.topic, c.message_encoding, c.schema, c.messages
+                );
+            }
+            println!("\nmetadata:");
+            for (name, m) in &e.metadata {
+                println!("  {name}: {}", serde_json::to_string(m)?);
+            }
+            if e.status == index::FileStatus::Corrupt {
+                bail!("{} is corrupt", file.display());
+            }
+            Ok(())
+        }
+        Cmd::Export { file, out } => {
+            let msgs = read_file(&file)?;
+            let mut ranges: BTreeMap<(u32, u64), RangeSample> = BTreeMap::new();
+            for m in msgs
+                .iter()
+                .filter(|m| m.ty.as_deref() == Some("RangeSample"))
+            {
+                if let Some(r) = m.typed::<RangeSample>() {
+                    ranges.insert((r.epoch, r.seq), r);
+                }
+            }
+            let mut w = std::io::BufWriter::new(
+                std::fs::File::create(&out)
+                    .with_context(|| format!("creating {}", out.display()))?,
+            );
+            let mut header = false;
+            let mut rows = 0u64;
+            for m in msgs
+                .iter()
+                .filter(|m| m.ty.as_deref() == Some("PressureSample"))
+            {
+                let Some(p) = m.typed::<PressureSample>() else {
+                    continue;
+                };
+                if !header {
+                    write!(w, "robot_key,epoch,seq,device_time_us,host_time_ns")?;
+                    for i in 0..p.sensors.len() {
+                        write!(
+                            w,
+                            ",d1_{i},d2_{i},temp_centi_c_{i},pressure_pa_{i},debiased_pa_{i}"
+                        )?;
+                    }
+                    writeln!(w, ",laser_adc,range_mm,x_mm,baseline_ready")?;
+                    header = true;
+                }
+                write!(
+                    w,
+                    "{},{},{},{},{}",
+                    m.topic, p.epoch, p.seq, p.device_time_us, p.host_time_ns
+                )?;
+                for s in &p.sensors {
+                    write!(
+                        w,
+                        ",{},{},{},{},{}",
+                        s.d1, s.d2, s.temp_centi_c, s.pressure_pa, s.debiased_pa
+                    )?;
+                }
+                match ranges.get(&(p.epoch, p.seq)) {
+                    Some(r) => write!(w, ",{},{},{}", r.adc, r.range_mm, r.x_mm)?,
+                    None => write!(w, ",,,")?,
+                }
+                writeln!(w, ",{}", p.baseline_ready)?;
+                rows += 1;
+            }
+            w.flush()?;
+            println!("wrote {} ({rows} rows)", out.display());
+            Ok(())
+        }
+        Cmd::Replay {
+            file,
+            rate,
+            robot,
+            zenoh,
+        } => {
+            if !(rate >= 0.0 && rate.is_finite()) {
+                bail!("--rate must be a non-negative number");
+            }
+            let robot = robot
+                .map(|r| wakeline_schema::RobotId::new(&r))
+                .transpose()?;
+            let msgs = read_file(&file)?;
+            let session = zenoh.open().await?;
+            if !zenoh.connect.is_empty() {
+                let _ = wakeline_common::wait_for_peers(&session, 1, Duration::from_secs(5)).await;
+            }
+            let t0 = msgs.first().map(|m| m.log_time).unwrap_or(0);
+            let wall0 = std::time::Instant::now();
+            let mut sent = 0u64;
+            for m in &msgs {
+                if rate > 0.0 {
+                    let due =
+                        Duration::from_secs_f64(m.log_time.saturating_sub(t0) as f64 / 1e9 / rate);
+                    if let Some(wait) = due.checked_sub(wall0.elapsed()) {
+                        tokio::time::sleep(wait).await;
+                    }
+                }
+                let (payload, encoding) = m.wire()?;
+                let key = match &robot {
+                    Some(r) => {
+                        let mut parts: Vec<&str> = m.topic.split('/').collect();
+                        if parts.len() > 2 {
+                            parts[1] = r.as_str();
+                        }
+                        parts.join("/")
+                    }
+                    None => m.topic.clone(),
+                };
+                session
+                    .put(key, payload)
+                    .encoding(zenoh::bytes::Encoding::from(encoding))
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("publishing: {e}"))?;
+                sent += 1;
+            }
+            println!(
+                "replayed {sent} messages in {:.1} s",
+                wall0.elapsed().as_secs_f64()
+            );
+            session
+                .close()
+                .await
+                .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+            Ok(())
+        }
+    }
+}
+
+fn main() {
+    wakeline_common::run_main("wakeline-storage", run(Cli::parse()));
+}

@@ -1,0 +1,11 @@
+//! The storage service: every trial to its own MCAP file (`record`, `file`), recovery after a
+//! crash (`recover`), the trial index (`index`), queryables for the index and trial contents
+//! (`service`), and the JSON conversion that lets Foxglove and Python read the files (`convert`).
+
+pub mod convert;
+pub mod file;
+pub mod index;
+pub mod read;
+pub mod record;
+pub mod recover;
+pub mod service;

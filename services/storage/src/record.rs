@@ -1,0 +1,319 @@
+//! Routing received samples into files: one MCAP file per trial (Start to Stop of the robot's
+//! trial events), and a session file per robot for whatever arrives outside a trial.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use wakeline_schema::keys::{parse_robot_key, RobotTopic};
+use wakeline_schema::{decode_with_encoding, TrialEvent, TrialEventKind, TrialSource};
+
+use crate::convert;
+use crate::file::{FileError, TrialFile};
+use crate::index::{self, TrialEntry, META_END, META_TRIAL};
+
+/// What the recorder counts.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct RecordCounters {
+    pub received: u64,
+    pub recorded: u64,
+    /// Payloads kept raw because they were not a wakeline type storage converts.
+    pub raw: u64,
+    /// Payloads that claimed a wakeline type but did not decode (kept raw too).
+    pub malformed: u64,
+    pub write_errors: u64,
+    pub files_finished: u64,
+}
+
+#[derive(Debug, Default)]
+struct RobotFiles {
+    trial: Option<(String, TrialFile)>,
+    session: Option<TrialFile>,
+}
+
+#[derive(Debug)]
+pub struct Recorder {
+    root: PathBuf,
+    robots: HashMap<String, RobotFiles>,
+    pub counters: RecordCounters,
+    /// Entries of files finished since the last call to `take_finished`.
+    finished: Vec<TrialEntry>,
+}
+
+fn trial_metadata(robot: &str, e: &TrialEvent) -> Vec<(String, BTreeMap<String, String>)> {
+    let mut m = BTreeMap::new();
+    m.insert("robot".into(), robot.to_owned());
+    m.insert("trial_id".into(), e.trial_id.clone());
+    m.insert(
+        "config".into(),
+        serde_json::to_string(&e.config).unwrap_or_default(),
+    );
+    let (source, seed) = match &e.config.source {
+        TrialSource::Testbed { seed } => ("testbed", seed.to_string()),
+        TrialSource::Guide => ("guide", String::new()),
+        TrialSource::Operator => ("operator", String::new()),
+    };
+    m.insert("source".into(), source.into());
+    if !seed.is_empty() {
+        m.insert("seed".into(), seed);
+    }
+    m.insert("y_mm".into(), e.config.y_mm.to_string());
+    m.insert("speed_mm_min".into(), e.config.speed_mm_min.to_string());
+    m.insert("repetitions".into(), e.config.repetitions.to_string());
+    m.insert(
+        "software".into(),
+        concat!("wakeline-storage ", env!("CARGO_PKG_VERSION")).into(),
+    );
+    vec![(META_TRIAL.into(), m)]
+}
+
+impl Recorder {
+    pub fn new(root: &Path) -> Self {
+        Self {
+            root: root.to_owned(),
+            robots: HashMap::new(),
+            counters: RecordCounters::default(),
+            finished: Vec::new(),
+        }
+    }
+
+    pub fn take_finished(&mut self) -> Vec<TrialEntry> {
+        std::mem::take(&mut self.finished)
+    }
+
+    /// Entries of files still being written (for the index).
+    pub fn open_entries(&self) -> Vec<TrialEntry> {
+        let mut out = Vec::new();
+        for (robot, f) in &self.robots {
+            let mut push = |name: &str, tf: &TrialFile, is_trial: bool| {
+                out.push(TrialEntry {
+                    robot: robot.clone(),
+                    name: name.to_owned(),
+                    is_trial,
+                    config: None,
+                    start_ns: tf.first_ns.unwrap_or(0),
+                    end_ns: tf.last_ns,
+                    messages: tf.messages,
+                    channels: vec![],
+                    file: tf
+                        .part_path()
+                        .strip_prefix(&self.root)
+                        .unwrap_or(tf.part_path())
+                        .display()
+                        .to_string(),
+                    bytes: std::fs::metadata(tf.part_path())
+                        .map(|m| m.len())
+                        .unwrap_or(0),
+                    status: index::FileStatus::Recording,
+                    error: None,
+                    metadata: BTreeMap::new(),
+                });
+            };
+            if let Some((id, tf)) = &f.trial {
+                push(id, tf, true);
+            }
+            if let Some(tf) = &f.session {
+                let name = tf
+                    .part_path()
+                    .file_name()
+                    .map(|n| {
+                        n.to_string_lossy()
+                            .trim_end_matches(crate::file::PART_SUFFIX)
+                            .to_owned()
+                    })
+                    .unwrap_or_default();
+                push(&name, tf, false);
+            }
+        }
+        out
+    }
+
+    fn finish_file(&mut self, tf: TrialFile) {
+        match tf.finish() {
+            Ok(path) => {
+                self.counters.files_finished += 1;
+                tracing::info!(file = %path.display(), "file finished");
+                let e = index::read_entry(&self.root, &path);
+                self.finished.push(e);
+            }
+            Err(e) => {
+                self.counters.write_errors += 1;
+                tracing::error!(error = %e, "could not finish file");
+            }
+        }
+    }
+
+    fn fail(&mut self, e: &FileError) {
+        self.counters.write_errors += 1;
+        if self.counters.write_errors % 1000 == 1 {
+            tracing::error!(error = %e, errors = self.counters.write_errors, "write failed; that file stops, the others go on");
+        }
+    }
+
+    /// Records one sample received at `recv_ns`.
+    pub fn record(&mut self, key: &str, encoding: &str, payload: &[u8], recv_ns: u64) {
+        self.counters.received += 1;
+        let (robot, topic) = match parse_robot_key(key) {
+            Ok((r, t)) => (r.to_string(), Some(t)),
+            Err(_) => ("_other".to_owned(), None),
+        };
+        // Convert to JSON; keep anything else raw so that nothing is lost.
+        let (ty, data, publish_ns): (Option<&'static str>, Vec<u8>, u64) =
+            match convert::to_json(encoding, payload) {
+                Ok(c) => (Some(c.ty), c.json, c.host_time_ns),
+                Err(convert::ConvertError::Unknown(_)) => {
+                    self.counters.raw += 1;
+                    (None, payload.to_vec(), recv_ns)
+                }
+                Err(_) => {
+                    self.counters.malformed += 1;
+                    (None, payload.to_vec(), recv_ns)
+                }
+            };
+        let event = if topic == Some(RobotTopic::Trial) && ty.is_some() {
+            decode_with_encoding::<TrialEvent>(encoding, payload).ok()
+        } else {
+            None
+        };
+
+        if let Some(ev) = &event {
+            self.trial_event(&robot, ev);
+        }
+        let root = self.root.join(&robot);
+        let files = self.robots.entry(robot.clone()).or_default();
+        let target = if let Some((_, tf)) = files.trial.as_mut() {
+            tf
+        } else {
+            if files.session.is_none() {
+                let name = format!("session-{}", recv_ns / 1_000_000);
+                match TrialFile::create(&root, &name, &[]) {
+                    Ok(tf) => files.session = Some(tf),
+                    Err(e) => {
+                        self.fail(&e);
+                        return;
+                    }
+                }
+            }
+            match files.session.as_mut() {
+                Some(tf) => tf,
+                None => return,
+            }
+        };
+        match target.write(key, ty, encoding, &data, recv_ns, publish_ns) {
+            Ok(()) => self.counters.recorded += 1,
+            Err(e) => {
+                // Drop the failing file (the disk may be full); the next message tries afresh.
+                let files = self.robots.entry(robot.clone()).or_default();
+                if files.trial.is_some() {
+                    files.trial = None;
+                } else {
+                    files.session = None;
+                }
+                self.fail(&e);
+            }
+        }
+        if let Some(ev) = &event {
+            if matches!(ev.kind, TrialEventKind::Stop { .. }) {
+                self.close_trial(&robot, ev, "stopped");
+            }
+        }
+    }
+
+    fn trial_event(&mut self, robot: &str, ev: &TrialEvent) {
+        let open_id = self
+            .robots
+            .get(robot)
+            .and_then(|f| f.trial.as_ref().map(|t| t.0.clone()));
+        if open_id.as_deref() == Some(ev.trial_id.as_str()) {
+            return;
+        }
+        // A new trial: close the session file and any trial left open (no stop seen).
+        if open_id.is_some() {
+            self.close_trial(robot, ev, "interrupted: a new trial started");
+        }
+        if let Some(s) = self.robots.get_mut(robot).and_then(|f| f.session.take()) {
+            self.finish_file(s);
+        }
+        let dir = self.root.join(robot);
+        match TrialFile::create(&dir, &sanitize(&ev.trial_id), &trial_metadata(robot, ev)) {
+            Ok(tf) => {
+                tracing::info!(robot, trial = %ev.trial_id, "recording trial");
+                self.robots.entry(robot.to_owned()).or_default().trial =
+                    Some((ev.trial_id.clone(), tf));
+            }
+            Err(e) => self.fail(&e),
+        }
+    }
+
+    fn close_trial(&mut self, robot: &str, ev: &TrialEvent, how: &str) {
+        if let Some((_, mut tf)) = self.robots.get_mut(robot).and_then(|f| f.trial.take()) {
+            let mut m = BTreeMap::new();
+            m.insert("end".into(), how.to_owned());
+            if let TrialEventKind::Stop { completed, reason } = &ev.kind {
+                m.insert("completed".into(), completed.to_string());
+                m.insert("reason".into(), reason.clone());
+            }
+            if let Err(e) = tf.metadata(META_END, m) {
+                self.fail(&e);
+            }
+            self.finish_file(tf);
+        }
+    }
+
+    /// Flushes every open file (called at least once a second).
+    pub fn flush(&mut self) {
+        let mut errors = Vec::new();
+        for f in self.robots.values_mut() {
+            if let Some((_, tf)) = f.trial.as_mut() {
+                if let Err(e) = tf.flush() {
+                    errors.push(e);
+                }
+            }
+            if let Some(tf) = f.session.as_mut() {
+                if let Err(e) = tf.flush() {
+                    errors.push(e);
+                }
+            }
+        }
+        for e in errors {
+            self.fail(&e);
+        }
+    }
+
+    /// Finishes every open file (clean shutdown).
+    pub fn finish_all(&mut self) {
+        let robots: Vec<String> = self.robots.keys().cloned().collect();
+        for r in robots {
+            if let Some(f) = self.robots.remove(&r) {
+                if let Some((_, mut tf)) = f.trial {
+                    let mut m = BTreeMap::new();
+                    m.insert("end".into(), "storage shut down during the trial".into());
+                    let _ = tf.metadata(META_END, m);
+                    self.finish_file(tf);
+                }
+                if let Some(tf) = f.session {
+                    self.finish_file(tf);
+                }
+            }
+        }
+    }
+}
+
+/// Trial ids come from the network: keep file names to a safe alphabet.
+pub fn sanitize(id: &str) -> String {
+    let s: String = id
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .take(128)
+        .collect();
+    if s.is_empty() {
+        "trial".into()
+    } else {
+        s
+    }
+}

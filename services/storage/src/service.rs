@@ -1,0 +1,277 @@
+//! The storage service: subscribers feed a recording thread through a bounded queue (a full queue
+//! back-pressures zenoh instead of dropping), files are flushed at least once a second, the index
+//! and trial contents are served as queryables, and SIGINT/SIGTERM finish every open file.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use wakeline_schema::keys;
+
+use crate::index::{self, FileStatus, TrialEntry};
+use crate::record::{RecordCounters, Recorder};
+use crate::recover;
+
+#[derive(Debug, Clone)]
+pub struct StorageConfig {
+    pub dir: PathBuf,
+    pub node: String,
+    pub keys: Vec<String>,
+    pub flush_interval: Duration,
+    pub queue: usize,
+}
+
+impl StorageConfig {
+    pub fn new(dir: PathBuf) -> Self {
+        Self {
+            dir,
+            node: "lab".into(),
+            keys: default_keys(),
+            flush_interval: Duration::from_millis(500),
+            queue: 65_536,
+        }
+    }
+}
+
+/// The sensor, trial, estimate and status space of every robot.
+pub fn default_keys() -> Vec<String> {
+    [
+        "wakeline/*/all/**",
+        "wakeline/*/trial",
+        "wakeline/*/estimate",
+        "wakeline/*/status/**",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+/// The index as served: finished files and files being written.
+#[derive(Debug, Default)]
+pub struct Index {
+    pub done: BTreeMap<String, TrialEntry>,
+    pub open: Vec<TrialEntry>,
+}
+
+impl Index {
+    fn insert(&mut self, e: TrialEntry) {
+        self.done.insert(e.file.clone(), e);
+    }
+    pub fn entries(&self) -> Vec<TrialEntry> {
+        self.done
+            .values()
+            .cloned()
+            .chain(self.open.iter().cloned())
+            .collect()
+    }
+}
+
+struct Received {
+    key: String,
+    encoding: String,
+    payload: Vec<u8>,
+    recv_ns: u64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StorageReport {
+    pub counters: RecordCounters,
+    pub recovered_files: usize,
+}
+
+/// Runs the storage service until `shutdown` is set.
+pub async fn run(
+    cfg: StorageConfig,
+    session: &zenoh::Session,
+    shutdown: Arc<AtomicBool>,
+) -> Result<StorageReport> {
+    keys::validate_name("storage node", &cfg.node)?;
+    std::fs::create_dir_all(&cfg.dir)
+        .with_context(|| format!("storage directory {}", cfg.dir.display()))?;
+    // Anything a crash left unfinished is recovered before new data arrives.
+    let recoveries = recover::recover_all(&cfg.dir);
+    for r in &recoveries {
+        match (&r.output, &r.error) {
+            (Some(out), why) => {
+                tracing::warn!(part = %r.part.display(), out = %out.display(), messages = r.messages, truncation = ?why, "recovered an unfinished file")
+            }
+            (None, Some(e)) => {
+                tracing::error!(part = %r.part.display(), error = %e, "unrecoverable file renamed .corrupt")
+            }
+            _ => {}
+        }
+    }
+    let index = Arc::new(Mutex::new(Index::default()));
+    {
+        let mut ix = index.lock().map_err(|_| anyhow::anyhow!("index lock"))?;
+        for e in index::scan(&cfg.dir) {
+            if e.status == FileStatus::Corrupt {
+                tracing::error!(file = %e.file, error = ?e.error, "corrupt file in storage (listed, not served)");
+            }
+            ix.insert(e);
+        }
+        tracing::info!(files = ix.done.len(), dir = %cfg.dir.display(), "storage index loaded");
+    }
+
+    let (tx, rx) = sync_channel::<Received>(cfg.queue);
+    let mut subs = Vec::new();
+    for k in &cfg.keys {
+        let tx = tx.clone();
+        let sub = session
+            .declare_subscriber(k.clone())
+            .callback(move |s| {
+                let r = Received {
+                    key: s.key_expr().as_str().to_owned(),
+                    encoding: s.encoding().to_string(),
+                    payload: s.payload().to_bytes().into_owned(),
+                    recv_ns: wakeline_common::unix_ns(),
+                };
+                // Blocks when the recorder falls behind: back-pressure, not loss.
+                let _ = tx.send(r);
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing to {k}: {e}"))?;
+        subs.push(sub);
+    }
+    drop(tx);
+
+    let prefix = keys::storage_trials(&cfg.node)?;
+    let root = cfg.dir.clone();
+    let ix = index.clone();
+    let queryable = session
+        .declare_queryable(format!("{prefix}/**"))
+        .callback(move |q| serve_query(&q, &prefix, &root, &ix))
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring queryable: {e}"))?;
+    let token = session
+        .liveliness()
+        .declare_token(format!("wakeline/storage/{}/alive", cfg.node))
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness: {e}"))?;
+
+    let dir = cfg.dir.clone();
+    let flush_every = cfg.flush_interval.min(Duration::from_secs(1));
+    let ix = index.clone();
+    let counters = tokio::task::spawn_blocking(move || {
+        let mut rec = Recorder::new(&dir);
+        let mut last_flush = Instant::now();
+        loop {
+            match rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(r) => rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns),
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+            if last_flush.elapsed() >= flush_every {
+                last_flush = Instant::now();
+                rec.flush();
+                if let Ok(mut i) = ix.lock() {
+                    for e in rec.take_finished() {
+                        i.insert(e);
+                    }
+                    i.open = rec.open_entries();
+                }
+            }
+            if shutdown.load(Ordering::Relaxed) {
+                // Take what is already queued, then finish every file.
+                while let Ok(r) = rx.try_recv() {
+                    rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns);
+                }
+                break;
+            }
+        }
+        rec.finish_all();
+        if let Ok(mut i) = ix.lock() {
+            for e in rec.take_finished() {
+                i.insert(e);
+            }
+            i.open.clear();
+        }
+        rec.counters
+    })
+    .await
+    .map_err(|e| anyhow::anyhow!("recorder thread: {e}"))?;
+    drop(subs);
+    drop(queryable);
+    drop(token);
+    tracing::info!(?counters, "storage stopped");
+    Ok(StorageReport {
+        counters,
+        recovered_files: recoveries.iter().filter(|r| r.output.is_some()).count(),
+    })
+}
+
+/// `…/trials/index[?robot=R]` → JSON list; `…/trials/<robot>/<name>` → the MCAP file's bytes.
+fn serve_query(
+    q: &zenoh::query::Query,
+    prefix: &str,
+    root: &std::path::Path,
+    index: &Mutex<Index>,
+) {
+    use zenoh::Wait;
+    let key = q.key_expr().as_str().to_owned();
+    let rest = key
+        .strip_prefix(prefix)
+        .map(|r| r.trim_start_matches('/'))
+        .unwrap_or("");
+    let reply_err = |msg: String| {
+        if let Err(e) = q.reply_err(msg.into_bytes()).wait() {
+            tracing::warn!(error = %e, "query reply failed");
+        }
+    };
+    let Ok(ix) = index.lock() else {
+        return reply_err("index unavailable".into());
+    };
+    if rest == "index" || rest.contains('*') {
+        let params = q.parameters();
+        let robot = params.get("robot");
+        let list: Vec<TrialEntry> = ix
+            .entries()
+            .into_iter()
+            .filter(|e| robot.is_none_or(|r| e.robot == r))
+            .collect();
+        drop(ix);
+        let body = serde_json::to_vec(&list).unwrap_or_default();
+        let r = q
+            .reply(format!("{prefix}/index"), body)
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .wait();
+        if let Err(e) = r {
+            tracing::warn!(error = %e, "index reply failed");
+        }
+        return;
+    }
+    let Some((robot, name)) = rest.split_once('/') else {
+        return reply_err(format!("unknown storage query {key:?}"));
+    };
+    let entry = ix
+        .done
+        .values()
+        .find(|e| e.robot == robot && e.name == name)
+        .cloned();
+    let recording = ix.open.iter().any(|e| e.robot == robot && e.name == name);
+    drop(ix);
+    match entry {
+        Some(e) if e.status == FileStatus::Corrupt => reply_err(format!(
+            "{}: corrupt file: {}",
+            e.file,
+            e.error.unwrap_or_default()
+        )),
+        Some(e) => match std::fs::read(root.join(&e.file)) {
+            Ok(bytes) => {
+                let r = q
+                    .reply(key.clone(), bytes)
+                    .encoding(zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM.with_schema("mcap"))
+                    .wait();
+                if let Err(err) = r {
+                    tracing::warn!(error = %err, "trial reply failed");
+                }
+            }
+            Err(err) => reply_err(format!("{}: {err}", e.file)),
+        },
+        None if recording => reply_err(format!("{robot}/{name} is still being recorded")),
+        None => reply_err(format!("no trial {robot}/{name} in this storage")),
+    }
+}
