@@ -200,6 +200,8 @@ async fn corrupt_and_truncated_files_are_reported_not_fatal() {
     };
     let bytes = std::fs::read(&good).expect("read");
     std::fs::write(&good, &bytes[..bytes.len() / 2]).expect("truncate");
+    // Robot r2's folder cannot be created (a file is in the way): its writes fail, r1's do not.
+    std::fs::write(dir.join("r2"), b"in the way").expect("write");
 
     let s = listener(port).await;
     let client = connector(port).await;

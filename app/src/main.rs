@@ -27,7 +27,7 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Run testbed (pty) → edge → zenoh locally and watch the live data.
+    /// Run testbed (pty) → edge → zenoh → storage locally and watch the live data.
     Demo(DemoArgs),
     /// Watch live wakeline data on zenoh (pressure, range, trial events, status).
     Monitor {
@@ -64,6 +64,12 @@ struct DemoArgs {
     /// Robot id.
     #[arg(long, default_value = "follower")]
     robot: String,
+    /// Where the storage service records the trial.
+    #[arg(long, default_value = "wakeline-data")]
+    record: PathBuf,
+    /// Do not start the storage service.
+    #[arg(long)]
+    no_record: bool,
 }
 
 /// A sibling binary of this one (same build directory).
@@ -172,6 +178,26 @@ async fn demo(a: DemoArgs) -> Result<()> {
             "--no-multicast-scouting".into(),
         ],
     )?;
+    let storage = if a.no_record {
+        None
+    } else {
+        Some(Service::spawn(
+            "storage",
+            &sibling("wakeline-storage")?,
+            &[
+                "run".into(),
+                "--dir".into(),
+                a.record.display().to_string(),
+                "--node".into(),
+                "demo".into(),
+                "--mode".into(),
+                "peer".into(),
+                "--connect".into(),
+                endpoint.clone(),
+                "--no-multicast-scouting".into(),
+            ],
+        )?)
+    };
     let z = ZenohArgs::loopback(vec![], vec![endpoint]);
     let session = z.open().await?;
     let mon = monitor::Monitor::start(&session, "wakeline/**").await?;
@@ -193,6 +219,19 @@ async fn demo(a: DemoArgs) -> Result<()> {
         }
     };
     tokio::time::sleep(Duration::from_millis(700)).await;
+    if let Some(st) = storage {
+        st.stop();
+        println!(
+            "\nrecorded in {} (wakeline-storage list --dir {}):",
+            a.record.display(),
+            a.record.display()
+        );
+        let _ = Command::new(sibling("wakeline-storage")?)
+            .args(["list", "--dir"])
+            .arg(&a.record)
+            .args(["--robot", &a.robot])
+            .status();
+    }
     ed.stop();
     let _ = tb.child.kill();
     let _ = tb.child.wait();
