@@ -12,6 +12,9 @@ use wakeline_schema::{
 };
 use wakeline_storage::record::Recorder;
 
+/// (encoding, payload) of every received sample.
+type Received = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
+
 fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_wakeline-storage")
 }
@@ -108,7 +111,7 @@ async fn replay_export_and_inspect() {
         .open()
         .await
         .expect("session");
-    let got: Arc<Mutex<Vec<(String, Vec<u8>)>>> = Arc::default();
+    let got: Received = Arc::default();
     let g = got.clone();
     let _sub = s
         .declare_subscriber("wakeline/again/all/pressure")
