@@ -238,10 +238,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
     tokio::time::sleep(Duration::from_millis(300)).await;
     mon.print_summary();
     let _ = std::fs::remove_dir_all(&dir);
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
+    wakeline_common::close(session).await?;
     result
 }
 
@@ -269,11 +266,7 @@ async fn run(cli: Cli) -> Result<()> {
                 }
             }
             mon.print_summary();
-            session
-                .close()
-                .await
-                .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
-            Ok(())
+            wakeline_common::close(session).await
         }
     }
 }

@@ -98,6 +98,18 @@ impl ZenohArgs {
             .await
             .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))
     }
+
+    /// Opens a session and, when `--connect` endpoints were given, waits up to 5 s for the peer:
+    /// what is put before the link is up is lost.
+    pub async fn open_connected(&self) -> Result<zenoh::Session> {
+        let session = self.open().await?;
+        if !self.connect.is_empty() {
+            if let Err(e) = wait_for_peers(&session, 1, Duration::from_secs(5)).await {
+                tracing::warn!(error = %e, "going on without a peer");
+            }
+        }
+        Ok(session)
+    }
 }
 
 /// A clear error for an endpoint that zenoh would reject with a less helpful message.
@@ -175,6 +187,26 @@ pub async fn shutdown_signal() {
             let _ = tokio::signal::ctrl_c().await;
         }
     }
+}
+
+/// A flag set on SIGINT or SIGTERM, for blocking loops that poll it (call inside a runtime).
+pub fn shutdown_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let f = flag.clone();
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        tracing::info!("shutting down");
+        f.store(true, std::sync::atomic::Ordering::Relaxed);
+    });
+    flag
+}
+
+/// Closes a session with a readable error.
+pub async fn close(session: zenoh::Session) -> Result<()> {
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))
 }
 
 /// Nanoseconds since the Unix epoch.

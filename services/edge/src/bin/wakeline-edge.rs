@@ -2,8 +2,6 @@
 //! pressure, range, trial events and status on zenoh.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Result};
@@ -123,22 +121,8 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
 
 async fn run(cli: Cli) -> Result<()> {
     let cfg = config(&cli)?;
-    let session = cli.zenoh.open().await?;
-    if !cli.zenoh.connect.is_empty() {
-        // Samples put before the link is up are lost; give the peer a moment.
-        if let Err(e) = wakeline_common::wait_for_peers(&session, 1, Duration::from_secs(5)).await {
-            tracing::warn!(error = %e, "publishing anyway");
-        }
-    }
-    let shutdown = Arc::new(AtomicBool::new(false));
-    {
-        let shutdown = shutdown.clone();
-        tokio::spawn(async move {
-            wakeline_common::shutdown_signal().await;
-            tracing::info!("shutting down");
-            shutdown.store(true, Ordering::Relaxed);
-        });
-    }
+    let session = cli.zenoh.open_connected().await?;
+    let shutdown = wakeline_common::shutdown_flag();
     let report = service::run(cfg, &session, shutdown).await?;
     tracing::info!(
         frames = report.frames.frames,
@@ -149,11 +133,7 @@ async fn run(cli: Cli) -> Result<()> {
         reconnects = report.acq.reconnects,
         "edge stopped"
     );
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
-    Ok(())
+    wakeline_common::close(session).await
 }
 
 fn main() {

@@ -4,8 +4,6 @@
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
@@ -137,22 +135,10 @@ async fn run(cli: Cli) -> Result<()> {
             }
             cfg.flush_interval = Duration::from_secs_f64(flush.min(1.0));
             let session = zenoh.open().await?;
-            let shutdown = Arc::new(AtomicBool::new(false));
-            {
-                let s = shutdown.clone();
-                tokio::spawn(async move {
-                    wakeline_common::shutdown_signal().await;
-                    tracing::info!("shutting down: finishing open files");
-                    s.store(true, Ordering::Relaxed);
-                });
-            }
+            let shutdown = wakeline_common::shutdown_flag();
             let report = service::run(cfg, &session, shutdown).await?;
             println!("{}", serde_json::to_string(&report.counters)?);
-            session
-                .close()
-                .await
-                .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
-            Ok(())
+            wakeline_common::close(session).await
         }
         Cmd::List {
             dir,
@@ -286,10 +272,7 @@ async fn run(cli: Cli) -> Result<()> {
                 .map(|r| wakeline_schema::RobotId::new(&r))
                 .transpose()?;
             let msgs = read_file(&file)?;
-            let session = zenoh.open().await?;
-            if !zenoh.connect.is_empty() {
-                let _ = wakeline_common::wait_for_peers(&session, 1, Duration::from_secs(5)).await;
-            }
+            let session = zenoh.open_connected().await?;
             let t0 = msgs.first().map(|m| m.log_time).unwrap_or(0);
             let wall0 = std::time::Instant::now();
             let mut sent = 0u64;
@@ -324,11 +307,7 @@ async fn run(cli: Cli) -> Result<()> {
                 "replayed {sent} messages in {:.1} s",
                 wall0.elapsed().as_secs_f64()
             );
-            session
-                .close()
-                .await
-                .map_err(|e| anyhow::anyhow!("closing zenoh session: {e}"))?;
-            Ok(())
+            wakeline_common::close(session).await
         }
     }
 }
