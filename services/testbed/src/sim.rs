@@ -246,10 +246,11 @@ impl Simulator {
             * (std::f64::consts::TAU * self.p.tank.slosh_hz * t + self.slosh_phase0).sin();
 
         // Vortex shedding of the cylinder, driven by the approach velocity on its axis.
+        let y_front = y_cyl - self.p.cylinder.radius_m;
         let u_cyl = self.mean_velocity(
             0.0,
-            y_cyl - self.p.cylinder.radius_m,
-            self.jet.transport_delay(y_cyl),
+            y_front,
+            self.jet.transport_delay(y_front),
             t,
             meander_m,
         );
