@@ -10,7 +10,8 @@ use wakeline_schema::{decode_with_encoding, Message};
 /// Loopback port for a test: distinct per test name and per process, so parallel tests and
 /// parallel CI runs do not collide.
 pub fn port(offset: u16) -> u16 {
-    20_000 + ((std::process::id() % 1000) as u16) * 20 + offset
+    // Below the ephemeral range (32768+), so no outgoing connection can hold the port.
+    20_000 + ((std::process::id() % 500) as u16) * 20 + offset
 }
 
 pub fn endpoint(port: u16) -> String {

@@ -120,7 +120,6 @@ pub fn render(title: &str, t: &[f64], panels: &[Panel]) -> String {
             let mut first = true;
             while i < n {
                 let j = ((i as f64 + per) as usize).min(n).max(i + 1);
-                let seg = &se.y[i..j];
                 let (mut a, mut b) = (i, i);
                 for k in i..j {
                     if se.y[k] < se.y[a] {
@@ -130,7 +129,6 @@ pub fn render(title: &str, t: &[f64], panels: &[Panel]) -> String {
                         b = k;
                     }
                 }
-                let _ = seg;
                 for k in if a <= b { [a, b] } else { [b, a] } {
                     let _ = write!(
                         d,
