@@ -9,7 +9,8 @@ use std::time::Duration;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self, EdgeConfig, EdgeReport};
 use wakeline_schema::{
-    PressureSample, RangeSample, RobotId, ServiceStatus, TrialEvent, TrialEventKind,
+    PressureSample, RangeSample, RobotId, ServiceStatus, TrialConfig, TrialEvent, TrialEventKind,
+    TrialSource,
 };
 use wakeline_testbed::pty::{self, ServeOptions, ServeReport};
 use wakeline_testbed::{emulator, FaultPlan, TestbedParams};
@@ -334,4 +335,85 @@ async fn corrupt_bytes_reset_and_unplug_are_survived_and_counted() {
     let last = r.status.last().expect("status");
     assert_eq!(last.counter("reconnects"), Some(1));
     assert_eq!(last.counter("resets"), Some(2));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trial_events_from_the_controller_drive_the_baseline() {
+    // The real firmware relays no trial markers: the trial controller publishes them instead.
+    let port = port(2);
+    let edge_session = listener(port).await;
+    let controller = connector(port).await;
+    let robot = RobotId::new("ctl").expect("robot");
+    let pressure = Collector::<PressureSample>::new(&controller, &robot.pressure()).await;
+    let events = Collector::<TrialEvent>::new(&controller, &robot.trial()).await;
+    let mut p = short_trial();
+    p.firmware.relay_trial_markers = false;
+    p.trial.still_water_s = 60.0; // still water for the whole test
+    let link = LinkSpec::Simulated {
+        params: Box::new(p),
+        seed: 4,
+        faults: FaultPlan::default(),
+        rate: 20.0,
+    };
+    let mut cfg = EdgeConfig::new(robot.clone(), link);
+    cfg.fallback_baseline_samples = 1_000_000; // only the controller's events may complete it
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let edge = {
+        let (s, stop) = (edge_session.clone(), shutdown.clone());
+        tokio::spawn(async move { service::run(cfg, &s, stop).await })
+    };
+    assert!(wait_until(Duration::from_secs(10), || pressure.len() >= 50).await);
+    let config = TrialConfig {
+        y_mm: 250.0,
+        speed_mm_min: 600.0,
+        repetitions: 1,
+        x_limit_mm: 175.0,
+        source: TrialSource::Operator,
+    };
+    let put = |kind| {
+        let e = TrialEvent {
+            trial_id: "ctl-1".into(),
+            kind,
+            device_time_us: 0,
+            host_time_ns: 0,
+            config: config.clone(),
+        };
+        controller
+            .put(robot.trial(), wakeline_schema::encode(&e))
+            .encoding(wakeline_common::encoding::<TrialEvent>())
+    };
+    put(TrialEventKind::Start).await.expect("put start");
+    let n_start = pressure.len();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    put(TrialEventKind::PropellerOn)
+        .await
+        .expect("put propeller on");
+    let n_on = pressure.len();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    shutdown.store(true, Ordering::Relaxed);
+    let report = tokio::time::timeout(Duration::from_secs(10), edge)
+        .await
+        .expect("stops")
+        .expect("task")
+        .expect("ran");
+    let samples = pressure.take();
+    assert!(
+        samples[..n_start].iter().all(|s| !s.baseline_ready),
+        "no baseline before the trial starts"
+    );
+    let ready: Vec<&PressureSample> = samples[n_on + 5..].iter().collect();
+    assert!(
+        !ready.is_empty() && ready.iter().all(|s| s.baseline_ready),
+        "baseline frozen at propeller on"
+    );
+    // Still water debiased against still water: the mean is near zero.
+    let mean = ready
+        .iter()
+        .map(|s| f64::from(s.sensors[1].debiased_pa))
+        .sum::<f64>()
+        / ready.len() as f64;
+    assert!(mean.abs() < 5.0, "mean debiased still water {mean} Pa");
+    // The edge used the events but did not echo them back.
+    assert_eq!(events.take().len(), 2);
+    assert_eq!(report.acq.trial_events, 2);
 }

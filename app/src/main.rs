@@ -29,6 +29,10 @@ struct Cli {
 enum Cmd {
     /// Run testbed (pty) → edge → zenoh → storage locally and watch the live data.
     Demo(DemoArgs),
+    /// Publish a trial event as the trial controller (an operator, or the guide's PC): the real
+    /// firmware relays no markers, so this is how a tank trial gets its structure and its
+    /// still-water baseline.
+    Trial(TrialCmd),
     /// Watch live wakeline data on zenoh (pressure, range, trial events, status).
     Monitor {
         /// Key expression to watch.
@@ -40,6 +44,113 @@ enum Cmd {
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum TrialAction {
+    /// Still water begins (the edge collects its baseline until propeller-on).
+    Start,
+    PropellerOn,
+    PassStart,
+    PassEnd,
+    Stop,
+    Abort,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Dir {
+    P,
+    N,
+}
+
+#[derive(clap::Args, Debug)]
+struct TrialCmd {
+    #[arg(value_enum)]
+    action: TrialAction,
+    /// Robot whose ALL records the trial.
+    #[arg(long)]
+    robot: String,
+    /// Trial id (printed by `start`, which makes one if not given).
+    #[arg(long)]
+    trial_id: Option<String>,
+    #[arg(long, default_value_t = 250.0)]
+    y: f32,
+    #[arg(long, default_value_t = 600.0)]
+    speed: f32,
+    #[arg(long, default_value_t = 10)]
+    repetitions: u32,
+    #[arg(long, default_value_t = 175.0)]
+    x_limit: f32,
+    /// Pass index (pass-start, pass-end).
+    #[arg(long, default_value_t = 0)]
+    index: u32,
+    /// Pass direction (pass-start).
+    #[arg(long, value_enum, default_value = "p")]
+    direction: Dir,
+    /// Who runs the trial: the guide's control PC or an operator.
+    #[arg(long, default_value = "operator", value_parser = ["operator", "guide"])]
+    source: String,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+async fn trial(c: TrialCmd) -> Result<()> {
+    use wakeline_schema::{Direction, TrialConfig, TrialEvent, TrialEventKind, TrialSource};
+    let robot = wakeline_schema::RobotId::new(&c.robot)?;
+    let trial_id = match (&c.trial_id, c.action) {
+        (Some(id), _) => id.clone(),
+        (None, TrialAction::Start) => {
+            format!("{}-{}", robot, wakeline_common::unix_ns() / 1_000_000_000)
+        }
+        (None, _) => bail!("--trial-id is needed (the id `start` printed)"),
+    };
+    let kind = match c.action {
+        TrialAction::Start => TrialEventKind::Start,
+        TrialAction::PropellerOn => TrialEventKind::PropellerOn,
+        TrialAction::PassStart => TrialEventKind::PassStart {
+            index: c.index,
+            direction: match c.direction {
+                Dir::P => Direction::P,
+                Dir::N => Direction::N,
+            },
+        },
+        TrialAction::PassEnd => TrialEventKind::PassEnd { index: c.index },
+        TrialAction::Stop => TrialEventKind::Stop {
+            completed: true,
+            reason: "completed".into(),
+        },
+        TrialAction::Abort => TrialEventKind::Stop {
+            completed: false,
+            reason: "aborted by the operator".into(),
+        },
+    };
+    let source = if c.source == "guide" {
+        TrialSource::Guide
+    } else {
+        TrialSource::Operator
+    };
+    let event = TrialEvent {
+        trial_id: trial_id.clone(),
+        kind,
+        device_time_us: 0,
+        host_time_ns: wakeline_common::unix_ns(),
+        config: TrialConfig {
+            y_mm: c.y,
+            speed_mm_min: c.speed,
+            repetitions: c.repetitions,
+            x_limit_mm: c.x_limit,
+            source,
+        },
+    };
+    let session = c.zenoh.open_connected().await?;
+    session
+        .put(robot.trial(), wakeline_schema::encode(&event))
+        .encoding(wakeline_common::encoding::<TrialEvent>())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .map_err(|e| anyhow::anyhow!("publishing the trial event: {e}"))?;
+    println!("{trial_id}");
+    wakeline_common::close(session).await
 }
 
 #[derive(clap::Args, Debug)]
@@ -245,6 +356,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
 async fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Demo(a) => demo(a).await,
+        Cmd::Trial(c) => trial(c).await,
         Cmd::Monitor {
             key,
             duration,

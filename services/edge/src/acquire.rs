@@ -126,6 +126,23 @@ impl Acquisition {
         sink.command(&serial::encode_command(serial::CMD_REQUEST_PROM));
     }
 
+    /// A trial event published by the trial controller (the guide's PC, an operator) rather than
+    /// relayed by the board: it drives the still-water baseline the same way.
+    pub fn external_trial_event(&mut self, e: &TrialEvent) {
+        match e.kind {
+            TrialEventKind::Start => {
+                tracing::info!(trial = %e.trial_id, "trial started by the controller: collecting still water");
+                self.baseline.start_trial();
+            }
+            TrialEventKind::PropellerOn => {
+                tracing::info!(trial = %e.trial_id, "propeller on: baseline frozen");
+                self.baseline.propeller_on();
+            }
+            _ => {}
+        }
+        self.counters.trial_events += 1;
+    }
+
     /// Asks the device for its PROM (after a stall, or at start-up).
     pub fn request_prom(&self, sink: &mut impl Sink) {
         sink.command(&serial::encode_command(serial::CMD_REQUEST_PROM));

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use wakeline_schema::{Counter, RobotId, ServiceStatus};
+use wakeline_schema::{Counter, RobotId, ServiceStatus, TrialEvent};
 use zenoh::qos::CongestionControl;
 
 use crate::acquire::{AcqConfig, AcqCounters, Acquisition};
@@ -128,10 +128,29 @@ pub async fn run(
         .declare_token(cfg.robot.alive("edge")?)
         .await
         .map_err(|e| anyhow::anyhow!("declaring liveliness token: {e}"))?;
-    tracing::info!(robot = %cfg.robot, link = %cfg.link.describe(), "edge running");
-    let report = tokio::task::spawn_blocking(move || acquisition_loop(cfg, sink, shutdown))
+    // Trial events from the trial controller (not our own publications) drive the baseline too.
+    let (trial_tx, trial_rx) = std::sync::mpsc::channel::<TrialEvent>();
+    let _trial_sub = session
+        .declare_subscriber(cfg.robot.trial())
+        .allowed_origin(zenoh::sample::Locality::Remote)
+        .callback(move |s| {
+            match wakeline_schema::decode_with_encoding::<TrialEvent>(
+                &s.encoding().to_string(),
+                &s.payload().to_bytes(),
+            ) {
+                Ok(e) => {
+                    let _ = trial_tx.send(e);
+                }
+                Err(e) => tracing::warn!(error = %e, "ignoring a malformed trial event"),
+            }
+        })
         .await
-        .map_err(|e| anyhow::anyhow!("acquisition thread failed: {e}"))??;
+        .map_err(|e| anyhow::anyhow!("subscribing to trial events: {e}"))?;
+    tracing::info!(robot = %cfg.robot, link = %cfg.link.describe(), "edge running");
+    let report =
+        tokio::task::spawn_blocking(move || acquisition_loop(cfg, sink, shutdown, trial_rx))
+            .await
+            .map_err(|e| anyhow::anyhow!("acquisition thread failed: {e}"))??;
     drop(token);
     Ok(report)
 }
@@ -149,6 +168,7 @@ fn acquisition_loop(
     cfg: EdgeConfig,
     mut sink: ZenohSink<'static>,
     shutdown: Arc<AtomicBool>,
+    trials: std::sync::mpsc::Receiver<TrialEvent>,
 ) -> Result<EdgeReport> {
     let mut acq = Acquisition::new(AcqConfig {
         robot: cfg.robot.clone(),
@@ -186,6 +206,9 @@ fn acquisition_loop(
         loop {
             if shutdown.load(Ordering::Relaxed) {
                 break 'outer;
+            }
+            while let Ok(e) = trials.try_recv() {
+                acq.external_trial_event(&e);
             }
             match link.read(&mut buf) {
                 Ok(0) if cfg.exit_at_end => {

@@ -28,6 +28,9 @@ pub struct TrialArgs {
     /// JSON file overriding any parameter (see `wakeline-testbed params`).
     #[arg(long)]
     pub params: Option<PathBuf>,
+    /// Relay no trial markers, like the real firmware (trial events then come from `wakeline trial`).
+    #[arg(long)]
+    pub no_markers: bool,
     /// Faults to inject, `INDEX:KIND,...` with KIND corrupt|truncate|noise|reset (sample index).
     #[arg(long, default_value = "")]
     pub faults: String,
@@ -66,6 +69,9 @@ impl TrialArgs {
         }
         if let Some(s) = self.still_water {
             p.trial.still_water_s = s;
+        }
+        if self.no_markers {
+            p.firmware.relay_trial_markers = false;
         }
         p.validate()?;
         Ok(p)

@@ -58,7 +58,11 @@ impl Firmware {
             rate: 1.0 + sp.clock_ppm * 1e-6,
         };
         let counter = sp.counter_at_boot;
-        let markers = sim.markers().into_iter().collect();
+        let markers = if sim.params().firmware.relay_trial_markers {
+            sim.markers().into_iter().collect()
+        } else {
+            VecDeque::new()
+        };
         let mut fw = Self {
             sim,
             markers,

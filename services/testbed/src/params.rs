@@ -267,6 +267,24 @@ impl Default for TrialParams {
     }
 }
 
+/// The emulated Arduino firmware.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FirmwareParams {
+    /// Relay the trial controller's markers in the serial stream (the simulated testbed's own
+    /// trial controller). The real firmware in `deploy/firmware/` relays none: turn this off to
+    /// emulate it, and publish trial events with `wakeline trial` instead.
+    pub relay_trial_markers: bool,
+}
+
+impl Default for FirmwareParams {
+    fn default() -> Self {
+        Self {
+            relay_trial_markers: true,
+        }
+    }
+}
+
 /// All parameters of one simulated trial.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -279,6 +297,7 @@ pub struct TestbedParams {
     pub laser: LaserParams,
     pub guide: GuideParams,
     pub trial: TrialParams,
+    pub firmware: FirmwareParams,
 }
 
 /// A parameter set that cannot be simulated.
