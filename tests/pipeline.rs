@@ -2,7 +2,7 @@
 //! scouting, clean and with faults.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -118,12 +118,7 @@ async fn run_pipeline(
     let expected = serve.samples_sent as usize;
     wait_until(Duration::from_secs(5), || pressure.len() >= expected).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
-    shutdown.store(true, Ordering::Relaxed);
-    let edge = tokio::time::timeout(Duration::from_secs(10), edge)
-        .await
-        .expect("edge stopped in time")
-        .expect("edge task")
-        .expect("edge ran");
+    let edge = stop_service(&shutdown, edge, "edge").await;
     wait_until(Duration::from_secs(5), || alive.lock().expect("lock").1 > 0).await;
     let alive = *alive.lock().expect("lock");
     let run = Run {
@@ -390,12 +385,7 @@ async fn trial_events_from_the_controller_drive_the_baseline() {
         .expect("put propeller on");
     let n_on = pressure.len();
     tokio::time::sleep(Duration::from_millis(500)).await;
-    shutdown.store(true, Ordering::Relaxed);
-    let report = tokio::time::timeout(Duration::from_secs(10), edge)
-        .await
-        .expect("stops")
-        .expect("task")
-        .expect("ran");
+    let report = stop_service(&shutdown, edge, "edge").await;
     let samples = pressure.take();
     assert!(
         samples[..n_start].iter().all(|s| !s.baseline_ready),

@@ -1,6 +1,6 @@
 //! testbed → edge → zenoh → storage → MCAP, read back in Rust, and served to another session.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -18,6 +18,25 @@ fn tmpdir(name: &str) -> std::path::PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("tmpdir");
     d
+}
+
+/// Starts the storage service on `session`, recording into `dir` as node `node`.
+fn start_storage(
+    session: &zenoh::Session,
+    dir: &std::path::Path,
+    node: &str,
+) -> (
+    Arc<AtomicBool>,
+    tokio::task::JoinHandle<anyhow::Result<storage::StorageReport>>,
+) {
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut cfg = StorageConfig::new(dir.to_owned());
+    cfg.node = node.into();
+    let (s, flag) = (session.clone(), stop.clone());
+    (
+        stop,
+        tokio::spawn(async move { storage::run(cfg, &s, flag).await }),
+    )
 }
 
 async fn query_index(s: &zenoh::Session, node: &str) -> Vec<TrialEntry> {
@@ -64,13 +83,7 @@ async fn a_trial_round_trips_exactly_and_is_served_to_another_session() {
     let direct_range = Collector::<RangeSample>::new(&client, &robot.range()).await;
     let direct_trial = Collector::<TrialEvent>::new(&client, &robot.trial()).await;
 
-    let stop_storage = Arc::new(AtomicBool::new(false));
-    let mut cfg = StorageConfig::new(dir.clone());
-    cfg.node = "rt".into();
-    let st = {
-        let (s, stop) = (store_session.clone(), stop_storage.clone());
-        tokio::spawn(async move { storage::run(cfg, &s, stop).await })
-    };
+    let (stop_storage, st) = start_storage(&store_session, &dir, "rt");
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     let mut p = TestbedParams::default();
@@ -156,12 +169,7 @@ async fn a_trial_round_trips_exactly_and_is_served_to_another_session() {
         .expect_err("unknown trial");
     assert!(err.contains("no trial st1/no-such-trial"), "{err}");
 
-    stop_storage.store(true, Ordering::Relaxed);
-    let rep = tokio::time::timeout(Duration::from_secs(10), st)
-        .await
-        .expect("stops")
-        .expect("task")
-        .expect("storage ran");
+    let rep = stop_service(&stop_storage, st, "storage").await;
     assert_eq!(rep.counters.malformed, 0);
     assert_eq!(rep.counters.write_errors, 0);
     assert!(
@@ -205,13 +213,7 @@ async fn corrupt_and_truncated_files_are_reported_not_fatal() {
 
     let s = listener(port).await;
     let client = connector(port).await;
-    let stop = Arc::new(AtomicBool::new(false));
-    let mut cfg = StorageConfig::new(dir.clone());
-    cfg.node = "cx".into();
-    let st = {
-        let (s, stop) = (s.clone(), stop.clone());
-        tokio::spawn(async move { storage::run(cfg, &s, stop).await })
-    };
+    let (stop, st) = start_storage(&s, &dir, "cx");
     tokio::time::sleep(Duration::from_millis(300)).await;
     let idx = query_index(&client, "cx").await;
     let corrupt: Vec<&TrialEntry> = idx
@@ -230,12 +232,7 @@ async fn corrupt_and_truncated_files_are_reported_not_fatal() {
         .await
         .expect("put");
     tokio::time::sleep(Duration::from_millis(1200)).await;
-    stop.store(true, Ordering::Relaxed);
-    let rep = tokio::time::timeout(Duration::from_secs(10), st)
-        .await
-        .expect("stops")
-        .expect("task")
-        .expect("ran");
+    let rep = stop_service(&stop, st, "storage").await;
     assert_eq!(rep.counters.recorded, 1);
     assert_eq!(
         rep.counters.raw, 1,

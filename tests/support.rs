@@ -1,5 +1,5 @@
 //! Helpers for the workspace integration tests: loopback zenoh sessions on per-test ports and a
-//! collecting subscriber.
+//! collecting subscriber, and stopping a service task.
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -92,4 +92,19 @@ pub async fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bo
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     cond()
+}
+
+/// A service task with its shutdown flag: sets the flag and waits (10 s at most) for its result.
+pub async fn stop_service<T>(
+    flag: &std::sync::atomic::AtomicBool,
+    task: tokio::task::JoinHandle<anyhow::Result<T>>,
+    what: &str,
+) -> T {
+    flag.store(true, std::sync::atomic::Ordering::Relaxed);
+    match tokio::time::timeout(Duration::from_secs(10), task).await {
+        Ok(Ok(Ok(v))) => v,
+        Ok(Ok(Err(e))) => panic!("{what} failed: {e:#}"),
+        Ok(Err(e)) => panic!("{what} task: {e}"),
+        Err(_) => panic!("{what} did not stop within 10 s"),
+    }
 }

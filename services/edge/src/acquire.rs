@@ -148,6 +148,14 @@ impl Acquisition {
         sink.command(&serial::encode_command(serial::CMD_REQUEST_PROM));
     }
 
+    /// The counter or `micros()` ran backwards without a hello: the board restarted and its hello
+    /// was lost. Count it, start a new epoch, and take this sample's counter as the first of it.
+    fn missed_reset(&mut self, s: &RawSample) {
+        self.counters.resets += 1;
+        self.new_epoch();
+        let _ = self.counter.push(u64::from(s.counter));
+    }
+
     fn new_epoch(&mut self) {
         if self.seen_data {
             self.counters.epoch += 1;
@@ -233,10 +241,7 @@ impl Acquisition {
         let step = match self.counter.push(u64::from(s.counter)) {
             Some((_, step)) => step,
             None => {
-                // The counter ran backwards without a hello: the board restarted and we missed it.
-                self.counters.resets += 1;
-                self.new_epoch();
-                let _ = self.counter.push(u64::from(s.counter));
+                self.missed_reset(&s);
                 0
             }
         };
@@ -247,13 +252,8 @@ impl Acquisition {
         let device_us = match self.micros.push(u64::from(s.micros)) {
             Some((v, _)) => v,
             None => {
-                self.counters.resets += 1;
-                self.new_epoch();
-                let _ = self.counter.push(u64::from(s.counter));
-                self.micros
-                    .push(u64::from(s.micros))
-                    .map(|x| x.0)
-                    .unwrap_or(0)
+                self.missed_reset(&s);
+                self.micros.push(u64::from(s.micros)).map_or(0, |x| x.0)
             }
         };
         self.last_micros_raw = s.micros;

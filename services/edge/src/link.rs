@@ -1,7 +1,7 @@
 //! Where the bytes come from: a serial port (a real Arduino or the emulator's pty), the
 //! in-process emulator, or a recorded byte stream.
 
-use std::io::{self, Read, Write};
+use std::io::{self, Cursor, Read, Write};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -99,7 +99,7 @@ impl LinkSpec {
                     path: path.display().to_string(),
                     source,
                 })?;
-                Ok(Box::new(ReplayLink { bytes, pos: 0 }))
+                Ok(Box::new(ReplayLink(Cursor::new(bytes))))
             }
         }
     }
@@ -121,8 +121,8 @@ pub struct SimLink {
     emu: Emulator,
     rate: f64,
     wall0: Instant,
-    buf: Vec<u8>,
-    pos: usize,
+    /// The current chunk's bytes not yet read.
+    chunk: Cursor<Vec<u8>>,
     /// Wall time at which the buffered chunk is due.
     due: Option<Duration>,
 }
@@ -133,8 +133,7 @@ impl SimLink {
             emu,
             rate,
             wall0: Instant::now(),
-            buf: Vec::new(),
-            pos: 0,
+            chunk: Cursor::default(),
             due: None,
         }
     }
@@ -142,12 +141,11 @@ impl SimLink {
 
 impl Read for SimLink {
     fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
-        if self.pos >= self.buf.len() {
+        if self.chunk.position() >= self.chunk.get_ref().len() as u64 {
             let Some(chunk) = self.emu.next_chunk() else {
                 return Ok(0);
             };
-            self.buf = chunk.bytes;
-            self.pos = 0;
+            self.chunk = Cursor::new(chunk.bytes);
             self.due = (self.rate > 0.0).then(|| Duration::from_secs_f64(chunk.t_s / self.rate));
         }
         if let Some(due) = self.due {
@@ -163,10 +161,7 @@ impl Read for SimLink {
             }
             self.due = None;
         }
-        let n = (self.buf.len() - self.pos).min(out.len());
-        out[..n].copy_from_slice(&self.buf[self.pos..self.pos + n]);
-        self.pos += n;
-        Ok(n)
+        self.chunk.read(out)
     }
 }
 
@@ -180,17 +175,13 @@ impl Write for SimLink {
     }
 }
 
-struct ReplayLink {
-    bytes: Vec<u8>,
-    pos: usize,
-}
+/// A recorded stream; commands to the board go nowhere (a `Cursor`'s own `write` would
+/// overwrite the recording).
+struct ReplayLink(Cursor<Vec<u8>>);
 
 impl Read for ReplayLink {
     fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
-        let n = (self.bytes.len() - self.pos).min(out.len());
-        out[..n].copy_from_slice(&self.bytes[self.pos..self.pos + n]);
-        self.pos += n;
-        Ok(n)
+        self.0.read(out)
     }
 }
 

@@ -33,32 +33,37 @@ impl<'a> ZenohSink<'a> {
         robot: &RobotId,
         congestion: CongestionControl,
     ) -> anyhow::Result<Self> {
-        let decl = |key: String, express: bool| {
+        // Each publisher carries its message type's encoding, so a put only moves bytes.
+        let decl = |key: String, encoding: zenoh::bytes::Encoding, express: bool| {
             session
                 .declare_publisher(key)
-                .encoding(zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM)
+                .encoding(encoding)
                 .congestion_control(congestion)
                 .express(express)
         };
         let err = |e: zenoh::Error| anyhow::anyhow!("declaring publisher: {e}");
+        use wakeline_common::encoding;
         Ok(Self {
-            pressure: decl(robot.pressure(), false).await.map_err(err)?,
-            range: decl(robot.range(), false).await.map_err(err)?,
-            trial: decl(robot.trial(), true)
+            pressure: decl(robot.pressure(), encoding::<PressureSample>(), false)
+                .await
+                .map_err(err)?,
+            range: decl(robot.range(), encoding::<RangeSample>(), false)
+                .await
+                .map_err(err)?,
+            trial: decl(robot.trial(), encoding::<TrialEvent>(), true)
                 .congestion_control(CongestionControl::Block)
                 .await
                 .map_err(err)?,
-            status: decl(robot.status("edge")?, true).await.map_err(err)?,
+            status: decl(robot.status("edge")?, encoding::<ServiceStatus>(), true)
+                .await
+                .map_err(err)?,
             commands: Vec::new(),
             publish_errors: 0,
         })
     }
 
     fn put<M: Message>(publisher: &zenoh::pubsub::Publisher<'_>, msg: &M, errors: &mut u64) {
-        let r = publisher
-            .put(encode(msg))
-            .encoding(wakeline_common::encoding::<M>())
-            .wait();
+        let r = publisher.put(encode(msg)).wait();
         if let Err(e) = r {
             *errors += 1;
             if *errors % 1000 == 1 {
