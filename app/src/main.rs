@@ -181,6 +181,9 @@ struct DemoArgs {
     /// Do not start the storage service.
     #[arg(long)]
     no_record: bool,
+    /// Model file for the estimator (default: the model shipped with the repository).
+    #[arg(long)]
+    model: Option<PathBuf>,
 }
 
 /// A sibling binary of this one (same build directory).
@@ -239,7 +242,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
     let link = dir.join("tty");
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
     println!(
-        "wakeline demo: testbed (pty {}) -> edge -> zenoh {endpoint} -> this monitor",
+        "wakeline demo: testbed (pty {}) -> edge -> zenoh {endpoint} -> estimator, storage, this monitor",
         link.display()
     );
     println!(
@@ -309,6 +312,18 @@ async fn demo(a: DemoArgs) -> Result<()> {
             ],
         )?)
     };
+    let mut est_args: Vec<String> = vec![
+        "run".into(),
+        "--mode".into(),
+        "peer".into(),
+        "--connect".into(),
+        endpoint.clone(),
+        "--no-multicast-scouting".into(),
+    ];
+    if let Some(m) = &a.model {
+        est_args.extend(["--model".into(), m.display().to_string()]);
+    }
+    let estimator = Service::spawn("estimator", &sibling("wakeline-estimator")?, &est_args)?;
     let z = ZenohArgs::loopback(vec![], vec![endpoint]);
     let session = z.open().await?;
     let mon = monitor::Monitor::start(&session, "wakeline/**").await?;
@@ -344,6 +359,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
             .status();
     }
     ed.stop();
+    estimator.stop();
     let _ = tb.child.kill();
     let _ = tb.child.wait();
     tokio::time::sleep(Duration::from_millis(300)).await;

@@ -1,5 +1,7 @@
 //! A live view of the keyspace: per robot, the latest pressures and position, sample rate, loss
-//! and error counters, and the trial's progress.
+//! and error counters, the trial's progress, and the estimator's output beside the truth the
+//! trial knows (x from the laser, v from the trial configuration, d from the current pass) with
+//! running accuracies over the passes.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -8,8 +10,49 @@ use std::time::Instant;
 use anyhow::Result;
 use wakeline_schema::keys::{parse_robot_key, RobotTopic};
 use wakeline_schema::{
-    decode_with_encoding, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
+    decode_with_encoding, Direction, Estimate, PressureSample, RangeSample, ServiceStatus,
+    TrialEvent, TrialEventKind,
 };
+
+/// Running scores of the estimates received during passes.
+#[derive(Debug, Default, Clone, Copy)]
+struct Score {
+    n: u64,
+    speed_ok: u64,
+    dir_ok: u64,
+    se_x: f64,
+}
+
+impl Score {
+    fn add(&mut self, x_err_norm: f64, speed_ok: bool, dir_ok: bool) {
+        self.n += 1;
+        self.speed_ok += u64::from(speed_ok);
+        self.dir_ok += u64::from(dir_ok);
+        self.se_x += x_err_norm * x_err_norm;
+    }
+    fn text(&self) -> String {
+        if self.n == 0 {
+            return "-".into();
+        }
+        let n = self.n as f64;
+        format!(
+            "v {:3.0}% d {:3.0}% rmse {:.3}",
+            100.0 * self.speed_ok as f64 / n,
+            100.0 * self.dir_ok as f64 / n,
+            (self.se_x / n).sqrt()
+        )
+    }
+}
+
+fn argmax(v: &[f32]) -> usize {
+    v.iter()
+        .enumerate()
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |b, (i, &p)| if p > b.1 { (i, p) } else { b },
+        )
+        .0
+}
 
 #[derive(Debug, Default)]
 struct RobotView {
@@ -25,11 +68,20 @@ struct RobotView {
     status: Option<ServiceStatus>,
     rate_mark: Option<(Instant, u64)>,
     rate_hz: f64,
+    /// Truth from the trial: speed (mm/min) and the direction of the pass in progress.
+    speed_mm_min: Option<f32>,
+    direction: Option<Direction>,
+    estimate: Option<Estimate>,
+    estimates: u64,
+    fused: Score,
+    single: Score,
 }
 
 #[derive(Debug, Default)]
 struct View {
     robots: BTreeMap<String, RobotView>,
+    /// Services that are not robots (the estimator's node), by key.
+    services: BTreeMap<String, ServiceStatus>,
     malformed: u64,
 }
 
@@ -76,6 +128,11 @@ impl Monitor {
                         Ok(e) => {
                             r.events += 1;
                             r.trial = e.trial_id.clone();
+                            r.speed_mm_min = Some(e.config.speed_mm_min);
+                            r.direction = match e.kind {
+                                TrialEventKind::PassStart { direction, .. } => Some(direction),
+                                _ => None,
+                            };
                             r.pass = match e.kind {
                                 TrialEventKind::Start => "still water".into(),
                                 TrialEventKind::PropellerOn => "propeller on".into(),
@@ -96,8 +153,38 @@ impl Monitor {
                         }
                         Err(_) => bad = true,
                     },
+                    RobotTopic::Estimate => match decode_with_encoding::<Estimate>(&enc, &bytes) {
+                        Ok(e) => {
+                            r.estimates += 1;
+                            // Scored during passes, against the laser and the trial's truth.
+                            if let (Some(v), Some(d)) = (r.speed_mm_min, r.direction) {
+                                let truth_speed = e
+                                    .speed_classes_mm_min
+                                    .iter()
+                                    .position(|c| (c - v).abs() < 1.0);
+                                let x = f64::from(r.x_mm.clamp(-120.0, 120.0)) / 120.0;
+                                for (score, st) in
+                                    [(&mut r.fused, &e.fused), (&mut r.single, &e.single)]
+                                {
+                                    score.add(
+                                        f64::from(st.x_norm) - x,
+                                        truth_speed == Some(argmax(&st.speed_probs)),
+                                        argmax(&st.direction_probs) == d.index(),
+                                    );
+                                }
+                            }
+                            r.estimate = Some(e);
+                        }
+                        Err(_) => bad = true,
+                    },
                     RobotTopic::Status(_) => {
                         match decode_with_encoding::<ServiceStatus>(&enc, &bytes) {
+                            Ok(st) if st.service == "estimator" => {
+                                view.services.insert(s.key_expr().as_str().to_owned(), st);
+                                view.robots.retain(|_, r| {
+                                    r.samples > 0 || r.estimates > 0 || r.events > 0
+                                });
+                            }
                             Ok(st) => r.status = Some(st),
                             Err(_) => bad = true,
                         }
@@ -145,6 +232,27 @@ impl Monitor {
                 c("resets"),
                 r.pass
             );
+            if let Some(e) = &r.estimate {
+                let f = &e.fused;
+                let class = |i: usize| e.speed_classes_mm_min.get(i).copied().unwrap_or(f32::NAN);
+                let (vi, di) = (argmax(&f.speed_probs), argmax(&f.direction_probs));
+                println!(
+                    "{:>10} | x̂ {:7.1} mm (single {:7.1}) vs x {:7.1} | v̂ {:4.0} ({:.2}) vs v {} | d̂ {} ({:.2}) vs d {} | fused {} | single {} | {} µs",
+                    "estimate",
+                    f.x_mm,
+                    e.single.x_mm,
+                    r.x_mm.clamp(-120.0, 120.0),
+                    class(vi),
+                    f.speed_probs.get(vi).copied().unwrap_or(0.0),
+                    r.speed_mm_min.map_or("-".into(), |v| format!("{v:.0}")),
+                    if di == 0 { "P" } else { "N" },
+                    f.direction_probs.get(di).copied().unwrap_or(0.0),
+                    r.direction.map_or("-".into(), |d| format!("{d:?}")),
+                    r.fused.text(),
+                    r.single.text(),
+                    e.latency_us
+                );
+            }
         }
     }
 
@@ -164,6 +272,31 @@ impl Monitor {
                 c("crc_errors") + c("cobs_errors") + c("length_errors"),
                 c("resets"),
                 c("reconnects")
+            );
+        }
+        for (name, r) in &view.robots {
+            if r.estimates > 0 {
+                println!(
+                    "{name}: {} estimates; scored during passes ({} of them): fused {} | single window {}",
+                    r.estimates,
+                    r.fused.n,
+                    r.fused.text(),
+                    r.single.text()
+                );
+            }
+        }
+        for st in view.services.values() {
+            let c = |k: &str| st.counter(k).unwrap_or(0);
+            println!(
+                "estimator {}: {}; received {}, estimates {}, batches {}, gaps {}, malformed {}, unknown {}",
+                st.node,
+                st.state,
+                c("received"),
+                c("estimates"),
+                c("batches"),
+                c("gaps"),
+                c("malformed"),
+                c("unknown")
             );
         }
         if view.malformed > 0 {

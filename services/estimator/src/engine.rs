@@ -1,0 +1,306 @@
+//! The estimation engine without I/O: a window per robot, restarted after a sequence gap or a
+//! new epoch, inference batched across every robot with a full window, and the fuser per robot.
+//! The service feeds it what zenoh delivers and publishes what it returns.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use burn::tensor::Device;
+use wakeline_schema::{codec, keys, DecodeError, Estimate, PressureSample, RobotId};
+
+use crate::dataset::window_into;
+use crate::fusion::{single_state, Fuser, FusionConfig};
+use crate::model::predict;
+use crate::modelfile::LoadedModel;
+
+/// One delivery from zenoh.
+#[derive(Debug, Clone)]
+pub struct Delivery {
+    pub key: String,
+    pub encoding: String,
+    pub payload: Vec<u8>,
+    pub received: Instant,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EngineCounters {
+    pub received: u64,
+    /// Undecodable payloads (bad bytes).
+    pub malformed: u64,
+    /// Payloads of another type or version, or on a key that names no robot.
+    pub unknown: u64,
+    /// Samples whose sensor count differs from the model's.
+    pub wrong_channels: u64,
+    /// Samples before the edge's baseline was ready (not debiased yet).
+    pub not_debiased: u64,
+    pub duplicates: u64,
+    /// Sequence gaps or epoch changes (each restarts a robot's window and fuser).
+    pub gaps: u64,
+    pub estimates: u64,
+    pub batches: u64,
+    pub turnarounds: u64,
+}
+
+#[derive(Debug)]
+struct RobotState {
+    id: RobotId,
+    /// The last `sl` samples, interleaved `sl × channels`.
+    window: Vec<f32>,
+    last: Option<(u64, u32)>,
+    fuser: Fuser,
+}
+
+/// A robot's window ready for inference.
+struct Ready {
+    robot: String,
+    seq: u64,
+    host_time_ns: u64,
+    received: Instant,
+    input_offset: usize,
+}
+
+#[derive(Debug)]
+pub struct Engine {
+    model: LoadedModel,
+    device: Device,
+    fusion: FusionConfig,
+    robots: BTreeMap<String, RobotState>,
+    pub counters: EngineCounters,
+    inputs: Vec<f32>,
+}
+
+impl Engine {
+    pub fn new(model: LoadedModel, fusion: FusionConfig, device: Device) -> Self {
+        Self {
+            model,
+            device,
+            fusion,
+            robots: BTreeMap::new(),
+            counters: EngineCounters::default(),
+            inputs: Vec::new(),
+        }
+    }
+
+    pub fn model(&self) -> &LoadedModel {
+        &self.model
+    }
+
+    pub fn robots(&self) -> usize {
+        self.robots.len()
+    }
+
+    /// Decodes and windows a batch of deliveries, runs one inference over every ready window
+    /// and returns the estimates (robot, estimate) in arrival order.
+    pub fn process(&mut self, batch: &[Delivery]) -> Vec<(RobotId, Estimate)> {
+        let (c, sl) = (self.model.cfg().channels, self.model.cfg().sl);
+        let mut ready = Vec::new();
+        self.inputs.clear();
+        for d in batch {
+            self.counters.received += 1;
+            let robot = match keys::parse_robot_key(&d.key) {
+                Ok((r, _)) => r,
+                Err(_) => {
+                    self.counters.unknown += 1;
+                    continue;
+                }
+            };
+            let s = match codec::decode_with_encoding::<PressureSample>(&d.encoding, &d.payload) {
+                Ok(s) => s,
+                Err(DecodeError::Malformed { .. }) => {
+                    self.counters.malformed += 1;
+                    continue;
+                }
+                Err(e) => {
+                    self.counters.unknown += 1;
+                    tracing::debug!(key = %d.key, error = %e, "not a pressure sample");
+                    continue;
+                }
+            };
+            if s.sensors.len() != c {
+                self.counters.wrong_channels += 1;
+                continue;
+            }
+            let fusion = &self.fusion;
+            let labels = &self.model.header.labels;
+            let st = self
+                .robots
+                .entry(robot.as_str().to_owned())
+                .or_insert_with(|| RobotState {
+                    id: robot.clone(),
+                    window: Vec::with_capacity(sl * c),
+                    last: None,
+                    fuser: Fuser::new(fusion.clone(), labels, sl),
+                });
+            match st.last {
+                Some((q, e)) if e == s.epoch && s.seq <= q => {
+                    self.counters.duplicates += 1;
+                    continue;
+                }
+                Some((q, e)) if e != s.epoch || s.seq != q + 1 => {
+                    // Never mix discontinuous data: start the window afresh.
+                    self.counters.gaps += 1;
+                    st.window.clear();
+                    st.fuser.reset();
+                }
+                _ => {}
+            }
+            st.last = Some((s.seq, s.epoch));
+            if !s.baseline_ready {
+                self.counters.not_debiased += 1;
+                st.window.clear();
+                continue;
+            }
+            if st.window.len() == sl * c {
+                st.window.drain(..c);
+            }
+            st.window.extend(s.sensors.iter().map(|r| r.debiased_pa));
+            if st.window.len() == sl * c {
+                let off = self.inputs.len();
+                self.inputs.resize(off + sl * c, 0.0);
+                window_into(&st.window, c, &self.model.norm, &mut self.inputs[off..]);
+                ready.push(Ready {
+                    robot: robot.as_str().to_owned(),
+                    seq: s.seq,
+                    host_time_ns: s.host_time_ns,
+                    received: d.received,
+                    input_offset: off,
+                });
+            }
+        }
+        if ready.is_empty() {
+            return Vec::new();
+        }
+        self.counters.batches += 1;
+        let preds = predict(
+            &self.model.net,
+            &self.inputs,
+            self.model.cfg(),
+            &self.device,
+        );
+        let clip = self.model.header.labels.x_clip_mm;
+        let mut out = Vec::with_capacity(ready.len());
+        for (r, p) in ready.iter().zip(&preds) {
+            debug_assert_eq!(r.input_offset / (sl * c), out.len());
+            let Some(st) = self.robots.get_mut(&r.robot) else {
+                continue;
+            };
+            let before = st.fuser.restarts;
+            let fused = st.fuser.update(r.host_time_ns as f64 * 1e-9, p);
+            self.counters.turnarounds += st.fuser.restarts - before;
+            self.counters.estimates += 1;
+            out.push((
+                st.id.clone(),
+                Estimate {
+                    seq: r.seq,
+                    host_time_ns: wakeline_common::unix_ns(),
+                    fused,
+                    single: single_state(p, clip),
+                    speed_classes_mm_min: self.model.header.labels.speed_classes_mm_min.clone(),
+                    model_id: self.model.header.model_id.clone(),
+                    latency_us: r.received.elapsed().as_micros().min(u128::from(u32::MAX)) as u32,
+                },
+            ));
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{paper_labels, Norm};
+    use crate::model::{ModelConfig, WakeNet};
+    use crate::modelfile::{load, pack, ModelMeta};
+    use wakeline_schema::{encode, encoding_string, SensorReading};
+
+    fn engine(sl: usize) -> Engine {
+        let dev = Device::flex();
+        let meta = ModelMeta {
+            model: ModelConfig::reference(3, sl, 5, 2),
+            train: None,
+            data: "untrained".into(),
+            val: None,
+            best_epoch: None,
+        };
+        let net = WakeNet::new(&meta.model, &dev);
+        let norm = Norm {
+            mean: vec![0.0; 3],
+            std: vec![10.0; 3],
+        };
+        let rec = pack(&net, "test", &paper_labels(), &norm, &meta).expect("packs");
+        Engine::new(
+            load(rec, &dev).expect("loads"),
+            FusionConfig::default(),
+            dev,
+        )
+    }
+
+    fn sample(robot: &str, seq: u64, epoch: u32) -> Delivery {
+        let s = PressureSample {
+            seq,
+            epoch,
+            device_time_us: seq * 20_000,
+            host_time_ns: 1_000_000_000 + seq * 20_000_000,
+            sensors: (0..3)
+                .map(|k| SensorReading {
+                    d1: 0,
+                    d2: 0,
+                    temp_centi_c: 2000,
+                    pressure_pa: 101_000,
+                    debiased_pa: (seq as f32 * 0.1 + k as f32).sin() * 20.0,
+                })
+                .collect(),
+            baseline_ready: true,
+        };
+        Delivery {
+            key: format!("wakeline/{robot}/all/pressure"),
+            encoding: encoding_string::<PressureSample>(),
+            payload: encode(&s),
+            received: Instant::now(),
+        }
+    }
+
+    #[test]
+    fn windows_per_robot_batched_and_restarted_after_a_gap() {
+        let mut e = engine(32);
+        let mut batch = Vec::new();
+        for seq in 0..40 {
+            batch.push(sample("alpha", seq, 0));
+            batch.push(sample("beta", 100 + seq, 3));
+        }
+        let out = e.process(&batch);
+        // Each robot's window fills at its 32nd sample: 9 estimates each, in one batch.
+        assert_eq!(out.len(), 18);
+        assert_eq!(e.counters.batches, 1);
+        assert_eq!(out.iter().filter(|(r, _)| r.as_str() == "alpha").count(), 9);
+        assert_eq!(out[0].1.seq, 31);
+        assert!(out.iter().all(|(_, est)| est.model_id.starts_with("test-")));
+        // A gap (41..49 missing) restarts alpha's window: no estimate until 32 new samples.
+        let gap: Vec<Delivery> = (50..81).map(|s| sample("alpha", s, 0)).collect();
+        assert!(e.process(&gap).is_empty());
+        assert_eq!(e.counters.gaps, 1);
+        let out = e.process(&[sample("alpha", 81, 0)]);
+        assert_eq!(out.len(), 1);
+        // A new epoch is a gap too, even with the next sequence number.
+        assert!(e.process(&[sample("alpha", 82, 1)]).is_empty());
+        assert_eq!(e.counters.gaps, 2);
+    }
+
+    #[test]
+    fn malformed_and_unknown_payloads_are_counted_and_dropped() {
+        let mut e = engine(32);
+        let mut bad = sample("alpha", 0, 0);
+        bad.payload.truncate(7);
+        let mut other = sample("alpha", 1, 0);
+        other.encoding = "application/octet-stream;wakeline.RangeSample.v1".into();
+        let mut nokey = sample("alpha", 2, 0);
+        nokey.key = "elsewhere/x".into();
+        let mut garbage = sample("alpha", 3, 0);
+        garbage.payload = vec![0xff; 3000];
+        assert!(e.process(&[bad, other, nokey, garbage]).is_empty());
+        assert_eq!(e.counters.received, 4);
+        assert_eq!(e.counters.malformed, 2);
+        assert_eq!(e.counters.unknown, 2);
+        assert_eq!(e.robots(), 0);
+    }
+}

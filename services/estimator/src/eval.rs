@@ -1,0 +1,93 @@
+//! Scoring a model on held-out windows, single-window and fused side by side. The fused figures
+//! replay the held-out stretches of each trial window by window (every sample, as the live
+//! service sees them), with the fuser starting cold at the beginning of each stretch.
+
+use std::collections::{BTreeMap, HashMap};
+
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Dataset, Label, Norm, SplitKind, WindowRef};
+use crate::fusion::{Fuser, FusionConfig};
+use crate::metrics::{Metrics, Scored};
+use crate::model::{ModelConfig, WakeNet};
+use crate::train::predict_windows;
+
+/// Samples replayed before the first scored window of a stretch (the fuser warms up on them).
+pub const LEAD_IN: usize = 150;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub single: Metrics,
+    pub fused: Metrics,
+    pub restarts: u64,
+}
+
+pub fn evaluate_fused(
+    model: &WakeNet,
+    ds: &Dataset,
+    norm: &Norm,
+    cfg: &ModelConfig,
+    kind: SplitKind,
+    scored: &[WindowRef],
+    fcfg: &FusionConfig,
+) -> Evaluation {
+    // Stretches to replay: each held-out round trip (honest split) or each trial (random split).
+    let mut stretches: BTreeMap<(u32, u32), (usize, usize)> = BTreeMap::new();
+    for w in scored {
+        let key = match kind {
+            SplitKind::RoundTrip => (w.series, ds.label(*w).round_trip()),
+            SplitKind::Random | SplitKind::Trial => (w.series, 0),
+        };
+        let e = w.end as usize;
+        let r = stretches.entry(key).or_insert((e, e));
+        r.0 = r.0.min(e);
+        r.1 = r.1.max(e);
+    }
+    let wanted: HashMap<WindowRef, ()> = scored.iter().map(|w| (*w, ())).collect();
+    let (mut single, mut fused) = (Vec::new(), Vec::new());
+    let mut restarts = 0;
+    for (&(si, _), &(a, b)) in &stretches {
+        let s = &ds.series[si as usize];
+        let start = a.saturating_sub(LEAD_IN).max(ds.sl - 1);
+        let windows: Vec<WindowRef> = (start..=b)
+            .map(|end| WindowRef {
+                series: si,
+                end: end as u32,
+            })
+            .collect();
+        let ok: Vec<WindowRef> = windows
+            .iter()
+            .copied()
+            .filter(|w| s.window_ok(w.end as usize, ds.sl))
+            .collect();
+        let preds = predict_windows(model, ds, norm, &ok, cfg);
+        let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, ds.sl);
+        let mut prev: Option<u32> = None;
+        for (w, p) in ok.iter().zip(&preds) {
+            if prev.is_some_and(|e| e + 1 != w.end) {
+                fuser.reset(); // a gap: the service restarts its window too
+            }
+            prev = Some(w.end);
+            let t = s.host_ns[w.end as usize] as f64 * 1e-9;
+            let f = fuser.update(t, p);
+            if wanted.contains_key(w) {
+                let label: Label = ds.label(*w);
+                single.push((
+                    Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs),
+                    label,
+                ));
+                fused.push((
+                    Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs),
+                    label,
+                ));
+            }
+        }
+        restarts += fuser.restarts;
+    }
+    let (ns, nd) = (cfg.speed_classes, cfg.direction_classes);
+    Evaluation {
+        single: Metrics::compute(&single, ns, nd),
+        fused: Metrics::compute(&fused, ns, nd),
+        restarts,
+    }
+}

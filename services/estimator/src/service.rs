@@ -1,0 +1,202 @@
+//! The estimator service: subscribes to the pressure of every robot, feeds the engine from a
+//! bounded queue (a full queue back-pressures zenoh rather than dropping), publishes
+//! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use burn::tensor::Device;
+use wakeline_schema::{encode, keys, Counter, Estimate, RobotId, ServiceStatus};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+use crate::engine::{Delivery, Engine, EngineCounters};
+use crate::fusion::FusionConfig;
+use crate::modelfile::LoadedModel;
+
+#[derive(Debug, Clone)]
+pub struct EstimatorConfig {
+    /// Node name (its status and liveliness keys: `wakeline/<node>/status/estimator`).
+    pub node: RobotId,
+    /// Key expression of the pressure samples to estimate from.
+    pub key: String,
+    pub fusion: FusionConfig,
+    /// Most deliveries taken into one inference batch.
+    pub max_batch: usize,
+    pub queue: usize,
+    pub status_interval: Duration,
+}
+
+impl EstimatorConfig {
+    pub fn new(node: RobotId) -> Self {
+        Self {
+            node,
+            key: keys::ALL_PRESSURE.to_owned(),
+            fusion: FusionConfig::default(),
+            max_batch: 256,
+            queue: 65_536,
+            status_interval: Duration::from_secs(1),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EstimatorReport {
+    pub counters: EngineCounters,
+    pub robots: usize,
+    pub publish_errors: u64,
+}
+
+fn status(
+    cfg: &EstimatorConfig,
+    started: Instant,
+    state: &str,
+    engine: &Engine,
+    publish_errors: u64,
+) -> ServiceStatus {
+    let k = engine.counters;
+    let c = |name: &str, value: u64| Counter {
+        name: name.into(),
+        value,
+    };
+    ServiceStatus {
+        service: "estimator".into(),
+        node: cfg.node.as_str().to_owned(),
+        uptime_ms: started.elapsed().as_millis() as u64,
+        host_time_ns: wakeline_common::unix_ns(),
+        state: format!("{state} model={}", engine.model().id()),
+        counters: vec![
+            c("received", k.received),
+            c("estimates", k.estimates),
+            c("batches", k.batches),
+            c("robots", engine.robots() as u64),
+            c("malformed", k.malformed),
+            c("unknown", k.unknown),
+            c("wrong_channels", k.wrong_channels),
+            c("not_debiased", k.not_debiased),
+            c("duplicates", k.duplicates),
+            c("gaps", k.gaps),
+            c("turnarounds", k.turnarounds),
+            c("publish_errors", publish_errors),
+        ],
+    }
+}
+
+/// Runs the estimator until `shutdown` is set.
+pub async fn run(
+    cfg: EstimatorConfig,
+    model: LoadedModel,
+    device: Device,
+    session: &zenoh::Session,
+    shutdown: Arc<AtomicBool>,
+) -> Result<EstimatorReport> {
+    model.check_input(model.header.channels as usize)?;
+    let token = session
+        .liveliness()
+        .declare_token(cfg.node.alive("estimator")?)
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring liveliness token: {e}"))?;
+    let (tx, rx) = sync_channel::<Delivery>(cfg.queue);
+    let _sub = session
+        .declare_subscriber(cfg.key.clone())
+        .callback(move |s| {
+            let d = Delivery {
+                key: s.key_expr().as_str().to_owned(),
+                encoding: s.encoding().to_string(),
+                payload: s.payload().to_bytes().into_owned(),
+                received: Instant::now(),
+            };
+            // Blocks when the engine is behind: back-pressure, not loss.
+            let _ = tx.send(d);
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", cfg.key))?;
+    tracing::info!(key = %cfg.key, model = %model.id(), sl = model.cfg().sl, "estimator running");
+    let session = session.clone();
+    let report =
+        tokio::task::spawn_blocking(move || worker(cfg, model, device, session, rx, shutdown))
+            .await
+            .context("estimator thread failed")??;
+    drop(token);
+    Ok(report)
+}
+
+fn worker(
+    cfg: EstimatorConfig,
+    model: LoadedModel,
+    device: Device,
+    session: zenoh::Session,
+    rx: Receiver<Delivery>,
+    shutdown: Arc<AtomicBool>,
+) -> Result<EstimatorReport> {
+    let started = Instant::now();
+    let status_pub = session
+        .declare_publisher(cfg.node.status("estimator")?)
+        .encoding(wakeline_common::encoding::<ServiceStatus>())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring status publisher: {e}"))?;
+    let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
+    let mut engine = Engine::new(model, cfg.fusion.clone(), device);
+    let mut publish_errors = 0u64;
+    let mut last_status = Instant::now();
+    let mut batch = Vec::with_capacity(cfg.max_batch);
+    while !shutdown.load(Ordering::Relaxed) {
+        batch.clear();
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(d) => batch.push(d),
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        while batch.len() < cfg.max_batch {
+            match rx.try_recv() {
+                Ok(d) => batch.push(d),
+                Err(_) => break,
+            }
+        }
+        for (robot, est) in engine.process(&batch) {
+            let key = robot.estimate();
+            if !publishers.contains_key(&key) {
+                match session
+                    .declare_publisher(key.clone())
+                    .encoding(wakeline_common::encoding::<Estimate>())
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                {
+                    Ok(p) => {
+                        tracing::info!(robot = %robot, "estimating for a new robot");
+                        publishers.insert(key.clone(), p);
+                    }
+                    Err(e) => {
+                        publish_errors += 1;
+                        tracing::warn!(error = %e, key, "cannot declare estimate publisher");
+                        continue;
+                    }
+                }
+            }
+            if let Some(p) = publishers.get(&key) {
+                if let Err(e) = p.put(encode(&est)).wait() {
+                    publish_errors += 1;
+                    if publish_errors % 1000 == 1 {
+                        tracing::warn!(error = %e, publish_errors, "publish failed");
+                    }
+                }
+            }
+        }
+        if last_status.elapsed() >= cfg.status_interval {
+            last_status = Instant::now();
+            let st = status(&cfg, started, "running", &engine, publish_errors);
+            let _ = status_pub.put(encode(&st)).wait();
+        }
+    }
+    let st = status(&cfg, started, "stopped", &engine, publish_errors);
+    let _ = status_pub.put(encode(&st)).wait();
+    Ok(EstimatorReport {
+        counters: engine.counters,
+        robots: engine.robots(),
+        publish_errors,
+    })
+}

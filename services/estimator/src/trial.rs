@@ -1,0 +1,168 @@
+//! Trials as the estimator sees them: the wire messages of one robot between a trial's Start and
+//! Stop. A simulated trial goes through the same emulator bytes and the same edge acquisition as
+//! a live one, and a recorded trial is read back from its MCAP file, so both reach the dataset
+//! builder by one code path.
+
+use std::path::Path;
+
+use wakeline_edge::acquire::{AcqConfig, Acquisition, VecSink};
+use wakeline_schema::{
+    PressureSample, RangeSample, RobotId, TrialConfig, TrialEvent, TrialEventKind,
+};
+use wakeline_testbed::{FaultPlan, TestbedParams};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrialError {
+    #[error("testbed parameters: {0}")]
+    Params(String),
+    #[error("{0}: not a readable trial file: {1}")]
+    Mcap(String, String),
+    #[error("{0}: {1}")]
+    Io(String, std::io::Error),
+    #[error("{0}: no trial Start event (is this a session file rather than a trial?)")]
+    NoStart(String),
+    #[error("{0}: no pressure samples")]
+    Empty(String),
+}
+
+/// One robot's messages over one trial.
+#[derive(Debug, Clone)]
+pub struct Trial {
+    /// Where it came from (a file, or `sim:y=..,v=..,seed=..`).
+    pub origin: String,
+    pub trial_id: String,
+    pub config: TrialConfig,
+    pub pressure: Vec<PressureSample>,
+    pub range: Vec<RangeSample>,
+    pub events: Vec<TrialEvent>,
+}
+
+impl Trial {
+    /// Builds a trial from its messages (any order); needs a Start event for the configuration.
+    pub fn from_messages(
+        origin: String,
+        mut pressure: Vec<PressureSample>,
+        mut range: Vec<RangeSample>,
+        mut events: Vec<TrialEvent>,
+    ) -> Result<Self, TrialError> {
+        events.sort_by_key(|e| e.host_time_ns);
+        let start = events
+            .iter()
+            .find(|e| e.kind == TrialEventKind::Start)
+            .ok_or_else(|| TrialError::NoStart(origin.clone()))?;
+        let (trial_id, config) = (start.trial_id.clone(), start.config.clone());
+        if pressure.is_empty() {
+            return Err(TrialError::Empty(origin));
+        }
+        pressure.sort_by_key(|p| p.seq);
+        range.sort_by_key(|r| r.seq);
+        Ok(Self {
+            origin,
+            trial_id,
+            config,
+            pressure,
+            range,
+            events,
+        })
+    }
+
+    /// A simulated trial: testbed physics → emulated Arduino bytes → the edge's acquisition
+    /// (compensation, debiasing, trial markers), exactly what the edge would publish.
+    pub fn simulate(params: &TestbedParams, seed: u64) -> Result<Self, TrialError> {
+        // The in-process acquisition's per-board log lines are noise here.
+        let _quiet = tracing::subscriber::set_default(tracing::subscriber::NoSubscriber::default());
+        let mut emu = wakeline_testbed::emulator(params.clone(), seed, FaultPlan::default())
+            .map_err(|e| TrialError::Params(e.to_string()))?;
+        let mut acq = Acquisition::new(AcqConfig {
+            robot: RobotId::new("sim").map_err(|e| TrialError::Params(e.to_string()))?,
+            laser_centre_mm: params.laser.centre_mm,
+            fallback_baseline_samples: 250,
+        });
+        let mut sink = VecSink::default();
+        // Host time is simulated time (1 µs after the frame is due), so runs are reproducible.
+        const T0_NS: u64 = 1_700_000_000_000_000_000;
+        while let Some(chunk) = emu.next_chunk() {
+            let host_ns = T0_NS + (chunk.t_s * 1e9) as u64 + 1_000;
+            acq.push(&chunk.bytes, host_ns, &mut sink);
+            for cmd in sink.commands.drain(..) {
+                emu.receive(&cmd);
+            }
+        }
+        let origin = format!(
+            "sim:y={},v={},seed={seed}",
+            params.trial.y_mm, params.trial.speed_mm_min
+        );
+        Self::from_messages(origin, sink.pressure, sink.range, sink.trial)
+    }
+
+    /// A trial recorded by the storage service (its MCAP bytes, from a file or a zenoh query).
+    pub fn from_mcap(origin: &str, bytes: &[u8]) -> Result<Self, TrialError> {
+        let msgs = wakeline_storage::read::messages(bytes)
+            .map_err(|e| TrialError::Mcap(origin.to_owned(), e))?;
+        let (mut pressure, mut range, mut events) = (Vec::new(), Vec::new(), Vec::new());
+        for m in &msgs {
+            match m.ty.as_deref() {
+                Some("PressureSample") => pressure.extend(m.typed::<PressureSample>()),
+                Some("RangeSample") => range.extend(m.typed::<RangeSample>()),
+                Some("TrialEvent") => events.extend(m.typed::<TrialEvent>()),
+                _ => {}
+            }
+        }
+        Self::from_messages(origin.to_owned(), pressure, range, events)
+    }
+
+    pub fn from_mcap_file(path: &Path) -> Result<Self, TrialError> {
+        let name = path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|e| TrialError::Io(name.clone(), e))?;
+        Self::from_mcap(&name, &bytes)
+    }
+
+    /// Number of sensors (channels), from the first sample.
+    pub fn channels(&self) -> usize {
+        self.pressure.first().map_or(0, |p| p.sensors.len())
+    }
+}
+
+/// The testbed parameters of one configuration of the paper's grid.
+pub fn grid_params(
+    base: &TestbedParams,
+    y_mm: f64,
+    speed_mm_min: f64,
+    repetitions: u32,
+) -> TestbedParams {
+    let mut p = base.clone();
+    p.trial.y_mm = y_mm;
+    p.trial.speed_mm_min = speed_mm_min;
+    p.trial.repetitions = repetitions;
+    p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_simulated_trial_has_the_edges_messages() {
+        let mut p = TestbedParams::default();
+        p.trial.repetitions = 1;
+        p.trial.speed_mm_min = 800.0;
+        let t = Trial::simulate(&p, 3).expect("simulates");
+        assert_eq!(t.channels(), 3);
+        assert_eq!(t.pressure.len(), t.range.len());
+        assert_eq!(t.config.speed_mm_min, 800.0);
+        let passes = t
+            .events
+            .iter()
+            .filter(|e| matches!(e.kind, TrialEventKind::PassStart { .. }))
+            .count();
+        assert_eq!(passes, 2);
+        assert!(t.pressure.windows(2).all(|w| w[1].seq == w[0].seq + 1));
+        assert!(t.pressure.last().is_some_and(|s| s.baseline_ready));
+    }
+
+    #[test]
+    fn bytes_that_are_not_mcap_are_an_error() {
+        let e = Trial::from_mcap("x.mcap", b"not an mcap file").expect_err("rejects");
+        assert!(e.to_string().contains("x.mcap"), "{e}");
+    }
+}

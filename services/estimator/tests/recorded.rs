@@ -1,0 +1,67 @@
+//! A trial recorded by the storage service and read back from its MCAP file gives the same
+//! labelled series as the same trial straight from the simulator: one code path.
+
+use wakeline_estimator::dataset::{paper_labels, Series};
+use wakeline_estimator::Trial;
+use wakeline_schema::{encode, encoding_string, PressureSample, RangeSample, RobotId, TrialEvent};
+use wakeline_storage::record::Recorder;
+use wakeline_testbed::TestbedParams;
+
+#[test]
+fn a_recorded_trial_gives_the_simulated_series() {
+    let mut p = TestbedParams::default();
+    p.trial.repetitions = 1;
+    p.trial.speed_mm_min = 700.0;
+    let sim = Trial::simulate(&p, 21).expect("simulates");
+
+    let dir = std::env::temp_dir().join(format!("wakeline-recorded-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let robot = RobotId::new("rec").expect("id");
+    // Everything in publish order, as the storage service receives it.
+    let mut msgs: Vec<(u64, String, String, Vec<u8>)> = Vec::new();
+    for e in &sim.events {
+        msgs.push((
+            e.host_time_ns,
+            robot.trial(),
+            encoding_string::<TrialEvent>(),
+            encode(e),
+        ));
+    }
+    for s in &sim.pressure {
+        msgs.push((
+            s.host_time_ns,
+            robot.pressure(),
+            encoding_string::<PressureSample>(),
+            encode(s),
+        ));
+    }
+    for r in &sim.range {
+        msgs.push((
+            r.host_time_ns,
+            robot.range(),
+            encoding_string::<RangeSample>(),
+            encode(r),
+        ));
+    }
+    msgs.sort_by_key(|m| m.0);
+    let mut rec = Recorder::new(&dir);
+    for (t, key, enc, payload) in &msgs {
+        rec.record(key, enc, payload, *t);
+    }
+    rec.finish_all();
+    let file = rec
+        .take_finished()
+        .into_iter()
+        .find(|e| e.is_trial)
+        .map(|e| dir.join(e.file))
+        .expect("a trial file");
+    let recorded = Trial::from_mcap_file(&file).expect("reads back");
+    assert_eq!(recorded.config, sim.config);
+    let a = Series::from_trial(&sim, &paper_labels()).expect("labels");
+    let b = Series::from_trial(&recorded, &paper_labels()).expect("labels");
+    assert_eq!(a.p, b.p);
+    assert_eq!(a.labels, b.labels);
+    assert!(b.labels.iter().flatten().count() > 1000);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,151 @@
+//! The estimator service end to end over loopback zenoh: two simulated edges at once, the shipped
+//! model, estimates per robot; a sequence gap restarts that robot's window; a malformed payload is
+//! counted and dropped.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use wakeline_edge::link::LinkSpec;
+use wakeline_edge::service::{self as edge, EdgeConfig};
+use wakeline_estimator::modelfile;
+use wakeline_estimator::service::{self as estimator, EstimatorConfig};
+use wakeline_estimator::train::cpu;
+use wakeline_schema::{Estimate, PressureSample, RobotId};
+use wakeline_testbed::{FaultPlan, TestbedParams};
+use wakeline_tests::{connector, listener, port, stop_service, wait_until, Collector};
+use zenoh::Wait;
+
+fn short_trial() -> TestbedParams {
+    let mut p = TestbedParams::default();
+    p.trial.repetitions = 1;
+    p.trial.still_water_s = 2.0;
+    p.trial.spinup_s = 1.0;
+    p.trial.speed_mm_min = 800.0;
+    p
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
+    let port = port(8);
+    let est_session = listener(port).await;
+    let edge_a = connector(port).await;
+    let edge_b = connector(port).await;
+    let client = connector(port).await;
+    let (a, b) = (
+        RobotId::new("ea").expect("id"),
+        RobotId::new("eb").expect("id"),
+    );
+    let est_a = Collector::<Estimate>::new(&client, &a.estimate()).await;
+    let est_b = Collector::<Estimate>::new(&client, &b.estimate()).await;
+    let pres_b = Collector::<PressureSample>::new(&client, &b.pressure()).await;
+
+    let model = modelfile::shipped(&cpu()).expect("the shipped model loads");
+    let (sl, model_id) = (model.cfg().sl as u64, model.id().to_owned());
+    let flag = Arc::new(AtomicBool::new(false));
+    let task = {
+        let (s, f) = (est_session.clone(), flag.clone());
+        let cfg = EstimatorConfig::new(RobotId::new("est-test").expect("id"));
+        tokio::spawn(async move { estimator::run(cfg, model, cpu(), &s, f).await })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    // A malformed payload on a pressure key: counted and dropped.
+    client
+        .put("wakeline/ec/all/pressure", vec![1u8, 2, 3])
+        .encoding(wakeline_common::encoding::<PressureSample>())
+        .wait()
+        .expect("put");
+
+    // Robot b loses sample 400 on the wire (a corrupted frame): a sequence gap.
+    let gap_at = 400u64;
+    let link = |seed, faults: &str| LinkSpec::Simulated {
+        params: Box::new(short_trial()),
+        seed,
+        faults: FaultPlan::parse(faults).expect("faults"),
+        rate: 25.0,
+    };
+    let (ra, rb) = tokio::join!(
+        edge::run(
+            EdgeConfig::new(a.clone(), link(1, "")),
+            &edge_a,
+            Arc::new(AtomicBool::new(false))
+        ),
+        edge::run(
+            EdgeConfig::new(b.clone(), link(2, &format!("{gap_at}:corrupt"))),
+            &edge_b,
+            Arc::new(AtomicBool::new(false))
+        ),
+    );
+    let (ra, rb) = (ra.expect("edge a"), rb.expect("edge b"));
+    assert_eq!(rb.acq.gaps, 1, "the corrupted frame is one gap");
+    let expect_a = ra.acq.samples;
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            est_a.items.lock().expect("lock").last().map(|e| e.seq) >= Some(expect_a - 1)
+                && pres_b.len() as u64 == rb.acq.samples
+        })
+        .await,
+        "estimates for robot a up to its last sample"
+    );
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let report = stop_service(&flag, task, "estimator").await;
+    let (ea, eb) = (est_a.take(), est_b.take());
+    assert!(
+        !ea.is_empty() && !eb.is_empty(),
+        "both robots: {} and {}",
+        ea.len(),
+        eb.len()
+    );
+    assert_eq!(report.robots, 2);
+    assert!(ea.iter().chain(&eb).all(|e| e.model_id == model_id));
+    for e in ea.iter().chain(&eb) {
+        for p in [&e.fused, &e.single] {
+            assert!((p.speed_probs.iter().sum::<f32>() - 1.0).abs() < 1e-3);
+            assert!((p.direction_probs.iter().sum::<f32>() - 1.0).abs() < 1e-3);
+            assert!(p.x_norm.abs() <= 1.0 && (p.x_mm - p.x_norm * 120.0).abs() < 0.5);
+        }
+    }
+    // One estimate per debiased sample once the window is full, in order, none lost.
+    let pb = pres_b.take();
+    let seq_of_ready: Vec<u64> = pb
+        .iter()
+        .filter(|p| p.baseline_ready)
+        .map(|p| p.seq)
+        .collect();
+    assert!(
+        ea.windows(2).all(|w| w[1].seq == w[0].seq + 1),
+        "robot a: consecutive"
+    );
+    // Robot b: the window restarts after the gap, so the sl − 1 sequence numbers after it have
+    // no estimate, and everything else has exactly one.
+    let gap_seq = pb
+        .windows(2)
+        .find(|w| w[1].seq != w[0].seq + 1)
+        .map(|w| w[1].seq)
+        .expect("robot b's stream has a gap");
+    let eb_seqs: Vec<u64> = eb.iter().map(|e| e.seq).collect();
+    assert!(
+        !eb_seqs
+            .iter()
+            .any(|&s| s >= gap_seq && s < gap_seq + sl - 1),
+        "no estimate mixes samples across the gap"
+    );
+    assert!(
+        eb_seqs.contains(&(gap_seq + sl - 1)),
+        "the window refilled after the gap"
+    );
+    let first_ready = seq_of_ready[0];
+    let expected_b = seq_of_ready
+        .iter()
+        .filter(|&&s| s >= first_ready + sl - 1 && !(s >= gap_seq && s < gap_seq + sl - 1))
+        .count();
+    assert_eq!(
+        eb.len(),
+        expected_b,
+        "every full window of robot b estimated once"
+    );
+    assert!(report.counters.gaps >= 1);
+    assert_eq!(report.counters.malformed, 1, "{:?}", report.counters);
+    assert!(eb.iter().all(|e| e.latency_us < 5_000_000));
+}
