@@ -156,8 +156,9 @@ impl Monitor {
                     RobotTopic::Estimate => match decode_with_encoding::<Estimate>(&enc, &bytes) {
                         Ok(e) => {
                             r.estimates += 1;
-                            // Scored during passes, against the laser and the trial's truth.
-                            if let (Some(v), Some(d)) = (r.speed_mm_min, r.direction) {
+                            // Scored during passes inside the effective range (|x| ≤ 120 mm,
+                            // where the estimator's labels live), against the laser and the trial.
+                            if let (Some(v), Some(d), true) = (r.speed_mm_min, r.direction, r.x_mm.abs() <= 120.0) {
                                 let truth_speed = e
                                     .speed_classes_mm_min
                                     .iter()
@@ -277,7 +278,7 @@ impl Monitor {
         for (name, r) in &view.robots {
             if r.estimates > 0 {
                 println!(
-                    "{name}: {} estimates; scored during passes ({} of them): fused {} | single window {}",
+                    "{name}: {} estimates; scored during passes within ±120 mm ({} of them): fused {} | single window {}",
                     r.estimates,
                     r.fused.n,
                     r.fused.text(),

@@ -11,7 +11,7 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor};
 use wakeline_estimator::dataset::Label;
-use wakeline_estimator::model::{losses, predict, ModelConfig, WakeNet};
+use wakeline_estimator::model::{losses, predict, to_vec, ModelConfig, WakeNet};
 use wakeline_estimator::train::targets;
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
@@ -45,10 +45,10 @@ fn main() {
         let t0 = Instant::now();
         let out = model.forward(x);
         let l = losses(&out, &t, [1.0, 1.0, 1.0]);
+        // Read the loss back as the training loop does (flex is eager: this is the sync point).
+        let _ = to_vec(l.total.clone().detach());
         let grads = GradientsParams::from_grads(l.total.backward(), &model);
         model = optim.step(1e-4, model, grads);
-        // Force completion (flex is eager, but read one value back to be sure).
-        let _ = model.valid();
         if k >= 10 {
             step_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }

@@ -54,7 +54,9 @@ struct RobotState {
 struct Ready {
     robot: String,
     seq: u64,
-    host_time_ns: u64,
+    /// The board's clock, s: the fuser's time base (independent of transport delay and of a
+    /// simulation running faster than real time).
+    device_s: f64,
     received: Instant,
     input_offset: usize,
 }
@@ -161,7 +163,7 @@ impl Engine {
                 ready.push(Ready {
                     robot: robot.as_str().to_owned(),
                     seq: s.seq,
-                    host_time_ns: s.host_time_ns,
+                    device_s: s.device_time_us as f64 * 1e-6,
                     received: d.received,
                     input_offset: off,
                 });
@@ -185,7 +187,7 @@ impl Engine {
                 continue;
             };
             let before = st.fuser.restarts;
-            let fused = st.fuser.update(r.host_time_ns as f64 * 1e-9, p);
+            let fused = st.fuser.update(r.device_s, p);
             self.counters.turnarounds += st.fuser.restarts - before;
             self.counters.estimates += 1;
             out.push((
