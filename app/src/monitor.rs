@@ -158,7 +158,9 @@ impl Monitor {
                             r.estimates += 1;
                             // Scored during passes inside the effective range (|x| ≤ 120 mm,
                             // where the estimator's labels live), against the laser and the trial.
-                            if let (Some(v), Some(d), true) = (r.speed_mm_min, r.direction, r.x_mm.abs() <= 120.0) {
+                            if let (Some(v), Some(d), true) =
+                                (r.speed_mm_min, r.direction, r.x_mm.abs() <= 120.0)
+                            {
                                 let truth_speed = e
                                     .speed_classes_mm_min
                                     .iter()

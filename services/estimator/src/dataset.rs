@@ -380,8 +380,7 @@ impl Dataset {
                         trips[n_test..n_test + n_val].iter().copied().collect();
                     role.push((test, val));
                 }
-                let mut split = Split::default();
-                let pick = |w: &WindowRef| {
+                Ok(self.split_by_role(stride, eval_stride, |w| {
                     let rt = self.label(*w).round_trip();
                     let (test, val) = &role[w.series as usize];
                     if test.contains(&rt) {
@@ -391,20 +390,7 @@ impl Dataset {
                     } else {
                         0
                     }
-                };
-                split.train = self
-                    .windows(stride)
-                    .into_iter()
-                    .filter(|w| pick(w) == 0)
-                    .collect();
-                for w in self.windows(eval_stride) {
-                    match pick(&w) {
-                        2 => split.test.push(w),
-                        1 => split.val.push(w),
-                        _ => {}
-                    }
-                }
-                Ok(split)
+                }))
             }
             SplitKind::Trial => {
                 let mut groups: std::collections::BTreeMap<(u32, u32), Vec<u32>> =
@@ -438,20 +424,7 @@ impl Dataset {
                         };
                     }
                 }
-                let mut split = Split::default();
-                split.train = self
-                    .windows(stride)
-                    .into_iter()
-                    .filter(|w| role[w.series as usize] == 0)
-                    .collect();
-                for w in self.windows(eval_stride) {
-                    match role[w.series as usize] {
-                        2 => split.test.push(w),
-                        1 => split.val.push(w),
-                        _ => {}
-                    }
-                }
-                Ok(split)
+                Ok(self.split_by_role(stride, eval_stride, |w| role[w.series as usize]))
             }
             SplitKind::Random => {
                 // The paper's split of windows: 10 % test, 10 % validation (a ninth of the
@@ -481,6 +454,31 @@ impl Dataset {
                 })
             }
         }
+    }
+
+    /// Training windows at `stride` whose role is 0; validation (1) and test (2) at `eval_stride`.
+    fn split_by_role(
+        &self,
+        stride: usize,
+        eval_stride: usize,
+        role: impl Fn(&WindowRef) -> u8,
+    ) -> Split {
+        let mut split = Split {
+            train: self
+                .windows(stride)
+                .into_iter()
+                .filter(|w| role(w) == 0)
+                .collect(),
+            ..Split::default()
+        };
+        for w in self.windows(eval_stride) {
+            match role(&w) {
+                2 => split.test.push(w),
+                1 => split.val.push(w),
+                _ => {}
+            }
+        }
+        split
     }
 
     /// Per-channel mean and standard deviation over the samples the training windows cover.
@@ -629,6 +627,22 @@ mod tests {
         let mut x = Vec::new();
         d.inputs(&split.train[..2], &norm, &mut x);
         assert_eq!(x.len(), 2 * 3 * 64);
+    }
+
+    #[test]
+    fn trial_split_holds_out_whole_trials() {
+        let trials: Vec<Trial> = (0..4).map(|k| short_trial(800.0, 1, 30 + k)).collect();
+        let d = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+        let split = d.split(SplitKind::Trial, 4, 2, 1).expect("split");
+        let series = |ws: &[WindowRef]| -> BTreeSet<u32> { ws.iter().map(|w| w.series).collect() };
+        let (tr, va, te) = (series(&split.train), series(&split.val), series(&split.test));
+        assert_eq!((tr.len(), va.len(), te.len()), (2, 1, 1));
+        assert!(tr.is_disjoint(&va) && tr.is_disjoint(&te) && va.is_disjoint(&te));
+        let e = Dataset::new(&trials[..2], paper_labels(), 64)
+            .expect("dataset")
+            .split(SplitKind::Trial, 4, 2, 1)
+            .expect_err("two trials per configuration are too few");
+        assert!(e.to_string().contains("has 2"), "{e}");
     }
 
     #[test]

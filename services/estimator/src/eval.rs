@@ -2,7 +2,7 @@
 //! replay the held-out stretches of each trial window by window (every sample, as the live
 //! service sees them), with the fuser starting cold at the beginning of each stretch.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashSet};
 
 use serde::{Deserialize, Serialize};
 
@@ -43,7 +43,7 @@ pub fn evaluate_fused(
         r.0 = r.0.min(e);
         r.1 = r.1.max(e);
     }
-    let wanted: HashMap<WindowRef, ()> = scored.iter().map(|w| (*w, ())).collect();
+    let wanted: HashSet<WindowRef> = scored.iter().copied().collect();
     let (mut single, mut fused) = (Vec::new(), Vec::new());
     let mut restarts = 0;
     for (&(si, _), &(a, b)) in &stretches {
@@ -70,7 +70,7 @@ pub fn evaluate_fused(
             prev = Some(w.end);
             let t = s.host_ns[w.end as usize] as f64 * 1e-9;
             let f = fuser.update(t, p);
-            if wanted.contains_key(w) {
+            if wanted.contains(w) {
                 let label: Label = ds.label(*w);
                 single.push((
                     Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs),

@@ -94,7 +94,6 @@ pub async fn run(
     session: &zenoh::Session,
     shutdown: Arc<AtomicBool>,
 ) -> Result<EstimatorReport> {
-    model.check_input(model.header.channels as usize)?;
     let token = session
         .liveliness()
         .declare_token(cfg.node.alive("estimator")?)

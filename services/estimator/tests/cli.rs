@@ -21,17 +21,30 @@ fn estimator(args: &[&str]) -> (i32, String) {
         std::thread::sleep(Duration::from_millis(20));
     }
     let out = child.wait_with_output().expect("output");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
 fn a_missing_or_foreign_model_file_is_one_clear_line() {
-    let (code, err) = estimator(&["run", "--model", "/nonexistent/m.wlm", "--no-multicast-scouting"]);
+    let (code, err) = estimator(&[
+        "run",
+        "--model",
+        "/nonexistent/m.wlm",
+        "--no-multicast-scouting",
+    ]);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("/nonexistent/m.wlm"), "{err}");
     let junk = std::env::temp_dir().join(format!("wakeline-junk-{}.wlm", std::process::id()));
     std::fs::write(&junk, b"this is not a model").expect("write");
-    let (code, err) = estimator(&["run", "--model", junk.to_str().expect("utf8"), "--no-multicast-scouting"]);
+    let (code, err) = estimator(&[
+        "run",
+        "--model",
+        junk.to_str().expect("utf8"),
+        "--no-multicast-scouting",
+    ]);
     let _ = std::fs::remove_file(&junk);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("not a wakeline model"), "{err}");
@@ -43,9 +56,20 @@ fn bad_training_flags_are_refused() {
     let (code, err) = estimator(&["train", "--lambda", "1,2", "--repetitions", "1"]);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("--lambda takes 3 weights"), "{err}");
-    let (code, err) = estimator(&["train", "--speeds", "650", "--repetitions", "1", "--y", "250"]);
+    let (code, err) = estimator(&[
+        "train",
+        "--speeds",
+        "650",
+        "--repetitions",
+        "1",
+        "--y",
+        "250",
+    ]);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("650 mm/min is none of the label classes"), "{err}");
+    assert!(
+        err.contains("650 mm/min is none of the label classes"),
+        "{err}"
+    );
     let (code, err) = estimator(&["run", "--device", "tpu", "--no-multicast-scouting"]);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("unknown device"), "{err}");

@@ -109,7 +109,9 @@ impl DeviceArgs {
         match self.device.as_str() {
             "cpu" => Ok(cpu()),
             #[cfg(feature = "wgpu")]
-            "wgpu" => Ok(burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            "wgpu" => Ok(burn::tensor::Device::wgpu(
+                burn::tensor::DeviceKind::DefaultDevice,
+            )),
             #[cfg(not(feature = "wgpu"))]
             "wgpu" => bail!("this build has no GPU backend: rebuild with `--features wgpu`"),
             other => bail!("unknown device {other:?} (cpu or wgpu)"),
