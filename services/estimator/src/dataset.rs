@@ -635,7 +635,11 @@ mod tests {
         let d = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
         let split = d.split(SplitKind::Trial, 4, 2, 1).expect("split");
         let series = |ws: &[WindowRef]| -> BTreeSet<u32> { ws.iter().map(|w| w.series).collect() };
-        let (tr, va, te) = (series(&split.train), series(&split.val), series(&split.test));
+        let (tr, va, te) = (
+            series(&split.train),
+            series(&split.val),
+            series(&split.test),
+        );
         assert_eq!((tr.len(), va.len(), te.len()), (2, 1, 1));
         assert!(tr.is_disjoint(&va) && tr.is_disjoint(&te) && va.is_disjoint(&te));
         let e = Dataset::new(&trials[..2], paper_labels(), 64)

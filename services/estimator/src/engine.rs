@@ -11,7 +11,7 @@ use wakeline_schema::{codec, keys, DecodeError, Estimate, PressureSample, RobotI
 use crate::dataset::window_into;
 use crate::fusion::{single_state, Fuser, FusionConfig};
 use crate::model::predict;
-use crate::modelfile::LoadedModel;
+use crate::modelfile::{LoadedModel, ModelFileError};
 
 /// One delivery from zenoh.
 #[derive(Debug, Clone)]
@@ -39,12 +39,19 @@ pub struct EngineCounters {
     pub estimates: u64,
     pub batches: u64,
     pub turnarounds: u64,
+    /// Models swapped in while running, and models refused.
+    pub models_loaded: u64,
+    pub models_refused: u64,
 }
+
+/// Samples kept per robot beyond the window, so a model with a longer window can be swapped in
+/// without waiting.
+pub const HISTORY: usize = 256;
 
 #[derive(Debug)]
 struct RobotState {
     id: RobotId,
-    /// The last `sl` samples, interleaved `sl × channels`.
+    /// The last `max(sl, HISTORY)` samples, interleaved `n × channels`; the window is the last sl.
     window: Vec<f32>,
     last: Option<(u64, u32)>,
     fuser: Fuser,
@@ -91,6 +98,23 @@ impl Engine {
         self.robots.len()
     }
 
+    /// Replaces the model between two batches: no sample is dropped (each robot's buffered
+    /// samples are kept; a longer window fills from them and the next samples). Refused, with
+    /// the reason, if the new model takes another number of pressure channels. A new label
+    /// specification restarts the fusers (the classes changed).
+    pub fn swap(&mut self, model: LoadedModel) -> Result<(), ModelFileError> {
+        model.check_input(self.model.cfg().channels)?;
+        if model.header.labels != self.model.header.labels {
+            for st in self.robots.values_mut() {
+                st.fuser = Fuser::new(self.fusion.clone(), &model.header.labels, model.cfg().sl);
+            }
+        }
+        tracing::info!(from = %self.model.id(), to = %model.id(), sl = model.cfg().sl, "model swapped");
+        self.model = model;
+        self.counters.models_loaded += 1;
+        Ok(())
+    }
+
     /// Decodes and windows a batch of deliveries, runs one inference over every ready window
     /// and returns the estimates (robot, estimate) in arrival order.
     pub fn process(&mut self, batch: &[Delivery]) -> Vec<(RobotId, Estimate)> {
@@ -129,7 +153,7 @@ impl Engine {
                 .entry(robot.as_str().to_owned())
                 .or_insert_with(|| RobotState {
                     id: robot.clone(),
-                    window: Vec::with_capacity(sl * c),
+                    window: Vec::with_capacity(sl.max(HISTORY) * c + c),
                     last: None,
                     fuser: Fuser::new(fusion.clone(), labels, sl),
                 });
@@ -152,14 +176,17 @@ impl Engine {
                 st.window.clear();
                 continue;
             }
-            if st.window.len() == sl * c {
-                st.window.drain(..c);
-            }
             st.window.extend(s.sensors.iter().map(|r| r.debiased_pa));
-            if st.window.len() == sl * c {
+            let keep = sl.max(HISTORY) * c;
+            if st.window.len() > keep {
+                let excess = st.window.len() - keep;
+                st.window.drain(..excess);
+            }
+            if st.window.len() >= sl * c {
                 let off = self.inputs.len();
                 self.inputs.resize(off + sl * c, 0.0);
-                window_into(&st.window, c, &self.model.norm, &mut self.inputs[off..]);
+                let w = &st.window[st.window.len() - sl * c..];
+                window_into(w, c, &self.model.norm, &mut self.inputs[off..]);
                 ready.push(Ready {
                     robot: robot.as_str().to_owned(),
                     seq: s.seq,
@@ -286,6 +313,50 @@ mod tests {
         // A new epoch is a gap too, even with the next sequence number.
         assert!(e.process(&[sample("alpha", 82, 1)]).is_empty());
         assert_eq!(e.counters.gaps, 2);
+    }
+
+    #[test]
+    fn a_swap_keeps_every_sample_and_refuses_other_channels() {
+        let mut e = engine(32);
+        let out = e.process(&(0..40).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
+        assert_eq!(out.len(), 9);
+        let old = out[0].1.model_id.clone();
+        // A longer window: the 40 buffered samples are kept, so it is full after 24 more.
+        let dev = Device::flex();
+        let longer = {
+            let other = engine(64);
+            let rec = crate::modelfile::pack(
+                &other.model.net,
+                "longer",
+                &paper_labels(),
+                &other.model.norm,
+                &other.model.meta,
+            )
+            .expect("packs");
+            load(rec, &dev).expect("loads")
+        };
+        e.swap(longer).expect("compatible");
+        let out = e.process(&(40..70).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
+        assert_eq!(
+            out.first().map(|o| o.1.seq),
+            Some(63),
+            "full at sample 63: nothing was lost"
+        );
+        assert_eq!(out.len(), 7);
+        assert!(out
+            .iter()
+            .all(|o| o.1.model_id != old && o.1.model_id.starts_with("longer-")));
+        // Four channels: refused with the reason, the running model stays.
+        let mut four = engine(32).model;
+        four.header.channels = 4;
+        let err = e.swap(four).expect_err("4 channels");
+        assert!(
+            err.to_string()
+                .contains("it takes 4 pressure channels, the data has 3"),
+            "{err}"
+        );
+        assert_eq!(e.counters.models_loaded, 1);
+        assert!(e.model().id().starts_with("longer-"));
     }
 
     #[test]

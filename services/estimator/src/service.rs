@@ -10,13 +10,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
-use wakeline_schema::{encode, keys, Counter, Estimate, RobotId, ServiceStatus};
+use wakeline_schema::{
+    decode_with_encoding, encode, keys, Counter, Estimate, ModelRecord, RobotId, ServiceStatus,
+};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use crate::engine::{Delivery, Engine, EngineCounters};
 use crate::fusion::FusionConfig;
-use crate::modelfile::LoadedModel;
+use crate::modelfile::{self, LoadedModel};
 
 #[derive(Debug, Clone)]
 pub struct EstimatorConfig {
@@ -29,6 +31,8 @@ pub struct EstimatorConfig {
     pub max_batch: usize,
     pub queue: usize,
     pub status_interval: Duration,
+    /// Swap in every model published on `wakeline/models/<name>` (None: keep the model).
+    pub follow: Option<String>,
 }
 
 impl EstimatorConfig {
@@ -40,6 +44,7 @@ impl EstimatorConfig {
             max_batch: 256,
             queue: 65_536,
             status_interval: Duration::from_secs(1),
+            follow: None,
         }
     }
 }
@@ -81,6 +86,8 @@ fn status(
             c("duplicates", k.duplicates),
             c("gaps", k.gaps),
             c("turnarounds", k.turnarounds),
+            c("models_loaded", k.models_loaded),
+            c("models_refused", k.models_refused),
             c("publish_errors", publish_errors),
         ],
     }
@@ -114,12 +121,40 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", cfg.key))?;
+    // New models arrive as records on wakeline/models/<name>; the worker swaps between batches.
+    let (model_tx, model_rx) = std::sync::mpsc::channel::<ModelRecord>();
+    let _model_sub = match &cfg.follow {
+        Some(name) => {
+            let key = keys::model(name)?;
+            let sub = session
+                .declare_subscriber(key.clone())
+                .callback(move |s| {
+                    match decode_with_encoding::<ModelRecord>(
+                        &s.encoding().to_string(),
+                        &s.payload().to_bytes(),
+                    ) {
+                        Ok(r) => {
+                            let _ = model_tx.send(r);
+                        }
+                        Err(e) => {
+                            tracing::warn!(error = %e, "ignoring a model that does not decode")
+                        }
+                    }
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+            tracing::info!(key, "following published models");
+            Some(sub)
+        }
+        None => None,
+    };
     tracing::info!(key = %cfg.key, model = %model.id(), sl = model.cfg().sl, "estimator running");
     let session = session.clone();
-    let report =
-        tokio::task::spawn_blocking(move || worker(cfg, model, device, session, rx, shutdown))
-            .await
-            .context("estimator thread failed")??;
+    let report = tokio::task::spawn_blocking(move || {
+        worker(cfg, model, device, session, rx, model_rx, shutdown)
+    })
+    .await
+    .context("estimator thread failed")??;
     drop(token);
     Ok(report)
 }
@@ -130,6 +165,7 @@ fn worker(
     device: Device,
     session: zenoh::Session,
     rx: Receiver<Delivery>,
+    models: Receiver<ModelRecord>,
     shutdown: Arc<AtomicBool>,
 ) -> Result<EstimatorReport> {
     let started = Instant::now();
@@ -139,11 +175,18 @@ fn worker(
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring status publisher: {e}"))?;
     let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
-    let mut engine = Engine::new(model, cfg.fusion.clone(), device);
+    let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone());
     let mut publish_errors = 0u64;
     let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
     while !shutdown.load(Ordering::Relaxed) {
+        while let Ok(rec) = models.try_recv() {
+            let name = rec.header.model_id.clone();
+            if let Err(e) = modelfile::load(rec, &device).and_then(|m| engine.swap(m)) {
+                engine.counters.models_refused += 1;
+                tracing::error!(model = %name, error = %e, keeping = %engine.model().id(), "refused a published model");
+            }
+        }
         batch.clear();
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok(d) => batch.push(d),

@@ -46,6 +46,12 @@ enum Cmd {
         /// Most samples per inference batch.
         #[arg(long, default_value_t = 256)]
         max_batch: usize,
+        /// Swap in models published on wakeline/models/NAME (default: the loaded model's name).
+        #[arg(long)]
+        follow: Option<String>,
+        /// Keep the loaded model; ignore published ones.
+        #[arg(long, conflicts_with = "follow")]
+        no_follow: bool,
         #[command(flatten)]
         device: DeviceArgs,
         #[command(flatten)]
@@ -242,6 +248,8 @@ fn main() {
                 node,
                 key,
                 max_batch,
+                follow,
+                no_follow,
                 device,
                 zenoh,
             } => {
@@ -250,6 +258,11 @@ fn main() {
                 let mut cfg = EstimatorConfig::new(RobotId::new(&node).context("--node")?);
                 cfg.key = key;
                 cfg.max_batch = max_batch.max(1);
+                cfg.follow = if no_follow {
+                    None
+                } else {
+                    Some(follow.unwrap_or_else(|| model.header.name.clone()))
+                };
                 let session = zenoh.open().await?;
                 let shutdown = wakeline_common::shutdown_flag();
                 let report = service::run(cfg, model, device, &session, shutdown).await?;

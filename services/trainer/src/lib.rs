@@ -1,0 +1,5 @@
+//! The training host: population optimisers (WOA, GA, PSO) for task weights, trials pulled from a
+//! storage node over zenoh, and trained models published to `wakeline/models/<name>`.
+
+pub mod optim;
+pub mod remote;

@@ -1,0 +1,175 @@
+//! Remote training end to end over loopback zenoh: trials recorded by the storage service are
+//! pulled by the trainer (no shared filesystem), a model is trained and published on
+//! wakeline/models/<name>, and a running estimator swaps to it without dropping a sample; an
+//! incompatible model is refused and the running one kept.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use wakeline_edge::link::LinkSpec;
+use wakeline_edge::service::{self as edge, EdgeConfig};
+use wakeline_estimator::dataset::{paper_labels, Dataset};
+use wakeline_estimator::model::ModelConfig;
+use wakeline_estimator::modelfile;
+use wakeline_estimator::service::{self as estimator, EstimatorConfig};
+use wakeline_estimator::train::{cpu, train, TrainConfig};
+use wakeline_schema::{Estimate, RobotId};
+use wakeline_storage::service::{self as storage, StorageConfig};
+use wakeline_testbed::{FaultPlan, TestbedParams};
+use wakeline_tests::{connector, listener, port, stop_service, wait_until, Collector};
+use wakeline_trainer::remote;
+
+fn trial(speed: f64, reps: u32) -> TestbedParams {
+    let mut p = TestbedParams::default();
+    p.trial.repetitions = reps;
+    p.trial.still_water_s = 2.0;
+    p.trial.spinup_s = 1.0;
+    p.trial.speed_mm_min = speed;
+    p
+}
+
+fn link(p: TestbedParams, seed: u64, rate: f64) -> LinkSpec {
+    LinkSpec::Simulated {
+        params: Box::new(p),
+        seed,
+        faults: FaultPlan::default(),
+        rate,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
+    let port = port(10);
+    let hub = listener(port).await;
+    let edge_s = connector(port).await;
+    let est_s = connector(port).await;
+    let trainer_s = connector(port).await;
+    let dir = std::env::temp_dir().join(format!("wakeline-remote-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Storage records two trials of robot "tr".
+    let mut scfg = StorageConfig::new(dir.clone());
+    scfg.node = "remote".into();
+    let (s_flag, s_task) = {
+        let (s, f) = (hub.clone(), Arc::new(AtomicBool::new(false)));
+        let f2 = f.clone();
+        (
+            f,
+            tokio::spawn(async move { storage::run(scfg, &s, f2).await }),
+        )
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let tr = RobotId::new("tr").expect("id");
+    for (speed, seed) in [(800.0, 3), (400.0, 4)] {
+        edge::run(
+            EdgeConfig::new(tr.clone(), link(trial(speed, 3), seed, 150.0)),
+            &edge_s,
+            Arc::new(AtomicBool::new(false)),
+        )
+        .await
+        .expect("edge ran");
+    }
+    let listed = wait_until(Duration::from_secs(10), || {
+        std::fs::read_dir(dir.join("tr"))
+            .map(|d| {
+                d.filter_map(Result::ok)
+                    .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+                    .count()
+                    >= 2
+            })
+            .unwrap_or(false)
+    })
+    .await;
+    assert!(listed, "two trial files written");
+
+    // The estimator runs the shipped model and follows wakeline/models/remote-test.
+    let shipped = modelfile::shipped(&cpu()).expect("shipped");
+    let shipped_id = shipped.id().to_owned();
+    let e_flag = Arc::new(AtomicBool::new(false));
+    let e_task = {
+        let (s, f) = (est_s.clone(), e_flag.clone());
+        let mut cfg = EstimatorConfig::new(RobotId::new("est-remote").expect("id"));
+        cfg.follow = Some("remote-test".into());
+        tokio::spawn(async move { estimator::run(cfg, shipped, cpu(), &s, f).await })
+    };
+    let live = RobotId::new("live").expect("id");
+    let estimates = Collector::<Estimate>::new(&trainer_s, &live.estimate()).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    // While robot "live" streams, the trainer pulls the trials, trains and publishes.
+    let live_run = edge::run(
+        EdgeConfig::new(live.clone(), link(trial(800.0, 1), 5, 8.0)),
+        &edge_s,
+        Arc::new(AtomicBool::new(false)),
+    );
+    let training = async {
+        let trials = remote::fetch_trials(&trainer_s, "remote", Some("tr"))
+            .await
+            .expect("trials from storage");
+        assert_eq!(trials.len(), 2);
+        let ds = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+        let mut cfg = ModelConfig::reference(3, 64, 5, 2);
+        (cfg.conv, cfg.hidden, cfg.trunk) = (vec![8, 16], 16, 16);
+        let tc = TrainConfig {
+            lr: 3e-3,
+            max_epochs: 1,
+            stride: 8,
+            eval_stride: 8,
+            max_windows_per_epoch: Some(512),
+            ..TrainConfig::default()
+        };
+        let trained = train(&ds, &cfg, &tc, &mut |_| {}).expect("trains");
+        let rec = modelfile::record(&trained, "remote-test", &ds.spec, "test").expect("record");
+        // First one that cannot run on this data (a 4-channel header), then the real one.
+        let mut bad = rec.clone();
+        bad.header.channels = 4;
+        remote::publish_model(&trainer_s, &bad)
+            .await
+            .expect("publish");
+        remote::publish_model(&trainer_s, &rec)
+            .await
+            .expect("publish");
+        rec.header.model_id
+    };
+    let (live_report, new_id) = tokio::join!(live_run, training);
+    let live_report = live_report.expect("live edge");
+    assert!(
+        wait_until(Duration::from_secs(10), || estimates
+            .items
+            .lock()
+            .expect("lock")
+            .last()
+            .map(|e| e.seq)
+            == Some(live_report.acq.samples - 1))
+        .await,
+        "estimates up to the last sample"
+    );
+    let report = stop_service(&e_flag, e_task, "estimator").await;
+    stop_service(&s_flag, s_task, "storage").await;
+    let est = estimates.take();
+    let before = est.iter().filter(|e| e.model_id == shipped_id).count();
+    let after = est.iter().filter(|e| e.model_id == new_id).count();
+    eprintln!(
+        "estimates: {before} with the shipped model, {after} with the new one; report {:?}",
+        report.counters
+    );
+    assert!(
+        before > 0 && after > 0,
+        "swapped mid-stream: {before} before, {after} after"
+    );
+    assert!(
+        est.windows(2).all(|w| w[1].seq == w[0].seq + 1),
+        "no sample dropped across the swap"
+    );
+    assert!(est
+        .windows(2)
+        .all(|w| !(w[0].model_id == new_id && w[1].model_id == shipped_id)));
+    assert_eq!(report.counters.models_loaded, 1);
+    assert_eq!(
+        report.counters.models_refused, 1,
+        "the 4-channel model is refused"
+    );
+    assert_eq!(report.counters.gaps, 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
