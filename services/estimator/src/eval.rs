@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::{Dataset, Label, Norm, SplitKind, WindowRef};
 use crate::fusion::{Fuser, FusionConfig};
 use crate::metrics::{Metrics, Scored};
-use crate::model::{ModelConfig, WakeNet};
+use crate::model::{ModelConfig, Net};
 use crate::train::predict_windows;
 
 /// Samples replayed before the first scored window of a stretch (the fuser warms up on them).
@@ -22,8 +22,8 @@ pub struct Evaluation {
     pub restarts: u64,
 }
 
-pub fn evaluate_fused(
-    model: &WakeNet,
+pub fn evaluate_fused<N: Net>(
+    model: &N,
     ds: &Dataset,
     norm: &Norm,
     cfg: &ModelConfig,

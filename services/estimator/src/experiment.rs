@@ -8,7 +8,7 @@ use crate::dataset::{paper_labels, Dataset, SplitKind};
 use crate::eval::{evaluate_fused, Evaluation};
 use crate::fusion::FusionConfig;
 use crate::metrics::Metrics;
-use crate::model::ModelConfig;
+use crate::model::{ModelConfig, Net};
 use crate::train::{train, EpochLog, TrainConfig, TrainError, Trained};
 use crate::trial::{grid_params, Trial, TrialError};
 
@@ -129,15 +129,15 @@ pub enum RunError {
 }
 
 /// Trains on a dataset and scores the test split, single-window and fused.
-pub fn train_and_score(
+pub fn train_and_score<N: Net>(
     label: &str,
     ds: &Dataset,
     model_cfg: &ModelConfig,
     tc: &TrainConfig,
     fusion: &FusionConfig,
     progress: &mut dyn FnMut(&EpochLog),
-) -> Result<(Trained, RunResult), RunError> {
-    let trained = train(ds, model_cfg, tc, progress)?;
+) -> Result<(Trained<N>, RunResult), RunError> {
+    let trained = train::<N>(ds, model_cfg, tc, progress)?;
     let test = evaluate_fused(
         &trained.model,
         ds,
@@ -178,7 +178,11 @@ pub fn paper_case(
 }
 
 /// Scores a trained model on every labelled window (stride 2) of other trials.
-pub fn score_fresh(trained: &Trained, fresh: &Dataset, fusion: &FusionConfig) -> Evaluation {
+pub fn score_fresh<N: Net>(
+    trained: &Trained<N>,
+    fresh: &Dataset,
+    fusion: &FusionConfig,
+) -> Evaluation {
     let windows = fresh.windows(2);
     evaluate_fused(
         &trained.model,

@@ -2,6 +2,7 @@
 //! multi-output network in burn, training and metrics, the model file, temporal fusion, and the
 //! online estimation service.
 
+pub mod baselines;
 pub mod dataset;
 pub mod engine;
 pub mod eval;

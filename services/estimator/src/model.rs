@@ -92,7 +92,16 @@ pub struct ConvBlock {
 }
 
 impl ConvBlock {
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    pub fn new(c_in: usize, c_out: usize, kernel: usize, device: &Device) -> Self {
+        Self {
+            conv: Conv1dConfig::new(c_in, c_out, kernel)
+                .with_padding(PaddingConfig1d::Same)
+                .init(device),
+            bn: BatchNormConfig::new(c_out).init(device),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = relu(self.bn.forward(self.conv.forward(x)));
         let [b, c, l] = x.dims();
         // MaxPool1d(2) as reshape + max: same values, ≈ 10× faster on flex.
@@ -209,6 +218,33 @@ pub struct WakeNet {
     head_dir: Linear,
 }
 
+/// A network with the three heads: the paper's CNN-BiLSTM (`WakeNet`) and the baselines
+/// (`crate::baselines`) train and score through the same code.
+pub trait Net: Module + std::fmt::Debug + Sized {
+    fn build(cfg: &ModelConfig, device: &Device) -> Self;
+    /// `x`: normalised pressure `[b, channels, sl]`.
+    fn forward(&self, x: Tensor<3>) -> Output;
+}
+
+impl Net for WakeNet {
+    fn build(cfg: &ModelConfig, device: &Device) -> Self {
+        Self::new(cfg, device)
+    }
+    fn forward(&self, x: Tensor<3>) -> Output {
+        WakeNet::forward(self, x)
+    }
+}
+
+/// The three heads on a trunk output `[b, trunk]`.
+pub fn heads(z: Tensor<2>, head_x: &Linear, head_speed: &Linear, head_dir: &Linear) -> Output {
+    let [b, _] = z.dims();
+    Output {
+        x: head_x.forward(z.clone()).tanh().reshape([b]),
+        speed: head_speed.forward(z.clone()),
+        direction: head_dir.forward(z),
+    }
+}
+
 impl WakeNet {
     pub fn new(cfg: &ModelConfig, device: &Device) -> Self {
         let mut blocks = Vec::with_capacity(cfg.conv.len());
@@ -241,12 +277,7 @@ impl WakeNet {
         }
         let z = self.lstm.forward(x);
         let z = relu(self.trunk.forward(self.dropout.forward(z)));
-        let [b, _] = z.dims();
-        Output {
-            x: self.head_x.forward(z.clone()).tanh().reshape([b]),
-            speed: self.head_speed.forward(z.clone()),
-            direction: self.head_dir.forward(z),
-        }
+        heads(z, &self.head_x, &self.head_speed, &self.head_dir)
     }
 }
 
@@ -326,8 +357,8 @@ pub struct Prediction {
 }
 
 /// Runs the network on `[b, channels, sl]` inputs (row-major) and decodes probabilities.
-pub fn predict(
-    model: &WakeNet,
+pub fn predict<N: Net>(
+    model: &N,
     inputs: &[f32],
     cfg: &ModelConfig,
     device: &Device,

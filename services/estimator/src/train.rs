@@ -4,7 +4,6 @@
 
 use std::time::Instant;
 
-use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -12,7 +11,7 @@ use wakeline_testbed::rng::Rng;
 
 use crate::dataset::{shuffle, Dataset, Label, Norm, Split, SplitKind, WindowRef};
 use crate::metrics::{Metrics, Scored};
-use crate::model::{losses, predict, to_vec, ModelConfig, Prediction, Targets, WakeNet};
+use crate::model::{losses, predict, to_vec, ModelConfig, Net, Prediction, Targets, WakeNet};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -117,8 +116,8 @@ pub fn human_s(s: f64) -> String {
 
 /// A trained model (inference mode) with everything needed to use and describe it.
 #[derive(Debug)]
-pub struct Trained {
-    pub model: WakeNet,
+pub struct Trained<N = WakeNet> {
+    pub model: N,
     pub model_cfg: ModelConfig,
     pub train_cfg: TrainConfig,
     pub norm: Norm,
@@ -135,12 +134,12 @@ pub fn cpu() -> Device {
 }
 
 /// Trains on `ds` and returns the model of the epoch with the best validation fitness.
-pub fn train(
+pub fn train<N: Net>(
     ds: &Dataset,
     model_cfg: &ModelConfig,
     tc: &TrainConfig,
     progress: &mut dyn FnMut(&EpochLog),
-) -> Result<Trained, TrainError> {
+) -> Result<Trained<N>, TrainError> {
     model_cfg.check().map_err(TrainError::Config)?;
     if model_cfg.sl != ds.sl || model_cfg.channels != ds.channels {
         return Err(TrainError::Config(format!(
@@ -159,13 +158,13 @@ pub fn train(
     let t_start = Instant::now();
     let dev = cpu().autodiff();
     dev.seed(tc.seed);
-    let mut model = WakeNet::new(model_cfg, &dev);
+    let mut model = N::build(model_cfg, &dev);
     let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
     let mut rng = Rng::fork(tc.seed, 0x7a11);
     let (ns, nd) = (model_cfg.speed_classes, model_cfg.direction_classes);
     let mut order = split.train.clone();
     let mut inputs = Vec::new();
-    let mut best: Option<(f64, usize, WakeNet, Metrics)> = None;
+    let mut best: Option<(f64, usize, N, Metrics)> = None;
     let mut history = Vec::new();
     let (c, sl) = (ds.channels, ds.sl);
     for epoch in 1..=tc.max_epochs {
@@ -262,8 +261,8 @@ pub fn targets(labels: &[Label], ns: usize, nd: usize, dev: &Device) -> Targets 
 }
 
 /// Predictions for these windows (batches of 256) and their metrics.
-pub fn evaluate(
-    model: &WakeNet,
+pub fn evaluate<N: Net>(
+    model: &N,
     ds: &Dataset,
     norm: &Norm,
     windows: &[WindowRef],
@@ -285,8 +284,8 @@ pub fn evaluate(
 }
 
 /// Predictions for any windows (labelled or not), in batches of 256.
-pub fn predict_windows(
-    model: &WakeNet,
+pub fn predict_windows<N: Net>(
+    model: &N,
     ds: &Dataset,
     norm: &Norm,
     windows: &[WindowRef],
@@ -344,7 +343,8 @@ mod tests {
             ..TrainConfig::default()
         };
         let mut lines = Vec::new();
-        let t = train(&ds, &small_model(), &tc, &mut |l| lines.push(l.line())).expect("trains");
+        let t: Trained =
+            train(&ds, &small_model(), &tc, &mut |l| lines.push(l.line())).expect("trains");
         assert_eq!(lines.len(), 6);
         assert!(lines[0].contains("epoch   1/6"), "{}", lines[0]);
         let first = &t.history[0];
@@ -375,7 +375,7 @@ mod tests {
             test.line()
         );
         // Same seed, same losses.
-        let again = train(
+        let again: Trained = train(
             &ds,
             &small_model(),
             &TrainConfig {

@@ -3,3 +3,5 @@
 
 pub mod optim;
 pub mod remote;
+pub mod svg;
+pub mod weights;

@@ -180,9 +180,9 @@ fn ga(cfg: &OptConfig, eval: &mut dyn Evaluate, rng: &mut Rng) -> OptResult {
                     child[j] = x - 0.5 * d + rng.uniform() * 2.0 * d;
                 }
             }
-            for j in 0..n {
+            for (j, v) in child.iter_mut().enumerate() {
                 if rng.uniform() < 1.0 / n as f64 {
-                    child[j] += sigma * (cfg.upper[j] - cfg.lower[j]) * rng.normal();
+                    *v += sigma * (cfg.upper[j] - cfg.lower[j]) * rng.normal();
                 }
             }
             clip(&mut child, &cfg.lower, &cfg.upper);

@@ -8,13 +8,17 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wakeline_common::ZenohArgs;
 use wakeline_estimator::dataset::{paper_labels, Dataset, SplitKind};
-use wakeline_estimator::experiment::train_and_score;
+use wakeline_estimator::experiment::{paper_case, score_fresh, train_and_score};
 use wakeline_estimator::fusion::FusionConfig;
 use wakeline_estimator::model::ModelConfig;
 use wakeline_estimator::modelfile;
-use wakeline_estimator::train::TrainConfig;
+use wakeline_estimator::train::{human_s, train, TrainConfig};
 use wakeline_trainer::optim::{bench, minimize, Method, OptConfig};
 use wakeline_trainer::remote;
+use wakeline_trainer::weights::{FitnessResult, FitnessSpec, SubprocessEval};
+
+/// A benchmark function of the optimisers.
+type BenchFn = fn(&[f64]) -> f64;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -56,6 +60,81 @@ enum Cmd {
         split: SplitKind,
         #[command(flatten)]
         zenoh: ZenohArgs,
+    },
+    /// One fitness evaluation (used by `weights`, one process per candidate): train with these
+    /// task weights on a reduced budget and print the validation g as JSON.
+    Fitness {
+        #[arg(long, default_value_t = 250.0)]
+        y: f64,
+        #[arg(long, default_value_t = 10)]
+        repetitions: u32,
+        #[arg(long, default_value_t = 7)]
+        data_seed: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 3)]
+        epochs: usize,
+        #[arg(long, default_value_t = 8)]
+        stride: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, value_delimiter = ',')]
+        lambda: Vec<f64>,
+    },
+    /// Task weights by WOA, GA and PSO (same evaluation budget), then full trainings with each
+    /// best weight vector and with random weights (the control); writes a markdown report with
+    /// the tables and an SVG of the convergence.
+    Weights {
+        #[arg(long, value_delimiter = ',', default_value = "woa,ga,pso")]
+        methods: Vec<Method>,
+        #[arg(long, default_value_t = 250.0)]
+        y: f64,
+        #[arg(long, default_value_t = 10)]
+        repetitions: u32,
+        #[arg(long, default_value_t = 7)]
+        data_seed: u64,
+        #[arg(long, default_value_t = 6)]
+        agents: usize,
+        #[arg(long, default_value_t = 5)]
+        iterations: usize,
+        /// Candidates trained at once (one process each; default: the cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Reduced budget per fitness evaluation, epochs.
+        #[arg(long, default_value_t = 3)]
+        fitness_epochs: usize,
+        /// Full trainings: epochs, patience.
+        #[arg(long, default_value_t = 15)]
+        epochs: usize,
+        #[arg(long, default_value_t = 4)]
+        patience: usize,
+        #[arg(long, default_value_t = 8)]
+        stride: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Random weight vectors trained as the control.
+        #[arg(long, default_value_t = 3)]
+        controls: usize,
+        /// Round trips per speed of the fresh trials every final model is scored on.
+        #[arg(long, default_value_t = 2)]
+        fresh_repetitions: u32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "results/weights")]
+        out: PathBuf,
+    },
+    /// Baselines beside the CNN-BiLSTM (same splits, heads and budget): a plain 1-D CNN and an
+    /// STFT + 2-D CNN; markdown report.
+    Baselines {
+        #[command(flatten)]
+        study: StudyArgs,
+    },
+    /// Sequence-length study: the CNN-BiLSTM at sl ∈ {32, 48, 64, 80}; markdown report + SVG.
+    Seqlen {
+        #[arg(long, value_delimiter = ',', default_value = "32,48,64,80")]
+        sls: Vec<usize>,
+        #[command(flatten)]
+        study: StudyArgs,
     },
     /// The optimisers on the standard benchmark functions (30-D, 30 agents, 500 iterations).
     Benchmark {
@@ -115,8 +194,85 @@ fn main() {
                 println!("published on wakeline/models/{name}");
                 wakeline_common::close(session).await
             }
+            Cmd::Fitness {
+                y,
+                repetitions,
+                data_seed,
+                seed,
+                epochs,
+                stride,
+                lr,
+                lambda,
+            } => {
+                let lambda: [f64; 3] = lambda.try_into().map_err(|v: Vec<f64>| {
+                    anyhow::anyhow!("--lambda takes 3 weights, got {}", v.len())
+                })?;
+                let t0 = std::time::Instant::now();
+                let ds = paper_case(y, data_seed, repetitions, 64)?;
+                let cfg = ModelConfig::reference(ds.channels, 64, 5, 2);
+                let tc = TrainConfig {
+                    lr,
+                    max_epochs: epochs.max(1),
+                    patience: epochs.max(1),
+                    stride: stride.max(1),
+                    seed,
+                    lambda,
+                    ..TrainConfig::default()
+                };
+                let t = train::<wakeline_estimator::model::WakeNet>(&ds, &cfg, &tc, &mut |_| {})?;
+                let r = FitnessResult {
+                    lambda: lambda.to_vec(),
+                    fitness: t.val.fitness,
+                    val: t.val.clone(),
+                    seconds: t0.elapsed().as_secs_f64(),
+                };
+                println!("{}", serde_json::to_string(&r)?);
+                Ok(())
+            }
+            Cmd::Weights {
+                methods,
+                y,
+                repetitions,
+                data_seed,
+                agents,
+                iterations,
+                jobs,
+                fitness_epochs,
+                epochs,
+                patience,
+                stride,
+                lr,
+                controls,
+                fresh_repetitions,
+                seed,
+                out,
+            } => {
+                let jobs = jobs
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+                let w = WeightsRun {
+                    methods,
+                    y,
+                    repetitions,
+                    data_seed,
+                    agents,
+                    iterations,
+                    jobs,
+                    fitness_epochs,
+                    epochs,
+                    patience,
+                    stride,
+                    lr,
+                    controls,
+                    fresh_repetitions,
+                    seed,
+                    out,
+                };
+                w.run()
+            }
+            Cmd::Baselines { study } => study.baselines(),
+            Cmd::Seqlen { sls, study } => study.seqlen(&sls),
             Cmd::Benchmark { method, runs } => {
-                let fns: [(&str, fn(&[f64]) -> f64, f64); 4] = [
+                let fns: [(&str, BenchFn, f64); 4] = [
                     ("sphere", bench::sphere, 100.0),
                     ("rastrigin", bench::rastrigin, 5.12),
                     ("ackley", bench::ackley, 32.0),
@@ -146,4 +302,418 @@ fn main() {
             }
         }
     });
+}
+
+#[derive(Debug)]
+struct WeightsRun {
+    methods: Vec<Method>,
+    y: f64,
+    repetitions: u32,
+    data_seed: u64,
+    agents: usize,
+    iterations: usize,
+    jobs: usize,
+    fitness_epochs: usize,
+    epochs: usize,
+    patience: usize,
+    stride: usize,
+    lr: f64,
+    controls: usize,
+    fresh_repetitions: u32,
+    seed: u64,
+    out: PathBuf,
+}
+
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct FinalRow {
+    name: String,
+    lambda: [f64; 3],
+    result: wakeline_estimator::experiment::RunResult,
+}
+
+impl WeightsRun {
+    fn run(&self) -> anyhow::Result<()> {
+        std::fs::create_dir_all(&self.out)
+            .with_context(|| format!("creating {}", self.out.display()))?;
+        let exe = std::env::current_exe().context("locating wakeline-trainer")?;
+        let spec = FitnessSpec {
+            y_mm: self.y,
+            repetitions: self.repetitions,
+            data_seed: self.data_seed,
+            seed: self.seed,
+            epochs: self.fitness_epochs,
+            stride: self.stride,
+            lr: self.lr,
+        };
+        let tag = format!("y{}", self.y);
+        let mut rows = Vec::new();
+        let mut curves = Vec::new();
+        let mut finals: Vec<(String, [f64; 3])> = Vec::new();
+        for &method in &self.methods {
+            let cache = self.out.join(format!("fitness-{tag}.jsonl"));
+            let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), self.jobs, cache);
+            let cached = eval.cached();
+            let cfg = OptConfig {
+                method,
+                agents: self.agents,
+                iterations: self.iterations,
+                lower: vec![0.01; 3],
+                upper: vec![1.0; 3],
+                seed: self.seed,
+            };
+            let t0 = std::time::Instant::now();
+            tracing::info!(
+                ?method,
+                agents = self.agents,
+                iterations = self.iterations,
+                cached,
+                "optimising task weights"
+            );
+            let r = minimize(&cfg, &mut eval);
+            let secs = t0.elapsed().as_secs_f64();
+            let best: [f64; 3] = [r.best[0], r.best[1], r.best[2]];
+            println!(
+                "{method:?}: best λ = ({:.3}, {:.3}, {:.3}), validation g {:.4}; {} evaluations, {} trained here, {}",
+                best[0], best[1], best[2], r.best_fitness, r.evaluations, eval.trained, human_s(secs)
+            );
+            curves.push((
+                format!("{method:?}"),
+                r.curve
+                    .iter()
+                    .enumerate()
+                    .map(|(i, g)| ((i + 1) as f64, *g))
+                    .collect(),
+            ));
+            rows.push(format!(
+                "| {method:?} | ({:.3}, {:.3}, {:.3}) | {:.4} | {} | {} | {} |",
+                best[0],
+                best[1],
+                best[2],
+                r.best_fitness,
+                r.evaluations,
+                eval.trained,
+                human_s(secs)
+            ));
+            std::fs::write(
+                self.out
+                    .join(format!("{method:?}-{tag}.json").to_lowercase()),
+                serde_json::to_string_pretty(&r)?,
+            )?;
+            finals.push((format!("{method:?}-optimised"), best));
+        }
+        finals.push(("equal (1, 1, 1)".into(), [1.0, 1.0, 1.0]));
+        let mut rng = wakeline_testbed::rng::Rng::fork(self.seed, 0xc0de);
+        for k in 0..self.controls {
+            let l = [
+                0.01 + 0.99 * rng.uniform(),
+                0.01 + 0.99 * rng.uniform(),
+                0.01 + 0.99 * rng.uniform(),
+            ];
+            finals.push((format!("random {}", k + 1), l));
+        }
+        // Full trainings, scored on the test round trips and on fresh trials.
+        let ds = paper_case(self.y, self.data_seed, self.repetitions, 64)?;
+        let mut fg = wakeline_estimator::experiment::Grid::paper(self.y, 991);
+        fg.repetitions = self.fresh_repetitions.max(1);
+        let fresh = Dataset::new(
+            &fg.simulate(&wakeline_testbed::TestbedParams::default())?,
+            paper_labels(),
+            64,
+        )?;
+        let cfg = ModelConfig::reference(ds.channels, 64, 5, 2);
+        let mut table = Vec::new();
+        for (name, lambda) in &finals {
+            let path = self.out.join(format!(
+                "final-{tag}-{}.json",
+                name.replace([' ', '(', ')', ','], "")
+            ));
+            let row: FinalRow = match std::fs::read_to_string(&path)
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok())
+            {
+                Some(r) => r,
+                None => {
+                    let tc = TrainConfig {
+                        lr: self.lr,
+                        max_epochs: self.epochs,
+                        patience: self.patience,
+                        stride: self.stride,
+                        seed: self.seed,
+                        lambda: *lambda,
+                        ..TrainConfig::default()
+                    };
+                    tracing::info!(name, ?lambda, "full training");
+                    let (trained, mut result) =
+                        train_and_score::<wakeline_estimator::model::WakeNet>(
+                            name,
+                            &ds,
+                            &cfg,
+                            &tc,
+                            &FusionConfig::default(),
+                            &mut |l| tracing::info!("{}", l.line()),
+                        )?;
+                    result.fresh = Some(score_fresh(&trained, &fresh, &FusionConfig::default()));
+                    let row = FinalRow {
+                        name: name.clone(),
+                        lambda: *lambda,
+                        result,
+                    };
+                    std::fs::write(&path, serde_json::to_string_pretty(&row)?)?;
+                    row
+                }
+            };
+            let m = |x: &wakeline_estimator::metrics::Metrics| {
+                format!(
+                    "{:.4} | {:.3} | {:.3} | {:.4}",
+                    x.rmse, x.acc_speed, x.acc_dir, x.fitness
+                )
+            };
+            let f = row.result.fresh.as_ref();
+            table.push(format!(
+                "| {} | ({:.3}, {:.3}, {:.3}) | {} | {} | {} |",
+                row.name,
+                row.lambda[0],
+                row.lambda[1],
+                row.lambda[2],
+                m(&row.result.test.single),
+                m(&row.result.test.fused),
+                f.map(|e| m(&e.fused))
+                    .unwrap_or_else(|| "- | - | - | -".into())
+            ));
+        }
+        let svg = wakeline_trainer::svg::line_chart(
+            &format!("Task-weight search, y = {} mm: best validation g", self.y),
+            "iteration",
+            "best g so far",
+            &curves,
+        );
+        let svg_name = format!("convergence-{tag}.svg");
+        std::fs::write(self.out.join(&svg_name), svg)?;
+        let report = format!(
+            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, {j} candidates trained at once.\n\n| method | best λ | validation g | evaluations | trained | wall time |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name})\n\nFull trainings ({ep} epochs, patience {pa}), test round trips single-window and fused, and fresh trials fused; columns RMSE | ACC₁ | ACC₂ | g:\n\n| weights | λ | test single RMSE | ACC₁ | ACC₂ | g | test fused RMSE | ACC₁ | ACC₂ | g | fresh fused RMSE | ACC₁ | ACC₂ | g |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n{table}\n",
+            y = self.y,
+            fe = self.fitness_epochs,
+            st = self.stride,
+            lr = self.lr,
+            a = self.agents,
+            it = self.iterations,
+            j = self.jobs,
+            rows = rows.join("\n"),
+            ep = self.epochs,
+            pa = self.patience,
+            table = table.join("\n"),
+        );
+        let report_path = self.out.join(format!("report-{tag}.md"));
+        std::fs::write(&report_path, &report)?;
+        println!("{report}");
+        println!("report: {}", report_path.display());
+        Ok(())
+    }
+}
+
+/// Budget and data of a study (the Table I budget by default).
+#[derive(clap::Args, Debug, Clone)]
+struct StudyArgs {
+    #[arg(long, default_value_t = 250.0)]
+    y: f64,
+    #[arg(long, default_value_t = 10)]
+    repetitions: u32,
+    #[arg(long, default_value_t = 7)]
+    data_seed: u64,
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    seeds: Vec<u64>,
+    #[arg(long, default_value_t = 15)]
+    epochs: usize,
+    #[arg(long, default_value_t = 4)]
+    patience: usize,
+    #[arg(long, default_value_t = 8)]
+    stride: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value = "results/studies")]
+    out: PathBuf,
+}
+
+type Row = (String, Vec<wakeline_estimator::experiment::RunResult>);
+
+impl StudyArgs {
+    fn tc(&self, seed: u64) -> TrainConfig {
+        TrainConfig {
+            lr: self.lr,
+            max_epochs: self.epochs,
+            patience: self.patience,
+            stride: self.stride,
+            seed,
+            ..TrainConfig::default()
+        }
+    }
+
+    fn fresh(&self, sl: usize) -> anyhow::Result<Dataset> {
+        let mut fg = wakeline_estimator::experiment::Grid::paper(self.y, 991);
+        fg.repetitions = 2;
+        Ok(Dataset::new(
+            &fg.simulate(&wakeline_testbed::TestbedParams::default())?,
+            paper_labels(),
+            sl,
+        )?)
+    }
+
+    /// Trains (or reuses a finished run's JSON) and scores on the test split and fresh trials.
+    fn run<N: wakeline_estimator::model::Net>(
+        &self,
+        name: &str,
+        ds: &Dataset,
+        fresh: &Dataset,
+        seed: u64,
+    ) -> anyhow::Result<wakeline_estimator::experiment::RunResult> {
+        std::fs::create_dir_all(&self.out)?;
+        let path = self.out.join(format!("{name}-y{}-seed{seed}.json", self.y));
+        if let Some(r) = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+        {
+            tracing::info!(file = %path.display(), "reusing a finished run");
+            return Ok(r);
+        }
+        let cfg = ModelConfig::reference(ds.channels, ds.sl, 5, 2);
+        tracing::info!(name, seed, sl = ds.sl, "training");
+        let (trained, mut r) = train_and_score::<N>(
+            name,
+            ds,
+            &cfg,
+            &self.tc(seed),
+            &FusionConfig::default(),
+            &mut |l| tracing::info!("{}", l.line()),
+        )?;
+        r.fresh = Some(score_fresh(&trained, fresh, &FusionConfig::default()));
+        std::fs::write(&path, serde_json::to_string_pretty(&r)?)?;
+        Ok(r)
+    }
+
+    fn table(rows: &[Row]) -> String {
+        let ms = |rs: &[wakeline_estimator::experiment::RunResult],
+                  f: &dyn Fn(&wakeline_estimator::experiment::RunResult) -> f64| {
+            let v: Vec<f64> = rs.iter().map(f).collect();
+            let (m, sd) = wakeline_estimator::metrics::mean_std(&v);
+            if v.len() > 1 {
+                format!("{m:.4} ± {sd:.4}")
+            } else {
+                format!("{m:.4}")
+            }
+        };
+        let mut t = String::from("| model | test single RMSE | ACC₁ | ACC₂ | g | test fused g | fresh single RMSE | ACC₁ | ACC₂ | fresh fused ACC₂ | g | train time |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+        for (name, rs) in rows {
+            let fr = |r: &wakeline_estimator::experiment::RunResult| {
+                r.fresh.clone().expect("scored on fresh trials")
+            };
+            t.push_str(&format!(
+                "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                ms(rs, &|r| r.test.single.rmse),
+                ms(rs, &|r| r.test.single.acc_speed),
+                ms(rs, &|r| r.test.single.acc_dir),
+                ms(rs, &|r| r.test.single.fitness),
+                ms(rs, &|r| r.test.fused.fitness),
+                ms(rs, &|r| fr(r).single.rmse),
+                ms(rs, &|r| fr(r).single.acc_speed),
+                ms(rs, &|r| fr(r).single.acc_dir),
+                ms(rs, &|r| fr(r).fused.acc_dir),
+                ms(rs, &|r| fr(r).fused.fitness),
+                human_s(rs.iter().map(|r| r.train_s).sum::<f64>() / rs.len().max(1) as f64),
+            ));
+        }
+        t
+    }
+
+    fn header(&self, what: &str) -> String {
+        format!(
+            "# {what}, y = {} mm\n\nSimulated paper grid (5 speeds × {} round trips, data seed {}), split by round trip; up to {} epochs (patience {}, every {}th window, lr {}), seeds {:?}; every model also scored on fresh trials (2 round trips per speed, seeds 991 000+).\n\n",
+            self.y, self.repetitions, self.data_seed, self.epochs, self.patience, self.stride, self.lr, self.seeds
+        )
+    }
+
+    fn baselines(&self) -> anyhow::Result<()> {
+        use wakeline_estimator::baselines::{Cnn1dNet, StftNet};
+        use wakeline_estimator::model::WakeNet;
+        let ds = paper_case(self.y, self.data_seed, self.repetitions, 64)?;
+        let fresh = self.fresh(64)?;
+        let mut rows: Vec<Row> = vec![
+            ("CNN-BiLSTM".into(), vec![]),
+            ("1-D CNN".into(), vec![]),
+            ("STFT + 2-D CNN".into(), vec![]),
+        ];
+        for &seed in &self.seeds {
+            rows[0]
+                .1
+                .push(self.run::<WakeNet>("cnn-bilstm", &ds, &fresh, seed)?);
+            rows[1]
+                .1
+                .push(self.run::<Cnn1dNet>("cnn1d", &ds, &fresh, seed)?);
+            rows[2]
+                .1
+                .push(self.run::<StftNet>("stft2d", &ds, &fresh, seed)?);
+        }
+        let report = format!("{}{}", self.header("Baselines"), Self::table(&rows));
+        let path = self.out.join(format!("baselines-y{}.md", self.y));
+        std::fs::write(&path, &report)?;
+        println!("{report}\nreport: {}", path.display());
+        Ok(())
+    }
+
+    fn seqlen(&self, sls: &[usize]) -> anyhow::Result<()> {
+        use wakeline_estimator::model::WakeNet;
+        let mut rows: Vec<Row> = Vec::new();
+        for &sl in sls {
+            let ds = paper_case(self.y, self.data_seed, self.repetitions, sl)?;
+            let fresh = self.fresh(sl)?;
+            let mut rs = Vec::new();
+            for &seed in &self.seeds {
+                rs.push(self.run::<WakeNet>(&format!("sl{sl}"), &ds, &fresh, seed)?);
+            }
+            rows.push((format!("sl = {sl}"), rs));
+        }
+        let mean =
+            |rs: &[wakeline_estimator::experiment::RunResult],
+             f: &dyn Fn(&wakeline_estimator::experiment::RunResult) -> f64| {
+                rs.iter().map(f).sum::<f64>() / rs.len().max(1) as f64
+            };
+        let series = |name: &str,
+                      f: &dyn Fn(&wakeline_estimator::experiment::RunResult) -> f64|
+         -> wakeline_trainer::svg::Series {
+            (
+                name.to_owned(),
+                sls.iter()
+                    .zip(&rows)
+                    .map(|(&sl, (_, rs))| (sl as f64, mean(rs, f)))
+                    .collect(),
+            )
+        };
+        let svg = wakeline_trainer::svg::line_chart(
+            &format!(
+                "Sequence length, y = {} mm (test round trips, single window)",
+                self.y
+            ),
+            "sl (samples)",
+            "metric",
+            &[
+                series("RMSE x̂", &|r| r.test.single.rmse),
+                series("ACC₁ speed", &|r| r.test.single.acc_speed),
+                series("ACC₂ direction", &|r| r.test.single.acc_dir),
+                series("ACC₂ fresh trials", &|r| {
+                    r.fresh.as_ref().map_or(f64::NAN, |f| f.single.acc_dir)
+                }),
+            ],
+        );
+        std::fs::create_dir_all(&self.out)?;
+        let svg_name = format!("seqlen-y{}.svg", self.y);
+        std::fs::write(self.out.join(&svg_name), svg)?;
+        let report = format!(
+            "{}{}\n![sequence length]({svg_name})\n",
+            self.header("Sequence length"),
+            Self::table(&rows)
+        );
+        let path = self.out.join(format!("seqlen-y{}.md", self.y));
+        std::fs::write(&path, &report)?;
+        println!("{report}\nreport: {}", path.display());
+        Ok(())
+    }
 }
