@@ -20,6 +20,9 @@ pub struct Evaluation {
     pub single: Metrics,
     pub fused: Metrics,
     pub restarts: u64,
+    /// Every 10th scored window: (x, single-window x̂, fused x̂), normalised (for x̂-vs-x plots).
+    #[serde(default)]
+    pub samples: Vec<[f32; 3]>,
 }
 
 pub fn evaluate_fused<N: Net>(
@@ -46,6 +49,7 @@ pub fn evaluate_fused<N: Net>(
     let wanted: HashSet<WindowRef> = scored.iter().copied().collect();
     let (mut single, mut fused) = (Vec::new(), Vec::new());
     let mut restarts = 0;
+    let mut samples = Vec::new();
     for (&(si, _), &(a, b)) in &stretches {
         let s = &ds.series[si as usize];
         let start = a.saturating_sub(LEAD_IN).max(ds.sl - 1);
@@ -80,6 +84,9 @@ pub fn evaluate_fused<N: Net>(
                     Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs),
                     label,
                 ));
+                if single.len() % 10 == 1 {
+                    samples.push([label.x_norm, p.x_norm, f.x_norm]);
+                }
             }
         }
         restarts += fuser.restarts;
@@ -89,5 +96,6 @@ pub fn evaluate_fused<N: Net>(
         single: Metrics::compute(&single, ns, nd),
         fused: Metrics::compute(&fused, ns, nd),
         restarts,
+        samples,
     }
 }

@@ -114,6 +114,82 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
     s
 }
 
+/// A square scatter plot over [lo, hi]² with the diagonal (perfect estimate) dashed.
+pub fn scatter(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    lo: f64,
+    hi: f64,
+    series: &[Series],
+) -> String {
+    let (w, m) = (480.0, 60.0);
+    let sc = |v: f64| m + (v - lo) / (hi - lo) * (w - 2.0 * m);
+    let sy = |v: f64| w - m - (v - lo) / (hi - lo) * (w - 2.0 * m);
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{w}" font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/><text x="{}" y="22" text-anchor="middle" font-size="14">{}</text>"#,
+        w / 2.0,
+        esc(title)
+    );
+    let _ = write!(
+        s,
+        r#"<rect x="{m}" y="{m}" width="{}" height="{}" fill="none" stroke="black"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="red" stroke-dasharray="5,4"/>"#,
+        w - 2.0 * m,
+        w - 2.0 * m,
+        sc(lo),
+        sy(lo),
+        sc(hi),
+        sy(hi)
+    );
+    for k in 0..=4 {
+        let v = lo + (hi - lo) * k as f64 / 4.0;
+        let _ = write!(
+            s,
+            r#"<text x="{:.1}" y="{}" text-anchor="middle">{}</text><text x="{}" y="{:.1}" text-anchor="end">{}</text>"#,
+            sc(v),
+            w - m + 16.0,
+            num(v),
+            m - 6.0,
+            sy(v) + 4.0,
+            num(v)
+        );
+    }
+    let _ = write!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle">{}</text><text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
+        w / 2.0,
+        w - 14.0,
+        esc(x_label),
+        w / 2.0,
+        w / 2.0,
+        esc(y_label)
+    );
+    for (i, (name, p)) in series.iter().enumerate() {
+        let c = COLOURS[i % COLOURS.len()];
+        for &(x, y) in p.iter().filter(|(x, y)| x.is_finite() && y.is_finite()) {
+            let _ = write!(
+                s,
+                r#"<circle cx="{:.1}" cy="{:.1}" r="1.6" fill="{c}" fill-opacity="0.5"/>"#,
+                sc(x),
+                sy(y)
+            );
+        }
+        let _ = write!(
+            s,
+            r#"<circle cx="{}" cy="{}" r="4" fill="{c}"/><text x="{}" y="{}">{}</text>"#,
+            m + 10.0,
+            m + 14.0 + 16.0 * i as f64,
+            m + 18.0,
+            m + 18.0 + 16.0 * i as f64,
+            esc(name)
+        );
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
 fn num(v: f64) -> String {
     if v.abs() >= 100.0 || v == 0.0 {
         format!("{v:.0}")

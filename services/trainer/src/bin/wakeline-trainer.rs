@@ -136,6 +136,47 @@ enum Cmd {
         #[command(flatten)]
         study: StudyArgs,
     },
+    /// Figures of a model on fresh trials: x̂ against x (SVG) and the confusion matrices of speed
+    /// and direction, single-window and fused (markdown).
+    Figures {
+        /// Model file (default: the shipped model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, default_value_t = 250.0)]
+        y: f64,
+        #[arg(long, default_value_t = 1)]
+        repetitions: u32,
+        #[arg(long, default_value_t = 991)]
+        data_seed: u64,
+        #[arg(long, default_value = "docs/figures")]
+        out: PathBuf,
+    },
+    /// Train on external CSV recordings described by a label specification file (e.g. the
+    /// leg-kick recordings with examples/leg-kick-labels.json); scores held-out sweeps.
+    Csv {
+        /// Label specification (JSON: columns, scale, classes; see examples/).
+        #[arg(long)]
+        labels: PathBuf,
+        /// CSV files.
+        #[arg(long = "csv", required = true, num_args = 1..)]
+        files: Vec<PathBuf>,
+        #[arg(long, default_value_t = 64)]
+        sl: usize,
+        #[arg(long, default_value_t = 20)]
+        epochs: usize,
+        #[arg(long, default_value_t = 5)]
+        patience: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 2)]
+        stride: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "leg-kick")]
+        name: String,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// The optimisers on the standard benchmark functions (30-D, 30 agents, 500 iterations).
     Benchmark {
         #[arg(long, default_value = "woa")]
@@ -268,6 +309,90 @@ fn main() {
                     out,
                 };
                 w.run()
+            }
+            Cmd::Figures {
+                model,
+                y,
+                repetitions,
+                data_seed,
+                out,
+            } => figures(model, y, repetitions, data_seed, &out),
+            Cmd::Csv {
+                labels,
+                files,
+                sl,
+                epochs,
+                patience,
+                lr,
+                stride,
+                seed,
+                name,
+                out,
+            } => {
+                let lf = wakeline_trainer::csvimport::LabelFile::read(&labels)?;
+                let ds = wakeline_trainer::csvimport::dataset(&files, &lf, sl)?;
+                let names = lf.class_names();
+                let cfg = ModelConfig::reference(ds.channels, sl, names.len(), 2);
+                let tc = TrainConfig {
+                    lr,
+                    max_epochs: epochs.max(1),
+                    patience: patience.max(1),
+                    stride: stride.max(1),
+                    eval_stride: 1,
+                    seed,
+                    ..TrainConfig::default()
+                };
+                let t = train::<wakeline_estimator::model::WakeNet>(&ds, &cfg, &tc, &mut |l| {
+                    tracing::info!("{}", l.line())
+                })?;
+                let (_, m) = wakeline_estimator::train::evaluate(
+                    &t.model,
+                    &ds,
+                    &t.norm,
+                    &t.split.test,
+                    &cfg,
+                );
+                let sweeps = |ws: &[wakeline_estimator::dataset::WindowRef]| {
+                    ws.iter()
+                        .map(|w| (w.series, ds.label(*w).round_trip()))
+                        .collect::<std::collections::BTreeSet<_>>()
+                        .len()
+                };
+                println!(
+                    "{} recordings, {} / {} / {} sweeps for training / validation / test; best epoch {} of {}",
+                    files.len(),
+                    sweeps(&t.split.train),
+                    sweeps(&t.split.val),
+                    sweeps(&t.split.test),
+                    t.best_epoch,
+                    t.history.len()
+                );
+                println!(
+                    "held-out sweeps: x̂ RMSE {:.4} (normalised; {:.1} mm), class ({}) accuracy {:.3}, direction accuracy {:.3}, n {}",
+                    m.rmse,
+                    m.rmse * f64::from(lf.x_clip_mm),
+                    lf.class_column,
+                    m.acc_speed,
+                    m.acc_dir,
+                    m.n
+                );
+                println!("class confusion (rows true, columns estimated; classes {names:?}):");
+                for (i, row) in m.confusion_speed.iter().enumerate() {
+                    if row.iter().any(|&v| v > 0) {
+                        println!("  {:>3}: {:?}", names[i], row);
+                    }
+                }
+                if let Some(p) = &out {
+                    let what = format!(
+                        "{} CSV recordings ({}), classes {names:?}",
+                        files.len(),
+                        lf.description
+                    );
+                    let rec = modelfile::record(&t, &name, &ds.spec, &what)?;
+                    modelfile::write(p, &rec)?;
+                    println!("model {} → {}", rec.header.model_id, p.display());
+                }
+                Ok(())
             }
             Cmd::Baselines { study } => study.baselines(),
             Cmd::Seqlen { sls, study } => study.seqlen(&sls),
@@ -716,4 +841,85 @@ impl StudyArgs {
         println!("{report}\nreport: {}", path.display());
         Ok(())
     }
+}
+
+fn figures(
+    model: Option<PathBuf>,
+    y: f64,
+    repetitions: u32,
+    data_seed: u64,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let dev = wakeline_estimator::train::cpu();
+    let m = match &model {
+        Some(p) => modelfile::read(p, &dev).with_context(|| format!("model {}", p.display()))?,
+        None => modelfile::shipped(&dev)?,
+    };
+    let ds = paper_case(y, data_seed, repetitions, m.cfg().sl)?;
+    let e = wakeline_estimator::eval::evaluate_fused(
+        &m.net,
+        &ds,
+        &m.norm,
+        m.cfg(),
+        SplitKind::Random,
+        &ds.windows(1),
+        &FusionConfig::default(),
+    );
+    std::fs::create_dir_all(out)?;
+    let pts = |k: usize| -> Vec<(f64, f64)> {
+        e.samples
+            .iter()
+            .map(|s| (f64::from(s[0]) * 120.0, f64::from(s[k]) * 120.0))
+            .collect()
+    };
+    let svg = wakeline_trainer::svg::scatter(
+        &format!("x̂ against x, y = {y} mm, fresh trials (model {})", m.id()),
+        "x from the laser (mm)",
+        "x̂ (mm)",
+        -120.0,
+        120.0,
+        &[("single window".into(), pts(1)), ("fused".into(), pts(2))],
+    );
+    let svg_name = format!("xhat-vs-x-y{y}.svg");
+    std::fs::write(out.join(&svg_name), svg)?;
+    let classes: Vec<String> = m
+        .header
+        .labels
+        .speed_classes_mm_min
+        .iter()
+        .map(|c| format!("{c:.0}"))
+        .collect();
+    let matrix = |title: &str, c: &[Vec<u64>], names: &[String]| {
+        let mut t = format!(
+            "**{title}** (rows: true, columns: estimated)\n\n| | {} |\n|---|{}\n",
+            names.join(" | "),
+            "---|".repeat(names.len())
+        );
+        for (i, row) in c.iter().enumerate() {
+            t.push_str(&format!(
+                "| {} | {} |\n",
+                names[i],
+                row.iter()
+                    .map(|v| v.to_string())
+                    .collect::<Vec<_>>()
+                    .join(" | ")
+            ));
+        }
+        t
+    };
+    let dirs = m.header.labels.direction_classes.clone();
+    let report = format!(
+        "# Model {} on fresh trials, y = {y} mm ({repetitions} round trip(s) per speed, seed {data_seed})\n\nsingle window: {}\n\nfused: {}\n\n![x̂ against x]({svg_name})\n\n{}\n{}\n{}\n{}",
+        m.id(),
+        e.single.line(),
+        e.fused.line(),
+        matrix("Speed (mm/min), single window", &e.single.confusion_speed, &classes),
+        matrix("Speed (mm/min), fused", &e.fused.confusion_speed, &classes),
+        matrix("Direction, single window", &e.single.confusion_dir, &dirs),
+        matrix("Direction, fused", &e.fused.confusion_dir, &dirs),
+    );
+    let path = out.join(format!("figures-y{y}.md"));
+    std::fs::write(&path, &report)?;
+    println!("{report}\nwritten: {}", path.display());
+    Ok(())
 }
