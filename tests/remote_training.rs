@@ -99,7 +99,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
 
     // While robot "live" streams, the trainer pulls the trials, trains and publishes.
     let live_run = edge::run(
-        EdgeConfig::new(live.clone(), link(trial(800.0, 1), 5, 8.0)),
+        EdgeConfig::new(live.clone(), link(trial(800.0, 1), 5, 5.0)),
         &edge_s,
         Arc::new(AtomicBool::new(false)),
     );
@@ -121,6 +121,11 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
         };
         let trained = train(&ds, &cfg, &tc, &mut |_| {}).expect("trains");
         let rec = modelfile::record(&trained, "remote-test", &ds.spec, "test").expect("record");
+        // Publish mid-stream: only once the running model has produced estimates.
+        assert!(
+            wait_until(Duration::from_secs(20), || estimates.len() >= 50).await,
+            "the estimator runs the shipped model first"
+        );
         // First one that cannot run on this data (a 4-channel header), then the real one.
         let mut bad = rec.clone();
         bad.header.channels = 4;
