@@ -57,7 +57,7 @@ impl LabelFile {
         let text = std::fs::read_to_string(path).map_err(|e| ImportError::Io(name.clone(), e))?;
         let f: Self = serde_json::from_str(&text)
             .map_err(|e| ImportError::Spec(name.clone(), e.to_string()))?;
-        if f.pressure_columns.is_empty() || f.classes.len() < 2 || !(f.x_clip_mm > 0.0) {
+        if f.pressure_columns.is_empty() || f.classes.len() < 2 || f.x_clip_mm.is_nan() || f.x_clip_mm <= 0.0 {
             return Err(ImportError::Spec(
                 name,
                 "needs pressure columns, at least 2 classes and a positive x clip".into(),

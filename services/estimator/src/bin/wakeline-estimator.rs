@@ -457,7 +457,11 @@ fn table1(
             let m = |f: &dyn Fn(&RunResult) -> f64| {
                 let v: Vec<f64> = rs.iter().map(f).collect();
                 let (m, s) = mean_std(&v);
-                format!("{m:.4} ± {s:.4}")
+                if v.len() > 1 {
+                    format!("{m:.4} ± {s:.4}")
+                } else {
+                    format!("{m:.4}")
+                }
             };
             let get = move |r: &RunResult| match (pick, &r.fresh) {
                 (0, _) => r.test.single.clone(),

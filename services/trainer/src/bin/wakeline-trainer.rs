@@ -84,45 +84,7 @@ enum Cmd {
     /// Task weights by WOA, GA and PSO (same evaluation budget), then full trainings with each
     /// best weight vector and with random weights (the control); writes a markdown report with
     /// the tables and an SVG of the convergence.
-    Weights {
-        #[arg(long, value_delimiter = ',', default_value = "woa,ga,pso")]
-        methods: Vec<Method>,
-        #[arg(long, default_value_t = 250.0)]
-        y: f64,
-        #[arg(long, default_value_t = 10)]
-        repetitions: u32,
-        #[arg(long, default_value_t = 7)]
-        data_seed: u64,
-        #[arg(long, default_value_t = 6)]
-        agents: usize,
-        #[arg(long, default_value_t = 5)]
-        iterations: usize,
-        /// Candidates trained at once (one process each; default: the cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-        /// Reduced budget per fitness evaluation, epochs.
-        #[arg(long, default_value_t = 3)]
-        fitness_epochs: usize,
-        /// Full trainings: epochs, patience.
-        #[arg(long, default_value_t = 15)]
-        epochs: usize,
-        #[arg(long, default_value_t = 4)]
-        patience: usize,
-        #[arg(long, default_value_t = 8)]
-        stride: usize,
-        #[arg(long, default_value_t = 1e-3)]
-        lr: f64,
-        /// Random weight vectors trained as the control.
-        #[arg(long, default_value_t = 3)]
-        controls: usize,
-        /// Round trips per speed of the fresh trials every final model is scored on.
-        #[arg(long, default_value_t = 2)]
-        fresh_repetitions: u32,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[arg(long, default_value = "results/weights")]
-        out: PathBuf,
-    },
+    Weights(WeightsRun),
     /// Baselines beside the CNN-BiLSTM (same splits, heads and budget): a plain 1-D CNN and an
     /// STFT + 2-D CNN; markdown report.
     Baselines {
@@ -270,46 +232,7 @@ fn main() {
                 println!("{}", serde_json::to_string(&r)?);
                 Ok(())
             }
-            Cmd::Weights {
-                methods,
-                y,
-                repetitions,
-                data_seed,
-                agents,
-                iterations,
-                jobs,
-                fitness_epochs,
-                epochs,
-                patience,
-                stride,
-                lr,
-                controls,
-                fresh_repetitions,
-                seed,
-                out,
-            } => {
-                let jobs = jobs
-                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-                let w = WeightsRun {
-                    methods,
-                    y,
-                    repetitions,
-                    data_seed,
-                    agents,
-                    iterations,
-                    jobs,
-                    fitness_epochs,
-                    epochs,
-                    patience,
-                    stride,
-                    lr,
-                    controls,
-                    fresh_repetitions,
-                    seed,
-                    out,
-                };
-                w.run()
-            }
+            Cmd::Weights(w) => w.run(),
             Cmd::Figures {
                 model,
                 y,
@@ -429,23 +352,44 @@ fn main() {
     });
 }
 
-#[derive(Debug)]
+#[derive(clap::Args, Debug)]
 struct WeightsRun {
+    #[arg(long, value_delimiter = ',', default_value = "woa,ga,pso")]
     methods: Vec<Method>,
+    #[arg(long, default_value_t = 250.0)]
     y: f64,
+    #[arg(long, default_value_t = 10)]
     repetitions: u32,
+    #[arg(long, default_value_t = 7)]
     data_seed: u64,
+    #[arg(long, default_value_t = 6)]
     agents: usize,
+    #[arg(long, default_value_t = 5)]
     iterations: usize,
-    jobs: usize,
+    /// Candidates trained at once (one process each; default: the cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Reduced budget per fitness evaluation, epochs.
+    #[arg(long, default_value_t = 3)]
     fitness_epochs: usize,
+    /// Full trainings: epochs, patience.
+    #[arg(long, default_value_t = 15)]
     epochs: usize,
+    #[arg(long, default_value_t = 4)]
     patience: usize,
+    #[arg(long, default_value_t = 8)]
     stride: usize,
+    #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// Random weight vectors trained as the control.
+    #[arg(long, default_value_t = 3)]
     controls: usize,
+    /// Round trips per speed of the fresh trials every final model is scored on.
+    #[arg(long, default_value_t = 2)]
     fresh_repetitions: u32,
+    #[arg(long, default_value_t = 1)]
     seed: u64,
+    #[arg(long, default_value = "results/weights")]
     out: PathBuf,
 }
 
@@ -458,6 +402,9 @@ struct FinalRow {
 
 impl WeightsRun {
     fn run(&self) -> anyhow::Result<()> {
+        let jobs = self
+            .jobs
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
         std::fs::create_dir_all(&self.out)
             .with_context(|| format!("creating {}", self.out.display()))?;
         let exe = std::env::current_exe().context("locating wakeline-trainer")?;
@@ -476,7 +423,7 @@ impl WeightsRun {
         let mut finals: Vec<(String, [f64; 3])> = Vec::new();
         for &method in &self.methods {
             let cache = self.out.join(format!("fitness-{tag}.jsonl"));
-            let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), self.jobs, cache);
+            let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache);
             let cached = eval.cached();
             let cfg = OptConfig {
                 method,
@@ -622,7 +569,7 @@ impl WeightsRun {
             lr = self.lr,
             a = self.agents,
             it = self.iterations,
-            j = self.jobs,
+            j = jobs,
             rows = rows.join("\n"),
             ep = self.epochs,
             pa = self.patience,
