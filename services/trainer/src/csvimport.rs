@@ -57,7 +57,11 @@ impl LabelFile {
         let text = std::fs::read_to_string(path).map_err(|e| ImportError::Io(name.clone(), e))?;
         let f: Self = serde_json::from_str(&text)
             .map_err(|e| ImportError::Spec(name.clone(), e.to_string()))?;
-        if f.pressure_columns.is_empty() || f.classes.len() < 2 || f.x_clip_mm.is_nan() || f.x_clip_mm <= 0.0 {
+        if f.pressure_columns.is_empty()
+            || f.classes.len() < 2
+            || f.x_clip_mm.is_nan()
+            || f.x_clip_mm <= 0.0
+        {
             return Err(ImportError::Spec(
                 name,
                 "needs pressure columns, at least 2 classes and a positive x clip".into(),
@@ -169,6 +173,7 @@ pub fn read_series(path: &Path, lf: &LabelFile) -> Result<Series, ImportError> {
             .collect(),
         x_mm: x.iter().map(|&v| v as f32).collect(),
         seq: (0..n as u64).collect(),
+        // No time column: a nominal 50 Hz clock (only the fuser would use it).
         host_ns: (0..n as u64).map(|i| i * 20_000_000).collect(),
         run_start: vec![0; n],
         labels: vec![None; n],
