@@ -178,3 +178,59 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
     assert_eq!(report.counters.gaps, 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trials_are_collected_live_from_a_robots_keys() {
+    let port = port(11);
+    let hub = listener(port).await;
+    let edge_s = connector(port).await;
+    let lv = RobotId::new("lv").expect("id");
+    let collector = {
+        let (s, r) = (hub.clone(), lv.clone());
+        tokio::spawn(
+            async move { remote::collect_trials(&s, &r, 2, Duration::from_secs(60)).await },
+        )
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut samples = Vec::new();
+    for (speed, seed) in [(800.0, 6), (600.0, 7)] {
+        let r = edge::run(
+            EdgeConfig::new(lv.clone(), link(trial(speed, 1), seed, 150.0)),
+            &edge_s,
+            Arc::new(AtomicBool::new(false)),
+        )
+        .await
+        .expect("edge ran");
+        samples.push(r.acq.samples as usize);
+    }
+    let trials = collector
+        .await
+        .expect("task")
+        .expect("two trials collected");
+    assert_eq!(trials.len(), 2);
+    assert_eq!(
+        (trials[0].config.speed_mm_min, trials[1].config.speed_mm_min),
+        (800.0, 600.0)
+    );
+    for (t, n) in trials.iter().zip(&samples) {
+        // Everything from Start to Stop: at most the samples published after the Stop marker
+        // (the emulator's tail) are outside the trial.
+        assert!(
+            t.pressure.len() <= *n && t.pressure.len() + 100 >= *n,
+            "{} of {n}",
+            t.pressure.len()
+        );
+        assert_eq!(t.pressure.len(), t.range.len());
+        assert!(t.pressure.windows(2).all(|w| w[1].seq == w[0].seq + 1));
+        assert_eq!(
+            t.events
+                .iter()
+                .filter(|e| matches!(e.kind, wakeline_schema::TrialEventKind::PassStart { .. }))
+                .count(),
+            2
+        );
+    }
+    // The collected trials make a dataset as recorded or simulated ones do.
+    let ds = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+    assert!(ds.windows(1).len() > 1000);
+}

@@ -1,11 +1,16 @@
 //! The remote training host's side of the keyspace: trials pulled from a storage node over zenoh
-//! (no shared filesystem), and trained models published to `wakeline/models/<name>`.
+//! (no shared filesystem) or collected live from a robot's keys, and trained models published to
+//! `wakeline/models/<name>`.
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use wakeline_estimator::Trial;
-use wakeline_schema::{encode, keys, ModelRecord};
+use wakeline_schema::{
+    decode_with_encoding, encode, keys, ModelRecord, PressureSample, RangeSample, RobotId,
+    TrialEvent, TrialEventKind,
+};
 use wakeline_storage::index::{FileStatus, TrialEntry};
 use zenoh::qos::CongestionControl;
 
@@ -104,4 +109,105 @@ pub async fn publish_model(session: &zenoh::Session, rec: &ModelRecord) -> Resul
         .map_err(|e| anyhow::anyhow!("publishing {key}: {e}"))?;
     tracing::info!(key, model = %rec.header.model_id, bytes = rec.weights.len(), "model published");
     Ok(())
+}
+
+/// Messages of the trial being recorded, and the trials finished so far.
+#[derive(Debug, Default)]
+struct Live {
+    current: Option<(Vec<PressureSample>, Vec<RangeSample>, Vec<TrialEvent>)>,
+    done: Vec<Result<Trial, String>>,
+    ignored: u64,
+}
+
+/// Collects trials live from one robot's keys (`all/pressure`, `all/range`, `trial`): every
+/// message from a trial's Start to its Stop, until `count` trials have ended or `timeout` passes.
+pub async fn collect_trials(
+    session: &zenoh::Session,
+    robot: &RobotId,
+    count: usize,
+    timeout: Duration,
+) -> Result<Vec<Trial>> {
+    let live = Arc::new(Mutex::new(Live::default()));
+    let mut subs = Vec::new();
+    for key in [robot.pressure(), robot.range(), robot.trial()] {
+        let (l, origin) = (live.clone(), robot.as_str().to_owned());
+        let sub = session
+            .declare_subscriber(key.clone())
+            .callback(move |s| {
+                let enc = s.encoding().to_string();
+                let bytes = s.payload().to_bytes();
+                let Ok(mut l) = l.lock() else { return };
+                if let Ok(p) = decode_with_encoding::<PressureSample>(&enc, &bytes) {
+                    match &mut l.current {
+                        Some(c) => c.0.push(p),
+                        None => l.ignored += 1,
+                    }
+                } else if let Ok(r) = decode_with_encoding::<RangeSample>(&enc, &bytes) {
+                    if let Some(c) = &mut l.current {
+                        c.1.push(r);
+                    }
+                } else if let Ok(e) = decode_with_encoding::<TrialEvent>(&enc, &bytes) {
+                    match e.kind {
+                        TrialEventKind::Start => {
+                            l.current = Some((Vec::new(), Vec::new(), vec![e]))
+                        }
+                        TrialEventKind::Stop { .. } => {
+                            if let Some((mut p, r, mut ev)) = l.current.take() {
+                                ev.push(e.clone());
+                                p.sort_by_key(|x| x.seq);
+                                let t = Trial::from_messages(
+                                    format!("live:{origin}/{}", e.trial_id),
+                                    p,
+                                    r,
+                                    ev,
+                                )
+                                .map_err(|e| e.to_string());
+                                l.done.push(t);
+                            }
+                        }
+                        _ => {
+                            if let Some(c) = &mut l.current {
+                                c.2.push(e);
+                            }
+                        }
+                    }
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+        subs.push(sub);
+    }
+    tracing::info!(robot = %robot, count, "collecting trials live");
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let n = live.lock().map_or(0, |l| l.done.len());
+        if n >= count || tokio::time::Instant::now() >= deadline {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    drop(subs);
+    let done = std::mem::take(
+        &mut live
+            .lock()
+            .map_err(|_| anyhow::anyhow!("collector lock"))?
+            .done,
+    );
+    let mut out = Vec::new();
+    for t in done {
+        match t {
+            Ok(t) => {
+                tracing::info!(trial = %t.trial_id, samples = t.pressure.len(), "trial collected live");
+                out.push(t);
+            }
+            Err(e) => tracing::warn!(error = %e, "a live trial could not be used"),
+        }
+    }
+    if out.len() < count {
+        bail!(
+            "collected {} of {count} trials of robot {robot} within {timeout:?}",
+            out.len()
+        );
+    }
+    Ok(out)
 }

@@ -33,11 +33,21 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Pull every finished trial from a storage node, train, publish the model (and save it).
+    /// Pull every finished trial from a storage node (or collect trials live from a robot), train,
+    /// publish the model (and save it).
     Train {
         /// Storage node to pull from (wakeline/storage/<node>/trials/**).
+        #[arg(long, required_unless_present = "live", conflicts_with = "live")]
+        storage: Option<String>,
+        /// Collect trials live from this robot's keys instead (Start to Stop).
         #[arg(long)]
-        storage: String,
+        live: Option<String>,
+        /// With --live: how many trials to collect.
+        #[arg(long, default_value_t = 1)]
+        trials: usize,
+        /// With --live: give up after this many seconds.
+        #[arg(long, default_value_t = 3600.0)]
+        timeout: f64,
         /// Only this robot's trials.
         #[arg(long)]
         robot: Option<String>,
@@ -153,6 +163,9 @@ fn main() {
         match Cli::parse().cmd {
             Cmd::Train {
                 storage,
+                live,
+                trials: n_trials,
+                timeout,
                 robot,
                 name,
                 out,
@@ -165,7 +178,21 @@ fn main() {
                 zenoh,
             } => {
                 let session = zenoh.open_connected().await?;
-                let trials = remote::fetch_trials(&session, &storage, robot.as_deref()).await?;
+                let (trials, source) = match (&storage, &live) {
+                    (Some(node), _) => (
+                        remote::fetch_trials(&session, node, robot.as_deref()).await?,
+                        format!("storage node {node}"),
+                    ),
+                    (None, Some(r)) => {
+                        let id = wakeline_schema::RobotId::new(r).context("--live")?;
+                        let d = std::time::Duration::from_secs_f64(timeout.max(1.0));
+                        (
+                            remote::collect_trials(&session, &id, n_trials.max(1), d).await?,
+                            format!("robot {r} live"),
+                        )
+                    }
+                    (None, None) => anyhow::bail!("--storage NODE or --live ROBOT"),
+                };
                 let ds = Dataset::new(&trials, paper_labels(), 64)?;
                 let cfg = ModelConfig::reference(ds.channels, 64, 5, 2);
                 let tc = TrainConfig {
@@ -177,7 +204,7 @@ fn main() {
                     split,
                     ..TrainConfig::default()
                 };
-                let what = format!("{} trials pulled from storage node {storage}", trials.len());
+                let what = format!("{} trials from {source}", trials.len());
                 let (trained, r) =
                     train_and_score(&name, &ds, &cfg, &tc, &FusionConfig::default(), &mut |l| {
                         tracing::info!("{}", l.line())
