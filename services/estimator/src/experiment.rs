@@ -177,6 +177,9 @@ pub fn paper_case(
     Ok(Dataset::new(&trials, paper_labels(), sl)?)
 }
 
+/// Data seed of the fresh trials every experiment also scores its models on (trials 991 000+).
+pub const FRESH_SEED: u64 = 991;
+
 /// Scores a trained model on every labelled window (stride 2) of other trials.
 pub fn score_fresh<N: Net>(
     trained: &Trained<N>,

@@ -257,6 +257,37 @@ fn pso(cfg: &OptConfig, eval: &mut dyn Evaluate, rng: &mut Rng) -> OptResult {
 pub mod bench {
     use std::f64::consts::PI;
 
+    use super::{minimize, Method, OptConfig, OptResult};
+
+    /// A benchmark function.
+    pub type BenchFn = fn(&[f64]) -> f64;
+
+    /// The four functions with their usual bounds (±bound in every dimension).
+    pub const FUNCTIONS: [(&str, BenchFn, f64); 4] = [
+        ("sphere", sphere, 100.0),
+        ("rastrigin", rastrigin, 5.12),
+        ("ackley", ackley, 32.0),
+        ("rosenbrock", rosenbrock, 30.0),
+    ];
+
+    /// The validation protocol: 30-D, 30 agents, 500 iterations, seeds 1..=runs.
+    pub fn runs(method: Method, f: BenchFn, bound: f64, runs: u64) -> Vec<OptResult> {
+        (1..=runs.max(1))
+            .map(|seed| {
+                let cfg = OptConfig {
+                    method,
+                    agents: 30,
+                    iterations: 500,
+                    lower: vec![-bound; 30],
+                    upper: vec![bound; 30],
+                    seed,
+                };
+                let mut eval = |x: &[f64]| f(x);
+                minimize(&cfg, &mut eval)
+            })
+            .collect()
+    }
+
     pub fn sphere(x: &[f64]) -> f64 {
         x.iter().map(|v| v * v).sum()
     }

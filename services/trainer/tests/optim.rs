@@ -4,28 +4,16 @@
 use wakeline_trainer::optim::{bench, minimize, Method, OptConfig};
 
 fn mean_best(method: Method, f: fn(&[f64]) -> f64, bound: f64) -> f64 {
-    let runs = 5;
-    let mut sum = 0.0;
-    for seed in 1..=runs {
-        let cfg = OptConfig {
-            method,
-            agents: 30,
-            iterations: 500,
-            lower: vec![-bound; 30],
-            upper: vec![bound; 30],
-            seed,
-        };
-        let mut eval = |x: &[f64]| f(x);
-        let r = minimize(&cfg, &mut eval);
+    let rs = bench::runs(method, f, bound, 5);
+    for r in &rs {
         assert_eq!(r.curve.len(), 500);
         assert!(
             r.curve.windows(2).all(|w| w[1] <= w[0]),
             "the best so far never worsens"
         );
         assert!((f(&r.best) - r.best_fitness).abs() <= 1e-12 * r.best_fitness.abs().max(1.0));
-        sum += r.best_fitness;
     }
-    sum / runs as f64
+    rs.iter().map(|r| r.best_fitness).sum::<f64>() / rs.len() as f64
 }
 
 #[test]

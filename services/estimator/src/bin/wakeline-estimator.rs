@@ -8,7 +8,9 @@ use clap::{Args, Parser, Subcommand};
 use wakeline_common::ZenohArgs;
 use wakeline_estimator::dataset::{paper_labels, Dataset, SplitKind};
 use wakeline_estimator::eval::evaluate_fused;
-use wakeline_estimator::experiment::{score_fresh, train_and_score, Grid, RunResult};
+use wakeline_estimator::experiment::{
+    paper_case, score_fresh, train_and_score, Grid, RunResult, FRESH_SEED,
+};
 use wakeline_estimator::fusion::FusionConfig;
 use wakeline_estimator::metrics::mean_std;
 use wakeline_estimator::model::ModelConfig;
@@ -95,7 +97,7 @@ enum Cmd {
         #[arg(long, default_value_t = 7)]
         data_seed: u64,
         /// Seed of the fresh trials every model is also scored on (2 round trips per speed).
-        #[arg(long, default_value_t = 991)]
+        #[arg(long, default_value_t = FRESH_SEED)]
         fresh_seed: u64,
         /// Directory for per-run results (finished runs are reused: resumable).
         #[arg(long, default_value = "results/table1")]
@@ -398,8 +400,6 @@ fn table1(
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut rows = Vec::new();
     for &y in cases {
-        let mut grid = Grid::paper(y, data_seed);
-        grid.repetitions = repetitions;
         let mut ds: Option<Dataset> = None;
         let mut fresh: Option<Dataset> = None;
         for split in [SplitKind::RoundTrip, SplitKind::Random] {
@@ -414,12 +414,8 @@ fn table1(
                     }
                 }
                 if ds.is_none() {
-                    let trials = grid.simulate(&TestbedParams::default())?;
-                    ds = Some(Dataset::new(&trials, paper_labels(), 64)?);
-                    let mut fg = Grid::paper(y, fresh_seed);
-                    fg.repetitions = 2;
-                    let trials = fg.simulate(&TestbedParams::default())?;
-                    fresh = Some(Dataset::new(&trials, paper_labels(), 64)?);
+                    ds = Some(paper_case(y, data_seed, repetitions, 64)?);
+                    fresh = Some(paper_case(y, fresh_seed, 2, 64)?);
                 }
                 let (Some(d), Some(fd)) = (ds.as_ref(), fresh.as_ref()) else {
                     unreachable!()
@@ -435,6 +431,8 @@ fn table1(
                         tracing::info!("{}", l.line())
                     })?;
                 r.fresh = Some(score_fresh(&trained, fd, &FusionConfig::default()));
+                let mut grid = Grid::paper(y, data_seed);
+                grid.repetitions = repetitions;
                 let rec = modelfile::record(&trained, "table1", &d.spec, &grid.describe())?;
                 modelfile::write(&path.with_extension("wlm"), &rec)?;
                 print_run(&r);

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wakeline_common::ZenohArgs;
 use wakeline_estimator::dataset::{paper_labels, Dataset, SplitKind};
-use wakeline_estimator::experiment::{paper_case, score_fresh, train_and_score};
+use wakeline_estimator::experiment::{paper_case, score_fresh, train_and_score, FRESH_SEED};
 use wakeline_estimator::fusion::FusionConfig;
 use wakeline_estimator::model::ModelConfig;
 use wakeline_estimator::modelfile;
@@ -16,9 +16,6 @@ use wakeline_estimator::train::{human_s, train, TrainConfig};
 use wakeline_trainer::optim::{bench, minimize, Method, OptConfig};
 use wakeline_trainer::remote;
 use wakeline_trainer::weights::{FitnessResult, FitnessSpec, SubprocessEval};
-
-/// A benchmark function of the optimisers.
-type BenchFn = fn(&[f64]) -> f64;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -347,30 +344,12 @@ fn main() {
             Cmd::Baselines { study } => study.baselines(),
             Cmd::Seqlen { sls, study } => study.seqlen(&sls),
             Cmd::Benchmark { method, runs } => {
-                let fns: [(&str, BenchFn, f64); 4] = [
-                    ("sphere", bench::sphere, 100.0),
-                    ("rastrigin", bench::rastrigin, 5.12),
-                    ("ackley", bench::ackley, 32.0),
-                    ("rosenbrock", bench::rosenbrock, 30.0),
-                ];
-                for (fname, f, bound) in fns {
-                    let mut sum = 0.0;
-                    for seed in 1..=runs.max(1) {
-                        let cfg = OptConfig {
-                            method,
-                            agents: 30,
-                            iterations: 500,
-                            lower: vec![-bound; 30],
-                            upper: vec![bound; 30],
-                            seed,
-                        };
-                        let mut eval = |x: &[f64]| f(x);
-                        sum += minimize(&cfg, &mut eval).best_fitness;
-                    }
+                for (fname, f, bound) in bench::FUNCTIONS {
+                    let rs = bench::runs(method, f, bound, runs);
+                    let mean = rs.iter().map(|r| r.best_fitness).sum::<f64>() / rs.len() as f64;
                     println!(
-                        "{method:?} {fname}: mean best {:.3e} over {} runs",
-                        sum / runs.max(1) as f64,
-                        runs.max(1)
+                        "{method:?} {fname}: mean best {mean:.3e} over {} runs",
+                        rs.len()
                     );
                 }
                 Ok(())
@@ -399,15 +378,9 @@ struct WeightsRun {
     /// Reduced budget per fitness evaluation, epochs.
     #[arg(long, default_value_t = 3)]
     fitness_epochs: usize,
-    /// Full trainings: epochs, patience.
-    #[arg(long, default_value_t = 15)]
-    epochs: usize,
-    #[arg(long, default_value_t = 4)]
-    patience: usize,
-    #[arg(long, default_value_t = 8)]
-    stride: usize,
-    #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
+    /// Full trainings (the stride and lr also apply to the fitness evaluations).
+    #[command(flatten)]
+    budget: Budget,
     /// Random weight vectors trained as the control.
     #[arg(long, default_value_t = 3)]
     controls: usize,
@@ -441,8 +414,8 @@ impl WeightsRun {
             data_seed: self.data_seed,
             seed: self.seed,
             epochs: self.fitness_epochs,
-            stride: self.stride,
-            lr: self.lr,
+            stride: self.budget.stride,
+            lr: self.budget.lr,
         };
         let tag = format!("y{}", self.y);
         let mut rows = Vec::new();
@@ -512,13 +485,7 @@ impl WeightsRun {
         }
         // Full trainings, scored on the test round trips and on fresh trials.
         let ds = paper_case(self.y, self.data_seed, self.repetitions, 64)?;
-        let mut fg = wakeline_estimator::experiment::Grid::paper(self.y, 991);
-        fg.repetitions = self.fresh_repetitions.max(1);
-        let fresh = Dataset::new(
-            &fg.simulate(&wakeline_testbed::TestbedParams::default())?,
-            paper_labels(),
-            64,
-        )?;
+        let fresh = paper_case(self.y, FRESH_SEED, self.fresh_repetitions.max(1), 64)?;
         let cfg = ModelConfig::reference(ds.channels, 64, 5, 2);
         let mut table = Vec::new();
         for (name, lambda) in &finals {
@@ -533,13 +500,8 @@ impl WeightsRun {
                 Some(r) => r,
                 None => {
                     let tc = TrainConfig {
-                        lr: self.lr,
-                        max_epochs: self.epochs,
-                        patience: self.patience,
-                        stride: self.stride,
-                        seed: self.seed,
                         lambda: *lambda,
-                        ..TrainConfig::default()
+                        ..self.budget.train_config(self.seed)
                     };
                     tracing::info!(name, ?lambda, "full training");
                     let (trained, mut result) =
@@ -592,14 +554,14 @@ impl WeightsRun {
             "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, {j} candidates trained at once.\n\n| method | best λ | validation g | evaluations | trained | wall time |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name})\n\nFull trainings ({ep} epochs, patience {pa}), test round trips single-window and fused, and fresh trials fused; columns RMSE | ACC₁ | ACC₂ | g:\n\n| weights | λ | test single RMSE | ACC₁ | ACC₂ | g | test fused RMSE | ACC₁ | ACC₂ | g | fresh fused RMSE | ACC₁ | ACC₂ | g |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n{table}\n",
             y = self.y,
             fe = self.fitness_epochs,
-            st = self.stride,
-            lr = self.lr,
+            st = self.budget.stride,
+            lr = self.budget.lr,
             a = self.agents,
             it = self.iterations,
             j = jobs,
             rows = rows.join("\n"),
-            ep = self.epochs,
-            pa = self.patience,
+            ep = self.budget.epochs,
+            pa = self.budget.patience,
             table = table.join("\n"),
         );
         let report_path = self.out.join(format!("report-{tag}.md"));
@@ -621,14 +583,8 @@ struct StudyArgs {
     data_seed: u64,
     #[arg(long, value_delimiter = ',', default_value = "1")]
     seeds: Vec<u64>,
-    #[arg(long, default_value_t = 15)]
-    epochs: usize,
-    #[arg(long, default_value_t = 4)]
-    patience: usize,
-    #[arg(long, default_value_t = 8)]
-    stride: usize,
-    #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
+    #[command(flatten)]
+    budget: Budget,
     #[arg(long, default_value = "results/studies")]
     out: PathBuf,
 }
@@ -636,25 +592,8 @@ struct StudyArgs {
 type Row = (String, Vec<wakeline_estimator::experiment::RunResult>);
 
 impl StudyArgs {
-    fn tc(&self, seed: u64) -> TrainConfig {
-        TrainConfig {
-            lr: self.lr,
-            max_epochs: self.epochs,
-            patience: self.patience,
-            stride: self.stride,
-            seed,
-            ..TrainConfig::default()
-        }
-    }
-
     fn fresh(&self, sl: usize) -> anyhow::Result<Dataset> {
-        let mut fg = wakeline_estimator::experiment::Grid::paper(self.y, 991);
-        fg.repetitions = 2;
-        Ok(Dataset::new(
-            &fg.simulate(&wakeline_testbed::TestbedParams::default())?,
-            paper_labels(),
-            sl,
-        )?)
+        Ok(paper_case(self.y, FRESH_SEED, 2, sl)?)
     }
 
     /// Trains (or reuses a finished run's JSON) and scores on the test split and fresh trials.
@@ -680,7 +619,7 @@ impl StudyArgs {
             name,
             ds,
             &cfg,
-            &self.tc(seed),
+            &self.budget.train_config(seed),
             &FusionConfig::default(),
             &mut |l| tracing::info!("{}", l.line()),
         )?;
@@ -726,7 +665,7 @@ impl StudyArgs {
     fn header(&self, what: &str) -> String {
         format!(
             "# {what}, y = {} mm\n\nSimulated paper grid (5 speeds × {} round trips, data seed {}), split by round trip; up to {} epochs (patience {}, every {}th window, lr {}), seeds {:?}; every model also scored on fresh trials (2 round trips per speed, seeds 991 000+).\n\n",
-            self.y, self.repetitions, self.data_seed, self.epochs, self.patience, self.stride, self.lr, self.seeds
+            self.y, self.repetitions, self.data_seed, self.budget.epochs, self.budget.patience, self.budget.stride, self.budget.lr, self.seeds
         )
     }
 
@@ -896,4 +835,31 @@ fn figures(
     std::fs::write(&path, &report)?;
     println!("{report}\nwritten: {}", path.display());
     Ok(())
+}
+
+/// The budget of a full training (the Table I budget by default).
+#[derive(clap::Args, Debug, Clone)]
+struct Budget {
+    #[arg(long, default_value_t = 15)]
+    epochs: usize,
+    #[arg(long, default_value_t = 4)]
+    patience: usize,
+    /// Training windows every N samples.
+    #[arg(long, default_value_t = 8)]
+    stride: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+}
+
+impl Budget {
+    fn train_config(&self, seed: u64) -> TrainConfig {
+        TrainConfig {
+            lr: self.lr,
+            max_epochs: self.epochs.max(1),
+            patience: self.patience.max(1),
+            stride: self.stride.max(1),
+            seed,
+            ..TrainConfig::default()
+        }
+    }
 }
