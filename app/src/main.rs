@@ -5,6 +5,7 @@
 //! on loopback zenoh, and this process subscribes and shows the live data.
 
 mod monitor;
+mod retrain;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -29,6 +30,10 @@ struct Cli {
 enum Cmd {
     /// Run testbed (pty) → edge → zenoh → storage locally and watch the live data.
     Demo(DemoArgs),
+    /// Remote training with every service a process: storage records trials, the trainer pulls
+    /// them over zenoh, trains and publishes a model, a running estimator swaps to it; counts
+    /// the samples dropped across the swap.
+    Retrain(retrain::RetrainArgs),
     /// Publish a trial event as the trial controller (an operator, or the guide's PC): the real
     /// firmware relays no markers, so this is how a tank trial gets its structure and its
     /// still-water baseline.
@@ -372,6 +377,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
 async fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Demo(a) => demo(a).await,
+        Cmd::Retrain(a) => retrain::run(a).await,
         Cmd::Trial(c) => trial(c).await,
         Cmd::Monitor {
             key,

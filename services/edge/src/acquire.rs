@@ -75,7 +75,9 @@ pub struct Acquisition {
     seen_hello: bool,
     trial: Option<(String, TrialConfig)>,
     trials_started: u64,
-    boot_unix_s: u64,
+    /// Start-up time, ms since the Unix epoch: part of every trial id, so ids of two runs of the
+    /// edge differ even within one second.
+    boot_unix_ms: u64,
     pub counters: AcqCounters,
     debiased: Vec<f32>,
 }
@@ -100,7 +102,7 @@ impl Acquisition {
             seen_hello: false,
             trial: None,
             trials_started: 0,
-            boot_unix_s: wakeline_common::unix_ns() / 1_000_000_000,
+            boot_unix_ms: wakeline_common::unix_ns() / 1_000_000,
             counters: AcqCounters::default(),
             debiased: Vec::new(),
         }
@@ -363,7 +365,7 @@ impl Acquisition {
                 self.trials_started += 1;
                 let id = format!(
                     "{}-{}-{:04}",
-                    self.cfg.robot, self.boot_unix_s, self.trials_started
+                    self.cfg.robot, self.boot_unix_ms, self.trials_started
                 );
                 self.trial = Some((id, config.clone()));
                 self.baseline.start_trial();
@@ -376,7 +378,7 @@ impl Acquisition {
             self.trials_started += 1;
             let id = format!(
                 "{}-{}-{:04}-joined",
-                self.cfg.robot, self.boot_unix_s, self.trials_started
+                self.cfg.robot, self.boot_unix_ms, self.trials_started
             );
             self.trial = Some((id, config.clone()));
         }

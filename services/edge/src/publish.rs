@@ -62,6 +62,24 @@ impl<'a> ZenohSink<'a> {
         })
     }
 
+    /// Waits until the trial events and the pressure both have a subscriber, up to `timeout`;
+    /// whether they do.
+    pub async fn wait_for_subscribers(&self, timeout: std::time::Duration) -> bool {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let matching = |p: &zenoh::pubsub::Publisher<'_>| {
+                p.matching_status().wait().is_ok_and(|m| m.matching())
+            };
+            if matching(&self.trial) && matching(&self.pressure) {
+                return true;
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return false;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+    }
+
     fn put<M: Message>(publisher: &zenoh::pubsub::Publisher<'_>, msg: &M, errors: &mut u64) {
         let r = publisher.put(encode(msg)).wait();
         if let Err(e) = r {

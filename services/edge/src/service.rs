@@ -35,6 +35,10 @@ pub struct EdgeConfig {
     pub wait_for_port: bool,
     /// Stop when the link reports end of stream (simulation, replay) instead of reconnecting.
     pub exit_at_end: bool,
+    /// At start-up, wait up to this long for a subscriber of the trial events and the pressure
+    /// (a storage node, an estimator): a subscription declared elsewhere reaches a new session a
+    /// moment after it connects, and what is put before that is lost. Zero: do not wait.
+    pub subscriber_wait: Duration,
 }
 
 impl EdgeConfig {
@@ -53,6 +57,7 @@ impl EdgeConfig {
             congestion: CongestionControl::Block,
             wait_for_port: false,
             exit_at_end,
+            subscriber_wait: Duration::from_secs(2),
         }
     }
 }
@@ -123,6 +128,12 @@ pub async fn run(
 ) -> Result<EdgeReport> {
     cfg.link.validate()?;
     let sink = ZenohSink::new(session, &cfg.robot, cfg.congestion).await?;
+    if !cfg.subscriber_wait.is_zero() && !sink.wait_for_subscribers(cfg.subscriber_wait).await {
+        tracing::info!(
+            waited_s = cfg.subscriber_wait.as_secs_f64(),
+            "no subscriber of the trial events and pressure yet; publishing anyway"
+        );
+    }
     let token = session
         .liveliness()
         .declare_token(cfg.robot.alive("edge")?)

@@ -54,7 +54,9 @@ impl std::fmt::Debug for TrialFile {
 }
 
 impl TrialFile {
-    /// Creates `dir/NAME.mcap.part` with the given metadata records.
+    /// Creates `dir/NAME.mcap.part` with the given metadata records. A name already taken (a
+    /// finished file, or one being written: two trials with one id) gets a suffix, `NAME-2`,
+    /// `NAME-3`, …: nothing recorded is ever overwritten.
     pub fn create(
         dir: &Path,
         name: &str,
@@ -64,12 +66,39 @@ impl TrialFile {
             path: dir.to_owned(),
             source,
         })?;
-        let part = dir.join(format!("{name}{PART_SUFFIX}"));
-        let done = dir.join(format!("{name}.mcap"));
-        let f = File::create(&part).map_err(|source| FileError::Io {
-            path: part.clone(),
-            source,
-        })?;
+        let (part, done, f) = {
+            let mut k = 1u32;
+            loop {
+                let n = if k == 1 {
+                    name.to_owned()
+                } else {
+                    format!("{name}-{k}")
+                };
+                let part = dir.join(format!("{n}{PART_SUFFIX}"));
+                let done = dir.join(format!("{n}.mcap"));
+                if done.exists() {
+                    k += 1;
+                    continue;
+                }
+                match std::fs::OpenOptions::new()
+                    .write(true)
+                    .create_new(true)
+                    .open(&part)
+                {
+                    Ok(f) => break (part, done, f),
+                    Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => k += 1,
+                    Err(source) => {
+                        return Err(FileError::Io {
+                            path: part.clone(),
+                            source,
+                        })
+                    }
+                }
+            }
+        };
+        if part.file_name() != Some(std::ffi::OsStr::new(&format!("{name}{PART_SUFFIX}"))) {
+            tracing::warn!(name, file = %part.display(), "a file of this name exists; recording under a new name");
+        }
         let mcap_err = |source| FileError::Mcap {
             path: part.clone(),
             source,
@@ -201,5 +230,28 @@ impl TrialFile {
             source,
         })?;
         Ok(self.done)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_second_trial_with_the_same_name_is_kept_beside_the_first() {
+        let dir = std::env::temp_dir().join(format!("wakeline-file-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let a = TrialFile::create(&dir, "t-0001", &[]).expect("first");
+        // Same name while the first is still being written, and again once it is finished.
+        let b = TrialFile::create(&dir, "t-0001", &[]).expect("second");
+        let first = a.finish().expect("finish a");
+        let c = TrialFile::create(&dir, "t-0001", &[]).expect("third");
+        let second = b.finish().expect("finish b");
+        let third = c.finish().expect("finish c");
+        assert_eq!(first, dir.join("t-0001.mcap"));
+        assert_eq!(second, dir.join("t-0001-2.mcap"));
+        assert_eq!(third, dir.join("t-0001-3.mcap"));
+        assert!(first.exists() && second.exists() && third.exists());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

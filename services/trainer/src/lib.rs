@@ -4,5 +4,6 @@
 pub mod csvimport;
 pub mod optim;
 pub mod remote;
+pub mod report;
 pub mod svg;
 pub mod weights;

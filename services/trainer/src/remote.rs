@@ -24,15 +24,23 @@ pub async fn list_trials(
     if let Some(r) = robot {
         key.push_str(&format!("?robot={r}"));
     }
-    let replies = session
-        .get(key.clone())
-        .timeout(Duration::from_secs(10))
-        .await
-        .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
-    let reply = replies
-        .recv_async()
-        .await
-        .map_err(|_| anyhow::anyhow!("no storage node {node:?} answered {key}"))?;
+    // A queryable declared elsewhere reaches a new session a moment after it connects: ask
+    // again for a few seconds before concluding that there is no such node.
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+    let reply = loop {
+        let replies = session
+            .get(key.clone())
+            .timeout(Duration::from_secs(10))
+            .await
+            .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
+        match replies.recv_async().await {
+            Ok(r) => break r,
+            Err(_) if tokio::time::Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            Err(_) => bail!("no storage node {node:?} answered {key}"),
+        }
+    };
     let sample = reply.result().map_err(|e| {
         anyhow::anyhow!(
             "{key}: {}",

@@ -27,6 +27,20 @@ pub struct FitnessSpec {
 }
 
 impl FitnessSpec {
+    /// The cache file's name: a fitness is only reused under the very same budget and data.
+    pub fn cache_name(&self) -> String {
+        format!(
+            "fitness-y{}-rep{}-data{}-seed{}-e{}-st{}-lr{}.jsonl",
+            self.y_mm,
+            self.repetitions,
+            self.data_seed,
+            self.seed,
+            self.epochs,
+            self.stride,
+            self.lr
+        )
+    }
+
     pub fn args(&self, lambda: &[f64]) -> Vec<String> {
         vec![
             "fitness".into(),
@@ -76,7 +90,8 @@ pub struct SubprocessEval {
     pub trained: usize,
 }
 
-fn key(lambda: &[f64]) -> String {
+/// A weight vector as the cache knows it (6 decimals).
+pub fn key(lambda: &[f64]) -> String {
     lambda
         .iter()
         .map(|l| format!("{l:.6}"))

@@ -62,7 +62,17 @@ fn a_quick_weight_search_writes_a_report_and_resumes() {
     assert!(std::fs::read_to_string(dir.join("convergence-y250.svg"))
         .expect("svg")
         .contains("<polyline"));
-    let cached = std::fs::read_to_string(dir.join("fitness-y250.jsonl"))
+    let cache = std::fs::read_dir(&dir)
+        .expect("dir")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("fitness-y250-") && n.ends_with(".jsonl"))
+        })
+        .expect("a cache file named after its budget");
+    let cached = std::fs::read_to_string(&cache)
         .expect("cache")
         .lines()
         .count();
@@ -70,7 +80,7 @@ fn a_quick_weight_search_writes_a_report_and_resumes() {
     // Again: everything comes from the cache and the saved finals.
     let (ok, out) = trainer(&args);
     assert!(ok, "{out}");
-    assert!(out.contains("evaluations, 0 trained here"), "{out}");
+    assert!(out.contains("0 trained by this run"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -67,6 +67,10 @@ struct Cli {
     /// Keep retrying if the port is missing at start-up.
     #[arg(long)]
     wait_for_port: bool,
+    /// At start-up, wait up to this long for a subscriber of the trial events and pressure
+    /// (what is published before a subscription reaches this session is lost), s; 0: no wait.
+    #[arg(long, default_value_t = 2.0)]
+    wait_subscribers: f64,
     /// What zenoh does under congestion.
     #[arg(long, value_enum, default_value = "block")]
     congestion: Congestion,
@@ -112,6 +116,10 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
     cfg.stall_timeout = secs("stall-timeout", cli.stall_timeout)?;
     cfg.reconnect_after = secs("reconnect-after", cli.reconnect_after)?;
     cfg.wait_for_port = cli.wait_for_port;
+    if !(cli.wait_subscribers.is_finite() && cli.wait_subscribers >= 0.0) {
+        bail!("--wait-subscribers must be a non-negative number of seconds");
+    }
+    cfg.subscriber_wait = Duration::from_secs_f64(cli.wait_subscribers);
     cfg.congestion = match cli.congestion {
         Congestion::Block => CongestionControl::Block,
         Congestion::Drop => CongestionControl::Drop,

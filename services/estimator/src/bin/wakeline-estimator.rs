@@ -442,9 +442,9 @@ fn table1(
             rows.push((y, split, results));
         }
     }
-    println!();
-    println!("| case | split | estimate | RMSE x̂ | ACC₁ (speed) | ACC₂ (direction) | g |");
-    println!("|---|---|---|---|---|---|---|");
+    let mut table = String::from(
+        "| case | split | estimate | RMSE x̂ | ACC₁ (speed) | ACC₂ (direction) | g |\n|---|---|---|---|---|---|---|\n",
+    );
     for (y, split, rs) in &rows {
         for (name, pick) in [
             ("single window", 0),
@@ -468,8 +468,8 @@ fn table1(
                 (3, Some(f)) => f.fused.clone(),
                 _ => wakeline_estimator::metrics::Metrics::compute(&[], 5, 2),
             };
-            println!(
-                "| y = {y} mm | {} | {name} | {} | {} | {} | {} |",
+            table.push_str(&format!(
+                "| y = {y} mm | {} | {name} | {} | {} | {} | {} |\n",
                 match split {
                     SplitKind::RoundTrip => "by round trip",
                     SplitKind::Trial => "by trial",
@@ -479,7 +479,7 @@ fn table1(
                 m(&|r| get(r).acc_speed),
                 m(&|r| get(r).acc_dir),
                 m(&|r| get(r).fitness),
-            );
+            ));
         }
     }
     let total: f64 = rows
@@ -492,14 +492,20 @@ fn table1(
         .flat_map(|r| r.2.iter())
         .map(|r| r.epochs.to_string())
         .collect();
-    println!();
-    println!(
-        "{} trainings, {} of training in all; epochs run: {}; seeds {:?}; λ = {:?}",
+    table.push_str(&format!(
+        "\n{} trainings, {} of training in all; epochs run: {}; seeds {:?}; λ = {:?}; budget: lr {}, up to {} epochs (patience {}), a training window every {} samples\n",
         rows.iter().map(|r| r.2.len()).sum::<usize>(),
         human_s(total),
         epochs.join(" "),
         seeds,
-        train.lambda
-    );
+        train.lambda,
+        train.lr,
+        train.epochs,
+        train.patience,
+        train.stride
+    ));
+    let path = out.with_extension("md");
+    std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
+    println!("\n{table}\ntable: {}", path.display());
     Ok(())
 }

@@ -146,6 +146,15 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// One markdown report (`<dir>/report.md`) of everything `run-experiments` wrote under a
+    /// directory, with the paper's result figures drawn from its runs (`<dir>/figures/`).
+    Report {
+        #[arg(long, default_value = "results")]
+        dir: PathBuf,
+        /// Runs per optimiser and function of the benchmark table (0: leave it out).
+        #[arg(long, default_value_t = 5)]
+        benchmark_runs: u64,
+    },
     /// The optimisers on the standard benchmark functions (30-D, 30 agents, 500 iterations).
     Benchmark {
         #[arg(long, default_value = "woa")]
@@ -343,6 +352,14 @@ fn main() {
             }
             Cmd::Baselines { study } => study.baselines(),
             Cmd::Seqlen { sls, study } => study.seqlen(&sls),
+            Cmd::Report {
+                dir,
+                benchmark_runs,
+            } => {
+                let p = wakeline_trainer::report::write(&dir, benchmark_runs)?;
+                println!("report: {}", p.display());
+                Ok(())
+            }
             Cmd::Benchmark { method, runs } => {
                 for (fname, f, bound) in bench::FUNCTIONS {
                     let rs = bench::runs(method, f, bound, runs);
@@ -387,8 +404,13 @@ struct WeightsRun {
     /// Round trips per speed of the fresh trials every final model is scored on.
     #[arg(long, default_value_t = 2)]
     fresh_repetitions: u32,
+    /// Seed of the search (initial population, the fitness trainings, the random controls).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Seeds of the full trainings: every optimised weight vector and the equal weights are
+    /// trained once per seed; random control k is trained with the k-th seed (cycling).
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    final_seeds: Vec<u64>,
     #[arg(long, default_value = "results/weights")]
     out: PathBuf,
 }
@@ -422,7 +444,7 @@ impl WeightsRun {
         let mut curves = Vec::new();
         let mut finals: Vec<(String, [f64; 3])> = Vec::new();
         for &method in &self.methods {
-            let cache = self.out.join(format!("fitness-{tag}.jsonl"));
+            let cache = self.out.join(spec.cache_name());
             let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache);
             let cached = eval.cached();
             let cfg = OptConfig {
@@ -443,10 +465,17 @@ impl WeightsRun {
             );
             let r = minimize(&cfg, &mut eval);
             let secs = t0.elapsed().as_secs_f64();
+            // The compute a search costs, cache or not: its distinct candidates' training time.
+            let distinct: std::collections::BTreeMap<String, f64> = eval
+                .history
+                .iter()
+                .map(|h| (wakeline_trainer::weights::key(&h.lambda), h.seconds))
+                .collect();
+            let compute: f64 = distinct.values().sum();
             let best: [f64; 3] = [r.best[0], r.best[1], r.best[2]];
             println!(
-                "{method:?}: best λ = ({:.3}, {:.3}, {:.3}), validation g {:.4}; {} evaluations, {} trained here, {}",
-                best[0], best[1], best[2], r.best_fitness, r.evaluations, eval.trained, human_s(secs)
+                "{method:?}: best λ = ({:.3}, {:.3}, {:.3}), validation g {:.4}; {} evaluations, {} distinct, {} trained by this run; candidates' training time {}, this run {}",
+                best[0], best[1], best[2], r.best_fitness, r.evaluations, distinct.len(), eval.trained, human_s(compute), human_s(secs)
             );
             curves.push((
                 format!("{method:?}"),
@@ -463,8 +492,8 @@ impl WeightsRun {
                 best[2],
                 r.best_fitness,
                 r.evaluations,
-                eval.trained,
-                human_s(secs)
+                distinct.len(),
+                human_s(compute)
             ));
             std::fs::write(
                 self.out
@@ -473,7 +502,16 @@ impl WeightsRun {
             )?;
             finals.push((format!("{method:?}-optimised"), best));
         }
+        let seeds = if self.final_seeds.is_empty() {
+            vec![self.seed]
+        } else {
+            self.final_seeds.clone()
+        };
         finals.push(("equal (1, 1, 1)".into(), [1.0, 1.0, 1.0]));
+        let mut runs: Vec<(String, [f64; 3], u64)> = finals
+            .iter()
+            .flat_map(|(n, l)| seeds.iter().map(|&s| (n.clone(), *l, s)))
+            .collect();
         let mut rng = wakeline_testbed::rng::Rng::fork(self.seed, 0xc0de);
         for k in 0..self.controls {
             let l = [
@@ -481,29 +519,45 @@ impl WeightsRun {
                 0.01 + 0.99 * rng.uniform(),
                 0.01 + 0.99 * rng.uniform(),
             ];
-            finals.push((format!("random {}", k + 1), l));
+            runs.push((format!("random {}", k + 1), l, seeds[k % seeds.len()]));
         }
         // Full trainings, scored on the test round trips and on fresh trials.
         let ds = paper_case(self.y, self.data_seed, self.repetitions, 64)?;
         let fresh = paper_case(self.y, FRESH_SEED, self.fresh_repetitions.max(1), 64)?;
         let cfg = ModelConfig::reference(ds.channels, 64, 5, 2);
-        let mut table = Vec::new();
-        for (name, lambda) in &finals {
+        let mut done: Vec<FinalRow> = Vec::new();
+        for (i, (name, lambda, seed)) in runs.iter().enumerate() {
             let path = self.out.join(format!(
-                "final-{tag}-{}.json",
+                "final-{tag}-{}-seed{seed}.json",
                 name.replace([' ', '(', ')', ','], "")
             ));
-            let row: FinalRow = match std::fs::read_to_string(&path)
+            let cached: Option<FinalRow> = std::fs::read_to_string(&path)
                 .ok()
-                .and_then(|t| serde_json::from_str(&t).ok())
-            {
-                Some(r) => r,
-                None => {
+                .and_then(|t| serde_json::from_str(&t).ok());
+            let row = match cached {
+                // JSON need not give a float back to the last bit: compare with a tolerance.
+                Some(r)
+                    if r.result.seed == *seed
+                        && r.lambda
+                            .iter()
+                            .zip(lambda)
+                            .all(|(a, b)| (a - b).abs() <= 1e-9 * b.abs().max(1.0)) =>
+                {
+                    r
+                }
+                _ => {
                     let tc = TrainConfig {
                         lambda: *lambda,
-                        ..self.budget.train_config(self.seed)
+                        ..self.budget.train_config(*seed)
                     };
-                    tracing::info!(name, ?lambda, "full training");
+                    tracing::info!(
+                        name,
+                        ?lambda,
+                        seed,
+                        run = i + 1,
+                        of = runs.len(),
+                        "full training"
+                    );
                     let (trained, mut result) =
                         train_and_score::<wakeline_estimator::model::WakeNet>(
                             name,
@@ -523,25 +577,10 @@ impl WeightsRun {
                     row
                 }
             };
-            let m = |x: &wakeline_estimator::metrics::Metrics| {
-                format!(
-                    "{:.4} | {:.3} | {:.3} | {:.4}",
-                    x.rmse, x.acc_speed, x.acc_dir, x.fitness
-                )
-            };
-            let f = row.result.fresh.as_ref();
-            table.push(format!(
-                "| {} | ({:.3}, {:.3}, {:.3}) | {} | {} | {} |",
-                row.name,
-                row.lambda[0],
-                row.lambda[1],
-                row.lambda[2],
-                m(&row.result.test.single),
-                m(&row.result.test.fused),
-                f.map(|e| m(&e.fused))
-                    .unwrap_or_else(|| "- | - | - | -".into())
-            ));
+            done.push(row);
         }
+        let table = final_table(&done);
+        let table1 = table1_layout(self.y, &done);
         let svg = wakeline_trainer::svg::line_chart(
             &format!("Task-weight search, y = {} mm: best validation g", self.y),
             "iteration",
@@ -551,7 +590,7 @@ impl WeightsRun {
         let svg_name = format!("convergence-{tag}.svg");
         std::fs::write(self.out.join(&svg_name), svg)?;
         let report = format!(
-            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, {j} candidates trained at once.\n\n| method | best λ | validation g | evaluations | trained | wall time |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name})\n\nFull trainings ({ep} epochs, patience {pa}), test round trips single-window and fused, and fresh trials fused; columns RMSE | ACC₁ | ACC₂ | g:\n\n| weights | λ | test single RMSE | ACC₁ | ACC₂ | g | test fused RMSE | ACC₁ | ACC₂ | g | fresh fused RMSE | ACC₁ | ACC₂ | g |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n{table}\n",
+            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, up to {j} candidates trained at once (by this run).\n\n| method | best λ | validation g | evaluations | distinct candidates | their training time (Σ, one core each) |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name})\n\nFull trainings ({ep} epochs, patience {pa}, seeds {seeds:?}; random control k with the k-th seed), test round trips single-window and fused, and fresh trials fused; mean ± std over seeds:\n\n{table}\n{table1}",
             y = self.y,
             fe = self.fitness_epochs,
             st = self.budget.stride,
@@ -562,7 +601,7 @@ impl WeightsRun {
             rows = rows.join("\n"),
             ep = self.budget.epochs,
             pa = self.budget.patience,
-            table = table.join("\n"),
+            seeds = seeds,
         );
         let report_path = self.out.join(format!("report-{tag}.md"));
         std::fs::write(&report_path, &report)?;
@@ -570,6 +609,116 @@ impl WeightsRun {
         println!("report: {}", report_path.display());
         Ok(())
     }
+}
+
+/// Mean ± std of a metric over runs (just the value for one run).
+fn pm(v: &[f64]) -> String {
+    let (m, sd) = wakeline_estimator::metrics::mean_std(v);
+    if v.len() > 1 {
+        format!("{m:.4} ± {sd:.4}")
+    } else {
+        format!("{m:.4}")
+    }
+}
+
+type Metric<'a> = dyn Fn(&wakeline_estimator::experiment::RunResult) -> f64 + 'a;
+
+fn over(rows: &[&wakeline_estimator::experiment::RunResult], f: &Metric<'_>) -> String {
+    pm(&rows.iter().map(|r| f(r)).collect::<Vec<_>>())
+}
+
+fn fresh_of(
+    r: &wakeline_estimator::experiment::RunResult,
+) -> &wakeline_estimator::eval::Evaluation {
+    r.fresh.as_ref().unwrap_or(&r.test)
+}
+
+/// The full trainings of the weight search, one row per weight vector (mean ± std over seeds).
+fn final_table(done: &[FinalRow]) -> String {
+    let mut groups: Vec<(
+        &str,
+        [f64; 3],
+        Vec<&wakeline_estimator::experiment::RunResult>,
+    )> = Vec::new();
+    for r in done {
+        match groups.iter_mut().find(|g| g.0 == r.name && g.1 == r.lambda) {
+            Some(g) => g.2.push(&r.result),
+            None => groups.push((&r.name, r.lambda, vec![&r.result])),
+        }
+    }
+    let mut t = String::from("| weights | λ | seeds | test single RMSE | ACC₁ | ACC₂ | g | test fused ACC₁ | ACC₂ | g | fresh fused RMSE | ACC₁ | ACC₂ | g |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for (name, l, rs) in &groups {
+        t.push_str(&format!(
+            "| {name} | ({:.3}, {:.3}, {:.3}) | {:?} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            l[0],
+            l[1],
+            l[2],
+            rs.iter().map(|r| r.seed).collect::<Vec<_>>(),
+            over(rs, &|r| r.test.single.rmse),
+            over(rs, &|r| r.test.single.acc_speed),
+            over(rs, &|r| r.test.single.acc_dir),
+            over(rs, &|r| r.test.single.fitness),
+            over(rs, &|r| r.test.fused.acc_speed),
+            over(rs, &|r| r.test.fused.acc_dir),
+            over(rs, &|r| r.test.fused.fitness),
+            over(rs, &|r| fresh_of(r).fused.rmse),
+            over(rs, &|r| fresh_of(r).fused.acc_speed),
+            over(rs, &|r| fresh_of(r).fused.acc_dir),
+            over(rs, &|r| fresh_of(r).fused.fitness),
+        ));
+    }
+    t
+}
+
+/// Table I of the paper in its own layout: the WOA-optimised weights against random weights.
+fn table1_layout(y: f64, done: &[FinalRow]) -> String {
+    let opt: Vec<_> = done
+        .iter()
+        .filter(|r| r.name == "Woa-optimised")
+        .map(|r| &r.result)
+        .collect();
+    let rnd: Vec<_> = done
+        .iter()
+        .filter(|r| r.name.starts_with("random"))
+        .map(|r| &r.result)
+        .collect();
+    if opt.is_empty() || rnd.is_empty() {
+        return String::new();
+    }
+    type Pick =
+        fn(&wakeline_estimator::experiment::RunResult) -> &wakeline_estimator::metrics::Metrics;
+    let evals: [(&str, Pick); 3] = [
+        ("test round trips, single window", |r| &r.test.single),
+        ("test round trips, fused", |r| &r.test.fused),
+        ("fresh trials, fused", |r| &fresh_of(r).fused),
+    ];
+    let mut t = format!(
+        "\n## Table I layout, y = {y} mm: optimised (WOA, {} seeds) against random weights ({} draws)\n\n| case | estimate | RMSE of x̂ | ACC₁ of v̂ | ACC₂ of d̂ | fitness g |\n|---|---|---|---|---|---|\n",
+        opt.len(),
+        rnd.len()
+    );
+    let mut change = Vec::new();
+    for (what, pick) in evals {
+        for (tag, rs) in [("w. OPT params", &opt), ("w. RND params", &rnd)] {
+            t.push_str(&format!(
+                "| y = {y} ({tag}) | {what} | {} | {} | {} | {} |\n",
+                over(rs, &|r| pick(r).rmse),
+                over(rs, &|r| pick(r).acc_speed),
+                over(rs, &|r| pick(r).acc_dir),
+                over(rs, &|r| pick(r).fitness),
+            ));
+        }
+        let mean = |rs: &[&wakeline_estimator::experiment::RunResult]| {
+            rs.iter().map(|r| pick(r).fitness).sum::<f64>() / rs.len() as f64
+        };
+        let (o, r) = (mean(&opt), mean(&rnd));
+        change.push(format!("{what} {:+.1} %", 100.0 * (o - r) / r));
+    }
+    t.push_str(&format!(
+        "\nMean g with the optimised weights relative to random weights: {} (the paper: −57 % at 250 mm, −17 % at 300 mm).\n",
+        change.join("; ")
+    ));
+    t
 }
 
 /// Budget and data of a study (the Table I budget by default).
@@ -629,21 +778,11 @@ impl StudyArgs {
     }
 
     fn table(rows: &[Row]) -> String {
-        let ms = |rs: &[wakeline_estimator::experiment::RunResult],
-                  f: &dyn Fn(&wakeline_estimator::experiment::RunResult) -> f64| {
-            let v: Vec<f64> = rs.iter().map(f).collect();
-            let (m, sd) = wakeline_estimator::metrics::mean_std(&v);
-            if v.len() > 1 {
-                format!("{m:.4} ± {sd:.4}")
-            } else {
-                format!("{m:.4}")
-            }
+        let ms = |rs: &[wakeline_estimator::experiment::RunResult], f: &Metric<'_>| {
+            pm(&rs.iter().map(f).collect::<Vec<_>>())
         };
         let mut t = String::from("| model | test single RMSE | ACC₁ | ACC₂ | g | test fused g | fresh single RMSE | ACC₁ | ACC₂ | fresh fused ACC₂ | g | train time |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
         for (name, rs) in rows {
-            let fr = |r: &wakeline_estimator::experiment::RunResult| {
-                r.fresh.clone().expect("scored on fresh trials")
-            };
             t.push_str(&format!(
                 "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 ms(rs, &|r| r.test.single.rmse),
@@ -651,11 +790,11 @@ impl StudyArgs {
                 ms(rs, &|r| r.test.single.acc_dir),
                 ms(rs, &|r| r.test.single.fitness),
                 ms(rs, &|r| r.test.fused.fitness),
-                ms(rs, &|r| fr(r).single.rmse),
-                ms(rs, &|r| fr(r).single.acc_speed),
-                ms(rs, &|r| fr(r).single.acc_dir),
-                ms(rs, &|r| fr(r).fused.acc_dir),
-                ms(rs, &|r| fr(r).fused.fitness),
+                ms(rs, &|r| fresh_of(r).single.rmse),
+                ms(rs, &|r| fresh_of(r).single.acc_speed),
+                ms(rs, &|r| fresh_of(r).single.acc_dir),
+                ms(rs, &|r| fresh_of(r).fused.acc_dir),
+                ms(rs, &|r| fresh_of(r).fused.fitness),
                 human_s(rs.iter().map(|r| r.train_s).sum::<f64>() / rs.len().max(1) as f64),
             ));
         }
@@ -682,7 +821,7 @@ impl StudyArgs {
         for &seed in &self.seeds {
             rows[0]
                 .1
-                .push(self.run::<WakeNet>("cnn-bilstm", &ds, &fresh, seed)?);
+                .push(self.run::<WakeNet>("cnn-bilstm-sl64", &ds, &fresh, seed)?);
             rows[1]
                 .1
                 .push(self.run::<Cnn1dNet>("cnn1d", &ds, &fresh, seed)?);
@@ -690,7 +829,45 @@ impl StudyArgs {
                 .1
                 .push(self.run::<StftNet>("stft2d", &ds, &fresh, seed)?);
         }
-        let report = format!("{}{}", self.header("Baselines"), Self::table(&rows));
+        let mean = |rs: &[wakeline_estimator::experiment::RunResult], f: &Metric<'_>| {
+            rs.iter().map(f).sum::<f64>() / rs.len().max(1) as f64
+        };
+        let bars: Vec<(String, Vec<f64>)> = rows
+            .iter()
+            .map(|(name, rs)| {
+                (
+                    name.clone(),
+                    vec![
+                        mean(rs, &|r| r.test.single.rmse),
+                        mean(rs, &|r| r.test.single.acc_speed),
+                        mean(rs, &|r| r.test.single.acc_dir),
+                        mean(rs, &|r| fresh_of(r).single.acc_speed),
+                        mean(rs, &|r| fresh_of(r).single.acc_dir),
+                    ],
+                )
+            })
+            .collect();
+        let groups: Vec<String> = ["RMSE x̂", "ACC₁ v̂", "ACC₂ d̂", "ACC₁ fresh", "ACC₂ fresh"]
+            .map(String::from)
+            .to_vec();
+        let svg_name = format!("baselines-y{}.svg", self.y);
+        std::fs::write(
+            self.out.join(&svg_name),
+            wakeline_trainer::svg::bar_chart(
+                &format!(
+                    "Baselines, y = {} mm, single window (mean over seeds {:?})",
+                    self.y, self.seeds
+                ),
+                "metric",
+                &groups,
+                &bars,
+            ),
+        )?;
+        let report = format!(
+            "{}{}\n![baselines]({svg_name})\n",
+            self.header("Baselines"),
+            Self::table(&rows)
+        );
         let path = self.out.join(format!("baselines-y{}.md", self.y));
         std::fs::write(&path, &report)?;
         println!("{report}\nreport: {}", path.display());
@@ -705,7 +882,8 @@ impl StudyArgs {
             let fresh = self.fresh(sl)?;
             let mut rs = Vec::new();
             for &seed in &self.seeds {
-                rs.push(self.run::<WakeNet>(&format!("sl{sl}"), &ds, &fresh, seed)?);
+                // The same name as the baselines' CNN-BiLSTM: sl 64 is trained once for both.
+                rs.push(self.run::<WakeNet>(&format!("cnn-bilstm-sl{sl}"), &ds, &fresh, seed)?);
             }
             rows.push((format!("sl = {sl}"), rs));
         }
@@ -821,8 +999,43 @@ fn figures(
         t
     };
     let dirs = m.header.labels.direction_classes.clone();
+    let mut images = String::new();
+    for (what, key, c, names) in [
+        (
+            "Speed (mm/min), single window",
+            "speed-single",
+            &e.single.confusion_speed,
+            &classes,
+        ),
+        (
+            "Speed (mm/min), fused",
+            "speed-fused",
+            &e.fused.confusion_speed,
+            &classes,
+        ),
+        (
+            "Direction, single window",
+            "direction-single",
+            &e.single.confusion_dir,
+            &dirs,
+        ),
+        (
+            "Direction, fused",
+            "direction-fused",
+            &e.fused.confusion_dir,
+            &dirs,
+        ),
+    ] {
+        let name = format!("confusion-{key}-y{y}.svg");
+        let title = format!("{what}, y = {y} mm, fresh trials");
+        std::fs::write(
+            out.join(&name),
+            wakeline_trainer::svg::confusion(&title, names, c),
+        )?;
+        images.push_str(&format!("![{what}]({name}) "));
+    }
     let report = format!(
-        "# Model {} on fresh trials, y = {y} mm ({repetitions} round trip(s) per speed, seed {data_seed})\n\nsingle window: {}\n\nfused: {}\n\n![x̂ against x]({svg_name})\n\n{}\n{}\n{}\n{}",
+        "# Model {} on fresh trials, y = {y} mm ({repetitions} round trip(s) per speed, seed {data_seed})\n\nsingle window: {}\n\nfused: {}\n\n![x̂ against x]({svg_name})\n\n{images}\n\n{}\n{}\n{}\n{}",
         m.id(),
         e.single.line(),
         e.fused.line(),
