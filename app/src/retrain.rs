@@ -29,6 +29,10 @@ pub struct RetrainArgs {
     /// Round trips of the live robot's trial (it must outlast the training).
     #[arg(long, default_value_t = 2)]
     live_repetitions: u32,
+    /// Simulated seconds per wall second of the training trials (finite: the edge maps the
+    /// board's clock to host time from arrival times, which an unpaced stream does not carry).
+    #[arg(long, default_value_t = 100.0)]
+    train_rate: f64,
     /// Simulated seconds per wall second of the live robot.
     #[arg(long, default_value_t = 4.0)]
     rate: f64,
@@ -39,10 +43,10 @@ pub struct RetrainArgs {
     #[arg(long, default_value = "retrain-demo")]
     name: String,
     /// Trainer's budget: epochs.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 5)]
     epochs: usize,
     /// Trainer's budget: a training window every N samples.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 4)]
     stride: usize,
     /// Loopback port this process listens on (every service connects to it).
     #[arg(long, default_value_t = 17457)]
@@ -50,6 +54,10 @@ pub struct RetrainArgs {
     /// Write the summary as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Keep the recordings and the trained model in this directory (default: a temporary one,
+    /// removed at the end).
+    #[arg(long)]
+    keep: Option<PathBuf>,
 }
 
 #[derive(Debug, Default)]
@@ -62,12 +70,16 @@ struct Seen {
     status: BTreeMap<String, ServiceStatus>,
 }
 
+/// Connect to the hub; listen on loopback only, so that what gossip tells the other peers about
+/// this one is an address they can reach.
 fn zenoh_args(endpoint: &str) -> Vec<String> {
     [
         "--mode",
         "peer",
         "--connect",
         endpoint,
+        "--listen",
+        "tcp/127.0.0.1:0",
         "--no-multicast-scouting",
     ]
     .map(String::from)
@@ -117,8 +129,8 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
     if a.trials == 0 || a.repetitions == 0 || a.live_repetitions == 0 {
         bail!("--trials, --repetitions and --live-repetitions must be at least 1");
     }
-    if !(a.rate.is_finite() && a.rate > 0.0) {
-        bail!("--rate must be a positive number");
+    if !(a.rate.is_finite() && a.rate > 0.0 && a.train_rate.is_finite() && a.train_rate > 0.0) {
+        bail!("--rate and --train-rate must be positive numbers");
     }
     let (edge, storage, estimator, trainer) = (
         sibling("wakeline-edge")?,
@@ -126,7 +138,9 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
         sibling("wakeline-estimator")?,
         sibling("wakeline-trainer")?,
     );
-    let dir = std::env::temp_dir().join(format!("wakeline-retrain-{}", std::process::id()));
+    let dir = a.keep.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("wakeline-retrain-{}", std::process::id()))
+    });
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
     let node = "retrain";
@@ -151,7 +165,7 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
         ],
     )?;
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let z = ZenohArgs::loopback(vec![], vec![endpoint.clone()]);
+    let z = ZenohArgs::loopback(vec!["tcp/127.0.0.1:0".into()], vec![endpoint.clone()]);
     let session = match z.open_connected().await {
         Ok(s) => s,
         Err(e) => {
@@ -205,7 +219,7 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
                     "lab",
                     "--simulate",
                     "--rate",
-                    "0",
+                    &a.train_rate.to_string(),
                     "--speed",
                     &speed.to_string(),
                     "--repetitions",
@@ -350,7 +364,9 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
     }
     .await;
     store.stop();
-    let _ = std::fs::remove_dir_all(&dir);
+    if a.keep.is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
     let (train_s, streaming) = result?;
     let g = seen
         .lock()

@@ -62,18 +62,37 @@ impl<'a> ZenohSink<'a> {
         })
     }
 
-    /// Waits until the trial events and the pressure both have a subscriber, up to `timeout`;
-    /// whether they do.
-    pub async fn wait_for_subscribers(&self, timeout: std::time::Duration) -> bool {
+    /// Waits until the trial events and the pressure both have a subscriber and the set of
+    /// peers this session is linked to has not changed for a while (gossip makes a new peer link
+    /// to the others it hears of, and messages put while those links come up were seen lost,
+    /// duplicated and reordered), up to `timeout`; whether both happened.
+    pub async fn wait_for_subscribers(
+        &self,
+        session: &zenoh::Session,
+        timeout: std::time::Duration,
+    ) -> bool {
+        const SETTLED: std::time::Duration = std::time::Duration::from_millis(300);
         let deadline = tokio::time::Instant::now() + timeout;
+        let mut peers: (Vec<zenoh::session::ZenohId>, tokio::time::Instant) =
+            (Vec::new(), tokio::time::Instant::now());
         loop {
+            let now = tokio::time::Instant::now();
+            let mut ids: Vec<_> = session.info().peers_zid().await.collect();
+            ids.extend(session.info().routers_zid().await);
+            ids.sort();
+            if ids != peers.0 {
+                peers = (ids, now);
+            }
             let matching = |p: &zenoh::pubsub::Publisher<'_>| {
                 p.matching_status().wait().is_ok_and(|m| m.matching())
             };
-            if matching(&self.trial) && matching(&self.pressure) {
+            if matching(&self.trial)
+                && matching(&self.pressure)
+                && now.duration_since(peers.1) >= SETTLED
+            {
                 return true;
             }
-            if tokio::time::Instant::now() >= deadline {
+            if now >= deadline {
                 return false;
             }
             tokio::time::sleep(std::time::Duration::from_millis(10)).await;

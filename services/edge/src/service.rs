@@ -128,7 +128,11 @@ pub async fn run(
 ) -> Result<EdgeReport> {
     cfg.link.validate()?;
     let sink = ZenohSink::new(session, &cfg.robot, cfg.congestion).await?;
-    if !cfg.subscriber_wait.is_zero() && !sink.wait_for_subscribers(cfg.subscriber_wait).await {
+    if !cfg.subscriber_wait.is_zero()
+        && !sink
+            .wait_for_subscribers(session, cfg.subscriber_wait)
+            .await
+    {
         tracing::info!(
             waited_s = cfg.subscriber_wait.as_secs_f64(),
             "no subscriber of the trial events and pressure yet; publishing anyway"
