@@ -441,6 +441,9 @@ impl WeightsRun {
         };
         let tag = format!("y{}", self.y);
         let mut rows = Vec::new();
+        // (method, best validation g, its candidates' training time in minutes): the paper's
+        // figure comparing the optimisers.
+        let mut compare: Vec<(String, f64, f64)> = Vec::new();
         let mut curves = Vec::new();
         let mut finals: Vec<(String, [f64; 3])> = Vec::new();
         for &method in &self.methods {
@@ -485,6 +488,7 @@ impl WeightsRun {
                     .map(|(i, g)| ((i + 1) as f64, *g))
                     .collect(),
             ));
+            compare.push((format!("{method:?}"), r.best_fitness, compute / 60.0));
             rows.push(format!(
                 "| {method:?} | ({:.3}, {:.3}, {:.3}) | {:.4} | {} | {} | {} |",
                 best[0],
@@ -589,8 +593,29 @@ impl WeightsRun {
         );
         let svg_name = format!("convergence-{tag}.svg");
         std::fs::write(self.out.join(&svg_name), svg)?;
+        // The paper's figure comparing the optimisers: best fitness and compute, one chart each.
+        let mut methods_svg = String::new();
+        for (key, title, pick) in [
+            ("fitness", "best validation g", 1usize),
+            ("compute", "compute of the candidates (min)", 2),
+        ] {
+            let name = format!("methods-{key}-{tag}.svg");
+            std::fs::write(
+                self.out.join(&name),
+                wakeline_trainer::svg::bar_chart(
+                    &format!("WOA, GA and PSO, y = {} mm: {title}", self.y),
+                    title,
+                    &[title.to_owned()],
+                    &compare
+                        .iter()
+                        .map(|c| (c.0.clone(), vec![if pick == 1 { c.1 } else { c.2 }]))
+                        .collect::<Vec<_>>(),
+                ),
+            )?;
+            methods_svg.push_str(&format!(" ![{title}]({name})"));
+        }
         let report = format!(
-            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, up to {j} candidates trained at once (by this run).\n\n| method | best λ | validation g | evaluations | distinct candidates | their training time (Σ, one core each) |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name})\n\nFull trainings ({ep} epochs, patience {pa}, seeds {seeds:?}; random control k with the k-th seed), test round trips single-window and fused, and fresh trials fused; mean ± std over seeds:\n\n{table}\n{table1}",
+            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, up to {j} candidates trained at once (by this run).\n\n| method | best λ | validation g | evaluations | distinct candidates | their training time (Σ, one core each) |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name}){methods_svg}\n\nFull trainings ({ep} epochs, patience {pa}, seeds {seeds:?}; random control k with the k-th seed), test round trips single-window and fused, and fresh trials fused; mean ± std over seeds:\n\n{table}\n{table1}",
             y = self.y,
             fe = self.fitness_epochs,
             st = self.budget.stride,
