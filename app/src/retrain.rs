@@ -141,13 +141,19 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
     let dir = a.keep.clone().unwrap_or_else(|| {
         std::env::temp_dir().join(format!("wakeline-retrain-{}", std::process::id()))
     });
+    if std::fs::read_dir(&dir).is_ok_and(|mut d| d.next().is_some()) {
+        bail!(
+            "{} is not empty: its trials would be trained on too (give a new directory)",
+            dir.display()
+        );
+    }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
     let node = "retrain";
     println!("wakeline retrain: every service a process; storage listens on {endpoint}, the others connect");
     // Storage is the hub: every other process connects to it, so the trial events of an edge
-    // that has just started reach it directly (through a third process they were sometimes
-    // lost while zenoh set up the direct link).
+    // that has just started reach it directly (through a third process, before the edge waited
+    // for its links to settle, they were sometimes lost while zenoh set up the direct link).
     let store = Service::spawn(
         "storage",
         &storage,

@@ -23,6 +23,7 @@ def test_quick_profile_writes_one_report_with_tables_and_figures(tmp_path):
         assert heading in report, heading
     assert "| y = 250 mm | by round trip | single window |" in report
     assert "w. OPT params" in report and "w. RND params" in report
+    assert "mean ± std of 2 searches" in report
     assert "**all steps**" in report
     # Only y = 250 mm was run: the report says what it lacks instead of inventing it.
     assert "(no Table I runs for y = 300 mm" in report

@@ -36,8 +36,9 @@ pub struct EdgeConfig {
     /// Stop when the link reports end of stream (simulation, replay) instead of reconnecting.
     pub exit_at_end: bool,
     /// At start-up, wait up to this long for a subscriber of the trial events and the pressure
-    /// (a storage node, an estimator): a subscription declared elsewhere reaches a new session a
-    /// moment after it connects, and what is put before that is lost. Zero: do not wait.
+    /// (a storage node, an estimator) and for this session's peer links to settle: a
+    /// subscription declared elsewhere reaches a new session a moment after it connects, and
+    /// what is put before that, or while gossip links come up, can be lost. Zero: do not wait.
     pub subscriber_wait: Duration,
 }
 

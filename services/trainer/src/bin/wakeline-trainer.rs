@@ -407,6 +407,12 @@ struct WeightsRun {
     /// Seed of the search (initial population, the fitness trainings, the random controls).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Initial populations of repeated searches per method (the paper repeats each optimiser
+    /// five times varying only its initial weights; the fitness trainings keep `--seed`, so
+    /// repeats share the cache). Default: one search with `--seed`. The full trainings use the
+    /// first search's best λ.
+    #[arg(long, value_delimiter = ',')]
+    search_seeds: Vec<u64>,
     /// Seeds of the full trainings: every optimised weight vector and the equal weights are
     /// trained once per seed; random control k is trained with the k-th seed (cycling).
     #[arg(long, value_delimiter = ',', default_value = "1")]
@@ -446,65 +452,96 @@ impl WeightsRun {
         let mut compare: Vec<(String, f64, f64)> = Vec::new();
         let mut curves = Vec::new();
         let mut finals: Vec<(String, [f64; 3])> = Vec::new();
+        let search_seeds = if self.search_seeds.is_empty() {
+            vec![self.seed]
+        } else {
+            self.search_seeds.clone()
+        };
         for &method in &self.methods {
-            let cache = self.out.join(spec.cache_name());
-            let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache);
-            let cached = eval.cached();
-            let cfg = OptConfig {
-                method,
-                agents: self.agents,
-                iterations: self.iterations,
-                lower: vec![0.01; 3],
-                upper: vec![1.0; 3],
-                seed: self.seed,
-            };
-            let t0 = std::time::Instant::now();
-            tracing::info!(
-                ?method,
-                agents = self.agents,
-                iterations = self.iterations,
-                cached,
-                "optimising task weights"
-            );
-            let r = minimize(&cfg, &mut eval);
-            let secs = t0.elapsed().as_secs_f64();
-            // The compute a search costs, cache or not: its distinct candidates' training time.
-            let distinct: std::collections::BTreeMap<String, f64> = eval
-                .history
-                .iter()
-                .map(|h| (wakeline_trainer::weights::key(&h.lambda), h.seconds))
-                .collect();
-            let compute: f64 = distinct.values().sum();
-            let best: [f64; 3] = [r.best[0], r.best[1], r.best[2]];
-            println!(
-                "{method:?}: best λ = ({:.3}, {:.3}, {:.3}), validation g {:.4}; {} evaluations, {} distinct, {} trained by this run; candidates' training time {}, this run {}",
-                best[0], best[1], best[2], r.best_fitness, r.evaluations, distinct.len(), eval.trained, human_s(compute), human_s(secs)
-            );
-            curves.push((
-                format!("{method:?}"),
-                r.curve
+            // (best g, compute in s) of every search of this method.
+            let mut searches: Vec<(f64, f64)> = Vec::new();
+            for (k, &search_seed) in search_seeds.iter().enumerate() {
+                let cache = self.out.join(spec.cache_name());
+                let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache);
+                let cached = eval.cached();
+                let cfg = OptConfig {
+                    method,
+                    agents: self.agents,
+                    iterations: self.iterations,
+                    lower: vec![0.01; 3],
+                    upper: vec![1.0; 3],
+                    seed: search_seed,
+                };
+                let t0 = std::time::Instant::now();
+                tracing::info!(
+                    ?method,
+                    search_seed,
+                    agents = self.agents,
+                    iterations = self.iterations,
+                    cached,
+                    "optimising task weights"
+                );
+                let r = minimize(&cfg, &mut eval);
+                let secs = t0.elapsed().as_secs_f64();
+                // The compute a search costs, cache or not: its distinct candidates' training time.
+                let distinct: std::collections::BTreeMap<String, f64> = eval
+                    .history
                     .iter()
-                    .enumerate()
-                    .map(|(i, g)| ((i + 1) as f64, *g))
-                    .collect(),
+                    .map(|h| (wakeline_trainer::weights::key(&h.lambda), h.seconds))
+                    .collect();
+                let compute: f64 = distinct.values().sum();
+                let best: [f64; 3] = [r.best[0], r.best[1], r.best[2]];
+                println!(
+                    "{method:?} (search seed {search_seed}): best λ = ({:.3}, {:.3}, {:.3}), validation g {:.4}; {} evaluations, {} distinct, {} trained by this run; candidates' training time {}, this run {}",
+                    best[0], best[1], best[2], r.best_fitness, r.evaluations, distinct.len(), eval.trained, human_s(compute), human_s(secs)
+                );
+                searches.push((r.best_fitness, compute));
+                rows.push(format!(
+                    "| {method:?} | {search_seed} | ({:.3}, {:.3}, {:.3}) | {:.4} | {} | {} | {} |",
+                    best[0],
+                    best[1],
+                    best[2],
+                    r.best_fitness,
+                    r.evaluations,
+                    distinct.len(),
+                    human_s(compute)
+                ));
+                let json = if k == 0 {
+                    format!("{method:?}-{tag}.json")
+                } else {
+                    format!("{method:?}-{tag}-search{search_seed}.json")
+                };
+                std::fs::write(
+                    self.out.join(json.to_lowercase()),
+                    serde_json::to_string_pretty(&r)?,
+                )?;
+                if k == 0 {
+                    curves.push((
+                        format!("{method:?}"),
+                        r.curve
+                            .iter()
+                            .enumerate()
+                            .map(|(i, g)| ((i + 1) as f64, *g))
+                            .collect(),
+                    ));
+                    finals.push((format!("{method:?}-optimised"), best));
+                }
+            }
+            let g: Vec<f64> = searches.iter().map(|x| x.0).collect();
+            let t: Vec<f64> = searches.iter().map(|x| x.1 / 60.0).collect();
+            if searches.len() > 1 {
+                rows.push(format!(
+                    "| **{method:?}, mean ± std of {} searches** | | | {} | | | {} min |",
+                    searches.len(),
+                    pm(&g),
+                    pm(&t)
+                ));
+            }
+            compare.push((
+                format!("{method:?}"),
+                wakeline_estimator::metrics::mean_std(&g).0,
+                wakeline_estimator::metrics::mean_std(&t).0,
             ));
-            compare.push((format!("{method:?}"), r.best_fitness, compute / 60.0));
-            rows.push(format!(
-                "| {method:?} | ({:.3}, {:.3}, {:.3}) | {:.4} | {} | {} | {} |",
-                best[0],
-                best[1],
-                best[2],
-                r.best_fitness,
-                r.evaluations,
-                distinct.len(),
-                human_s(compute)
-            ));
-            std::fs::write(
-                self.out
-                    .join(format!("{method:?}-{tag}.json").to_lowercase()),
-                serde_json::to_string_pretty(&r)?,
-            )?;
-            finals.push((format!("{method:?}-optimised"), best));
         }
         let seeds = if self.final_seeds.is_empty() {
             vec![self.seed]
@@ -603,7 +640,11 @@ impl WeightsRun {
             std::fs::write(
                 self.out.join(&name),
                 wakeline_trainer::svg::bar_chart(
-                    &format!("WOA, GA and PSO, y = {} mm: {title}", self.y),
+                    &format!(
+                        "WOA, GA and PSO, y = {} mm: {title}, mean of {} search(es)",
+                        self.y,
+                        search_seeds.len()
+                    ),
                     title,
                     &[title.to_owned()],
                     &compare
@@ -615,7 +656,7 @@ impl WeightsRun {
             methods_svg.push_str(&format!(" ![{title}]({name})"));
         }
         let report = format!(
-            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, up to {j} candidates trained at once (by this run).\n\n| method | best λ | validation g | evaluations | distinct candidates | their training time (Σ, one core each) |\n|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name}){methods_svg}\n\nFull trainings ({ep} epochs, patience {pa}, seeds {seeds:?}; random control k with the k-th seed), test round trips single-window and fused, and fresh trials fused; mean ± std over seeds:\n\n{table}\n{table1}",
+            "# Task weights, y = {y} mm\n\nFitness: validation g after {fe} epochs (stride {st}, lr {lr}) per candidate, {a} agents × {it} iterations per method, λ ∈ [0.01, 1]³, up to {j} candidates trained at once (by this run).\n\n| method | search seed | best λ | validation g | evaluations | distinct candidates | their training time (Σ, one core each) |\n|---|---|---|---|---|---|---|\n{rows}\n\n![convergence]({svg_name}){methods_svg}\n\nFull trainings ({ep} epochs, patience {pa}, seeds {seeds:?}; random control k with the k-th seed), test round trips single-window and fused, and fresh trials fused; mean ± std over seeds:\n\n{table}\n{table1}",
             y = self.y,
             fe = self.fitness_epochs,
             st = self.budget.stride,
