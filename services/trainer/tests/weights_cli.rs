@@ -51,7 +51,7 @@ fn a_quick_weight_search_writes_a_report_and_resumes() {
     ];
     let (ok, out) = trainer(&args);
     assert!(ok, "{out}");
-    assert!(out.contains("Woa: best λ = ("), "{out}");
+    assert!(out.contains("Woa (search seed 1): best λ = ("), "{out}");
     let report = std::fs::read_to_string(dir.join("report-y250.md")).expect("report");
     assert!(
         report.contains("| Woa |")
