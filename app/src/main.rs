@@ -191,6 +191,20 @@ struct DemoArgs {
     model: Option<PathBuf>,
 }
 
+/// The zenoh flags of a local peer listening on and connecting to these endpoints, without
+/// multicast scouting (the services' `ZenohArgs`).
+fn peer_flags(listen: &[&str], connect: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = vec!["--mode".into(), "peer".into()];
+    for e in listen {
+        v.extend(["--listen".into(), (*e).to_owned()]);
+    }
+    for e in connect {
+        v.extend(["--connect".into(), (*e).to_owned()]);
+    }
+    v.push("--no-multicast-scouting".into());
+    v
+}
+
 /// A sibling binary of this one (same build directory).
 fn sibling(name: &str) -> Result<PathBuf> {
     let me = std::env::current_exe().context("locating this executable")?;
@@ -290,12 +304,10 @@ async fn demo(a: DemoArgs) -> Result<()> {
             a.robot.clone(),
             "--port".into(),
             link.display().to_string(),
-            "--mode".into(),
-            "peer".into(),
-            "--listen".into(),
-            endpoint.clone(),
-            "--no-multicast-scouting".into(),
-        ],
+        ]
+        .into_iter()
+        .chain(peer_flags(&[&endpoint], &[]))
+        .collect::<Vec<_>>(),
     )?;
     let storage = if a.no_record {
         None
@@ -309,22 +321,14 @@ async fn demo(a: DemoArgs) -> Result<()> {
                 a.record.display().to_string(),
                 "--node".into(),
                 "demo".into(),
-                "--mode".into(),
-                "peer".into(),
-                "--connect".into(),
-                endpoint.clone(),
-                "--no-multicast-scouting".into(),
-            ],
+            ]
+            .into_iter()
+            .chain(peer_flags(&[], &[&endpoint]))
+            .collect::<Vec<_>>(),
         )?)
     };
-    let mut est_args: Vec<String> = vec![
-        "run".into(),
-        "--mode".into(),
-        "peer".into(),
-        "--connect".into(),
-        endpoint.clone(),
-        "--no-multicast-scouting".into(),
-    ];
+    let mut est_args: Vec<String> = vec!["run".into()];
+    est_args.extend(peer_flags(&[], &[&endpoint]));
     if let Some(m) = &a.model {
         est_args.extend(["--model".into(), m.display().to_string()]);
     }

@@ -16,7 +16,7 @@ use wakeline_common::ZenohArgs;
 use wakeline_schema::keys::{parse_robot_key, RobotTopic};
 use wakeline_schema::{decode_with_encoding, Estimate, PressureSample, ServiceStatus};
 
-use crate::{sibling, Service};
+use crate::{peer_flags, sibling, Service};
 
 #[derive(clap::Args, Debug)]
 pub struct RetrainArgs {
@@ -73,17 +73,7 @@ struct Seen {
 /// Connect to the hub; listen on loopback only, so that what gossip tells the other peers about
 /// this one is an address they can reach.
 fn zenoh_args(endpoint: &str) -> Vec<String> {
-    [
-        "--mode",
-        "peer",
-        "--connect",
-        endpoint,
-        "--listen",
-        "tcp/127.0.0.1:0",
-        "--no-multicast-scouting",
-    ]
-    .map(String::from)
-    .to_vec()
+    peer_flags(&["tcp/127.0.0.1:0"], &[endpoint])
 }
 
 async fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) -> Result<()> {
@@ -102,7 +92,10 @@ async fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) -
 
 /// Finished trials of `robot` in the node's index (asked over zenoh, like the trainer does).
 async fn finished_trials(session: &zenoh::Session, node: &str, robot: &str) -> Result<usize> {
-    let key = format!("wakeline/storage/{node}/trials/index?robot={robot}");
+    let key = format!(
+        "{}/index?robot={robot}",
+        wakeline_schema::keys::storage_trials(node)?
+    );
     let replies = session
         .get(key.clone())
         .timeout(Duration::from_secs(5))
@@ -163,12 +156,10 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
             dir.join("store").display().to_string(),
             "--node".into(),
             node.into(),
-            "--mode".into(),
-            "peer".into(),
-            "--listen".into(),
-            endpoint.clone(),
-            "--no-multicast-scouting".into(),
-        ],
+        ]
+        .into_iter()
+        .chain(peer_flags(&[&endpoint], &[]))
+        .collect::<Vec<_>>(),
     )?;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let z = ZenohArgs::loopback(vec!["tcp/127.0.0.1:0".into()], vec![endpoint.clone()]);

@@ -13,6 +13,9 @@ use wakeline_estimator::experiment::RunResult;
 use crate::optim::{bench, Method};
 use crate::svg;
 
+/// The paper grid's label clip, mm (x̂ and x are normalised by it).
+const X_CLIP_MM: f64 = 120.0;
+
 /// The sub-reports, in the order of the paper's experiments section.
 const PARTS: [(&str, &str); 7] = [
     ("Task weights, y = 250 mm", "weights/report-y250.md"),
@@ -91,6 +94,77 @@ fn add(into: &mut Vec<Vec<u64>>, m: &[Vec<u64>]) {
     }
 }
 
+/// The confusion matrices of one case, `[single window, fused]` for each head.
+#[derive(Debug, Clone, Copy)]
+pub struct Confusions<'a> {
+    pub speed: [&'a [Vec<u64>]; 2],
+    pub direction: [&'a [Vec<u64>]; 2],
+}
+
+/// Writes the four confusion matrices as `confusion-{speed,direction}-{single,fused}-y<y>.svg`
+/// into `dir`, titled `<what>, y = <y> mm, <context>`; returns their markdown image links,
+/// prefixed with `link_prefix` (the folder as the markdown file sees it).
+pub fn write_confusions(
+    dir: &Path,
+    link_prefix: &str,
+    y: f64,
+    context: &str,
+    c: Confusions<'_>,
+    speeds: &[String],
+    directions: &[String],
+) -> Result<String> {
+    let mut links = String::new();
+    for (what, key, m, names) in [
+        (
+            "Speed (mm/min), single window",
+            "speed-single",
+            c.speed[0],
+            speeds,
+        ),
+        ("Speed (mm/min), fused", "speed-fused", c.speed[1], speeds),
+        (
+            "Direction, single window",
+            "direction-single",
+            c.direction[0],
+            directions,
+        ),
+        (
+            "Direction, fused",
+            "direction-fused",
+            c.direction[1],
+            directions,
+        ),
+    ] {
+        let name = format!("confusion-{key}-y{y}.svg");
+        let path = dir.join(&name);
+        std::fs::write(
+            &path,
+            svg::confusion(&format!("{what}, y = {y} mm, {context}"), names, m),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
+        let _ = write!(links, "![{what}]({link_prefix}{name}) ");
+    }
+    Ok(links)
+}
+
+/// x̂ against x (mm) of kept samples `[x, single-window x̂, fused x̂]`, normalised by `clip_mm`.
+pub fn xhat_svg(title: &str, samples: &[[f32; 3]], clip_mm: f64) -> String {
+    let pts = |k: usize| -> Vec<(f64, f64)> {
+        samples
+            .iter()
+            .map(|s| (f64::from(s[0]) * clip_mm, f64::from(s[k]) * clip_mm))
+            .collect()
+    };
+    svg::scatter(
+        title,
+        "x from the laser (mm)",
+        "x̂ (mm)",
+        -clip_mm,
+        clip_mm,
+        &[("single window".into(), pts(1)), ("fused".into(), pts(2))],
+    )
+}
+
 /// The paper's results figures for one case, from the profile's Table I runs (split by round
 /// trip): confusion matrices summed over the seeds, x̂ against x from the first run that kept
 /// its samples (Table I's, else the baselines' CNN-BiLSTM of the same budget).
@@ -115,34 +189,26 @@ fn case_figures(dir: &Path, y: u32, out: &mut String) -> Result<()> {
         out,
         "Test round trips of the Table I runs (split by round trip), seeds {seeds:?}, confusion matrices summed over the seeds; rows true, columns estimated.\n"
     );
-    let mut line = String::new();
-    for (what, key, pick_speed, fused) in [
-        ("speed (mm/min), single window", "speed-single", true, false),
-        ("speed (mm/min), fused", "speed-fused", true, true),
-        ("direction, single window", "direction-single", false, false),
-        ("direction, fused", "direction-fused", false, true),
-    ] {
-        let mut m = Vec::new();
-        for r in &table1 {
-            let e = if fused { &r.test.fused } else { &r.test.single };
-            add(
-                &mut m,
-                if pick_speed {
-                    &e.confusion_speed
-                } else {
-                    &e.confusion_dir
-                },
-            );
-        }
-        let name = format!("confusion-{key}-y{y}.svg");
-        let names = if pick_speed { &speeds } else { &dirs };
-        std::fs::write(
-            figs.join(&name),
-            svg::confusion(&format!("y = {y} mm, {what}"), names, &m),
-        )?;
-        let _ = write!(line, "![{what}](figures/{name}) ");
+    let mut summed = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
+    for r in &table1 {
+        add(&mut summed[0], &r.test.single.confusion_speed);
+        add(&mut summed[1], &r.test.fused.confusion_speed);
+        add(&mut summed[2], &r.test.single.confusion_dir);
+        add(&mut summed[3], &r.test.fused.confusion_dir);
     }
-    let _ = writeln!(out, "{line}\n");
+    let links = write_confusions(
+        &figs,
+        "figures/",
+        f64::from(y),
+        "test round trips",
+        Confusions {
+            speed: [&summed[0], &summed[1]],
+            direction: [&summed[2], &summed[3]],
+        },
+        &speeds,
+        &dirs,
+    )?;
+    let _ = writeln!(out, "{links}\n");
     let studies = runs(&dir.join("studies"), &format!("cnn-bilstm-sl64-y{y}-"));
     let with_samples = table1
         .iter()
@@ -151,23 +217,13 @@ fn case_figures(dir: &Path, y: u32, out: &mut String) -> Result<()> {
         .find(|(_, r)| !r.test.samples.is_empty());
     match with_samples {
         Some((from, r)) => {
-            let pts = |k: usize| -> Vec<(f64, f64)> {
-                r.test
-                    .samples
-                    .iter()
-                    .map(|s| (f64::from(s[0]) * 120.0, f64::from(s[k]) * 120.0))
-                    .collect()
-            };
             let name = format!("xhat-vs-x-y{y}.svg");
             std::fs::write(
                 figs.join(&name),
-                svg::scatter(
+                xhat_svg(
                     &format!("x̂ against x, y = {y} mm, test round trips, seed {}", r.seed),
-                    "x from the laser (mm)",
-                    "x̂ (mm)",
-                    -120.0,
-                    120.0,
-                    &[("single window".into(), pts(1)), ("fused".into(), pts(2))],
+                    &r.test.samples,
+                    X_CLIP_MM,
                 ),
             )?;
             let _ = writeln!(

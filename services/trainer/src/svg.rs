@@ -33,26 +33,14 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
     let (x0, x1, xs) = nice_range(x0, x1);
     let (y0, y1, ys) = nice_range(y0, y1);
     let sx = |x: f64| l + (x - x0) / (x1 - x0) * (w - l - r);
-    let sy = |y: f64| h - b - (y - y0) / (y1 - y0) * (h - t - b);
-    let mut s = String::new();
-    let _ = write!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/><text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
-        w / 2.0,
-        esc(title)
-    );
-    let _ = write!(
-        s,
-        r#"<line x1="{l}" y1="{}" x2="{}" y2="{}" stroke="black"/><line x1="{l}" y1="{t}" x2="{l}" y2="{}" stroke="black"/>"#,
-        h - b,
-        w - r,
-        h - b,
-        h - b
-    );
+    let plot = Plot { w, h, l, r, t, b };
+    let sy = |y: f64| plot.sy(y, y0, y1);
+    let mut s = plot.open(title, y_label);
     let ticks = |lo: f64, hi: f64, step: f64| {
         let n = ((hi - lo) / step).round() as i64;
         (0..=n).map(move |k| lo + step * k as f64)
     };
+    plot.y_grid(&mut s, ticks(y0, y1, ys), &sy);
     for fx in ticks(x0, x1, xs) {
         let _ = write!(
             s,
@@ -62,31 +50,12 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
             num(fx)
         );
     }
-    for fy in ticks(y0, y1, ys) {
-        let _ = write!(
-            s,
-            r#"<text x="{}" y="{:.1}" text-anchor="end">{}</text><line x1="{l}" y1="{:.1}" x2="{}" y2="{:.1}" stroke="lightgray"/>"#,
-            l - 6.0,
-            sy(fy) + 4.0,
-            num(fy),
-            sy(fy),
-            w - r,
-            sy(fy)
-        );
-    }
     let _ = write!(
         s,
         r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
         (l + w - r) / 2.0,
         h - b + 36.0,
         esc(x_label)
-    );
-    let _ = write!(
-        s,
-        r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
-        (t + h - b) / 2.0,
-        (t + h - b) / 2.0,
-        esc(y_label)
     );
     let lw = (w - l - r) / series.len().clamp(1, 4) as f64;
     for (i, (name, p)) in series.iter().enumerate() {
@@ -121,6 +90,61 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
     s
 }
 
+/// A chart's canvas and margins (left, right, top, bottom), px.
+#[derive(Debug, Clone, Copy)]
+struct Plot {
+    w: f64,
+    h: f64,
+    l: f64,
+    r: f64,
+    t: f64,
+    b: f64,
+}
+
+impl Plot {
+    /// The y pixel of `v` on an axis from `lo` (bottom) to `hi` (top).
+    fn sy(&self, v: f64, lo: f64, hi: f64) -> f64 {
+        self.h - self.b - (v - lo) / (hi - lo) * (self.h - self.t - self.b)
+    }
+
+    /// The opening of the SVG: white background, the title, both axes, the y axis' label.
+    fn open(&self, title: &str, y_label: &str) -> String {
+        let Plot { w, h, l, r, t, b } = *self;
+        let mut s = String::new();
+        let _ = write!(
+            s,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/><text x="{}" y="22" text-anchor="middle" font-size="15">{}</text><line x1="{l}" y1="{}" x2="{}" y2="{}" stroke="black"/><line x1="{l}" y1="{t}" x2="{l}" y2="{}" stroke="black"/><text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
+            w / 2.0,
+            esc(title),
+            h - b,
+            w - r,
+            h - b,
+            h - b,
+            (t + h - b) / 2.0,
+            (t + h - b) / 2.0,
+            esc(y_label)
+        );
+        s
+    }
+
+    /// A labelled horizontal grid line at each value.
+    fn y_grid(&self, s: &mut String, values: impl Iterator<Item = f64>, sy: &dyn Fn(f64) -> f64) {
+        for v in values {
+            let _ = write!(
+                s,
+                r#"<text x="{}" y="{:.1}" text-anchor="end">{}</text><line x1="{}" y1="{:.1}" x2="{}" y2="{:.1}" stroke="lightgray"/>"#,
+                self.l - 6.0,
+                sy(v) + 4.0,
+                num(v),
+                self.l,
+                sy(v),
+                self.w - self.r,
+                sy(v)
+            );
+        }
+    }
+}
+
 /// Round axis ends around [lo, hi] and the tick step between them (about five ticks).
 fn nice_range(lo: f64, hi: f64) -> (f64, f64, f64) {
     let span = if hi - lo > 1e-12 {
@@ -128,13 +152,7 @@ fn nice_range(lo: f64, hi: f64) -> (f64, f64, f64) {
     } else {
         lo.abs().max(1.0)
     };
-    let raw = span / 5.0;
-    let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
-        .iter()
-        .map(|m| m * mag)
-        .find(|&c| c >= raw * (1.0 - 1e-12))
-        .unwrap_or(10.0 * mag);
+    let step = nice_ceil(span / 5.0);
     let a = (lo / step + 1e-9).floor() * step;
     let mut b = (hi / step - 1e-9).ceil() * step;
     if b - a < step * 0.5 {
@@ -295,36 +313,12 @@ pub fn bar_chart(
             .max(1e-9)
             * 1.08,
     );
-    let sy = |v: f64| h - b - v / top * (h - t - b);
+    let plot = Plot { w, h, l, r, t, b };
+    let sy = |v: f64| plot.sy(v, 0.0, top);
     let gw = (w - l - r) / groups.len().max(1) as f64;
     let bw = gw * 0.8 / series.len().max(1) as f64;
-    let mut s = String::new();
-    let _ = write!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/><text x="{}" y="22" text-anchor="middle" font-size="15">{}</text><line x1="{l}" y1="{}" x2="{}" y2="{}" stroke="black"/><line x1="{l}" y1="{t}" x2="{l}" y2="{}" stroke="black"/><text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
-        w / 2.0,
-        esc(title),
-        h - b,
-        w - r,
-        h - b,
-        h - b,
-        (t + h - b) / 2.0,
-        (t + h - b) / 2.0,
-        esc(y_label)
-    );
-    for k in 0..=5 {
-        let v = top * k as f64 / 5.0;
-        let _ = write!(
-            s,
-            r#"<text x="{}" y="{:.1}" text-anchor="end">{}</text><line x1="{l}" y1="{:.1}" x2="{}" y2="{:.1}" stroke="lightgray"/>"#,
-            l - 6.0,
-            sy(v) + 4.0,
-            num(v),
-            sy(v),
-            w - r,
-            sy(v)
-        );
-    }
+    let mut s = plot.open(title, y_label);
+    plot.y_grid(&mut s, (0..=5).map(|k| top * k as f64 / 5.0), &sy);
     for (g, name) in groups.iter().enumerate() {
         let gx = l + gw * g as f64 + gw * 0.1;
         let _ = write!(

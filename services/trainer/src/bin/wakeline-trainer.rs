@@ -452,11 +452,7 @@ impl WeightsRun {
         let mut compare: Vec<(String, f64, f64)> = Vec::new();
         let mut curves = Vec::new();
         let mut finals: Vec<(String, [f64; 3])> = Vec::new();
-        let search_seeds = if self.search_seeds.is_empty() {
-            vec![self.seed]
-        } else {
-            self.search_seeds.clone()
-        };
+        let search_seeds = or_seed(&self.search_seeds, self.seed);
         for &method in &self.methods {
             // (best g, compute in s) of every search of this method.
             let mut searches: Vec<(f64, f64)> = Vec::new();
@@ -543,11 +539,7 @@ impl WeightsRun {
                 wakeline_estimator::metrics::mean_std(&t).0,
             ));
         }
-        let seeds = if self.final_seeds.is_empty() {
-            vec![self.seed]
-        } else {
-            self.final_seeds.clone()
-        };
+        let seeds = or_seed(&self.final_seeds, self.seed);
         finals.push(("equal (1, 1, 1)".into(), [1.0, 1.0, 1.0]));
         let mut runs: Vec<(String, [f64; 3], u64)> = finals
             .iter()
@@ -674,6 +666,15 @@ impl WeightsRun {
         println!("{report}");
         println!("report: {}", report_path.display());
         Ok(())
+    }
+}
+
+/// The seeds given, or the one default seed when none were.
+fn or_seed(seeds: &[u64], seed: u64) -> Vec<u64> {
+    if seeds.is_empty() {
+        vec![seed]
+    } else {
+        seeds.to_vec()
     }
 }
 
@@ -1023,19 +1024,10 @@ fn figures(
         &FusionConfig::default(),
     );
     std::fs::create_dir_all(out)?;
-    let pts = |k: usize| -> Vec<(f64, f64)> {
-        e.samples
-            .iter()
-            .map(|s| (f64::from(s[0]) * 120.0, f64::from(s[k]) * 120.0))
-            .collect()
-    };
-    let svg = wakeline_trainer::svg::scatter(
+    let svg = wakeline_trainer::report::xhat_svg(
         &format!("x̂ against x, y = {y} mm, fresh trials (model {})", m.id()),
-        "x from the laser (mm)",
-        "x̂ (mm)",
-        -120.0,
-        120.0,
-        &[("single window".into(), pts(1)), ("fused".into(), pts(2))],
+        &e.samples,
+        f64::from(m.header.labels.x_clip_mm),
     );
     let svg_name = format!("xhat-vs-x-y{y}.svg");
     std::fs::write(out.join(&svg_name), svg)?;
@@ -1065,41 +1057,18 @@ fn figures(
         t
     };
     let dirs = m.header.labels.direction_classes.clone();
-    let mut images = String::new();
-    for (what, key, c, names) in [
-        (
-            "Speed (mm/min), single window",
-            "speed-single",
-            &e.single.confusion_speed,
-            &classes,
-        ),
-        (
-            "Speed (mm/min), fused",
-            "speed-fused",
-            &e.fused.confusion_speed,
-            &classes,
-        ),
-        (
-            "Direction, single window",
-            "direction-single",
-            &e.single.confusion_dir,
-            &dirs,
-        ),
-        (
-            "Direction, fused",
-            "direction-fused",
-            &e.fused.confusion_dir,
-            &dirs,
-        ),
-    ] {
-        let name = format!("confusion-{key}-y{y}.svg");
-        let title = format!("{what}, y = {y} mm, fresh trials");
-        std::fs::write(
-            out.join(&name),
-            wakeline_trainer::svg::confusion(&title, names, c),
-        )?;
-        images.push_str(&format!("![{what}]({name}) "));
-    }
+    let images = wakeline_trainer::report::write_confusions(
+        out,
+        "",
+        y,
+        "fresh trials",
+        wakeline_trainer::report::Confusions {
+            speed: [&e.single.confusion_speed, &e.fused.confusion_speed],
+            direction: [&e.single.confusion_dir, &e.fused.confusion_dir],
+        },
+        &classes,
+        &dirs,
+    )?;
     let report = format!(
         "# Model {} on fresh trials, y = {y} mm ({repetitions} round trip(s) per speed, seed {data_seed})\n\nsingle window: {}\n\nfused: {}\n\n![x̂ against x]({svg_name})\n\n{images}\n\n{}\n{}\n{}\n{}",
         m.id(),
