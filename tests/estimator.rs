@@ -300,3 +300,89 @@ async fn poisoned_samples_and_bad_models_are_refused_and_counted() {
     assert!(last.state.contains("last_refused="), "{}", last.state);
     assert!(last.state.contains("header channels 4"), "{}", last.state);
 }
+
+/// The live engine and the trainer prepare a model's inputs the same way: a simulated trial's
+/// samples fed to the engine one delivery at a time give, at every window, the network outputs
+/// the trainer computes offline from its dataset (same input stage, same normalisation), and the
+/// engine's per-pass stage segments the trial into the passes it has.
+#[test]
+fn the_live_engine_sees_the_inputs_the_trainer_trained_on() {
+    use wakeline_estimator::engine::{Delivery, Engine};
+    use wakeline_model::fusion::FusionConfig;
+    use wakeline_model::model::{ModelConfig, WakeNet};
+    use wakeline_model::modelfile::{pack, ModelMeta};
+    use wakeline_model::rebase::InputStage;
+    use wakeline_schema::{encode, encoding_string};
+    use wakeline_trainer::dataset::{Dataset, Norm, WindowRef};
+    use wakeline_trainer::train::predict_windows;
+
+    let dev = cpu();
+    let sl = 32;
+    let meta = ModelMeta {
+        model: ModelConfig::reference(3, sl, 5, 2),
+        train: None,
+        data: "untrained".into(),
+        val: None,
+        best_epoch: None,
+        input: InputStage::recommended(),
+        pass: Default::default(),
+    };
+    let net = WakeNet::new(&meta.model, &dev);
+    let norm = Norm {
+        mean: vec![0.0; 3],
+        std: vec![40.0; 3],
+    };
+    let labels = wakeline_model::paper_labels();
+    let rec = pack(&net, "same-inputs", &labels, &norm, &meta).expect("packs");
+    let model = modelfile::load(rec.clone(), &dev).expect("loads");
+    let mut params = short_trial();
+    params.trial.still_water_s = 5.0;
+    let trial = wakeline_trainer::Trial::simulate(&params, 31).expect("simulates");
+    let ds = Dataset::new(&[trial.clone()], labels, sl).expect("dataset");
+    assert_eq!(ds.input, model.meta.input);
+    let s = &ds.series[0];
+    // Offline: every window of the series.
+    let ends: Vec<usize> = (sl - 1..s.len()).filter(|&e| s.window_ok(e, sl)).collect();
+    let windows: Vec<WindowRef> = ends
+        .iter()
+        .map(|&e| WindowRef { series: 0, end: e as u32 })
+        .collect();
+    let offline = predict_windows(&model.net, &ds, &model.norm, &windows, model.cfg());
+    let by_seq: std::collections::HashMap<u64, usize> =
+        ends.iter().enumerate().map(|(k, &e)| (s.seq[e], k)).collect();
+    // Live: the same samples as zenoh deliveries, in batches of 25.
+    let mut engine = Engine::new(modelfile::load(rec, &dev).expect("loads"), FusionConfig::default(), dev);
+    let deliveries: Vec<Delivery> = trial
+        .pressure
+        .iter()
+        .map(|p| Delivery {
+            key: "wakeline/sim/all/pressure".into(),
+            encoding: encoding_string::<PressureSample>(),
+            payload: encode(p),
+            received: std::time::Instant::now(),
+        })
+        .collect();
+    let (mut compared, mut passes) = (0usize, 0u32);
+    for chunk in deliveries.chunks(25) {
+        for (_, e) in engine.process(chunk) {
+            let k = by_seq[&e.seq];
+            let p = &offline[k];
+            assert!(
+                (p.x_norm - e.single.x_norm).abs() < 1e-4,
+                "seq {}: offline x̂ {} live {}",
+                e.seq,
+                p.x_norm,
+                e.single.x_norm
+            );
+            for (a, b) in p.speed_probs.iter().zip(&e.single.speed_probs) {
+                assert!((a - b).abs() < 1e-4, "seq {}", e.seq);
+            }
+            passes = passes.max(e.pass.index);
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, ends.len(), "one live estimate per offline window");
+    // One round trip: the wake comes and goes twice (an untrained net's x̂ does not matter for
+    // the segmentation, which follows the input stage's wake detector).
+    assert_eq!(passes, 2, "passes seen live");
+}

@@ -89,6 +89,12 @@ struct RobotView {
     unpaired: u64,
     fused: Score,
     single: Score,
+    /// The per-pass estimate (speed and direction over the pass, x̂ of the single window).
+    per_pass: Score,
+    /// At the end of each pass: the per-pass estimate's speed and direction right, of passes.
+    pass_end: (u64, u64, u64),
+    /// Lines to print once (the end of a pass).
+    pending: Vec<String>,
     /// Truth by sequence number (the edge's seq never repeats within a run).
     truth: BTreeMap<u64, Truth>,
 }
@@ -136,8 +142,46 @@ impl RobotView {
                     argmax(&st.direction_probs) == d.index(),
                 );
             }
+            self.per_pass.add(
+                f64::from(e.single.x_norm) - x,
+                truth_speed == Some(argmax(&e.pass.speed_probs)),
+                argmax(&e.pass.direction_probs) == d.index(),
+            );
         }
         self.estimate = Some(e);
+    }
+
+    /// A pass ended (the trial's event): what the per-pass estimate says now, against the truth
+    /// of the pass that ended.
+    fn pass_ended(&mut self, index: u32) {
+        let (Some(e), Some(v), Some(d)) = (&self.estimate, self.speed_mm_min, self.direction) else {
+            return;
+        };
+        let p = &e.pass;
+        let (vi, di) = (argmax(&p.speed_probs), argmax(&p.direction_probs));
+        let said = e.speed_classes_mm_min.get(vi).copied().unwrap_or(f32::NAN);
+        let (v_ok, d_ok) = ((said - v).abs() < 1.0, di == d.index());
+        self.pass_end.0 += u64::from(v_ok);
+        self.pass_end.1 += u64::from(d_ok);
+        self.pass_end.2 += 1;
+        self.pending.push(format!(
+            "end of pass {index} {d:?} at {v:.0} mm/min: per-pass v̂ {said:.0} ({:.2}; {:.0} mm/min from {:.0} s of track) {} | d̂ {} ({:.2}) {} | fused v̂ {:.0} | passes right so far: v {}/{} d {}/{}",
+            p.speed_probs.get(vi).copied().unwrap_or(0.0),
+            p.speed_mm_min,
+            p.span_s,
+            if v_ok { "right" } else { "WRONG" },
+            if di == 0 { "P" } else { "N" },
+            p.direction_probs.get(di).copied().unwrap_or(0.0),
+            if d_ok { "right" } else { "WRONG" },
+            e.speed_classes_mm_min
+                .get(argmax(&e.fused.speed_probs))
+                .copied()
+                .unwrap_or(f32::NAN),
+            self.pass_end.0,
+            self.pass_end.2,
+            self.pass_end.1,
+            self.pass_end.2,
+        ));
     }
 }
 
@@ -191,6 +235,9 @@ impl Monitor {
                     RobotTopic::Trial => match decode_with_encoding::<TrialEvent>(&enc, &bytes) {
                         Ok(e) => {
                             r.events += 1;
+                            if let TrialEventKind::PassEnd { index } = e.kind {
+                                r.pass_ended(index);
+                            }
                             r.trial = e.trial_id.clone();
                             r.speed_mm_min = Some(e.config.speed_mm_min);
                             r.direction = match e.kind {
@@ -252,6 +299,9 @@ impl Monitor {
             println!("waiting for data ...");
         }
         for (name, r) in view.robots.iter_mut() {
+            for line in r.pending.drain(..) {
+                println!("{name:>10} | {line}");
+            }
             let now = Instant::now();
             if let Some((t, n)) = r.rate_mark {
                 let dt = now.duration_since(t).as_secs_f64();
@@ -281,10 +331,12 @@ impl Monitor {
                 let f = &e.fused;
                 let class = |i: usize| e.speed_classes_mm_min.get(i).copied().unwrap_or(f32::NAN);
                 let (vi, di) = (argmax(&f.speed_probs), argmax(&f.direction_probs));
+                let pv = argmax(&e.pass.speed_probs);
                 println!(
-                    "{:>10} | x̂ {:7.1} mm (single {:7.1}) vs x {:7.1} | v̂ {:4.0} ({:.2}) vs v {} | d̂ {} ({:.2}) vs d {} | fused {} | single {} | {} µs",
+                    "{:>10} | x̂ {:7.1} mm{} (single {:7.1}) vs x {:7.1} | v̂ {:4.0} ({:.2}) vs v {} | d̂ {} ({:.2}) vs d {} | pass {}: v̂ {:4.0} ({:.2}) after {:4.1} s | fused {} | single {} | per pass {} | {} µs",
                     "estimate",
                     f.x_mm,
+                    if e.x_reliable { "" } else { " (unreliable)" },
                     e.single.x_mm,
                     t.map_or(f32::NAN, |t| t.x_mm.clamp(-120.0, 120.0)),
                     class(vi),
@@ -293,8 +345,13 @@ impl Monitor {
                     if di == 0 { "P" } else { "N" },
                     f.direction_probs.get(di).copied().unwrap_or(0.0),
                     t.and_then(|t| t.direction).map_or("-".into(), |d| format!("{d:?}")),
+                    e.pass.index,
+                    class(pv),
+                    e.pass.speed_probs.get(pv).copied().unwrap_or(0.0),
+                    e.pass.since_start_s,
                     r.fused.text(),
                     r.single.text(),
+                    r.per_pass.text(),
                     e.latency_us
                 );
             }
@@ -322,13 +379,20 @@ impl Monitor {
         for (name, r) in &view.robots {
             if r.estimates > 0 {
                 println!(
-                    "{name}: {} estimates ({} without their sample's range); scored against their own sample during passes within ±120 mm ({} of them): fused {} | single window {}",
+                    "{name}: {} estimates ({} without their sample's range); scored against their own sample during passes within ±120 mm ({} of them): fused {} | single window {} | per pass {}",
                     r.estimates,
                     r.unpaired,
                     r.fused.n,
                     r.fused.text(),
-                    r.single.text()
+                    r.single.text(),
+                    r.per_pass.text()
                 );
+                if r.pass_end.2 > 0 {
+                    println!(
+                        "{name}: at the end of each pass, the per-pass estimate had the speed right in {} of {} passes and the direction in {}",
+                        r.pass_end.0, r.pass_end.2, r.pass_end.1
+                    );
+                }
             }
         }
         for st in view.services.values() {
@@ -380,6 +444,8 @@ mod tests {
             host_time_ns: 0,
             fused: st.clone(),
             single: st,
+            pass: wakeline_schema::PassEstimate::unknown(5, 2),
+            x_reliable: true,
             speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
             model_id: "m".into(),
             latency_us: 0,
@@ -423,5 +489,31 @@ mod tests {
             r.fused.n,
             "direction N: the estimate said P"
         );
+    }
+
+    #[test]
+    fn the_end_of_a_pass_scores_the_per_pass_estimate_against_that_pass() {
+        let mut r = RobotView {
+            speed_mm_min: Some(600.0),
+            direction: Some(Direction::N),
+            ..RobotView::default()
+        };
+        let mut e = estimate(5, 0.0);
+        e.pass.speed_probs = vec![0.05, 0.1, 0.7, 0.1, 0.05];
+        e.pass.direction_probs = vec![0.1, 0.9];
+        r.estimate(e.clone());
+        r.pass_ended(3);
+        assert_eq!(r.pass_end, (1, 1, 1));
+        assert!(r.pending[0].contains("pass 3 N") && !r.pending[0].contains("WRONG"), "{}", r.pending[0]);
+        // The next pass runs at 700 mm/min towards P: the same estimate is wrong on both.
+        r.speed_mm_min = Some(700.0);
+        r.direction = Some(Direction::P);
+        r.pass_ended(4);
+        assert_eq!(r.pass_end, (1, 1, 2));
+        assert_eq!(r.pending[1].matches("WRONG").count(), 2, "{}", r.pending[1]);
+        // No estimate yet: nothing to score.
+        let mut fresh = RobotView::default();
+        fresh.pass_ended(0);
+        assert_eq!(fresh.pass_end.2, 0);
     }
 }

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use wakeline_schema::{LabelSpec, StateEstimate};
 
 use crate::metrics::argmax;
+use crate::pass::normal_cdf;
 use crate::model::Prediction;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -268,19 +269,6 @@ fn softmax_f64(l: &[f64]) -> Vec<f32> {
     e.iter().map(|x| (x / s) as f32).collect()
 }
 
-/// Standard normal CDF (Abramowitz & Stegun 7.1.26 through erf).
-fn normal_cdf(z: f64) -> f64 {
-    let x = z / std::f64::consts::SQRT_2;
-    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
-    let y = 1.0
-        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t
-            + 0.254_829_592)
-            * t
-            * (-x * x).exp();
-    let erf = if x >= 0.0 { y } else { -y };
-    0.5 * (1.0 + erf)
-}
-
 /// The single-window prediction as a wire state.
 pub fn single_state(p: &Prediction, clip_mm: f32) -> StateEstimate {
     StateEstimate {
@@ -364,12 +352,5 @@ mod tests {
         assert_eq!(f.rejected, 4);
         let next = f.update(4.02, &pred(0.2, &[0.1, 0.1, 0.6, 0.1, 0.1], &[0.7, 0.3]));
         assert!(next.x_norm.is_finite() && next.speed_probs.iter().all(|p| p.is_finite()));
-    }
-
-    #[test]
-    fn normal_cdf_is_accurate() {
-        assert!((normal_cdf(0.0) - 0.5).abs() < 1e-7);
-        assert!((normal_cdf(1.96) - 0.975).abs() < 1e-4);
-        assert!((normal_cdf(-1.0) - 0.158_655).abs() < 1e-4);
     }
 }

@@ -12,6 +12,8 @@ pub mod metrics;
 pub mod model;
 pub mod modelfile;
 pub mod norm;
+pub mod pass;
+pub mod rebase;
 pub mod recipe;
 
 pub use labels::{paper_labels, Label};

@@ -110,9 +110,42 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, s)
 }
 
+/// Two-sided 97.5 % quantile of Student's t with `df` degrees of freedom.
+pub fn t975(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => T[df - 1],
+        31..=60 => 2.042 - (df - 30) as f64 * (2.042 - 2.000) / 30.0,
+        61..=120 => 2.000 - (df - 60) as f64 * (2.000 - 1.980) / 60.0,
+        _ => 1.960,
+    }
+}
+
+/// Mean and the half-width of its 95 % confidence interval (Student's t over the values, which
+/// are independent units such as trials): mean ± half.
+pub fn mean_ci95(v: &[f64]) -> (f64, f64) {
+    let (m, s) = mean_std(v);
+    (m, t975(v.len().saturating_sub(1)) * s / (v.len() as f64).sqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn confidence_intervals_follow_students_t() {
+        // 1, 2, 3: mean 2, s = 1, t(2) = 4.303 → half-width 4.303 / √3.
+        let (m, h) = mean_ci95(&[1.0, 2.0, 3.0]);
+        assert!((m - 2.0).abs() < 1e-12);
+        assert!((h - 4.303 / 3f64.sqrt()).abs() < 1e-9);
+        assert!(mean_ci95(&[5.0]).1.is_nan());
+        assert!((t975(1000) - 1.96).abs() < 1e-12);
+    }
 
     fn label(x: f32, speed: u8, dir: u8) -> Label {
         Label {

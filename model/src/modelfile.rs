@@ -13,6 +13,8 @@ use wakeline_schema::{codec, LabelSpec, ModelHeader, ModelRecord};
 use crate::metrics::Metrics;
 use crate::model::{ModelConfig, WakeNet};
 use crate::norm::Norm;
+use crate::pass::PassConfig;
+use crate::rebase::InputStage;
 use crate::recipe::TrainConfig;
 
 /// The model shipped with the repository: trained on the simulated paper grid by the command in
@@ -42,6 +44,12 @@ pub struct ModelMeta {
     pub data: String,
     pub val: Option<Metrics>,
     pub best_epoch: Option<usize>,
+    /// How the pressures were prepared (absent in older files: debiased only).
+    #[serde(default)]
+    pub input: InputStage,
+    /// The per-pass stage's parameters, calibrated on validation trials (absent: defaults).
+    #[serde(default)]
+    pub pass: PassConfig,
 }
 
 /// A model ready to run.
@@ -244,6 +252,8 @@ mod tests {
             data: "test".into(),
             val: None,
             best_epoch: None,
+            input: Default::default(),
+            pass: Default::default(),
         }
     }
 

@@ -140,9 +140,17 @@ def _state(r):
     return {"x_norm": r.f32(), "x_mm": r.f32(), "speed_probs": r.vec(r.f32), "direction_probs": r.vec(r.f32)}
 
 
+def _pass(r):
+    return {
+        "index": r.u32(), "since_start_s": r.f32(), "span_s": r.f32(), "speed_mm_min": r.f32(),
+        "speed_probs": r.vec(r.f32), "direction_probs": r.vec(r.f32),
+    }
+
+
 def _estimate(r):
     return {
         "seq": r.u64(), "host_time_ns": r.u64(), "fused": _state(r), "single": _state(r),
+        "pass": _pass(r), "x_reliable": r.boolean(),
         "speed_classes_mm_min": r.vec(r.f32), "model_id": r.string(), "latency_us": r.u32(),
     }
 
@@ -169,7 +177,7 @@ DECODERS = {
     "PressureSample": (2, _pressure_sample),  # v2: SensorReading.fault
     "RangeSample": (1, _range_sample),
     "TrialEvent": (1, _trial_event),
-    "Estimate": (1, _estimate),
+    "Estimate": (2, _estimate),
     "ServiceStatus": (1, _service_status),
     "ModelRecord": (1, _model_record),
 }

@@ -212,6 +212,40 @@ pub struct StateEstimate {
     pub direction_probs: Vec<f32>,
 }
 
+/// The running estimate over the leader's current pass: speed and direction are constant within
+/// a pass, so they are estimated from the whole x̂ track since the pass began (the wake returned
+/// to the cylinder after a turnaround), not from one window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct PassEstimate {
+    /// Passes the estimator has seen for this robot (1 = the first); 0 before the first.
+    pub index: u32,
+    /// Seconds since the pass began.
+    pub since_start_s: f32,
+    /// Seconds of x̂ track the speed rests on (0: no speed yet, the probabilities are uniform).
+    pub span_s: f32,
+    /// Speed from the track, mm/min (0 before the first fit).
+    pub speed_mm_min: f32,
+    /// Probability of each speed class (order of the label specification).
+    pub speed_probs: Vec<f32>,
+    /// Probability of direction P then N.
+    pub direction_probs: Vec<f32>,
+}
+
+impl PassEstimate {
+    /// Nothing known yet: uniform over `speeds` and `directions` classes.
+    pub fn unknown(speeds: usize, directions: usize) -> Self {
+        Self {
+            index: 0,
+            since_start_s: 0.0,
+            span_s: 0.0,
+            speed_mm_min: 0.0,
+            speed_probs: vec![1.0 / speeds.max(1) as f32; speeds],
+            direction_probs: vec![1.0 / directions.max(1) as f32; directions],
+        }
+    }
+}
+
 /// What the estimator publishes for the robot that carries the ALL (describing its leader).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
@@ -224,6 +258,11 @@ pub struct Estimate {
     pub fused: StateEstimate,
     /// The single-window network output, kept beside it.
     pub single: StateEstimate,
+    /// Speed and direction over the current pass (what a controller should use for them).
+    pub pass: PassEstimate,
+    /// Whether x̂ is worth trusting: a wake is on the cylinder and x̂ is inside the model's
+    /// reliable range (outside it x̂ is unreliable, not wrong).
+    pub x_reliable: bool,
     /// Speed classes of the label specification, mm/min.
     pub speed_classes_mm_min: Vec<f32>,
     pub model_id: String,
@@ -233,7 +272,7 @@ pub struct Estimate {
 
 impl Message for Estimate {
     const NAME: &'static str = "Estimate";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
 }
 
 /// A named counter of a service's status.

@@ -94,6 +94,8 @@ fn seeds() -> Vec<Vec<u8>> {
             host_time_ns: 2,
             fused: state.clone(),
             single: state,
+            pass: PassEstimate::unknown(5, 2),
+            x_reliable: false,
             speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
             model_id: "m-1".into(),
             latency_us: 300,

@@ -12,6 +12,8 @@ use wakeline_model::fusion::{single_state, Fuser, FusionConfig};
 use wakeline_model::model::predict;
 use wakeline_model::modelfile::{LoadedModel, ModelFileError};
 use wakeline_model::norm::window_into;
+use wakeline_model::pass::PassEstimator;
+use wakeline_model::rebase::Rebaser;
 
 /// One delivery from zenoh.
 #[derive(Debug, Clone)]
@@ -59,7 +61,11 @@ struct RobotState {
     /// The last `max(sl, HISTORY)` samples, interleaved `n × channels`; the window is the last sl.
     window: Vec<f32>,
     last: Option<(u64, u32)>,
+    /// The model's input stage over this robot's sensors (kept across gaps: it describes the
+    /// sensors, not the stream).
+    input: Rebaser,
     fuser: Fuser,
+    pass: PassEstimator,
 }
 
 /// A robot's window ready for inference.
@@ -71,6 +77,8 @@ struct Ready {
     device_s: f64,
     received: Instant,
     input_offset: usize,
+    /// Whether the input stage saw a wake on the cylinder at the window's last sample.
+    wake: bool,
 }
 
 #[derive(Debug)]
@@ -81,6 +89,8 @@ pub struct Engine {
     robots: BTreeMap<String, RobotState>,
     pub counters: EngineCounters,
     inputs: Vec<f32>,
+    /// One sample's debiased pressures (scratch).
+    raw: Vec<f32>,
 }
 
 impl Engine {
@@ -92,6 +102,7 @@ impl Engine {
             robots: BTreeMap::new(),
             counters: EngineCounters::default(),
             inputs: Vec::new(),
+            raw: Vec::new(),
         }
     }
 
@@ -109,9 +120,18 @@ impl Engine {
     /// specification restarts the fusers (the classes changed).
     pub fn swap(&mut self, model: LoadedModel) -> Result<(), ModelFileError> {
         model.check_input(self.model.cfg().channels)?;
-        if model.header.labels != self.model.header.labels {
+        if model.header.labels != self.model.header.labels || model.meta.pass != self.model.meta.pass
+        {
             for st in self.robots.values_mut() {
                 st.fuser = Fuser::new(self.fusion.clone(), &model.header.labels, model.cfg().sl);
+                st.pass = PassEstimator::new(model.meta.pass.clone(), &model.header.labels);
+            }
+        }
+        if model.meta.input != self.model.meta.input {
+            // The buffered samples were prepared for the old stage: start afresh.
+            for st in self.robots.values_mut() {
+                st.input = model.meta.input.start(model.cfg().channels);
+                st.window.clear();
             }
         }
         tracing::info!(from = %self.model.id(), to = %model.id(), sl = model.cfg().sl, "model swapped");
@@ -153,6 +173,8 @@ impl Engine {
             }
             let fusion = &self.fusion;
             let labels = &self.model.header.labels;
+            let stage = &self.model.meta.input;
+            let pass_cfg = &self.model.meta.pass;
             let st = self
                 .robots
                 .entry(robot.as_str().to_owned())
@@ -160,7 +182,9 @@ impl Engine {
                     id: robot.clone(),
                     window: Vec::with_capacity(sl.max(HISTORY) * c + c),
                     last: None,
+                    input: stage.start(c),
                     fuser: Fuser::new(fusion.clone(), labels, sl),
+                    pass: PassEstimator::new(pass_cfg.clone(), labels),
                 });
             match st.last {
                 Some((q, e)) if e == s.epoch && s.seq <= q => {
@@ -172,6 +196,7 @@ impl Engine {
                     self.counters.gaps += 1;
                     st.window.clear();
                     st.fuser.reset();
+                    st.pass.reset();
                 }
                 _ => {}
             }
@@ -187,7 +212,11 @@ impl Engine {
                 st.window.clear();
                 continue;
             }
-            st.window.extend(s.sensors.iter().map(|r| r.debiased_pa));
+            let at = st.window.len();
+            st.window.resize(at + c, 0.0);
+            self.raw.clear();
+            self.raw.extend(s.sensors.iter().map(|r| r.debiased_pa));
+            st.input.push(&self.raw, &mut st.window[at..]);
             let keep = sl.max(HISTORY) * c;
             if st.window.len() > keep {
                 let excess = st.window.len() - keep;
@@ -204,6 +233,7 @@ impl Engine {
                     device_s: s.device_time_us as f64 * 1e-6,
                     received: d.received,
                     input_offset: off,
+                    wake: st.input.wake(),
                 });
             }
         }
@@ -231,6 +261,9 @@ impl Engine {
             let before = st.fuser.restarts;
             let fused = st.fuser.update(r.device_s, p);
             self.counters.turnarounds += st.fuser.restarts - before;
+            let x_mm = f64::from(p.x_norm * clip);
+            let pass = st.pass.update(r.device_s, x_mm, r.wake, &p.speed_probs, &p.direction_probs).clone();
+            let x_reliable = st.pass.x_reliable(x_mm, r.wake);
             self.counters.estimates += 1;
             out.push((
                 st.id.clone(),
@@ -239,6 +272,8 @@ impl Engine {
                     host_time_ns: wakeline_common::unix_ns(),
                     fused,
                     single: single_state(p, clip),
+                    pass,
+                    x_reliable,
                     speed_classes_mm_min: self.model.header.labels.speed_classes_mm_min.clone(),
                     model_id: self.model.header.model_id.clone(),
                     latency_us: r.received.elapsed().as_micros().min(u128::from(u32::MAX)) as u32,
@@ -266,6 +301,8 @@ mod tests {
             data: "untrained".into(),
             val: None,
             best_epoch: None,
+            input: Default::default(),
+            pass: Default::default(),
         };
         let net = WakeNet::new(&meta.model, &dev);
         let norm = Norm {

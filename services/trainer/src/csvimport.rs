@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::dataset::{Dataset, Label, Series};
+use crate::dataset::{Dataset, InputStage, Label, Series};
 use serde::{Deserialize, Serialize};
 use wakeline_schema::LabelSpec;
 
@@ -213,6 +213,7 @@ pub fn read_series(path: &Path, lf: &LabelFile) -> Result<Series, ImportError> {
         host_ns: (0..n as u64).map(|i| i * 20_000_000).collect(),
         run_start: vec![0; n],
         labels: vec![None; n],
+        wake: vec![true; n],
         speed_mm_min: 0.0,
         y_mm: 0.0,
     };
@@ -261,6 +262,8 @@ pub fn dataset(
         series,
         spec: lf.spec(),
         sl,
+        // The leg-kick recordings have no wake-free stretches to re-baseline on.
+        input: InputStage::Debiased,
     })
 }
 

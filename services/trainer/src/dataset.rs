@@ -10,6 +10,7 @@ use std::collections::BTreeSet;
 
 pub use wakeline_model::labels::{paper_labels, Label};
 pub use wakeline_model::norm::{window_into, Norm};
+pub use wakeline_model::rebase::InputStage;
 pub use wakeline_model::recipe::SplitKind;
 use wakeline_schema::{Direction, LabelSpec, TrialEventKind};
 use wakeline_testbed::rng::Rng;
@@ -61,6 +62,8 @@ pub struct Series {
     /// baseline ready) that sample i belongs to.
     pub run_start: Vec<u32>,
     pub labels: Vec<Option<Label>>,
+    /// Whether the input stage saw a wake on the cylinder at sample i (its last block).
+    pub wake: Vec<bool>,
     pub speed_mm_min: f32,
     pub y_mm: f32,
 }
@@ -79,7 +82,18 @@ impl Series {
         end + 1 >= self.run_start[end] as usize + sl
     }
 
+    /// A trial through the recommended input stage.
     pub fn from_trial(t: &Trial, spec: &LabelSpec) -> Result<Self, DatasetError> {
+        Self::from_trial_with(t, spec, &InputStage::recommended())
+    }
+
+    /// A trial through `input`: the pressures are the model's inputs, prepared sample by sample
+    /// exactly as the live estimator prepares them (only samples it would window are fed).
+    pub fn from_trial_with(
+        t: &Trial,
+        spec: &LabelSpec,
+        input: &InputStage,
+    ) -> Result<Self, DatasetError> {
         let origin = t.origin.clone();
         let speed = t.config.speed_mm_min;
         let speed_class = spec
@@ -102,6 +116,7 @@ impl Series {
             host_ns: Vec::with_capacity(n),
             run_start: Vec::with_capacity(n),
             labels: vec![None; n],
+            wake: Vec::with_capacity(n),
             speed_mm_min: speed,
             y_mm: t.config.y_mm,
         };
@@ -150,6 +165,16 @@ impl Series {
             prev = Some((ps.seq, ps.epoch));
         }
         s.labels.truncate(s.seq.len());
+        let mut stage = input.start(channels);
+        let mut out = vec![0.0; channels];
+        for i in 0..s.len() {
+            if s.run_start[i] as usize <= i {
+                let row = &mut s.p[i * channels..(i + 1) * channels];
+                stage.push(row, &mut out);
+                row.copy_from_slice(&out);
+            }
+            s.wake.push(stage.wake());
+        }
 
         // Passes from the trial events (host time), then constant velocity from the laser.
         let mut passes: Vec<(u64, u64, u32, Direction)> = Vec::new();
@@ -252,15 +277,28 @@ pub struct Dataset {
     pub spec: LabelSpec,
     pub sl: usize,
     pub channels: usize,
+    /// The input stage every series went through.
+    pub input: InputStage,
 }
 
 impl Dataset {
+    /// The trials through the recommended input stage (what new models are trained on).
     pub fn new(trials: &[Trial], spec: LabelSpec, sl: usize) -> Result<Self, DatasetError> {
+        Self::with_input(trials, spec, sl, InputStage::recommended())
+    }
+
+    /// The trials through `input` (a model's own stage, to score it).
+    pub fn with_input(
+        trials: &[Trial],
+        spec: LabelSpec,
+        sl: usize,
+        input: InputStage,
+    ) -> Result<Self, DatasetError> {
         let first = trials.first().ok_or(DatasetError::Empty)?;
         let channels = first.channels();
         let mut series = Vec::with_capacity(trials.len());
         for t in trials {
-            let s = Series::from_trial(t, &spec)?;
+            let s = Series::from_trial_with(t, &spec, &input)?;
             if s.channels != channels {
                 return Err(DatasetError::Channels {
                     origin: s.origin,
@@ -275,6 +313,7 @@ impl Dataset {
             spec,
             sl,
             channels,
+            input,
         })
     }
 

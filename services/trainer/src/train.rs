@@ -12,6 +12,8 @@ use wakeline_model::metrics::{Metrics, Scored};
 pub use wakeline_model::model::targets;
 use wakeline_model::model::{losses, predict, to_vec, ModelConfig, Net, Prediction, WakeNet};
 use wakeline_model::modelfile::{self, ModelFileError, ModelMeta};
+use wakeline_model::pass::PassConfig;
+use wakeline_model::rebase::InputStage;
 pub use wakeline_model::recipe::TrainConfig;
 use wakeline_schema::{LabelSpec, ModelRecord};
 use wakeline_testbed::rng::Rng;
@@ -91,6 +93,10 @@ pub struct Trained<N = WakeNet> {
     pub best_epoch: usize,
     pub val: Metrics,
     pub train_s: f64,
+    /// The input stage the dataset applied (recorded in the model file, applied live).
+    pub input: InputStage,
+    /// The per-pass stage (defaults until calibrated on validation trials).
+    pub pass: PassConfig,
 }
 
 impl Trained {
@@ -107,6 +113,8 @@ impl Trained {
             data: data.to_owned(),
             val: Some(self.val.clone()),
             best_epoch: Some(self.best_epoch),
+            input: self.input.clone(),
+            pass: self.pass.clone(),
         };
         modelfile::pack(&self.model, name, labels, &self.norm, &meta)
     }
@@ -229,6 +237,8 @@ pub fn train<N: Net>(
         best_epoch,
         val,
         train_s: t_start.elapsed().as_secs_f64(),
+        input: ds.input.clone(),
+        pass: PassConfig::default(),
     })
 }
 

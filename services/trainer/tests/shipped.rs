@@ -32,7 +32,7 @@ fn the_shipped_model_meets_its_floors_on_fresh_trials() {
         seed: 991,
     };
     let trials = grid.simulate(&TestbedParams::default()).expect("simulates");
-    let ds = Dataset::new(&trials, m.header.labels.clone(), m.cfg().sl).expect("dataset");
+    let ds = Dataset::with_input(&trials, m.header.labels.clone(), m.cfg().sl, m.meta.input.clone()).expect("dataset");
     let windows = ds.windows(2);
     let e = evaluate_fused(
         &m.net,

@@ -39,6 +39,14 @@ enum Cmd {
     Eval(paper::EvalCmd),
     /// The paper's Table I on simulated data: both cases, both splits, several seeds.
     Table1(paper::Table1Cmd),
+    /// Does a window's speed come from the wake or from its trial? A nearest-neighbour probe on
+    /// held-out round trips and fresh trials, with and without the input stage.
+    Fingerprint(paper::FingerprintCmd),
+    /// Score a model's running estimates per pass on fresh trials (speed and direction after
+    /// 5, 10, 20 s and at the end of each pass; x̂ per 20 mm bin; accuracy against time).
+    Passes(paper::PassesCmd),
+    /// Calibrate a model's per-pass stage on simulated calibration trials and write it.
+    Calibrate(paper::CalibrateCmd),
     /// One fitness evaluation (used by `weights`, one process per candidate): train with these
     /// task weights on a reduced budget and print the validation g as JSON.
     Fitness {
@@ -141,6 +149,9 @@ fn main() {
             Cmd::Train(c) => c.run().await,
             Cmd::Eval(c) => c.run(),
             Cmd::Table1(c) => c.run(),
+            Cmd::Fingerprint(c) => c.run(),
+            Cmd::Passes(c) => c.run(),
+            Cmd::Calibrate(c) => c.run(),
             Cmd::Fitness {
                 y,
                 repetitions,

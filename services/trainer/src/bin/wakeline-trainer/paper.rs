@@ -14,7 +14,11 @@ use wakeline_trainer::dataset::{Dataset, SplitKind};
 use wakeline_trainer::eval::evaluate_fused;
 use wakeline_trainer::experiment::{paper_case, score_fresh, train_and_score, Grid, RunResult};
 use wakeline_trainer::train::{cpu, human_s, TrainConfig};
-use wakeline_trainer::Trial;
+use wakeline_trainer::{passes, Trial};
+
+/// Windows every this many samples when replaying trials for the per-pass stage (the stage works
+/// on time, the fuser's weights follow the hop).
+pub const PASS_HOP: usize = 2;
 
 #[derive(Args, Debug, Clone)]
 pub struct DataArgs {
@@ -250,7 +254,7 @@ impl TrainCmd {
             ds.spec.speed_classes_mm_min.len(),
             ds.spec.direction_classes.len(),
         );
-        let (trained, r) = train_and_score(
+        let (mut trained, r) = train_and_score(
             &self.name,
             &ds,
             &model_cfg,
@@ -258,6 +262,30 @@ impl TrainCmd {
             &FusionConfig::default(),
             &mut |l| tracing::info!("{}", l.line()),
         )?;
+        if tc.split == SplitKind::Trial {
+            // The per-pass stage is calibrated on the validation trials (whole trials the
+            // network never trained on).
+            let val: std::collections::BTreeSet<usize> =
+                trained.split.val.iter().map(|w| w.series as usize).collect();
+            let val: Vec<usize> = val.into_iter().collect();
+            let reps = passes::replay(
+                &trained.model,
+                &ds,
+                &trained.norm,
+                &trained.model_cfg,
+                &val,
+                PASS_HOP,
+            );
+            trained.pass = passes::calibrate(&reps, &ds, &trained.pass, PASS_HOP);
+            tracing::info!(
+                trials = val.len(),
+                slope_factor = trained.pass.slope_factor,
+                rel_sigma = trained.pass.rel_sigma,
+                "per-pass stage calibrated on the validation trials"
+            );
+        } else {
+            tracing::info!("per-pass stage left uncalibrated (needs --split trial)");
+        }
         Ok((trained.record(&self.name, &ds.spec, what)?, r))
     }
 }
@@ -284,7 +312,12 @@ impl EvalCmd {
         let dev = cpu();
         let m = load_model(self.model.as_deref(), &dev)?;
         let (trials, what) = self.data.load()?;
-        let ds = Dataset::new(&trials, m.header.labels.clone(), m.cfg().sl)?;
+        let ds = Dataset::with_input(
+            &trials,
+            m.header.labels.clone(),
+            m.cfg().sl,
+            m.meta.input.clone(),
+        )?;
         let windows = ds.windows(1);
         let e = evaluate_fused(
             &m.net,
@@ -302,6 +335,248 @@ impl EvalCmd {
             e.fused.line(),
             e.restarts
         );
+        Ok(())
+    }
+}
+
+/// Score a model's running estimates per pass on fresh trials: speed and direction after 5, 10
+/// and 20 s in range and at the end of each pass (single window, fused, per pass), the x̂ table
+/// per 20 mm bin, and the accuracy-against-time curve.
+#[derive(Args, Debug)]
+pub struct PassesCmd {
+    /// Model file (default: the shipped model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, value_delimiter = ',', default_value = "250,300")]
+    y: Vec<f64>,
+    /// Fresh trials per configuration (y, speed).
+    #[arg(long, default_value_t = 20)]
+    per_config: u32,
+    /// Round trips per fresh trial.
+    #[arg(long, default_value_t = 2)]
+    repetitions: u32,
+    #[arg(long, default_value_t = wakeline_trainer::experiment::FRESH_SEED)]
+    seed: u64,
+    /// Windows every N samples.
+    #[arg(long, default_value_t = PASS_HOP)]
+    hop: usize,
+    /// Per-pass parameters as JSON (fields of PassConfig over the model's own).
+    #[arg(long)]
+    pass: Option<String>,
+    /// Also write the report (Markdown) and the curves (CSV: case, seconds, accuracy, passes).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl PassesCmd {
+    pub fn run(self) -> Result<()> {
+        let dev = cpu();
+        let m = load_model(self.model.as_deref(), &dev)?;
+        let mut pcfg = m.meta.pass.clone();
+        if let Some(j) = &self.pass {
+            let mut v = serde_json::to_value(&pcfg)?;
+            let over: serde_json::Value = serde_json::from_str(j).context("--pass")?;
+            if let (Some(a), Some(b)) = (v.as_object_mut(), over.as_object()) {
+                for (k, x) in b {
+                    a.insert(k.clone(), x.clone());
+                }
+            }
+            pcfg = serde_json::from_value(v).context("--pass")?;
+        }
+        pcfg.check().map_err(anyhow::Error::msg).context("--pass")?;
+        let mut md = format!(
+            "model {} ({}), input: {}; per-pass stage {}\n\n",
+            m.id(),
+            m.meta.data,
+            m.meta.input.describe(),
+            serde_json::to_string(&pcfg)?
+        );
+        let mut csv = String::from("y_mm,seconds,accuracy,passes\n");
+        for &y in &self.y {
+            let grid = Grid {
+                ys: vec![y],
+                speeds: m.header.labels.speed_classes_mm_min.iter().map(|&v| f64::from(v)).collect(),
+                repetitions: self.repetitions,
+                per_config: self.per_config,
+                seed: self.seed,
+            };
+            let trials = grid.simulate(&TestbedParams::default())?;
+            let ds = Dataset::with_input(
+                &trials,
+                m.header.labels.clone(),
+                m.cfg().sl,
+                m.meta.input.clone(),
+            )?;
+            let all: Vec<usize> = (0..ds.series.len()).collect();
+            let t0 = std::time::Instant::now();
+            let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, self.hop);
+            let rep = passes::score(&reps, &ds, &FusionConfig::default(), &pcfg, self.hop);
+            tracing::info!(secs = t0.elapsed().as_secs_f64(), "replayed");
+            md += &format!("## y = {y:.0} mm ({})\n\n", grid.describe());
+            md += &rep.markdown(&m.header.labels.speed_classes_mm_min);
+            md += "\n";
+            for (s, a, n) in &rep.curve {
+                csv += &format!("{y:.0},{s},{a:.4},{n}\n");
+            }
+        }
+        print!("{md}");
+        if let Some(out) = &self.out {
+            std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
+            let c = out.with_extension("csv");
+            std::fs::write(&c, &csv).with_context(|| format!("writing {}", c.display()))?;
+        }
+        Ok(())
+    }
+}
+
+/// Calibrate a model's per-pass stage on simulated calibration trials (seeds kept apart from
+/// training and from the fresh test trials) and write the model with it.
+#[derive(Args, Debug)]
+pub struct CalibrateCmd {
+    /// Model file (default: the shipped model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_delimiter = ',', default_value = "250,300")]
+    y: Vec<f64>,
+    #[arg(long, default_value_t = 4)]
+    per_config: u32,
+    #[arg(long, default_value_t = 2)]
+    repetitions: u32,
+    /// Seed of the calibration trials (trials seed·1000+k; never the training or test seeds).
+    #[arg(long, default_value_t = 8)]
+    seed: u64,
+    /// Start from the default per-pass parameters rather than the model's own.
+    #[arg(long)]
+    reset: bool,
+}
+
+impl CalibrateCmd {
+    pub fn run(self) -> Result<()> {
+        if self.seed == wakeline_trainer::experiment::FRESH_SEED {
+            bail!("--seed {}: that is the fresh test trials' seed", self.seed);
+        }
+        let dev = cpu();
+        let m = load_model(self.model.as_deref(), &dev)?;
+        let grid = Grid {
+            ys: self.y.clone(),
+            speeds: m.header.labels.speed_classes_mm_min.iter().map(|&v| f64::from(v)).collect(),
+            repetitions: self.repetitions,
+            per_config: self.per_config,
+            seed: self.seed,
+        };
+        let trials = grid.simulate(&TestbedParams::default())?;
+        let ds = Dataset::with_input(
+            &trials,
+            m.header.labels.clone(),
+            m.cfg().sl,
+            m.meta.input.clone(),
+        )?;
+        let all: Vec<usize> = (0..ds.series.len()).collect();
+        let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, PASS_HOP);
+        let mut meta = m.meta.clone();
+        let base = if self.reset {
+            wakeline_model::pass::PassConfig::default()
+        } else {
+            m.meta.pass.clone()
+        };
+        meta.pass = passes::calibrate(&reps, &ds, &base, PASS_HOP);
+        meta.data = format!("{}; per-pass stage calibrated on {}", m.meta.data, grid.describe());
+        let rec = modelfile::pack(&m.net, &m.header.name, &m.header.labels, &m.norm, &meta)?;
+        modelfile::write(&self.out, &rec)
+            .with_context(|| format!("writing {}", self.out.display()))?;
+        println!(
+            "model {} → {}: slope factor {:.4}, relative spread {:.4} (from {} trials)",
+            rec.header.model_id,
+            self.out.display(),
+            meta.pass.slope_factor,
+            meta.pass.rel_sigma,
+            trials.len()
+        );
+        Ok(())
+    }
+}
+
+/// The fingerprint probe: a nearest-neighbour speed classifier on quarter-window means, scored
+/// on held-out round trips of its training trials and on fresh trials, for each input stage.
+#[derive(Args, Debug)]
+pub struct FingerprintCmd {
+    #[arg(long, value_delimiter = ',', default_value = "250,300")]
+    y: Vec<f64>,
+    /// Training trials per configuration (the paper had one).
+    #[arg(long, default_value_t = 4)]
+    per_config: u32,
+    /// Round trips of each training trial.
+    #[arg(long, default_value_t = 5)]
+    repetitions: u32,
+    #[arg(long, default_value_t = 7)]
+    data_seed: u64,
+    /// Fresh trials per configuration (y, speed), of `--fresh-repetitions` round trips each.
+    #[arg(long, default_value_t = 20)]
+    fresh_per_config: u32,
+    #[arg(long, default_value_t = 2)]
+    fresh_repetitions: u32,
+    #[arg(long, default_value_t = wakeline_trainer::experiment::FRESH_SEED)]
+    fresh_seed: u64,
+    /// Windows every N samples.
+    #[arg(long, default_value_t = 8)]
+    stride: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+impl FingerprintCmd {
+    pub fn run(self) -> Result<()> {
+        let speeds = vec![400.0, 500.0, 600.0, 700.0, 800.0];
+        let params = TestbedParams::default();
+        let grid = |ys: Vec<f64>, per_config, repetitions, seed| Grid {
+            ys,
+            speeds: speeds.clone(),
+            repetitions,
+            per_config,
+            seed,
+        };
+        println!(
+            "fingerprint probe: {}-NN speed class on quarter-window means, stride {}",
+            wakeline_trainer::fingerprint::K,
+            self.stride
+        );
+        println!("| y [mm] | input | held-out round trips, same trials | fresh trials |");
+        println!("|---|---|---|---|");
+        for &y in &self.y {
+            let train =
+                grid(vec![y], self.per_config, self.repetitions, self.data_seed).simulate(&params)?;
+            let fresh = grid(
+                vec![y],
+                self.fresh_per_config,
+                self.fresh_repetitions,
+                self.fresh_seed,
+            )
+            .simulate(&params)?;
+            for stage in [
+                wakeline_model::rebase::InputStage::Debiased,
+                wakeline_model::rebase::InputStage::recommended(),
+            ] {
+                let labels = wakeline_model::paper_labels();
+                let a = Dataset::with_input(&train, labels.clone(), 64, stage.clone())?;
+                let b = Dataset::with_input(&fresh, labels, 64, stage.clone())?;
+                let r = wakeline_trainer::fingerprint::probe(&a, &b, self.stride, self.seed)?;
+                println!(
+                    "| {y:.0} | {} | {:.3} ± {:.3} ({} trials) | {:.3} ± {:.3} ({} trials) |",
+                    match stage {
+                        wakeline_model::rebase::InputStage::Debiased => "debiased",
+                        _ => "rebased",
+                    },
+                    r.same_trials.0,
+                    r.same_trials.1,
+                    train.len(),
+                    r.fresh_trials.0,
+                    r.fresh_trials.1,
+                    r.fresh_trial_count
+                );
+            }
+        }
         Ok(())
     }
 }

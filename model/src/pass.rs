@@ -1,0 +1,452 @@
+//! Speed and direction per pass, as running estimates (issue 11, step 3).
+//!
+//! Within a pass the leader's speed and direction are constant, and the network's x̂ is good
+//! inside the effective range, so the pass's x̂ track is a line whose slope is the speed. This
+//! stage segments the stream into passes from what the estimator itself sees (never the laser
+//! or the trial's events) and keeps, for the current pass, a robust line fit of x̂ against time:
+//!
+//! - a pass ends when the input stage has seen no wake on the cylinder for `absent_s` (the leader
+//!   left the effective range: in the tank protocol, every turnaround); the next pass begins when
+//!   the wake returns;
+//! - points (t, x̂) enter the fit every `point_dt_s` while the wake is on the cylinder and
+//!   |x̂| < `fit_range_mm` (x̂ saturates and fails at the edges);
+//! - the fit is least squares reweighted three times with Tukey's biweight (a turnaround's
+//!   last wrong windows and the odd outlier drop out); its standard error counts one independent
+//!   look per `corr_s` (successive x̂ errors are correlated over about a window and the jet's
+//!   meandering);
+//! - the speed is |slope| × `slope_factor` (calibrated on validation trials by the trainer);
+//!   class likelihoods are Gaussian around each class speed with the fit's error and a relative
+//!   model error `rel_sigma`, optionally times the network's own pass-averaged class evidence
+//!   (`net_weight`); the direction is the slope's sign, P(P) = Φ(slope / se).
+
+use serde::{Deserialize, Serialize};
+use wakeline_schema::{LabelSpec, PassEstimate};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PassConfig {
+    /// Seconds without a wake on the cylinder that end a pass.
+    pub absent_s: f64,
+    /// Seconds of uninterrupted wake before a pass begins (a lone block of the detector's noise
+    /// in a turnaround must not start one).
+    pub present_s: f64,
+    /// Only x̂ inside ±this enters the fit, mm.
+    pub fit_range_mm: f64,
+    /// One point of the track every this many seconds.
+    pub point_dt_s: f64,
+    /// No speed before the points span this long, s.
+    pub min_span_s: f64,
+    /// Correlation time of successive x̂ errors, s.
+    pub corr_s: f64,
+    /// True speed over the fitted |slope| (x̂ is slightly compressed), from validation trials.
+    pub slope_factor: f64,
+    /// Relative spread of the calibrated speed around the true one, from validation trials.
+    pub rel_sigma: f64,
+    /// Weight of the network's mean log class probability over the pass (0: the slope alone).
+    pub net_weight: f64,
+    /// Weight of the network's direction evidence over the pass, beside the slope's sign (each
+    /// point counts as `point_dt_s / corr_s` of an independent look; 0: the slope alone).
+    pub net_dir_weight: f64,
+    /// x̂ is flagged unreliable outside ±this, mm (and wherever no wake is on the cylinder).
+    pub reliable_mm: f64,
+}
+
+impl Default for PassConfig {
+    fn default() -> Self {
+        Self {
+            absent_s: 2.0,
+            present_s: 1.5,
+            fit_range_mm: 110.0,
+            point_dt_s: 0.2,
+            min_span_s: 2.0,
+            corr_s: 1.5,
+            slope_factor: 1.0,
+            rel_sigma: 0.05,
+            net_weight: 0.0,
+            net_dir_weight: 1.0,
+            reliable_mm: 100.0,
+        }
+    }
+}
+
+impl PassConfig {
+    pub fn check(&self) -> Result<(), String> {
+        let pos = [
+            self.absent_s,
+            self.present_s,
+            self.fit_range_mm,
+            self.point_dt_s,
+            self.corr_s,
+            self.slope_factor,
+            self.rel_sigma,
+            self.reliable_mm,
+        ];
+        if pos.iter().any(|v| !(v.is_finite() && *v > 0.0))
+            || !(self.min_span_s.is_finite() && self.min_span_s >= 0.0)
+            || !(self.net_weight.is_finite() && self.net_weight >= 0.0)
+            || !(self.net_dir_weight.is_finite() && self.net_dir_weight >= 0.0)
+        {
+            return Err(
+                "pass: every parameter must be finite and positive (min_span_s and the weights may be 0)"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// A robust line fit x = a + b·(t − t0).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LineFit {
+    pub slope: f64,
+    /// Standard error of the slope (with the correlation correction).
+    pub se: f64,
+    /// Time spanned by the points, s.
+    pub span_s: f64,
+    pub points: usize,
+}
+
+/// Least squares reweighted with Tukey's biweight (c = 4.685 robust σ).
+pub fn robust_line(pts: &[(f64, f64)], corr_s: f64) -> Option<LineFit> {
+    if pts.len() < 4 {
+        return None;
+    }
+    let t0 = pts[0].0;
+    let mut w = vec![1.0; pts.len()];
+    let mut fit = None;
+    for _ in 0..4 {
+        let sw: f64 = w.iter().sum();
+        if sw <= 0.0 {
+            return None;
+        }
+        let tm = pts.iter().zip(&w).map(|(p, w)| w * (p.0 - t0)).sum::<f64>() / sw;
+        let xm = pts.iter().zip(&w).map(|(p, w)| w * p.1).sum::<f64>() / sw;
+        let (mut sxy, mut sxx) = (0.0, 0.0);
+        for (p, w) in pts.iter().zip(&w) {
+            sxy += w * (p.0 - t0 - tm) * (p.1 - xm);
+            sxx += w * (p.0 - t0 - tm).powi(2);
+        }
+        if sxx <= 0.0 {
+            return None;
+        }
+        let b = sxy / sxx;
+        let a = xm - b * tm;
+        let res: Vec<f64> = pts.iter().map(|p| p.1 - a - b * (p.0 - t0)).collect();
+        let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).collect();
+        abs.sort_by(f64::total_cmp);
+        let sigma = (1.4826 * abs[abs.len() / 2]).max(1e-6);
+        let c = 4.685 * sigma;
+        for (wi, r) in w.iter_mut().zip(&res) {
+            let u = r / c;
+            *wi = if u.abs() < 1.0 { (1.0 - u * u).powi(2) } else { 0.0 };
+        }
+        let span = pts[pts.len() - 1].0 - t0;
+        let n = pts.len() as f64;
+        let n_eff = (span / corr_s).clamp(2.0, n);
+        let se = sigma / sxx.sqrt() * (n / n_eff).sqrt();
+        fit = Some(LineFit {
+            slope: b,
+            se,
+            span_s: span,
+            points: pts.len(),
+        });
+    }
+    fit
+}
+
+/// The running pass estimate of one robot's leader.
+#[derive(Debug, Clone)]
+pub struct PassEstimator {
+    cfg: PassConfig,
+    /// Class speeds, mm/s.
+    speeds: Vec<f64>,
+    pn: bool,
+    in_pass: bool,
+    start_t: f64,
+    last_wake_t: Option<f64>,
+    /// Start of the current uninterrupted run of wake.
+    wake_since: Option<f64>,
+    last_point_t: f64,
+    pts: Vec<(f64, f64)>,
+    net_logp: Vec<f64>,
+    net_n: u64,
+    /// Σ ln(p_P / p_N) of the network over the pass's points.
+    net_dir: f64,
+    /// Passes begun.
+    pub passes: u32,
+    state: PassEstimate,
+}
+
+impl PassEstimator {
+    pub fn new(cfg: PassConfig, labels: &LabelSpec) -> Self {
+        let k = labels.speed_classes_mm_min.len();
+        let d = labels.direction_classes.len();
+        Self {
+            speeds: labels
+                .speed_classes_mm_min
+                .iter()
+                .map(|&c| f64::from(c) / 60.0)
+                .collect(),
+            pn: d == 2 && labels.direction_classes[0] == "P" && labels.direction_classes[1] == "N",
+            in_pass: false,
+            start_t: 0.0,
+            last_wake_t: None,
+            wake_since: None,
+            last_point_t: f64::NEG_INFINITY,
+            pts: Vec::new(),
+            net_logp: vec![0.0; k],
+            net_n: 0,
+            net_dir: 0.0,
+            passes: 0,
+            state: PassEstimate::unknown(k, d),
+            cfg,
+        }
+    }
+
+    pub fn config(&self) -> &PassConfig {
+        &self.cfg
+    }
+
+    /// Forget the pass (a sequence gap: the service restarts its window too).
+    pub fn reset(&mut self) {
+        self.in_pass = false;
+        self.last_wake_t = None;
+        self.wake_since = None;
+        self.pts.clear();
+        self.net_logp.iter_mut().for_each(|l| *l = 0.0);
+        self.net_n = 0;
+        self.net_dir = 0.0;
+        self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
+    }
+
+    pub fn state(&self) -> &PassEstimate {
+        &self.state
+    }
+
+    /// Whether x̂ is worth trusting now: a wake on the cylinder and x̂ inside the reliable range.
+    pub fn x_reliable(&self, x_mm: f64, wake: bool) -> bool {
+        wake && x_mm.abs() <= self.cfg.reliable_mm
+    }
+
+    /// One estimate: time (s, the board's clock), single-window x̂ (mm), whether the input stage
+    /// sees a wake, and the window's speed probabilities. Non-finite input leaves the state.
+    pub fn update(
+        &mut self,
+        t: f64,
+        x_mm: f64,
+        wake: bool,
+        speed_probs: &[f32],
+        direction_probs: &[f32],
+    ) -> &PassEstimate {
+        if !(t.is_finite() && x_mm.is_finite())
+            || speed_probs.iter().chain(direction_probs).any(|p| !p.is_finite())
+        {
+            return &self.state;
+        }
+        if wake {
+            let since = *self.wake_since.get_or_insert(t);
+            if !self.in_pass && t - since >= self.cfg.present_s {
+                self.in_pass = true;
+                self.start_t = since;
+                self.passes = self.passes.wrapping_add(1);
+                self.pts.clear();
+                self.net_logp.iter_mut().for_each(|l| *l = 0.0);
+                self.net_n = 0;
+                self.net_dir = 0.0;
+                self.last_point_t = f64::NEG_INFINITY;
+                self.state =
+                    PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
+                self.state.index = self.passes;
+            }
+            self.last_wake_t = Some(t);
+        } else {
+            self.wake_since = None;
+        }
+        if !wake
+            && self.in_pass
+            && self
+                .last_wake_t
+                .is_some_and(|w| t - w >= self.cfg.absent_s)
+        {
+            // The leader left the range: the pass is over; its last estimate stands until the
+            // wake returns.
+            self.in_pass = false;
+        }
+        if !self.in_pass {
+            return &self.state;
+        }
+        self.state.since_start_s = (t - self.start_t) as f32;
+        if wake && x_mm.abs() < self.cfg.fit_range_mm && t - self.last_point_t >= self.cfg.point_dt_s
+        {
+            self.last_point_t = t;
+            self.pts.push((t, x_mm));
+            for (l, &p) in self.net_logp.iter_mut().zip(speed_probs) {
+                *l += f64::from(p.max(1e-6)).ln();
+            }
+            if let [pp, pn] = direction_probs {
+                self.net_dir += f64::from(pp.max(1e-6)).ln() - f64::from(pn.max(1e-6)).ln();
+            }
+            self.net_n += 1;
+            self.refit();
+        }
+        &self.state
+    }
+
+    fn refit(&mut self) {
+        let c = &self.cfg;
+        let net_dir = c.net_dir_weight * self.net_dir * (c.point_dt_s / c.corr_s).min(1.0);
+        let fit = robust_line(&self.pts, c.corr_s).filter(|f| f.span_s >= c.min_span_s);
+        if self.pn {
+            // Direction: the slope's sign (once it has a span) and the network's evidence.
+            let slope_logodds = fit.map_or(0.0, |f| {
+                let z = f.slope / f.se.max(1e-9);
+                normal_cdf(z).max(1e-12).ln() - normal_cdf(-z).max(1e-12).ln()
+            });
+            let p = 1.0 / (1.0 + (-(slope_logodds + net_dir)).exp());
+            self.state.direction_probs = vec![p as f32, (1.0 - p) as f32];
+        }
+        let Some(fit) = fit else {
+            return;
+        };
+        let v = fit.slope.abs() * c.slope_factor;
+        let se = fit.se * c.slope_factor;
+        let n_eff = (fit.span_s / c.corr_s).max(1.0);
+        let logl: Vec<f64> = self
+            .speeds
+            .iter()
+            .zip(&self.net_logp)
+            .map(|(&vk, &lp)| {
+                let s2 = se * se + (c.rel_sigma * vk).powi(2);
+                let net = if self.net_n > 0 {
+                    c.net_weight * n_eff * lp / self.net_n as f64
+                } else {
+                    0.0
+                };
+                -(v - vk).powi(2) / (2.0 * s2) - 0.5 * s2.ln() + net
+            })
+            .collect();
+        self.state.speed_probs = softmax(&logl);
+        self.state.speed_mm_min = (v * 60.0) as f32;
+        self.state.span_s = fit.span_s as f32;
+    }
+}
+
+fn softmax(l: &[f64]) -> Vec<f32> {
+    let m = l.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = l.iter().map(|x| (x - m).exp()).collect();
+    let s: f64 = e.iter().sum();
+    e.iter().map(|x| (x / s) as f32).collect()
+}
+
+/// Standard normal CDF (Abramowitz & Stegun 7.1.26 through erf).
+pub fn normal_cdf(z: f64) -> f64 {
+    let x = z / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let y = 1.0
+        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t
+            + 0.254_829_592)
+            * t
+            * (-x * x).exp();
+    let erf = if x >= 0.0 { y } else { -y };
+    0.5 * (1.0 + erf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::paper_labels;
+    use crate::metrics::argmax;
+
+    fn gauss(s: &mut u64) -> f64 {
+        let mut u = || {
+            *s = s
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((*s >> 11) as f64 / (1u64 << 53) as f64).max(1e-12)
+        };
+        let (a, b) = (u(), u());
+        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+    }
+
+    #[test]
+    fn a_robust_fit_ignores_outliers() {
+        let mut pts: Vec<(f64, f64)> = (0..100).map(|i| (i as f64 * 0.2, -90.0 + 2.0 * i as f64)).collect();
+        for p in pts.iter_mut().step_by(10) {
+            p.1 += 300.0;
+        }
+        let f = robust_line(&pts, 1.5).expect("fits");
+        assert!((f.slope - 10.0).abs() < 1e-6, "{f:?}");
+    }
+
+    /// Two passes of a leader at 700 mm/min (class 3) with noisy x̂, separated by a turnaround
+    /// out of range: the first pass ends on the wake's absence, the second starts afresh, and
+    /// both end with the right class and direction.
+    #[test]
+    fn passes_are_segmented_by_the_wake_and_their_speed_is_the_slope() {
+        let labels = paper_labels();
+        let mut p = PassEstimator::new(PassConfig::default(), &labels);
+        let mut rng = 5;
+        let v = 700.0 / 60.0;
+        let mut t = 0.0;
+        for (dir, sign) in [(0, 1.0), (1, -1.0)] {
+            // In range for 240 mm, then 8 s without a wake.
+            let n = (240.0 / v / 0.02) as usize;
+            for k in 0..n {
+                let x = sign * (-120.0 + v * k as f64 * 0.02) + 10.0 * gauss(&mut rng);
+                p.update(t, x, true, &[0.2; 5], &[0.5, 0.5]);
+                t += 0.02;
+            }
+            let s = p.state().clone();
+            assert_eq!(argmax(&s.speed_probs), 3, "{s:?}");
+            assert_eq!(argmax(&s.direction_probs), dir, "{s:?}");
+            assert!((s.speed_mm_min - 700.0).abs() < 50.0, "{s:?}");
+            assert!(s.since_start_s > 19.0 && s.span_s > 15.0, "{s:?}");
+            for _ in 0..400 {
+                p.update(t, 150.0 * sign, false, &[0.2; 5], &[0.5, 0.5]);
+                t += 0.02;
+            }
+            // The finished pass's estimate stands while out of range.
+            let after = p.state();
+            assert_eq!(
+                (after.index, &after.speed_probs, &after.direction_probs),
+                (s.index, &s.speed_probs, &s.direction_probs)
+            );
+        }
+        assert_eq!(p.passes, 2);
+        assert!(p.update(t, f64::NAN, true, &[0.2; 5], &[0.5, 0.5]).index == 2);
+    }
+
+    #[test]
+    fn normal_cdf_is_accurate() {
+        assert!((normal_cdf(0.0) - 0.5).abs() < 1e-7);
+        assert!((normal_cdf(1.96) - 0.975).abs() < 1e-4);
+        assert!((normal_cdf(-1.0) - 0.158_655).abs() < 1e-4);
+    }
+
+    #[test]
+    fn a_lone_second_of_wake_starts_no_pass() {
+        let mut p = PassEstimator::new(PassConfig::default(), &paper_labels());
+        let mut t = 0.0;
+        for k in 0..500 {
+            // One second of wake (a detector block) in ten seconds of quiet water.
+            let wake = (200..250).contains(&k);
+            p.update(t, 0.0, wake, &[0.2; 5], &[0.5, 0.5]);
+            t += 0.02;
+        }
+        assert_eq!(p.passes, 0);
+        for _ in 0..100 {
+            p.update(t, 0.0, true, &[0.2; 5], &[0.5, 0.5]);
+            t += 0.02;
+        }
+        assert_eq!(p.passes, 1);
+        // The pass is dated from the start of the wake that began it.
+        assert!((p.state().since_start_s - 1.98).abs() < 0.03, "{:?}", p.state());
+    }
+
+    #[test]
+    fn configs_are_checked() {
+        assert!(PassConfig::default().check().is_ok());
+        assert!(PassConfig { slope_factor: 0.0, ..PassConfig::default() }.check().is_err());
+        assert!(PassConfig { corr_s: f64::NAN, ..PassConfig::default() }.check().is_err());
+    }
+}

@@ -1,0 +1,434 @@
+//! Scoring the running estimates per pass (issue 11): every trial is replayed window by window
+//! through the network, the fuser and the per-pass stage, as the live estimator runs them, and
+//! the estimates are read at fixed times after the leader entered the effective range, at the end
+//! of each pass, and on every labelled window.
+//!
+//! The truth of a pass comes from the labels (the laser and the trial's pass events): it enters
+//! the range at its first labelled sample and leaves at its last. The estimator never sees them.
+//! Figures are means over trials with 95 % intervals (passes of one trial share its drift and
+//! turbulence, so the trial is the independent unit).
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+use wakeline_model::fusion::{Fuser, FusionConfig};
+use wakeline_model::metrics::{argmax, mean_ci95, Metrics, Scored};
+use wakeline_model::model::{ModelConfig, Net, Prediction};
+use wakeline_model::pass::{PassConfig, PassEstimator};
+
+use crate::dataset::{Dataset, Label, Norm, WindowRef};
+use crate::train::predict_windows;
+
+/// One trial's network outputs, window by window (every `hop` samples).
+#[derive(Debug, Clone)]
+pub struct Replay {
+    pub series: usize,
+    pub t: Vec<f64>,
+    pub pred: Vec<Prediction>,
+    pub wake: Vec<bool>,
+    pub label: Vec<Option<Label>>,
+    /// The window follows a gap (the live service restarts there).
+    pub restart: Vec<bool>,
+    /// Laser x, mm.
+    pub x_mm: Vec<f32>,
+}
+
+/// Runs the network over every window of these series, every `hop` samples.
+pub fn replay<N: Net>(
+    model: &N,
+    ds: &Dataset,
+    norm: &Norm,
+    cfg: &ModelConfig,
+    series: &[usize],
+    hop: usize,
+) -> Vec<Replay> {
+    let hop = hop.max(1);
+    let mut out = Vec::with_capacity(series.len());
+    for &si in series {
+        let s = &ds.series[si];
+        let ws: Vec<WindowRef> = (ds.sl.saturating_sub(1)..s.len())
+            .step_by(hop)
+            .filter(|&e| s.window_ok(e, ds.sl))
+            .map(|e| WindowRef {
+                series: si as u32,
+                end: e as u32,
+            })
+            .collect();
+        let pred = predict_windows(model, ds, norm, &ws, cfg);
+        let mut restart = Vec::with_capacity(ws.len());
+        let mut prev: Option<u32> = None;
+        for w in &ws {
+            let run = s.run_start[w.end as usize];
+            restart.push(prev != Some(run));
+            prev = Some(run);
+        }
+        out.push(Replay {
+            series: si,
+            t: ws.iter().map(|w| s.host_ns[w.end as usize] as f64 * 1e-9).collect(),
+            wake: ws.iter().map(|w| s.wake[w.end as usize]).collect(),
+            label: ws.iter().map(|w| s.labels[w.end as usize]).collect(),
+            x_mm: ws.iter().map(|w| s.x_mm[w.end as usize]).collect(),
+            pred,
+            restart,
+        });
+    }
+    out
+}
+
+/// Which estimate a figure is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+pub enum Source {
+    Single,
+    Fused,
+    Pass,
+}
+
+pub const SOURCES: [Source; 3] = [Source::Single, Source::Fused, Source::Pass];
+
+/// What one estimate said at one moment: speed class, direction class, speed (pass only).
+#[derive(Debug, Clone, Copy)]
+struct Said {
+    speed: [u8; 3],
+    dir: [u8; 3],
+    pass_speed_mm_min: f32,
+}
+
+/// One true pass of one trial, with what was said at each checkpoint and at its end.
+#[derive(Debug, Clone)]
+struct PassTruth {
+    speed: u8,
+    dir: u8,
+    enter: f64,
+    exit: f64,
+    /// (seconds after entering, what was said), in time order.
+    said: Vec<(f64, Said)>,
+}
+
+/// The per-pass report over a set of trials.
+#[derive(Debug, Clone, Serialize)]
+pub struct PassReport {
+    pub trials: usize,
+    pub passes: usize,
+    /// Checkpoints, seconds after the leader entered the effective range (the end of the pass
+    /// where it is sooner), then the end of the pass (`f64::INFINITY`).
+    pub checkpoints: Vec<f64>,
+    /// `[source][checkpoint]` → speed accuracy (mean, 95 % half-width over trials).
+    pub speed: Vec<Vec<(f64, f64)>>,
+    pub direction: Vec<Vec<(f64, f64)>>,
+    /// Direction accuracy over every window from 5 s after entering the range to the end.
+    pub direction_after_5s: Vec<(f64, f64)>,
+    /// Speed confusion of the pass estimate at the end of the pass, `[true][said]`.
+    pub confusion_end: Vec<Vec<u64>>,
+    /// Accuracy of the pass estimate against time after entering (passes still in range).
+    pub curve: Vec<(f64, f64, usize)>,
+    /// On every labelled window: single, fused, and the pass estimate with the single x̂.
+    pub windows: Vec<Metrics>,
+    /// Per 20 mm bin of true x over ±120 mm: (bin start, n, bias mm, spread mm, share flagged
+    /// reliable) of the single-window x̂.
+    pub x_bins: Vec<(f32, usize, f64, f64, f64)>,
+    /// RMSE of the normalised single x̂ inside ±100 mm and over ±120 mm.
+    pub rmse_100: f64,
+    pub rmse_120: f64,
+    /// Relative error of the pass speed at the end of each pass: median of v̂ / v.
+    pub speed_ratio_median: f64,
+}
+
+pub const CHECKPOINTS: [f64; 3] = [5.0, 10.0, 20.0];
+
+fn said(f_speed: &[f32], f_dir: &[f32], p: &Prediction, pass: &wakeline_schema::PassEstimate) -> Said {
+    Said {
+        speed: [
+            argmax(&p.speed_probs) as u8,
+            argmax(f_speed) as u8,
+            argmax(&pass.speed_probs) as u8,
+        ],
+        dir: [
+            argmax(&p.direction_probs) as u8,
+            argmax(f_dir) as u8,
+            argmax(&pass.direction_probs) as u8,
+        ],
+        pass_speed_mm_min: pass.speed_mm_min,
+    }
+}
+
+/// Runs the fuser and the pass stage over a replay and collects each true pass.
+fn run_trial(
+    r: &Replay,
+    ds: &Dataset,
+    fcfg: &FusionConfig,
+    pcfg: &PassConfig,
+    hop: usize,
+    windows: &mut [Vec<(Scored, Label)>; 3],
+    xs: &mut Vec<(f32, f32, bool)>,
+) -> Vec<PassTruth> {
+    let clip = ds.spec.x_clip_mm;
+    // The fuser weighs a window as 1/sl of a look per sample step: with a hop, hop/sl.
+    let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, (ds.sl / hop.max(1)).max(1));
+    let mut pass = PassEstimator::new(pcfg.clone(), &ds.spec);
+    let mut truth: BTreeMap<u32, PassTruth> = BTreeMap::new();
+    for i in 0..r.t.len() {
+        if r.restart[i] {
+            fuser.reset();
+            pass.reset();
+        }
+        let p = &r.pred[i];
+        let f = fuser.update(r.t[i], p);
+        let x_mm = f64::from(p.x_norm * clip);
+        let ps = pass.update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs).clone();
+        let Some(l) = r.label[i] else {
+            continue;
+        };
+        let s = said(&f.speed_probs, &f.direction_probs, p, &ps);
+        let e = truth.entry(l.pass).or_insert(PassTruth {
+            speed: l.speed,
+            dir: l.dir,
+            enter: r.t[i],
+            exit: r.t[i],
+            said: Vec::new(),
+        });
+        e.exit = r.t[i];
+        e.said.push((r.t[i] - e.enter, s));
+        windows[0].push((Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs), l));
+        windows[1].push((Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs), l));
+        windows[2].push((
+            Scored::from_probs(p.x_norm, &ps.speed_probs, &ps.direction_probs),
+            l,
+        ));
+        xs.push((l.x_norm * clip, p.x_norm * clip, pass.x_reliable(x_mm, r.wake[i])));
+    }
+    truth.into_values().collect()
+}
+
+/// Scores replays with these fusion and pass parameters.
+pub fn score(
+    replays: &[Replay],
+    ds: &Dataset,
+    fcfg: &FusionConfig,
+    pcfg: &PassConfig,
+    hop: usize,
+) -> PassReport {
+    let ns = ds.spec.speed_classes_mm_min.len();
+    let nd = ds.spec.direction_classes.len();
+    let mut cps: Vec<f64> = CHECKPOINTS.to_vec();
+    cps.push(f64::INFINITY);
+    let mut per_trial_speed = vec![vec![Vec::new(); cps.len()]; 3];
+    let mut per_trial_dir = vec![vec![Vec::new(); cps.len()]; 3];
+    let mut per_trial_dir5 = vec![Vec::new(); 3];
+    let mut confusion = vec![vec![0u64; ns]; ns];
+    let mut curve_ok: BTreeMap<u32, (usize, usize)> = BTreeMap::new();
+    let mut windows: [Vec<(Scored, Label)>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    let mut xs = Vec::new();
+    let mut ratios = Vec::new();
+    let mut passes = 0;
+    for r in replays {
+        let truth = run_trial(r, ds, fcfg, pcfg, hop, &mut windows, &mut xs);
+        if truth.is_empty() {
+            continue;
+        }
+        passes += truth.len();
+        let mut sp = vec![vec![(0usize, 0usize); cps.len()]; 3];
+        let mut dp = vec![vec![(0usize, 0usize); cps.len()]; 3];
+        let mut d5 = [(0usize, 0usize); 3];
+        for pt in &truth {
+            for (c, &cp) in cps.iter().enumerate() {
+                let at = pt.said.iter().rev().find(|(dt, _)| *dt <= cp).map(|s| s.1);
+                let Some(s) = at else { continue };
+                for k in 0..3 {
+                    sp[k][c].0 += usize::from(s.speed[k] == pt.speed);
+                    sp[k][c].1 += 1;
+                    dp[k][c].0 += usize::from(s.dir[k] == pt.dir);
+                    dp[k][c].1 += 1;
+                }
+            }
+            if let Some((_, end)) = pt.said.last() {
+                confusion[pt.speed as usize][end.speed[2] as usize] += 1;
+                let v = ds.spec.speed_classes_mm_min[pt.speed as usize];
+                if end.pass_speed_mm_min > 0.0 {
+                    ratios.push(f64::from(end.pass_speed_mm_min / v));
+                }
+            }
+            for (dt, s) in &pt.said {
+                if *dt >= 5.0 {
+                    for k in 0..3 {
+                        d5[k].0 += usize::from(s.dir[k] == pt.dir);
+                        d5[k].1 += 1;
+                    }
+                }
+            }
+            // The curve: each second after entering, while the pass is still in range.
+            let len = pt.exit - pt.enter;
+            let mut sec = 1u32;
+            while f64::from(sec) <= len {
+                if let Some((_, s)) = pt.said.iter().rev().find(|(dt, _)| *dt <= f64::from(sec)) {
+                    let e = curve_ok.entry(sec).or_default();
+                    e.0 += usize::from(s.speed[2] == pt.speed);
+                    e.1 += 1;
+                }
+                sec += 1;
+            }
+        }
+        for k in 0..3 {
+            for c in 0..cps.len() {
+                if sp[k][c].1 > 0 {
+                    per_trial_speed[k][c].push(sp[k][c].0 as f64 / sp[k][c].1 as f64);
+                    per_trial_dir[k][c].push(dp[k][c].0 as f64 / dp[k][c].1 as f64);
+                }
+            }
+            if d5[k].1 > 0 {
+                per_trial_dir5[k].push(d5[k].0 as f64 / d5[k].1 as f64);
+            }
+        }
+    }
+    // x̂ per 20 mm bin.
+    let mut bins = Vec::new();
+    let (mut se100, mut n100, mut se120, mut n120) = (0f64, 0usize, 0f64, 0usize);
+    let clip = f64::from(ds.spec.x_clip_mm);
+    for b in 0..12 {
+        let lo = -120.0 + 20.0 * b as f32;
+        let e: Vec<(f64, bool)> = xs
+            .iter()
+            .filter(|(x, _, _)| *x >= lo && (*x < lo + 20.0 || (b == 11 && *x <= 120.0)))
+            .map(|(x, xh, ok)| (f64::from(xh - x), *ok))
+            .collect();
+        let n = e.len();
+        let errs: Vec<f64> = e.iter().map(|v| v.0).collect();
+        let (m, s) = wakeline_model::metrics::mean_std(&errs);
+        let rel = e.iter().filter(|v| v.1).count() as f64 / n.max(1) as f64;
+        bins.push((lo, n, m, s, rel));
+    }
+    for (x, xh, _) in &xs {
+        let e = (f64::from(xh - x) / clip).powi(2);
+        se120 += e;
+        n120 += 1;
+        if x.abs() < 100.0 {
+            se100 += e;
+            n100 += 1;
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    PassReport {
+        trials: replays.len(),
+        passes,
+        checkpoints: cps.clone(),
+        speed: per_trial_speed
+            .iter()
+            .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
+            .collect(),
+        direction: per_trial_dir
+            .iter()
+            .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
+            .collect(),
+        direction_after_5s: per_trial_dir5.iter().map(|t| mean_ci95(t)).collect(),
+        confusion_end: confusion,
+        curve: curve_ok
+            .into_iter()
+            .map(|(s, (ok, n))| (f64::from(s), ok as f64 / n as f64, n))
+            .collect(),
+        windows: windows.iter().map(|w| Metrics::compute(w, ns, nd)).collect(),
+        x_bins: bins,
+        rmse_100: (se100 / n100.max(1) as f64).sqrt(),
+        rmse_120: (se120 / n120.max(1) as f64).sqrt(),
+        speed_ratio_median: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
+    }
+}
+
+/// Calibrates the pass stage on validation replays: the slope factor that makes the median
+/// end-of-pass speed right, and the relative spread around it (1.4826 × MAD, at least 2 %).
+pub fn calibrate(replays: &[Replay], ds: &Dataset, base: &PassConfig, hop: usize) -> PassConfig {
+    let raw = PassConfig {
+        slope_factor: 1.0,
+        ..base.clone()
+    };
+    // Per pass: true speed over the raw fitted speed at the pass end.
+    let mut ratios = Vec::new();
+    let mut sink: [Vec<(Scored, Label)>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    let mut xs = Vec::new();
+    for r in replays {
+        for pt in run_trial(r, ds, &FusionConfig::default(), &raw, hop, &mut sink, &mut xs) {
+            let v = f64::from(ds.spec.speed_classes_mm_min[pt.speed as usize]);
+            if let Some((_, end)) = pt.said.last() {
+                if end.pass_speed_mm_min > 0.0 {
+                    ratios.push(v / f64::from(end.pass_speed_mm_min));
+                }
+            }
+        }
+    }
+    if ratios.len() < 4 {
+        return base.clone();
+    }
+    ratios.sort_by(f64::total_cmp);
+    let factor = ratios[ratios.len() / 2];
+    let mut dev: Vec<f64> = ratios.iter().map(|r| (r / factor - 1.0).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    PassConfig {
+        slope_factor: factor,
+        rel_sigma: (1.4826 * dev[dev.len() / 2]).max(0.02),
+        ..base.clone()
+    }
+}
+
+fn pm((m, h): (f64, f64)) -> String {
+    if h.is_finite() {
+        format!("{m:.3} ± {h:.3}")
+    } else {
+        format!("{m:.3}")
+    }
+}
+
+impl PassReport {
+    /// The report as Markdown tables.
+    pub fn markdown(&self, classes: &[f32]) -> String {
+        let mut o = String::new();
+        let names = ["single window", "fused", "per pass"];
+        o += &format!(
+            "{} trials, {} passes; accuracy per trial, mean ± 95 % interval over trials; times \
+             after the leader entered the effective range (or the end of the pass, if sooner)\n\n",
+            self.trials, self.passes
+        );
+        o += "| estimate | speed 5 s | 10 s | 20 s | end of pass | direction 5 s | 10 s | 20 s | end | direction, every window ≥ 5 s |\n";
+        o += "|---|---|---|---|---|---|---|---|---|---|\n";
+        for (k, n) in names.iter().enumerate() {
+            o += &format!("| {n} |");
+            for c in 0..self.checkpoints.len() {
+                o += &format!(" {} |", pm(self.speed[k][c]));
+            }
+            for c in 0..self.checkpoints.len() {
+                o += &format!(" {} |", pm(self.direction[k][c]));
+            }
+            o += &format!(" {} |\n", pm(self.direction_after_5s[k]));
+        }
+        o += "\nOn every labelled window (x̂ is the single window's for the per-pass row):\n\n";
+        o += "| estimate | RMSE | ACC1 | ACC2 | g |\n|---|---|---|---|---|\n";
+        for (k, n) in names.iter().enumerate() {
+            let m = &self.windows[k];
+            o += &format!(
+                "| {n} | {:.4} | {:.3} | {:.3} | {:.4} |\n",
+                m.rmse, m.acc_speed, m.acc_dir, m.fitness
+            );
+        }
+        o += &format!(
+            "\nSpeed confusion of the per-pass estimate at the end of the pass (rows: true, \
+             columns: said; {:?} mm/min); median v̂/v {:.3}\n\n",
+            classes, self.speed_ratio_median
+        );
+        for row in &self.confusion_end {
+            o += &format!(
+                "| {} |\n",
+                row.iter().map(u64::to_string).collect::<Vec<_>>().join(" | ")
+            );
+        }
+        o += &format!(
+            "\nx̂ (single window) per 20 mm bin of true x; RMSE (normalised) {:.4} inside ±100 mm, \
+             {:.4} over ±120 mm\n\n| bin [mm] | n | bias [mm] | spread [mm] | flagged reliable |\n|---|---|---|---|---|\n",
+            self.rmse_100, self.rmse_120
+        );
+        for (lo, n, b, s, rel) in &self.x_bins {
+            o += &format!(
+                "| {lo:.0}…{:.0} | {n} | {b:+.1} | {s:.1} | {:.2} |\n",
+                lo + 20.0,
+                rel
+            );
+        }
+        o
+    }
+}
