@@ -345,13 +345,23 @@ fn the_live_engine_sees_the_inputs_the_trainer_trained_on() {
     let ends: Vec<usize> = (sl - 1..s.len()).filter(|&e| s.window_ok(e, sl)).collect();
     let windows: Vec<WindowRef> = ends
         .iter()
-        .map(|&e| WindowRef { series: 0, end: e as u32 })
+        .map(|&e| WindowRef {
+            series: 0,
+            end: e as u32,
+        })
         .collect();
     let offline = predict_windows(&model.net, &ds, &model.norm, &windows, model.cfg());
-    let by_seq: std::collections::HashMap<u64, usize> =
-        ends.iter().enumerate().map(|(k, &e)| (s.seq[e], k)).collect();
+    let by_seq: std::collections::HashMap<u64, usize> = ends
+        .iter()
+        .enumerate()
+        .map(|(k, &e)| (s.seq[e], k))
+        .collect();
     // Live: the same samples as zenoh deliveries, in batches of 25.
-    let mut engine = Engine::new(modelfile::load(rec, &dev).expect("loads"), FusionConfig::default(), dev);
+    let mut engine = Engine::new(
+        modelfile::load(rec, &dev).expect("loads"),
+        FusionConfig::default(),
+        dev,
+    );
     let deliveries: Vec<Delivery> = trial
         .pressure
         .iter()

@@ -154,7 +154,8 @@ impl RobotView {
     /// A pass ended (the trial's event): what the per-pass estimate says now, against the truth
     /// of the pass that ended.
     fn pass_ended(&mut self, index: u32) {
-        let (Some(e), Some(v), Some(d)) = (&self.estimate, self.speed_mm_min, self.direction) else {
+        let (Some(e), Some(v), Some(d)) = (&self.estimate, self.speed_mm_min, self.direction)
+        else {
             return;
         };
         let p = &e.pass;
@@ -504,7 +505,11 @@ mod tests {
         r.estimate(e.clone());
         r.pass_ended(3);
         assert_eq!(r.pass_end, (1, 1, 1));
-        assert!(r.pending[0].contains("pass 3 N") && !r.pending[0].contains("WRONG"), "{}", r.pending[0]);
+        assert!(
+            r.pending[0].contains("pass 3 N") && !r.pending[0].contains("WRONG"),
+            "{}",
+            r.pending[0]
+        );
         // The next pass runs at 700 mm/min towards P: the same estimate is wrong on both.
         r.speed_mm_min = Some(700.0);
         r.direction = Some(Direction::P);

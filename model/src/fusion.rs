@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use wakeline_schema::{LabelSpec, StateEstimate};
 
 use crate::metrics::argmax;
-use crate::pass::normal_cdf;
 use crate::model::Prediction;
+use crate::pass::normal_cdf;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

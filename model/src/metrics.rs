@@ -130,7 +130,10 @@ pub fn t975(df: usize) -> f64 {
 /// are independent units such as trials): mean ± half.
 pub fn mean_ci95(v: &[f64]) -> (f64, f64) {
     let (m, s) = mean_std(v);
-    (m, t975(v.len().saturating_sub(1)) * s / (v.len() as f64).sqrt())
+    (
+        m,
+        t975(v.len().saturating_sub(1)) * s / (v.len() as f64).sqrt(),
+    )
 }
 
 #[cfg(test)]

@@ -6,8 +6,11 @@
 //! or the trial's events) and keeps, for the current pass, a robust line fit of x̂ against time:
 //!
 //! - a pass ends when the input stage has seen no wake on the cylinder for `absent_s` (the leader
-//!   left the effective range: in the tank protocol, every turnaround); the next pass begins when
-//!   the wake returns;
+//!   left the effective range: in the tank protocol, every turnaround); the next begins once the
+//!   wake has been back for `present_s`, and counts (gets its index and replaces the previous
+//!   pass's estimate) once its track has a fit: a flicker of wake at the range's edge that never
+//!   yields a fit is no pass; a turnaround inside the range (the wake never leaves) is found on
+//!   the track itself, when its latest seconds run the other way;
 //! - points (t, x̂) enter the fit every `point_dt_s` while the wake is on the cylinder and
 //!   |x̂| < `fit_range_mm` (x̂ saturates and fails at the edges);
 //! - the fit is least squares reweighted three times with Tukey's biweight (a turnaround's
@@ -34,7 +37,10 @@ pub struct PassConfig {
     pub fit_range_mm: f64,
     /// One point of the track every this many seconds.
     pub point_dt_s: f64,
-    /// No speed before the points span this long, s.
+    /// A pass counts (takes its index and replaces the previous pass's estimate) once its points
+    /// span this long, s.
+    pub count_span_s: f64,
+    /// No speed (and no slope in the direction) before the points span this long, s.
     pub min_span_s: f64,
     /// Correlation time of successive x̂ errors, s.
     pub corr_s: f64,
@@ -49,6 +55,13 @@ pub struct PassConfig {
     pub net_dir_weight: f64,
     /// x̂ is flagged unreliable outside ±this, mm (and wherever no wake is on the cylinder).
     pub reliable_mm: f64,
+    /// A turnaround inside the range (the wake never left the cylinder): once the pass's fit
+    /// spans `established_s` with |slope / se| ≥ 4, the points of the last `reverse_window_s`
+    /// (after their last gap) running the other way with |slope / se| ≥ `reverse_z` begin a new
+    /// pass at the track's extreme.
+    pub established_s: f64,
+    pub reverse_window_s: f64,
+    pub reverse_z: f64,
 }
 
 impl Default for PassConfig {
@@ -58,6 +71,7 @@ impl Default for PassConfig {
             present_s: 1.5,
             fit_range_mm: 110.0,
             point_dt_s: 0.2,
+            count_span_s: 1.0,
             min_span_s: 2.0,
             corr_s: 1.5,
             slope_factor: 1.0,
@@ -65,6 +79,9 @@ impl Default for PassConfig {
             net_weight: 0.0,
             net_dir_weight: 1.0,
             reliable_mm: 100.0,
+            established_s: 5.0,
+            reverse_window_s: 4.0,
+            reverse_z: 3.0,
         }
     }
 }
@@ -76,10 +93,14 @@ impl PassConfig {
             self.present_s,
             self.fit_range_mm,
             self.point_dt_s,
+            self.count_span_s,
             self.corr_s,
             self.slope_factor,
             self.rel_sigma,
             self.reliable_mm,
+            self.established_s,
+            self.reverse_window_s,
+            self.reverse_z,
         ];
         if pos.iter().any(|v| !(v.is_finite() && *v > 0.0))
             || !(self.min_span_s.is_finite() && self.min_span_s >= 0.0)
@@ -138,7 +159,11 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64) -> Option<LineFit> {
         let c = 4.685 * sigma;
         for (wi, r) in w.iter_mut().zip(&res) {
             let u = r / c;
-            *wi = if u.abs() < 1.0 { (1.0 - u * u).powi(2) } else { 0.0 };
+            *wi = if u.abs() < 1.0 {
+                (1.0 - u * u).powi(2)
+            } else {
+                0.0
+            };
         }
         let span = pts[pts.len() - 1].0 - t0;
         let n = pts.len() as f64;
@@ -167,14 +192,24 @@ pub struct PassEstimator {
     /// Start of the current uninterrupted run of wake.
     wake_since: Option<f64>,
     last_point_t: f64,
-    pts: Vec<(f64, f64)>,
-    net_logp: Vec<f64>,
-    net_n: u64,
-    /// Σ ln(p_P / p_N) of the network over the pass's points.
-    net_dir: f64,
-    /// Passes begun.
+    pts: Vec<Point>,
+    /// The pass in progress has no fit yet: it has not counted, and the previous pass's
+    /// estimate stands.
+    tentative: bool,
+    /// Passes counted.
     pub passes: u32,
     state: PassEstimate,
+}
+
+/// One point of the track with the network's evidence at it.
+#[derive(Debug, Clone)]
+struct Point {
+    t: f64,
+    x: f64,
+    /// ln p of each speed class.
+    logp: Vec<f64>,
+    /// ln(p_P / p_N).
+    dir: f64,
 }
 
 impl PassEstimator {
@@ -194,9 +229,7 @@ impl PassEstimator {
             wake_since: None,
             last_point_t: f64::NEG_INFINITY,
             pts: Vec::new(),
-            net_logp: vec![0.0; k],
-            net_n: 0,
-            net_dir: 0.0,
+            tentative: false,
             passes: 0,
             state: PassEstimate::unknown(k, d),
             cfg,
@@ -213,9 +246,7 @@ impl PassEstimator {
         self.last_wake_t = None;
         self.wake_since = None;
         self.pts.clear();
-        self.net_logp.iter_mut().for_each(|l| *l = 0.0);
-        self.net_n = 0;
-        self.net_dir = 0.0;
+        self.tentative = false;
         self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
     }
 
@@ -239,7 +270,10 @@ impl PassEstimator {
         direction_probs: &[f32],
     ) -> &PassEstimate {
         if !(t.is_finite() && x_mm.is_finite())
-            || speed_probs.iter().chain(direction_probs).any(|p| !p.is_finite())
+            || speed_probs
+                .iter()
+                .chain(direction_probs)
+                .any(|p| !p.is_finite())
         {
             return &self.state;
         }
@@ -247,87 +281,147 @@ impl PassEstimator {
             let since = *self.wake_since.get_or_insert(t);
             if !self.in_pass && t - since >= self.cfg.present_s {
                 self.in_pass = true;
+                self.tentative = true;
                 self.start_t = since;
-                self.passes = self.passes.wrapping_add(1);
                 self.pts.clear();
-                self.net_logp.iter_mut().for_each(|l| *l = 0.0);
-                self.net_n = 0;
-                self.net_dir = 0.0;
                 self.last_point_t = f64::NEG_INFINITY;
-                self.state =
-                    PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
-                self.state.index = self.passes;
             }
             self.last_wake_t = Some(t);
         } else {
             self.wake_since = None;
         }
-        if !wake
-            && self.in_pass
-            && self
-                .last_wake_t
-                .is_some_and(|w| t - w >= self.cfg.absent_s)
-        {
+        if !wake && self.in_pass && self.last_wake_t.is_some_and(|w| t - w >= self.cfg.absent_s) {
             // The leader left the range: the pass is over; its last estimate stands until the
-            // wake returns.
+            // next pass counts (a tentative one that never got a fit leaves no trace).
             self.in_pass = false;
+            self.tentative = false;
         }
         if !self.in_pass {
             return &self.state;
         }
-        self.state.since_start_s = (t - self.start_t) as f32;
-        if wake && x_mm.abs() < self.cfg.fit_range_mm && t - self.last_point_t >= self.cfg.point_dt_s
+        if !self.tentative {
+            self.state.since_start_s = (t - self.start_t) as f32;
+        }
+        if wake
+            && x_mm.abs() < self.cfg.fit_range_mm
+            && t - self.last_point_t >= self.cfg.point_dt_s
         {
             self.last_point_t = t;
-            self.pts.push((t, x_mm));
-            for (l, &p) in self.net_logp.iter_mut().zip(speed_probs) {
-                *l += f64::from(p.max(1e-6)).ln();
+            let dir = match direction_probs {
+                [pp, pn] => f64::from(pp.max(1e-6)).ln() - f64::from(pn.max(1e-6)).ln(),
+                _ => 0.0,
+            };
+            self.pts.push(Point {
+                t,
+                x: x_mm,
+                logp: speed_probs
+                    .iter()
+                    .map(|&p| f64::from(p.max(1e-6)).ln())
+                    .collect(),
+                dir,
+            });
+            if let Some(fit) = self.refit(t) {
+                self.check_reversal(t, fit);
             }
-            if let [pp, pn] = direction_probs {
-                self.net_dir += f64::from(pp.max(1e-6)).ln() - f64::from(pn.max(1e-6)).ln();
-            }
-            self.net_n += 1;
-            self.refit();
         }
         &self.state
     }
 
-    fn refit(&mut self) {
+    /// A turnaround inside the range: the latest points run against the established pass.
+    fn check_reversal(&mut self, t: f64, fit: LineFit) {
         let c = &self.cfg;
-        let net_dir = c.net_dir_weight * self.net_dir * (c.point_dt_s / c.corr_s).min(1.0);
-        let fit = robust_line(&self.pts, c.corr_s).filter(|f| f.span_s >= c.min_span_s);
+        if self.tentative {
+            return;
+        }
+        let line: Vec<(f64, f64)> = self.pts.iter().map(|p| (p.t, p.x)).collect();
+        if fit.span_s < c.established_s || (fit.slope / fit.se.max(1e-9)).abs() < 4.0 {
+            return;
+        }
+        // The recent points, after their last gap (a stretch outside the fit range).
+        let mut from = line.partition_point(|p| p.0 < t - c.reverse_window_s);
+        for k in from + 1..line.len() {
+            if line[k].0 - line[k - 1].0 > 1.5 {
+                from = k;
+            }
+        }
+        let recent = &line[from..];
+        let Some(r) = robust_line(recent, c.corr_s) else {
+            return;
+        };
+        if recent.len() < 10
+            || r.span_s < 0.75 * c.reverse_window_s
+            || r.slope.signum() == fit.slope.signum()
+            || (r.slope / r.se.max(1e-9)).abs() < c.reverse_z
+        {
+            return;
+        }
+        // The new pass begins at the track's extreme in the old pass's direction.
+        let s0 = fit.slope.signum();
+        let k = (0..self.pts.len())
+            .max_by(|&a, &b| (s0 * self.pts[a].x).total_cmp(&(s0 * self.pts[b].x)))
+            .unwrap_or(0);
+        self.pts.drain(..k);
+        self.start_t = self.pts.first().map_or(t, |p| p.t);
+        self.tentative = true;
+        let _ = self.refit(t);
+    }
+
+    /// Fits the pass's track and updates the estimate; the fit, if the track has one.
+    fn refit(&mut self, t: f64) -> Option<LineFit> {
+        let c = &self.cfg;
+        let span = match (self.pts.first(), self.pts.last()) {
+            (Some(a), Some(b)) => b.t - a.t,
+            _ => 0.0,
+        };
+        if self.tentative {
+            if span < c.count_span_s {
+                return None;
+            }
+            // The pass has a track: it counts, and its estimate replaces the previous one.
+            self.tentative = false;
+            self.passes = self.passes.wrapping_add(1);
+            self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
+            self.state.index = self.passes;
+            self.state.since_start_s = (t - self.start_t) as f32;
+        }
+        let line: Vec<(f64, f64)> = self.pts.iter().map(|p| (p.t, p.x)).collect();
+        let fit = robust_line(&line, c.corr_s).filter(|f| f.span_s >= c.min_span_s);
+        let n = self.pts.len() as f64;
         if self.pn {
-            // Direction: the slope's sign (once it has a span) and the network's evidence.
+            // Direction: the network's evidence over the points, and the slope's sign once the
+            // track spans `min_span_s`.
             let slope_logodds = fit.map_or(0.0, |f| {
                 let z = f.slope / f.se.max(1e-9);
                 normal_cdf(z).max(1e-12).ln() - normal_cdf(-z).max(1e-12).ln()
             });
+            let net: f64 = self.pts.iter().map(|p| p.dir).sum();
+            let net_dir = c.net_dir_weight * net * (c.point_dt_s / c.corr_s).min(1.0);
             let p = 1.0 / (1.0 + (-(slope_logodds + net_dir)).exp());
             self.state.direction_probs = vec![p as f32, (1.0 - p) as f32];
         }
-        let Some(fit) = fit else {
-            return;
-        };
+        let fit = fit?;
         let v = fit.slope.abs() * c.slope_factor;
         let se = fit.se * c.slope_factor;
         let n_eff = (fit.span_s / c.corr_s).max(1.0);
         let logl: Vec<f64> = self
             .speeds
             .iter()
-            .zip(&self.net_logp)
-            .map(|(&vk, &lp)| {
+            .enumerate()
+            .map(|(k, &vk)| {
                 let s2 = se * se + (c.rel_sigma * vk).powi(2);
-                let net = if self.net_n > 0 {
-                    c.net_weight * n_eff * lp / self.net_n as f64
-                } else {
-                    0.0
-                };
+                let lp: f64 = self
+                    .pts
+                    .iter()
+                    .map(|p| p.logp.get(k).copied().unwrap_or(0.0))
+                    .sum();
+                let net = c.net_weight * n_eff * lp / n.max(1.0);
                 -(v - vk).powi(2) / (2.0 * s2) - 0.5 * s2.ln() + net
             })
             .collect();
         self.state.speed_probs = softmax(&logl);
         self.state.speed_mm_min = (v * 60.0) as f32;
         self.state.span_s = fit.span_s as f32;
+        Some(fit)
     }
 }
 
@@ -370,7 +464,9 @@ mod tests {
 
     #[test]
     fn a_robust_fit_ignores_outliers() {
-        let mut pts: Vec<(f64, f64)> = (0..100).map(|i| (i as f64 * 0.2, -90.0 + 2.0 * i as f64)).collect();
+        let mut pts: Vec<(f64, f64)> = (0..100)
+            .map(|i| (i as f64 * 0.2, -90.0 + 2.0 * i as f64))
+            .collect();
         for p in pts.iter_mut().step_by(10) {
             p.1 += 300.0;
         }
@@ -434,19 +530,63 @@ mod tests {
             t += 0.02;
         }
         assert_eq!(p.passes, 0);
-        for _ in 0..100 {
-            p.update(t, 0.0, true, &[0.2; 5], &[0.5, 0.5]);
+        // Then a leader crossing at 600 mm/min: the pass counts once its track has a fit, and
+        // is dated from the wake's return.
+        let t0 = t;
+        for k in 0..250 {
+            p.update(
+                t,
+                -80.0 + 10.0 * 0.02 * k as f64,
+                true,
+                &[0.2; 5],
+                &[0.5, 0.5],
+            );
             t += 0.02;
         }
         assert_eq!(p.passes, 1);
-        // The pass is dated from the start of the wake that began it.
-        assert!((p.state().since_start_s - 1.98).abs() < 0.03, "{:?}", p.state());
+        let since = f64::from(p.state().since_start_s);
+        assert!((since - (t - 0.02 - t0)).abs() < 0.05, "{:?}", p.state());
+    }
+
+    /// A turnaround inside the range (the wake never leaves the cylinder) is found on the track.
+    #[test]
+    fn a_turnaround_inside_the_range_begins_a_new_pass() {
+        let mut p = PassEstimator::new(PassConfig::default(), &paper_labels());
+        let mut rng = 9;
+        let v = 600.0 / 60.0;
+        let mut t = 0.0;
+        let mut x = -90.0;
+        for k in 0..2400 {
+            // 18 s towards +x, then back.
+            x += if k < 900 { v } else { -v } * 0.02;
+            p.update(t, x + 6.0 * gauss(&mut rng), true, &[0.2; 5], &[0.5, 0.5]);
+            t += 0.02;
+            if k == 899 {
+                assert_eq!(p.passes, 1);
+                assert_eq!(argmax(&p.state().direction_probs), 0);
+            }
+        }
+        let s = p.state();
+        assert_eq!(p.passes, 2, "{s:?}");
+        assert_eq!(argmax(&s.direction_probs), 1, "{s:?}");
+        assert_eq!(argmax(&s.speed_probs), 2, "{s:?}");
+        assert!((f64::from(s.since_start_s) - 30.0).abs() < 4.0, "{s:?}");
     }
 
     #[test]
     fn configs_are_checked() {
         assert!(PassConfig::default().check().is_ok());
-        assert!(PassConfig { slope_factor: 0.0, ..PassConfig::default() }.check().is_err());
-        assert!(PassConfig { corr_s: f64::NAN, ..PassConfig::default() }.check().is_err());
+        assert!(PassConfig {
+            slope_factor: 0.0,
+            ..PassConfig::default()
+        }
+        .check()
+        .is_err());
+        assert!(PassConfig {
+            corr_s: f64::NAN,
+            ..PassConfig::default()
+        }
+        .check()
+        .is_err());
     }
 }

@@ -164,6 +164,16 @@ impl Rebaser {
         &self.stage
     }
 
+    /// The same sensors' state (baseline, noise floor, the block in progress) under another
+    /// stage: what a model swap does, so the baseline learnt so far is kept (it describes the
+    /// sensors) and no sample waits for a new history.
+    pub fn with_stage(&self, stage: InputStage) -> Self {
+        Self {
+            stage,
+            ..self.clone()
+        }
+    }
+
     /// Whether the last completed block showed a wake on the cylinder (false until the first
     /// block is complete: nothing is claimed before there is evidence).
     pub fn wake(&self) -> bool {
@@ -264,7 +274,14 @@ mod tests {
     use super::*;
 
     /// White noise of `rms` Pa around `level`, plus a turbulent burst of `burst` Pa RMS.
-    fn feed(r: &mut Rebaser, rng: &mut u64, n: usize, level: f32, rms: f32, burst: f32) -> Vec<f32> {
+    fn feed(
+        r: &mut Rebaser,
+        rng: &mut u64,
+        n: usize,
+        level: f32,
+        rms: f32,
+        burst: f32,
+    ) -> Vec<f32> {
         let mut out = vec![0.0; 3];
         let mut last = Vec::new();
         for _ in 0..n {
@@ -280,7 +297,9 @@ mod tests {
     fn gauss(s: &mut u64) -> f32 {
         // Box–Muller on a 64-bit LCG: enough for a test signal.
         let mut u = || {
-            *s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            *s = s
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
             ((*s >> 11) as f64 / (1u64 << 53) as f64).max(1e-12)
         };
         let (a, b) = (u(), u());
@@ -309,6 +328,23 @@ mod tests {
         let before = r.baseline().to_vec();
         feed(&mut r, &mut rng, 2000, 60.0, 3.0, 15.0);
         assert_eq!(r.baseline(), &before[..]);
+    }
+
+    #[test]
+    fn a_new_stage_keeps_the_sensors_baseline() {
+        // The debiased stage tracks the baseline without subtracting it; switched to the
+        // rebased stage, it subtracts what it has learnt at once.
+        let mut r = InputStage::Debiased.start(3);
+        let mut rng = 5;
+        feed(&mut r, &mut rng, 500, 12.0, 3.0, 0.0);
+        let mut r = r.with_stage(InputStage::recommended());
+        let out = feed(&mut r, &mut rng, 1, 12.0, 3.0, 0.0);
+        assert!(out.iter().all(|v| v.abs() < 15.0), "{out:?}");
+        assert!(
+            r.baseline().iter().all(|b| (b - 12.0).abs() < 1.0),
+            "{:?}",
+            r.baseline()
+        );
     }
 
     #[test]
@@ -346,8 +382,18 @@ mod tests {
         // A config written before the warm-up existed keeps the behaviour it was trained with.
         assert!(matches!(s, InputStage::Rebased(ref c) if c.warmup_blocks == 0));
         assert_eq!(RebaseConfig::default().warmup_blocks, 10);
-        assert!(RebaseConfig { block: 1, ..RebaseConfig::default() }.check().is_err());
-        assert!(RebaseConfig { quiet_ratio: f32::NAN, ..RebaseConfig::default() }.check().is_err());
+        assert!(RebaseConfig {
+            block: 1,
+            ..RebaseConfig::default()
+        }
+        .check()
+        .is_err());
+        assert!(RebaseConfig {
+            quiet_ratio: f32::NAN,
+            ..RebaseConfig::default()
+        }
+        .check()
+        .is_err());
         assert!(RebaseConfig::default().check().is_ok());
     }
 }

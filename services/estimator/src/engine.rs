@@ -120,7 +120,8 @@ impl Engine {
     /// specification restarts the fusers (the classes changed).
     pub fn swap(&mut self, model: LoadedModel) -> Result<(), ModelFileError> {
         model.check_input(self.model.cfg().channels)?;
-        if model.header.labels != self.model.header.labels || model.meta.pass != self.model.meta.pass
+        if model.header.labels != self.model.header.labels
+            || model.meta.pass != self.model.meta.pass
         {
             for st in self.robots.values_mut() {
                 st.fuser = Fuser::new(self.fusion.clone(), &model.header.labels, model.cfg().sl);
@@ -128,10 +129,10 @@ impl Engine {
             }
         }
         if model.meta.input != self.model.meta.input {
-            // The buffered samples were prepared for the old stage: start afresh.
+            // The sensors' baseline carries over; the buffered samples were prepared by the old
+            // stage, so the first windows after the swap mix the two (no sample is dropped).
             for st in self.robots.values_mut() {
-                st.input = model.meta.input.start(model.cfg().channels);
-                st.window.clear();
+                st.input = st.input.with_stage(model.meta.input.clone());
             }
         }
         tracing::info!(from = %self.model.id(), to = %model.id(), sl = model.cfg().sl, "model swapped");
@@ -262,7 +263,10 @@ impl Engine {
             let fused = st.fuser.update(r.device_s, p);
             self.counters.turnarounds += st.fuser.restarts - before;
             let x_mm = f64::from(p.x_norm * clip);
-            let pass = st.pass.update(r.device_s, x_mm, r.wake, &p.speed_probs, &p.direction_probs).clone();
+            let pass = st
+                .pass
+                .update(r.device_s, x_mm, r.wake, &p.speed_probs, &p.direction_probs)
+                .clone();
             let x_reliable = st.pass.x_reliable(x_mm, r.wake);
             self.counters.estimates += 1;
             out.push((

@@ -64,7 +64,10 @@ pub fn replay<N: Net>(
         }
         out.push(Replay {
             series: si,
-            t: ws.iter().map(|w| s.host_ns[w.end as usize] as f64 * 1e-9).collect(),
+            t: ws
+                .iter()
+                .map(|w| s.host_ns[w.end as usize] as f64 * 1e-9)
+                .collect(),
             wake: ws.iter().map(|w| s.wake[w.end as usize]).collect(),
             label: ws.iter().map(|w| s.labels[w.end as usize]).collect(),
             x_mm: ws.iter().map(|w| s.x_mm[w.end as usize]).collect(),
@@ -109,6 +112,10 @@ struct PassTruth {
 pub struct PassReport {
     pub trials: usize,
     pub passes: usize,
+    /// Passes the estimator counted (its own segmentation) over the same trials.
+    pub estimator_passes: usize,
+    /// True passes the estimator never counted a pass for (merged with the one before).
+    pub uncounted: usize,
     /// Checkpoints, seconds after the leader entered the effective range (the end of the pass
     /// where it is sooner), then the end of the pass (`f64::INFINITY`).
     pub checkpoints: Vec<f64>,
@@ -135,7 +142,12 @@ pub struct PassReport {
 
 pub const CHECKPOINTS: [f64; 3] = [5.0, 10.0, 20.0];
 
-fn said(f_speed: &[f32], f_dir: &[f32], p: &Prediction, pass: &wakeline_schema::PassEstimate) -> Said {
+fn said(
+    f_speed: &[f32],
+    f_dir: &[f32],
+    p: &Prediction,
+    pass: &wakeline_schema::PassEstimate,
+) -> Said {
     Said {
         speed: [
             argmax(&p.speed_probs) as u8,
@@ -160,12 +172,18 @@ fn run_trial(
     hop: usize,
     windows: &mut [Vec<(Scored, Label)>; 3],
     xs: &mut Vec<(f32, f32, bool)>,
+    counted: &mut usize,
 ) -> Vec<PassTruth> {
     let clip = ds.spec.x_clip_mm;
     // The fuser weighs a window as 1/sl of a look per sample step: with a hop, hop/sl.
     let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, (ds.sl / hop.max(1)).max(1));
     let mut pass = PassEstimator::new(pcfg.clone(), &ds.spec);
     let mut truth: BTreeMap<u32, PassTruth> = BTreeMap::new();
+    // The estimator's pass count when each true pass began: until it counts a new pass, what
+    // it says is the previous pass's estimate, which is not credited to this one (every pass of
+    // a simulated trial has the trial's speed, so that would flatter the first seconds).
+    let mut index_at_entry: BTreeMap<u32, u32> = BTreeMap::new();
+    let mut current_index = 0u32;
     for i in 0..r.t.len() {
         if r.restart[i] {
             fuser.reset();
@@ -174,11 +192,22 @@ fn run_trial(
         let p = &r.pred[i];
         let f = fuser.update(r.t[i], p);
         let x_mm = f64::from(p.x_norm * clip);
-        let ps = pass.update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs).clone();
+        let ps = pass
+            .update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs)
+            .clone();
         let Some(l) = r.label[i] else {
+            current_index = ps.index;
             continue;
         };
-        let s = said(&f.speed_probs, &f.direction_probs, p, &ps);
+        let entry = *index_at_entry.entry(l.pass).or_insert(current_index);
+        current_index = ps.index;
+        let stale = ps.index == entry;
+        let mut s = said(&f.speed_probs, &f.direction_probs, p, &ps);
+        if stale {
+            s.speed[2] = u8::MAX;
+            s.dir[2] = u8::MAX;
+            s.pass_speed_mm_min = 0.0;
+        }
         let e = truth.entry(l.pass).or_insert(PassTruth {
             speed: l.speed,
             dir: l.dir,
@@ -188,14 +217,26 @@ fn run_trial(
         });
         e.exit = r.t[i];
         e.said.push((r.t[i] - e.enter, s));
-        windows[0].push((Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs), l));
-        windows[1].push((Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs), l));
-        windows[2].push((
-            Scored::from_probs(p.x_norm, &ps.speed_probs, &ps.direction_probs),
+        windows[0].push((
+            Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs),
             l,
         ));
-        xs.push((l.x_norm * clip, p.x_norm * clip, pass.x_reliable(x_mm, r.wake[i])));
+        windows[1].push((
+            Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs),
+            l,
+        ));
+        let mut per_pass = Scored::from_probs(p.x_norm, &ps.speed_probs, &ps.direction_probs);
+        if stale {
+            (per_pass.speed, per_pass.dir) = (u8::MAX, u8::MAX);
+        }
+        windows[2].push((per_pass, l));
+        xs.push((
+            l.x_norm * clip,
+            p.x_norm * clip,
+            pass.x_reliable(x_mm, r.wake[i]),
+        ));
     }
+    *counted += pass.passes as usize;
     truth.into_values().collect()
 }
 
@@ -220,8 +261,13 @@ pub fn score(
     let mut xs = Vec::new();
     let mut ratios = Vec::new();
     let mut passes = 0;
+    let (mut counted, mut uncounted) = (0usize, 0usize);
     for r in replays {
-        let truth = run_trial(r, ds, fcfg, pcfg, hop, &mut windows, &mut xs);
+        let truth = run_trial(r, ds, fcfg, pcfg, hop, &mut windows, &mut xs, &mut counted);
+        uncounted += truth
+            .iter()
+            .filter(|pt| pt.said.last().is_none_or(|(_, s)| s.speed[2] == u8::MAX))
+            .count();
         if truth.is_empty() {
             continue;
         }
@@ -241,7 +287,10 @@ pub fn score(
                 }
             }
             if let Some((_, end)) = pt.said.last() {
-                confusion[pt.speed as usize][end.speed[2] as usize] += 1;
+                // A pass the estimator never counted (stale to its end) has no column.
+                if let Some(c) = confusion[pt.speed as usize].get_mut(end.speed[2] as usize) {
+                    *c += 1;
+                }
                 let v = ds.spec.speed_classes_mm_min[pt.speed as usize];
                 if end.pass_speed_mm_min > 0.0 {
                     ratios.push(f64::from(end.pass_speed_mm_min / v));
@@ -309,6 +358,8 @@ pub fn score(
     PassReport {
         trials: replays.len(),
         passes,
+        estimator_passes: counted,
+        uncounted,
         checkpoints: cps.clone(),
         speed: per_trial_speed
             .iter()
@@ -324,7 +375,10 @@ pub fn score(
             .into_iter()
             .map(|(s, (ok, n))| (f64::from(s), ok as f64 / n as f64, n))
             .collect(),
-        windows: windows.iter().map(|w| Metrics::compute(w, ns, nd)).collect(),
+        windows: windows
+            .iter()
+            .map(|w| Metrics::compute(w, ns, nd))
+            .collect(),
         x_bins: bins,
         rmse_100: (se100 / n100.max(1) as f64).sqrt(),
         rmse_120: (se120 / n120.max(1) as f64).sqrt(),
@@ -344,7 +398,17 @@ pub fn calibrate(replays: &[Replay], ds: &Dataset, base: &PassConfig, hop: usize
     let mut sink: [Vec<(Scored, Label)>; 3] = [Vec::new(), Vec::new(), Vec::new()];
     let mut xs = Vec::new();
     for r in replays {
-        for pt in run_trial(r, ds, &FusionConfig::default(), &raw, hop, &mut sink, &mut xs) {
+        let mut counted = 0;
+        for pt in run_trial(
+            r,
+            ds,
+            &FusionConfig::default(),
+            &raw,
+            hop,
+            &mut sink,
+            &mut xs,
+            &mut counted,
+        ) {
             let v = f64::from(ds.spec.speed_classes_mm_min[pt.speed as usize]);
             if let Some((_, end)) = pt.said.last() {
                 if end.pass_speed_mm_min > 0.0 {
@@ -381,9 +445,10 @@ impl PassReport {
         let mut o = String::new();
         let names = ["single window", "fused", "per pass"];
         o += &format!(
-            "{} trials, {} passes; accuracy per trial, mean ± 95 % interval over trials; times \
+            "{} trials, {} passes (the estimator counted {}; {} true passes got no pass of their \
+             own and score as wrong); accuracy per trial, mean ± 95 % interval over trials; times \
              after the leader entered the effective range (or the end of the pass, if sooner)\n\n",
-            self.trials, self.passes
+            self.trials, self.passes, self.estimator_passes, self.uncounted
         );
         o += "| estimate | speed 5 s | 10 s | 20 s | end of pass | direction 5 s | 10 s | 20 s | end | direction, every window ≥ 5 s |\n";
         o += "|---|---|---|---|---|---|---|---|---|---|\n";
@@ -414,7 +479,10 @@ impl PassReport {
         for row in &self.confusion_end {
             o += &format!(
                 "| {} |\n",
-                row.iter().map(u64::to_string).collect::<Vec<_>>().join(" | ")
+                row.iter()
+                    .map(u64::to_string)
+                    .collect::<Vec<_>>()
+                    .join(" | ")
             );
         }
         o += &format!(

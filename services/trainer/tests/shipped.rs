@@ -1,5 +1,5 @@
-//! The shipped model on freshly simulated trials (seeds it was not trained on), single-window
-//! and fused, against floors it reaches with a margin (figures in models/README.md).
+//! The shipped model on freshly simulated trials (seeds it was not trained on), single-window,
+//! fused and per pass, against floors it reaches with a margin.
 
 use wakeline_model::cpu;
 use wakeline_model::fusion::FusionConfig;
@@ -8,31 +8,48 @@ use wakeline_testbed::TestbedParams;
 use wakeline_trainer::dataset::{Dataset, SplitKind};
 use wakeline_trainer::eval::evaluate_fused;
 use wakeline_trainer::experiment::Grid;
+use wakeline_trainer::passes;
 
-// Floors, with a margin below what the model reaches here (see models/README.md). The
-// single-window speed accuracy on trials the model never saw is at chance, so no floor is set
-// for it: the speed the model learnt on its training trials does not transfer (DESIGN.md's
-// leakage, at the level of a trial's drift and turbulence; see the README).
-const SINGLE_RMSE: f64 = 0.20;
-const SINGLE_ACC2: f64 = 0.80;
-const FUSED_RMSE: f64 = 0.20;
-const FUSED_ACC2: f64 = 0.93;
-const FUSED_ACC1: f64 = 0.25;
+// Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
+// "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
+// RMSE. Measured here: single RMSE 0.1148, ACC2 0.910; fused RMSE 0.1183, ACC1 0.640, ACC2 0.993;
+// per pass at the end of the pass speed 22 of 24, direction 24 of 24, direction on every window
+// from 5 s into the range 0.994, x̂ RMSE inside ±100 mm 0.0734. No floor for the single-window
+// speed: one 1.28 s window carries little of it (0.30 on 200 fresh trials, chance 0.20).
+const SINGLE_RMSE: f64 = 0.15;
+const SINGLE_ACC2: f64 = 0.85;
+const FUSED_RMSE: f64 = 0.15;
+const FUSED_ACC2: f64 = 0.95;
+const FUSED_ACC1: f64 = 0.50;
+const PASS_END_ACC1: f64 = 0.80;
+const PASS_END_ACC2: f64 = 0.95;
+const PASS_ACC2_AFTER_5S: f64 = 0.97;
+const RMSE_INSIDE_100: f64 = 0.09;
+
+/// Both cases, three of the five speeds, seeds 991 000+, through the model's own input stage.
+fn fresh(m: &modelfile::LoadedModel, repetitions: u32) -> Dataset {
+    let grid = Grid {
+        ys: vec![250.0, 300.0],
+        speeds: vec![400.0, 600.0, 800.0],
+        repetitions,
+        per_config: 1,
+        seed: 991,
+    };
+    let trials = grid.simulate(&TestbedParams::default()).expect("simulates");
+    Dataset::with_input(
+        &trials,
+        m.header.labels.clone(),
+        m.cfg().sl,
+        m.meta.input.clone(),
+    )
+    .expect("dataset")
+}
 
 #[test]
 fn the_shipped_model_meets_its_floors_on_fresh_trials() {
     let m = modelfile::shipped(&cpu()).expect("the shipped model loads");
     assert_eq!((m.cfg().sl, m.cfg().channels), (64, 3));
-    // Both cases, three of the five speeds, one round trip each, seeds 991 000+.
-    let grid = Grid {
-        ys: vec![250.0, 300.0],
-        speeds: vec![400.0, 600.0, 800.0],
-        repetitions: 1,
-        per_config: 1,
-        seed: 991,
-    };
-    let trials = grid.simulate(&TestbedParams::default()).expect("simulates");
-    let ds = Dataset::with_input(&trials, m.header.labels.clone(), m.cfg().sl, m.meta.input.clone()).expect("dataset");
+    let ds = fresh(&m, 1);
     let windows = ds.windows(2);
     let e = evaluate_fused(
         &m.net,
@@ -53,4 +70,40 @@ fn the_shipped_model_meets_its_floors_on_fresh_trials() {
     assert!(e.fused.acc_dir > FUSED_ACC2, "fused {}", e.fused.line());
     assert!(e.fused.acc_speed > FUSED_ACC1, "fused {}", e.fused.line());
     assert!(e.fused.rmse < FUSED_RMSE, "fused {}", e.fused.line());
+}
+
+/// The per-pass stage of the shipped model on fresh trials: every pass of both cases at three
+/// speeds, two round trips each (24 passes), replayed as the live estimator runs it.
+#[test]
+fn the_shipped_models_per_pass_estimates_meet_their_floors() {
+    let m = modelfile::shipped(&cpu()).expect("the shipped model loads");
+    let ds = fresh(&m, 2);
+    let all: Vec<usize> = (0..ds.series.len()).collect();
+    let hop = 4;
+    let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, hop);
+    let r = passes::score(&reps, &ds, &FusionConfig::default(), &m.meta.pass, hop);
+    eprintln!("{}", r.markdown(&m.header.labels.speed_classes_mm_min));
+    assert_eq!(r.passes, 24, "every pass has labelled windows");
+    let end = r.checkpoints.len() - 1;
+    let pass = 2; // Source::Pass
+    assert!(
+        r.speed[pass][end].0 >= PASS_END_ACC1,
+        "speed at the end of a pass {:?}",
+        r.speed[pass]
+    );
+    assert!(
+        r.direction[pass][end].0 >= PASS_END_ACC2,
+        "direction at the end {:?}",
+        r.direction[pass]
+    );
+    assert!(
+        r.direction_after_5s[pass].0 >= PASS_ACC2_AFTER_5S,
+        "{:?}",
+        r.direction_after_5s
+    );
+    assert!(
+        r.rmse_100 < RMSE_INSIDE_100,
+        "x̂ RMSE inside ±100 mm {}",
+        r.rmse_100
+    );
 }

@@ -158,6 +158,8 @@ fn inspect(path: Option<&Path>) -> Result<()> {
         m.norm.mean, m.norm.std
     );
     println!("  trained on: {}", m.meta.data);
+    println!("  input stage: {}", m.meta.input.describe());
+    println!("  per-pass stage: {}", serde_json::to_string(&m.meta.pass)?);
     if let Some(t) = &m.meta.train {
         println!("  recipe: {}", serde_json::to_string(t)?);
     }

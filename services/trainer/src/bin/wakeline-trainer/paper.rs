@@ -265,8 +265,12 @@ impl TrainCmd {
         if tc.split == SplitKind::Trial {
             // The per-pass stage is calibrated on the validation trials (whole trials the
             // network never trained on).
-            let val: std::collections::BTreeSet<usize> =
-                trained.split.val.iter().map(|w| w.series as usize).collect();
+            let val: std::collections::BTreeSet<usize> = trained
+                .split
+                .val
+                .iter()
+                .map(|w| w.series as usize)
+                .collect();
             let val: Vec<usize> = val.into_iter().collect();
             let reps = passes::replay(
                 &trained.model,
@@ -363,7 +367,8 @@ pub struct PassesCmd {
     /// Per-pass parameters as JSON (fields of PassConfig over the model's own).
     #[arg(long)]
     pass: Option<String>,
-    /// Also write the report (Markdown) and the curves (CSV: case, seconds, accuracy, passes).
+    /// Also write the report (Markdown), the curves (CSV: case, seconds, accuracy, passes) and
+    /// every figure (JSON) beside it.
     #[arg(long)]
     out: Option<PathBuf>,
 }
@@ -392,24 +397,17 @@ impl PassesCmd {
             serde_json::to_string(&pcfg)?
         );
         let mut csv = String::from("y_mm,seconds,accuracy,passes\n");
+        let mut reports = Vec::new();
         for &y in &self.y {
-            let grid = Grid {
-                ys: vec![y],
-                speeds: m.header.labels.speed_classes_mm_min.iter().map(|&v| f64::from(v)).collect(),
-                repetitions: self.repetitions,
-                per_config: self.per_config,
-                seed: self.seed,
-            };
-            let trials = grid.simulate(&TestbedParams::default())?;
-            let ds = Dataset::with_input(
-                &trials,
-                m.header.labels.clone(),
-                m.cfg().sl,
-                m.meta.input.clone(),
-            )?;
-            let all: Vec<usize> = (0..ds.series.len()).collect();
             let t0 = std::time::Instant::now();
-            let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, self.hop);
+            let (grid, ds, reps) = replay_grid(
+                &m,
+                &[y],
+                self.per_config,
+                self.repetitions,
+                self.seed,
+                self.hop,
+            )?;
             let rep = passes::score(&reps, &ds, &FusionConfig::default(), &pcfg, self.hop);
             tracing::info!(secs = t0.elapsed().as_secs_f64(), "replayed");
             md += &format!("## y = {y:.0} mm ({})\n\n", grid.describe());
@@ -418,12 +416,17 @@ impl PassesCmd {
             for (s, a, n) in &rep.curve {
                 csv += &format!("{y:.0},{s},{a:.4},{n}\n");
             }
+            reports.push(serde_json::json!({ "y_mm": y, "report": rep }));
         }
         print!("{md}");
         if let Some(out) = &self.out {
             std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
             let c = out.with_extension("csv");
             std::fs::write(&c, &csv).with_context(|| format!("writing {}", c.display()))?;
+            let j = out.with_extension("json");
+            let body = serde_json::json!({ "model": m.id(), "cases": reports });
+            std::fs::write(&j, serde_json::to_string_pretty(&body)?)
+                .with_context(|| format!("writing {}", j.display()))?;
         }
         Ok(())
     }
@@ -459,22 +462,14 @@ impl CalibrateCmd {
         }
         let dev = cpu();
         let m = load_model(self.model.as_deref(), &dev)?;
-        let grid = Grid {
-            ys: self.y.clone(),
-            speeds: m.header.labels.speed_classes_mm_min.iter().map(|&v| f64::from(v)).collect(),
-            repetitions: self.repetitions,
-            per_config: self.per_config,
-            seed: self.seed,
-        };
-        let trials = grid.simulate(&TestbedParams::default())?;
-        let ds = Dataset::with_input(
-            &trials,
-            m.header.labels.clone(),
-            m.cfg().sl,
-            m.meta.input.clone(),
+        let (grid, ds, reps) = replay_grid(
+            &m,
+            &self.y,
+            self.per_config,
+            self.repetitions,
+            self.seed,
+            PASS_HOP,
         )?;
-        let all: Vec<usize> = (0..ds.series.len()).collect();
-        let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, PASS_HOP);
         let mut meta = m.meta.clone();
         let base = if self.reset {
             wakeline_model::pass::PassConfig::default()
@@ -482,7 +477,11 @@ impl CalibrateCmd {
             m.meta.pass.clone()
         };
         meta.pass = passes::calibrate(&reps, &ds, &base, PASS_HOP);
-        meta.data = format!("{}; per-pass stage calibrated on {}", m.meta.data, grid.describe());
+        meta.data = format!(
+            "{}; per-pass stage calibrated on {}",
+            m.meta.data,
+            grid.describe()
+        );
         let rec = modelfile::pack(&m.net, &m.header.name, &m.header.labels, &m.norm, &meta)?;
         modelfile::write(&self.out, &rec)
             .with_context(|| format!("writing {}", self.out.display()))?;
@@ -492,10 +491,45 @@ impl CalibrateCmd {
             self.out.display(),
             meta.pass.slope_factor,
             meta.pass.rel_sigma,
-            trials.len()
+            ds.series.len()
         );
         Ok(())
     }
+}
+
+/// Simulates the model's speed classes at `ys` (`per_config` trials of `repetitions` round trips,
+/// trials seed·1000+k), prepares them through the model's input stage and replays them.
+fn replay_grid(
+    m: &LoadedModel,
+    ys: &[f64],
+    per_config: u32,
+    repetitions: u32,
+    seed: u64,
+    hop: usize,
+) -> Result<(Grid, Dataset, Vec<passes::Replay>)> {
+    let grid = Grid {
+        ys: ys.to_vec(),
+        speeds: m
+            .header
+            .labels
+            .speed_classes_mm_min
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect(),
+        repetitions,
+        per_config,
+        seed,
+    };
+    let trials = grid.simulate(&TestbedParams::default())?;
+    let ds = Dataset::with_input(
+        &trials,
+        m.header.labels.clone(),
+        m.cfg().sl,
+        m.meta.input.clone(),
+    )?;
+    let all: Vec<usize> = (0..ds.series.len()).collect();
+    let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, hop);
+    Ok((grid, ds, reps))
 }
 
 /// The fingerprint probe: a nearest-neighbour speed classifier on quarter-window means, scored
@@ -545,8 +579,8 @@ impl FingerprintCmd {
         println!("| y [mm] | input | held-out round trips, same trials | fresh trials |");
         println!("|---|---|---|---|");
         for &y in &self.y {
-            let train =
-                grid(vec![y], self.per_config, self.repetitions, self.data_seed).simulate(&params)?;
+            let train = grid(vec![y], self.per_config, self.repetitions, self.data_seed)
+                .simulate(&params)?;
             let fresh = grid(
                 vec![y],
                 self.fresh_per_config,
