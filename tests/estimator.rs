@@ -395,4 +395,5 @@ fn the_live_engine_sees_the_inputs_the_trainer_trained_on() {
     // One round trip: the wake comes and goes twice (an untrained net's x̂ does not matter for
     // the segmentation, which follows the input stage's wake detector).
     assert_eq!(passes, 2, "passes seen live");
+    assert_eq!(engine.counters.passes, 2, "and counted on the status");
 }

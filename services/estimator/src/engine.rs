@@ -46,6 +46,8 @@ pub struct EngineCounters {
     pub estimates: u64,
     pub batches: u64,
     pub turnarounds: u64,
+    /// Passes the per-pass stage counted, over every robot.
+    pub passes: u64,
     /// Models swapped in while running, and models refused.
     pub models_loaded: u64,
     pub models_refused: u64,
@@ -263,10 +265,12 @@ impl Engine {
             let fused = st.fuser.update(r.device_s, p);
             self.counters.turnarounds += st.fuser.restarts - before;
             let x_mm = f64::from(p.x_norm * clip);
+            let counted = st.pass.passes;
             let pass = st
                 .pass
                 .update(r.device_s, x_mm, r.wake, &p.speed_probs, &p.direction_probs)
                 .clone();
+            self.counters.passes += u64::from(st.pass.passes.wrapping_sub(counted));
             let x_reliable = st.pass.x_reliable(x_mm, r.wake);
             self.counters.estimates += 1;
             out.push((

@@ -89,6 +89,7 @@ fn status(
             ("duplicates", k.duplicates),
             ("gaps", k.gaps),
             ("turnarounds", k.turnarounds),
+            ("passes", k.passes),
             ("models_loaded", k.models_loaded),
             ("models_refused", k.models_refused),
             ("publish_errors", publish_errors),
