@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 use wakeline_testbed::TestbedParams;
 
-use crate::dataset::{paper_labels, Dataset, SplitKind};
+use crate::dataset::{paper_labels, Dataset, InputStage, SplitKind};
 use crate::eval::{evaluate_fused, Evaluation};
 use crate::train::{train, EpochLog, TrainConfig, TrainError, Trained};
 use crate::trial::{grid_params, Trial, TrialError};
@@ -171,10 +171,22 @@ pub fn paper_case(
     repetitions: u32,
     sl: usize,
 ) -> Result<Dataset, RunError> {
+    paper_case_with(y, data_seed, repetitions, sl, InputStage::recommended())
+}
+
+/// The dataset of one paper case through a given input stage (an existing model's own, to score
+/// it).
+pub fn paper_case_with(
+    y: f64,
+    data_seed: u64,
+    repetitions: u32,
+    sl: usize,
+    input: InputStage,
+) -> Result<Dataset, RunError> {
     let mut grid = Grid::paper(y, data_seed);
     grid.repetitions = repetitions;
     let trials = grid.simulate(&TestbedParams::default())?;
-    Ok(Dataset::new(&trials, paper_labels(), sl)?)
+    Ok(Dataset::with_input(&trials, paper_labels(), sl, input)?)
 }
 
 /// Data seed of the fresh trials every experiment also scores its models on (trials 991 000+).

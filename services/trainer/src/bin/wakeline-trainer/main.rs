@@ -13,7 +13,9 @@ use wakeline_model::fusion::FusionConfig;
 use wakeline_model::model::ModelConfig;
 use wakeline_model::modelfile;
 use wakeline_trainer::dataset::{Dataset, SplitKind};
-use wakeline_trainer::experiment::{paper_case, score_fresh, train_and_score, FRESH_SEED};
+use wakeline_trainer::experiment::{
+    paper_case, paper_case_with, score_fresh, train_and_score, FRESH_SEED,
+};
 use wakeline_trainer::optim::{bench, minimize, Method, OptConfig};
 use wakeline_trainer::train::{human_s, train, TrainConfig};
 use wakeline_trainer::weights::{FitnessResult, FitnessSpec, SubprocessEval};
@@ -923,7 +925,7 @@ fn figures(
 ) -> anyhow::Result<()> {
     let dev = wakeline_model::cpu();
     let m = paper::load_model(model.as_deref(), &dev)?;
-    let ds = paper_case(y, data_seed, repetitions, m.cfg().sl)?;
+    let ds = paper_case_with(y, data_seed, repetitions, m.cfg().sl, m.meta.input.clone())?;
     let e = wakeline_trainer::eval::evaluate_fused(
         &m.net,
         &ds,
