@@ -8,19 +8,21 @@
 //! - a pass ends when the input stage has seen no wake on the cylinder for `absent_s` (the leader
 //!   left the effective range: in the tank protocol, every turnaround); the next begins once the
 //!   wake has been back for `present_s`, and counts (gets its index and replaces the previous
-//!   pass's estimate) once its track has a fit: a flicker of wake at the range's edge that never
-//!   yields a fit is no pass; a turnaround inside the range (the wake never leaves) is found on
-//!   the track itself, when its latest seconds run the other way;
+//!   pass's estimate) once its points span `count_span_s`: a flicker of wake at the range's edge
+//!   that yields no track is no pass; a turnaround inside the range (the wake never leaves) is
+//!   found on the track itself, when its latest seconds run the other way;
 //! - points (t, x̂) enter the fit every `point_dt_s` while the wake is on the cylinder and
 //!   |x̂| < `fit_range_mm` (x̂ saturates and fails at the edges);
-//! - the fit is least squares reweighted three times with Tukey's biweight (a turnaround's
+//! - the fit is least squares reweighted with Tukey's biweight (four passes) (a turnaround's
 //!   last wrong windows and the odd outlier drop out); its standard error counts one independent
 //!   look per `corr_s` (successive x̂ errors are correlated over about a window and the jet's
 //!   meandering);
 //! - the speed is |slope| × `slope_factor` (calibrated on validation trials by the trainer);
 //!   class likelihoods are Gaussian around each class speed with the fit's error and a relative
 //!   model error `rel_sigma`, optionally times the network's own pass-averaged class evidence
-//!   (`net_weight`); the direction is the slope's sign, P(P) = Φ(slope / se).
+//!   (`net_weight`); the direction combines the slope's sign, Φ(slope / se), once the track
+//!   spans `min_span_s`, with the network's direction evidence over the points
+//!   (`net_dir_weight`).
 
 use serde::{Deserialize, Serialize};
 use wakeline_schema::{LabelSpec, PassEstimate};
