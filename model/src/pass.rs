@@ -452,17 +452,7 @@ mod tests {
     use super::*;
     use crate::labels::paper_labels;
     use crate::metrics::argmax;
-
-    fn gauss(s: &mut u64) -> f64 {
-        let mut u = || {
-            *s = s
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            ((*s >> 11) as f64 / (1u64 << 53) as f64).max(1e-12)
-        };
-        let (a, b) = (u(), u());
-        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-    }
+    use wakeline_testbed::rng::Rng;
 
     #[test]
     fn a_robust_fit_ignores_outliers() {
@@ -483,14 +473,14 @@ mod tests {
     fn passes_are_segmented_by_the_wake_and_their_speed_is_the_slope() {
         let labels = paper_labels();
         let mut p = PassEstimator::new(PassConfig::default(), &labels);
-        let mut rng = 5;
+        let mut rng = Rng::new(5);
         let v = 700.0 / 60.0;
         let mut t = 0.0;
         for (dir, sign) in [(0, 1.0), (1, -1.0)] {
             // In range for 240 mm, then 8 s without a wake.
             let n = (240.0 / v / 0.02) as usize;
             for k in 0..n {
-                let x = sign * (-120.0 + v * k as f64 * 0.02) + 10.0 * gauss(&mut rng);
+                let x = sign * (-120.0 + v * k as f64 * 0.02) + 10.0 * rng.normal();
                 p.update(t, x, true, &[0.2; 5], &[0.5, 0.5]);
                 t += 0.02;
             }
@@ -554,14 +544,14 @@ mod tests {
     #[test]
     fn a_turnaround_inside_the_range_begins_a_new_pass() {
         let mut p = PassEstimator::new(PassConfig::default(), &paper_labels());
-        let mut rng = 9;
+        let mut rng = Rng::new(9);
         let v = 600.0 / 60.0;
         let mut t = 0.0;
         let mut x = -90.0;
         for k in 0..2400 {
             // 18 s towards +x, then back.
             x += if k < 900 { v } else { -v } * 0.02;
-            p.update(t, x + 6.0 * gauss(&mut rng), true, &[0.2; 5], &[0.5, 0.5]);
+            p.update(t, x + 6.0 * rng.normal(), true, &[0.2; 5], &[0.5, 0.5]);
             t += 0.02;
             if k == 899 {
                 assert_eq!(p.passes, 1);

@@ -272,11 +272,12 @@ impl Rebaser {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use wakeline_testbed::rng::Rng;
 
     /// White noise of `rms` Pa around `level`, plus a turbulent burst of `burst` Pa RMS.
     fn feed(
         r: &mut Rebaser,
-        rng: &mut u64,
+        rng: &mut Rng,
         n: usize,
         level: f32,
         rms: f32,
@@ -286,7 +287,7 @@ mod tests {
         let mut last = Vec::new();
         for _ in 0..n {
             let s: Vec<f32> = (0..3)
-                .map(|_| level + rms * gauss(rng) + burst * gauss(rng))
+                .map(|_| level + rms * rng.normal() as f32 + burst * rng.normal() as f32)
                 .collect();
             r.push(&s, &mut out);
             last = out.clone();
@@ -294,22 +295,10 @@ mod tests {
         last
     }
 
-    fn gauss(s: &mut u64) -> f32 {
-        // Box–Muller on a 64-bit LCG: enough for a test signal.
-        let mut u = || {
-            *s = s
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            ((*s >> 11) as f64 / (1u64 << 53) as f64).max(1e-12)
-        };
-        let (a, b) = (u(), u());
-        ((-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()) as f32
-    }
-
     #[test]
     fn a_drift_is_removed_in_quiet_water_and_kept_through_the_wake() {
         let mut r = InputStage::recommended().start(3);
-        let mut rng = 7;
+        let mut rng = Rng::new(7);
         // Quiet at 0, then the wake (turbulent, mean +40 Pa), then quiet again after a drift of
         // +15 Pa: the output returns to ≈ 0 only after the quiet run has settled.
         feed(&mut r, &mut rng, 1000, 0.0, 3.0, 0.0);
@@ -335,7 +324,7 @@ mod tests {
         // The debiased stage tracks the baseline without subtracting it; switched to the
         // rebased stage, it subtracts what it has learnt at once.
         let mut r = InputStage::Debiased.start(3);
-        let mut rng = 5;
+        let mut rng = Rng::new(5);
         feed(&mut r, &mut rng, 500, 12.0, 3.0, 0.0);
         let mut r = r.with_stage(InputStage::recommended());
         let out = feed(&mut r, &mut rng, 1, 12.0, 3.0, 0.0);
@@ -352,7 +341,7 @@ mod tests {
         // A stream that starts in the wake and never leaves it: the floor is capped at the
         // sensor's noise specification, so the baseline is never renewed.
         let mut r = InputStage::recommended().start(3);
-        let mut rng = 11;
+        let mut rng = Rng::new(11);
         feed(&mut r, &mut rng, 5000, 50.0, 3.0, 20.0);
         assert_eq!(r.renewals, 0);
         assert!(r.baseline().iter().all(|&b| b == 0.0));
@@ -364,7 +353,7 @@ mod tests {
         let mut out = [0.0; 3];
         r.push(&[3.5, -1.0, 2.0], &mut out);
         assert_eq!(out, [3.5, -1.0, 2.0]);
-        let mut rng = 3;
+        let mut rng = Rng::new(3);
         feed(&mut r, &mut rng, 1000, 20.0, 3.0, 0.0);
         assert!(!r.wake());
         let last = feed(&mut r, &mut rng, 1000, 20.0, 3.0, 15.0);
