@@ -262,7 +262,8 @@ fn argmax_f64(v: &[f64]) -> usize {
         .0
 }
 
-fn softmax_f64(l: &[f64]) -> Vec<f32> {
+/// Normalised probabilities from log-likelihoods.
+pub(crate) fn softmax_f64(l: &[f64]) -> Vec<f32> {
     let m = l.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let e: Vec<f64> = l.iter().map(|x| (x - m).exp()).collect();
     let s: f64 = e.iter().sum();

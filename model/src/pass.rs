@@ -27,6 +27,8 @@
 use serde::{Deserialize, Serialize};
 use wakeline_schema::{LabelSpec, PassEstimate};
 
+use crate::fusion::softmax_f64;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PassConfig {
@@ -335,19 +337,18 @@ impl PassEstimator {
         if self.tentative {
             return;
         }
-        let line: Vec<(f64, f64)> = self.pts.iter().map(|p| (p.t, p.x)).collect();
         if fit.span_s < c.established_s || (fit.slope / fit.se.max(1e-9)).abs() < 4.0 {
             return;
         }
         // The recent points, after their last gap (a stretch outside the fit range).
-        let mut from = line.partition_point(|p| p.0 < t - c.reverse_window_s);
-        for k in from + 1..line.len() {
-            if line[k].0 - line[k - 1].0 > 1.5 {
+        let mut from = self.pts.partition_point(|p| p.t < t - c.reverse_window_s);
+        for k in from + 1..self.pts.len() {
+            if self.pts[k].t - self.pts[k - 1].t > 1.5 {
                 from = k;
             }
         }
-        let recent = &line[from..];
-        let Some(r) = robust_line(recent, c.corr_s) else {
+        let recent: Vec<(f64, f64)> = self.pts[from..].iter().map(|p| (p.t, p.x)).collect();
+        let Some(r) = robust_line(&recent, c.corr_s) else {
             return;
         };
         if recent.len() < 10
@@ -420,18 +421,11 @@ impl PassEstimator {
                 -(v - vk).powi(2) / (2.0 * s2) - 0.5 * s2.ln() + net
             })
             .collect();
-        self.state.speed_probs = softmax(&logl);
+        self.state.speed_probs = softmax_f64(&logl);
         self.state.speed_mm_min = (v * 60.0) as f32;
         self.state.span_s = fit.span_s as f32;
         Some(fit)
     }
-}
-
-fn softmax(l: &[f64]) -> Vec<f32> {
-    let m = l.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let e: Vec<f64> = l.iter().map(|x| (x - m).exp()).collect();
-    let s: f64 = e.iter().sum();
-    e.iter().map(|x| (x / s) as f32).collect()
 }
 
 /// Standard normal CDF (Abramowitz & Stegun 7.1.26 through erf).

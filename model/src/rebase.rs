@@ -229,15 +229,15 @@ impl Rebaser {
                 h.remove(0);
             }
             h.push(var);
-            let mut sorted = h.clone();
-            sorted.sort_by(f32::total_cmp);
-            let q = if sorted.len() < cfg.warmup_blocks {
+            let q = if h.len() < cfg.warmup_blocks {
                 0.5
             } else {
                 cfg.floor_quantile
             };
-            let i = ((sorted.len() - 1) as f32 * q).round() as usize;
-            self.floor[k] = sorted[i].min(cap);
+            let i = ((h.len() - 1) as f32 * q).round() as usize;
+            let mut scratch = h.clone();
+            let (_, floor, _) = scratch.select_nth_unstable_by(i, f32::total_cmp);
+            self.floor[k] = floor.min(cap);
             if var > ratio * self.floor[k] {
                 quiet = false;
             }

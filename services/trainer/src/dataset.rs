@@ -287,6 +287,19 @@ impl Dataset {
         Self::with_input(trials, spec, sl, InputStage::recommended())
     }
 
+    /// The trials as `model` takes them: its labels, window length and input stage (to score it).
+    pub fn for_model(
+        trials: &[Trial],
+        model: &wakeline_model::modelfile::LoadedModel,
+    ) -> Result<Self, DatasetError> {
+        Self::with_input(
+            trials,
+            model.header.labels.clone(),
+            model.cfg().sl,
+            model.meta.input.clone(),
+        )
+    }
+
     /// The trials through `input` (a model's own stage, to score it).
     pub fn with_input(
         trials: &[Trial],

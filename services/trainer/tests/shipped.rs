@@ -36,13 +36,7 @@ fn fresh(m: &modelfile::LoadedModel, repetitions: u32) -> Dataset {
         seed: 991,
     };
     let trials = grid.simulate(&TestbedParams::default()).expect("simulates");
-    Dataset::with_input(
-        &trials,
-        m.header.labels.clone(),
-        m.cfg().sl,
-        m.meta.input.clone(),
-    )
-    .expect("dataset")
+    Dataset::for_model(&trials, m).expect("dataset")
 }
 
 #[test]

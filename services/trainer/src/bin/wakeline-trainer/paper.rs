@@ -316,12 +316,7 @@ impl EvalCmd {
         let dev = cpu();
         let m = load_model(self.model.as_deref(), &dev)?;
         let (trials, what) = self.data.load()?;
-        let ds = Dataset::with_input(
-            &trials,
-            m.header.labels.clone(),
-            m.cfg().sl,
-            m.meta.input.clone(),
-        )?;
+        let ds = Dataset::for_model(&trials, &m)?;
         let windows = ds.windows(1);
         let e = evaluate_fused(
             &m.net,
@@ -521,12 +516,7 @@ fn replay_grid(
         seed,
     };
     let trials = grid.simulate(&TestbedParams::default())?;
-    let ds = Dataset::with_input(
-        &trials,
-        m.header.labels.clone(),
-        m.cfg().sl,
-        m.meta.input.clone(),
-    )?;
+    let ds = Dataset::for_model(&trials, m)?;
     let all: Vec<usize> = (0..ds.series.len()).collect();
     let reps = passes::replay(&m.net, &ds, &m.norm, m.cfg(), &all, hop);
     Ok((grid, ds, reps))
