@@ -1,10 +1,10 @@
 //! The crate graph's direction is a checked rule, read from `cargo metadata`:
 //!
-//! - the runtime services (edge, estimator, storage) depend on no other service, on the testbed
+//! - the runtime services (edge, estimator, storage, router) depend on no other service, on the testbed
 //!   or on the trainer, except through dev-dependencies or an optional dependency that no default
 //!   feature turns on (the edge's `sim`);
-//! - the shared crates (schema, sensors, common, model) depend on no service, and the model on
-//!   nothing of ours but the schema;
+//! - the shared crates (schema, trust, sensors, common, model) depend on no service, and the
+//!   model on nothing of ours but the schema and trust;
 //! - the testbed (the simulated tank) depends on shared crates only;
 //! - the training side (the trainer) may use the testbed and the edge's and storage's libraries
 //!   (its trial sources replay the edge's acquisition and read storage's files), and no service
@@ -22,10 +22,12 @@ const RUNTIME: &[&str] = &[
     "wakeline-edge",
     "wakeline-estimator",
     "wakeline-storage",
+    "wakeline-router",
     "wakeline-formation",
 ];
 const SHARED: &[&str] = &[
     "wakeline-schema",
+    "wakeline-trust",
     "wakeline-sensors",
     "wakeline-common",
     "wakeline-model",
@@ -109,8 +111,10 @@ fn violations(metadata: &Value) -> Vec<String> {
                 Some("a runtime service may depend on schema, sensors, common and model only")
             } else if SHARED.contains(&name) && !SHARED.contains(&d) {
                 Some("a shared crate may not depend on a service, the testbed or the trainer")
-            } else if name == "wakeline-model" && d != "wakeline-schema" {
-                Some("the model depends on the schema (and burn) only")
+            } else if name == "wakeline-model"
+                && !["wakeline-schema", "wakeline-trust"].contains(&d)
+            {
+                Some("the model depends on the schema and trust (and burn) only")
             } else if name == TESTBED && !SHARED.contains(&d) {
                 Some("the testbed may depend on shared crates only")
             } else if d == TRAINER && name != "wakeline-tests" {

@@ -12,8 +12,31 @@ fn deploy_configs_parse() {
             n += 1;
         }
     }
-    assert!(
-        n >= 3,
-        "expected the peer, router and client configs, found {n}"
-    );
+    assert!(n >= 2, "expected the peer and router configs, found {n}");
+}
+
+/// No secret is checked in: client configs with passwords are made per lab by
+/// `deploy/tls/make-lab`, never shipped.
+#[test]
+fn deploy_holds_no_password_or_key() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+    let mut todo = vec![root];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).expect("readable") {
+            let p = e.expect("entry").path();
+            if p.is_dir() {
+                todo.push(p);
+                continue;
+            }
+            let text = std::fs::read_to_string(&p).unwrap_or_default();
+            for needle in [
+                "\"password\"",
+                "password:",
+                "PRIVATE KEY",
+                "wakeline-ed25519-secret",
+            ] {
+                assert!(!text.contains(needle), "{} contains {needle}", p.display());
+            }
+        }
+    }
 }

@@ -269,6 +269,7 @@ async fn poisoned_samples_and_bad_models_are_refused_and_counted() {
     }
     let mut misfit = modelfile::decode(modelfile::SHIPPED).expect("record");
     misfit.header.channels = 4;
+    misfit.header.model_id = modelfile::content_id(&misfit);
     client
         .put(&key, wakeline_schema::encode(&misfit))
         .encoding(wakeline_common::encoding::<ModelRecord>())

@@ -441,3 +441,125 @@ async fn trial_events_from_the_controller_drive_the_baseline() {
     assert_eq!(events.take().len(), 2);
     assert_eq!(report.acq.trial_events, 2);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trusting_edge_obeys_signed_trial_control_and_ignores_forgeries() {
+    // Issue 14: one forged Start made the edge re-collect its baseline in the wake. With
+    // --trust it obeys only fresh events signed by the controller's key, on this robot's key.
+    use wakeline_trust::{trial_message, Signer, TrustSet, TRIAL_DOMAIN};
+    let port = port(3);
+    let edge_session = listener(port).await;
+    let controller = connector(port).await;
+    let robot = RobotId::new("trusting").expect("robot");
+    let pressure = Collector::<PressureSample>::new(&controller, &robot.pressure()).await;
+    let key = Signer::generate("controller").expect("key");
+    let intruder = Signer::generate("intruder").expect("key");
+    let mut p = short_trial();
+    p.firmware.relay_trial_markers = false;
+    p.trial.still_water_s = 60.0;
+    let link = LinkSpec::Simulated {
+        params: Box::new(p),
+        seed: 5,
+        faults: FaultPlan::default(),
+        rate: 20.0,
+    };
+    let mut cfg = EdgeConfig::new(robot.clone(), link);
+    cfg.fallback_baseline_samples = 1_000_000;
+    cfg.trust = Some(TrustSet::of(&[&key]));
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let edge = {
+        let (s, stop) = (edge_session.clone(), shutdown.clone());
+        tokio::spawn(async move { service::run(cfg, &s, stop).await })
+    };
+    assert!(wait_until(Duration::from_secs(10), || pressure.len() >= 50).await);
+    let event = |kind| {
+        wakeline_schema::encode(&TrialEvent {
+            trial_id: "trusting-1".into(),
+            kind,
+            device_time_us: 0,
+            host_time_ns: wakeline_common::unix_ns(),
+            config: TrialConfig {
+                y_mm: 250.0,
+                speed_mm_min: 600.0,
+                repetitions: 1,
+                x_limit_mm: 175.0,
+                source: TrialSource::Operator,
+            },
+        })
+    };
+    let trial_key = robot.trial();
+    let put = |payload: &[u8], attachment: Option<Vec<u8>>| {
+        let mut b = controller
+            .put(&trial_key, payload.to_vec())
+            .encoding(wakeline_common::encoding::<TrialEvent>())
+            .congestion_control(zenoh::qos::CongestionControl::Block);
+        if let Some(a) = attachment {
+            b = b.attachment(a);
+        }
+        b
+    };
+    let signed =
+        |payload: &[u8]| Some(key.attachment(TRIAL_DOMAIN, &trial_message(&trial_key, payload)));
+    let start = event(TrialEventKind::Start);
+    put(&start, signed(&start)).await.expect("put");
+    let n_start = pressure.len();
+    assert!(
+        wait_until(Duration::from_secs(30), || pressure.len() >= n_start + 25).await,
+        "still-water samples after the start"
+    );
+    let on = event(TrialEventKind::PropellerOn);
+    put(&on, signed(&on)).await.expect("put");
+    assert!(
+        wait_until(Duration::from_secs(30), || pressure
+            .count(|s| s.baseline_ready)
+            >= 50)
+        .await,
+        "the signed Start and PropellerOn were obeyed"
+    );
+    // Four forged Starts: unsigned, by an unknown key, the signed Start replayed, and a Start
+    // signed for another robot's key.
+    let forged = event(TrialEventKind::Start);
+    put(&forged, None).await.expect("put");
+    put(
+        &forged,
+        Some(intruder.attachment(TRIAL_DOMAIN, &trial_message(&trial_key, &forged))),
+    )
+    .await
+    .expect("put");
+    put(&start, signed(&start)).await.expect("put");
+    put(
+        &forged,
+        Some(key.attachment(
+            TRIAL_DOMAIN,
+            &trial_message("wakeline/other/trial", &forged),
+        )),
+    )
+    .await
+    .expect("put");
+    // A signed PassEnd after them (harmless): once later samples arrive, all were seen.
+    let end = event(TrialEventKind::PassEnd { index: 0 });
+    put(&end, signed(&end)).await.expect("put");
+    let n = pressure.len();
+    assert!(wait_until(Duration::from_secs(30), || pressure.len() >= n + 50).await);
+    let report = stop_service(&shutdown, edge, "edge").await;
+    let samples = pressure.take();
+    let first = samples
+        .iter()
+        .position(|s| s.baseline_ready)
+        .expect("a ready sample");
+    assert!(
+        samples[first..].iter().all(|s| s.baseline_ready),
+        "a forged Start reset the baseline"
+    );
+    assert_eq!(
+        report.acq.trial_events, 3,
+        "Start, PropellerOn, PassEnd obeyed"
+    );
+    assert_eq!(report.acq.trial_events_refused, 4, "four forgeries refused");
+    eprintln!(
+        "trusting edge: {} events obeyed, {} refused, {} samples after the baseline all debiased",
+        report.acq.trial_events,
+        report.acq.trial_events_refused,
+        samples.len() - first
+    );
+}

@@ -153,6 +153,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
         // First one that cannot run on this data (a 4-channel header), then the real one.
         let mut bad = rec.clone();
         bad.header.channels = 4;
+        bad.header.model_id = modelfile::content_id(&bad);
         remote::publish_model(&trainer_s, &bad)
             .await
             .expect("publish");

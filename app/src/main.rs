@@ -95,6 +95,10 @@ struct TrialCmd {
     /// Who runs the trial: the guide's control PC or an operator.
     #[arg(long, default_value = "operator", value_parser = ["operator", "guide"])]
     source: String,
+    /// Sign the event with the controller's secret key (`wakeline-trainer keygen`): an edge
+    /// started with `--trust` obeys only signed events.
+    #[arg(long)]
+    sign: Option<std::path::PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -111,6 +115,11 @@ async fn trial(c: TrialCmd) -> Result<()> {
     if c.repetitions == 0 {
         bail!("--repetitions must be at least 1");
     }
+    let signer = c
+        .sign
+        .as_deref()
+        .map(|p| wakeline_trust::Signer::read(p).context("--sign"))
+        .transpose()?;
     let trial_id = match (&c.trial_id, c.action) {
         (Some(id), _) => {
             wakeline_schema::keys::validate_name("trial id", id)?;
@@ -159,12 +168,23 @@ async fn trial(c: TrialCmd) -> Result<()> {
             source,
         },
     };
+    let key = robot.trial();
+    let payload = wakeline_schema::encode(&event);
+    let attachment = signer.as_ref().map(|k| {
+        k.attachment(
+            wakeline_trust::TRIAL_DOMAIN,
+            &wakeline_trust::trial_message(&key, &payload),
+        )
+    });
     let session = c.zenoh.open_connected().await?;
-    session
-        .put(robot.trial(), wakeline_schema::encode(&event))
+    let mut put = session
+        .put(&key, payload)
         .encoding(wakeline_common::encoding::<TrialEvent>())
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .await
+        .congestion_control(zenoh::qos::CongestionControl::Block);
+    if let Some(a) = attachment {
+        put = put.attachment(a);
+    }
+    put.await
         .map_err(|e| anyhow::anyhow!("publishing the trial event: {e}"))?;
     println!("{trial_id}");
     wakeline_common::close(session).await

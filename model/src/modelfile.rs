@@ -8,7 +8,8 @@ use burn::module::Module;
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device};
 use serde::{Deserialize, Serialize};
-use wakeline_schema::{codec, LabelSpec, ModelHeader, ModelRecord};
+use wakeline_schema::{codec, AnyModelRecord, LabelSpec, ModelHeader, ModelRecord, ModelRecordV1};
+use wakeline_trust::{Refusal, Signer, TrustSet, MODEL_DOMAIN};
 
 use crate::metrics::Metrics;
 use crate::model::{ModelConfig, WakeNet};
@@ -33,6 +34,10 @@ pub enum ModelFileError {
     Weights(String),
     #[error("incompatible model {model}: {reason}")]
     Incompatible { model: String, reason: String },
+    #[error("model id {claimed} does not match its content (the content's id is {actual}): the record was changed after it was made")]
+    Id { claimed: String, actual: String },
+    #[error("model {model} refused: {why}")]
+    Untrusted { model: String, why: Refusal },
 }
 
 /// What `config_json` holds.
@@ -101,11 +106,119 @@ impl LoadedModel {
     }
 }
 
-/// FNV-1a, for a short content id.
+/// FNV-1a: the content id of v1 records (checked when one is migrated).
 fn fnv(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
         (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
     })
+}
+
+fn v1_id(name: &str, weights: &[u8], config_json: &str) -> String {
+    let h = fnv(&[
+        fnv(weights).to_le_bytes().as_slice(),
+        config_json.as_bytes(),
+        name.as_bytes(),
+    ]
+    .concat());
+    format!("{name}-{:012x}", h & 0xffff_ffff_ffff)
+}
+
+/// SHA-256 of everything a record says but its id and signature: the record encoded with those
+/// emptied. What the id names and the trainer signs.
+pub fn content_digest(rec: &ModelRecord) -> [u8; 32] {
+    let mut bare = ModelRecord {
+        header: rec.header.clone(),
+        weights: Vec::new(),
+        signer_key: Vec::new(),
+        signature: Vec::new(),
+    };
+    bare.header.model_id.clear();
+    // The weights' encoding is their u64 length then the bytes: hashed in place, not copied.
+    let mut head = codec::encode(&bare);
+    // `bare` ends with three empty byte strings (weights, signer, signature): 24 bytes.
+    head.truncate(head.len() - 24);
+    wakeline_trust::digest(&[
+        &head,
+        &(rec.weights.len() as u64).to_le_bytes(),
+        &rec.weights,
+        &[0u8; 16],
+    ])
+}
+
+/// The id a record's content gives it: `<name>-<12 hex digits of the digest>`.
+pub fn content_id(rec: &ModelRecord) -> String {
+    let d = content_digest(rec);
+    format!("{}-{}", rec.header.name, hex_prefix(&d))
+}
+
+fn hex_prefix(d: &[u8; 32]) -> String {
+    d[..6].iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Refuses a record whose id is not its content's.
+pub fn verify_id(rec: &ModelRecord) -> Result<(), ModelFileError> {
+    let actual = content_id(rec);
+    if actual != rec.header.model_id {
+        return Err(ModelFileError::Id {
+            claimed: rec.header.model_id.clone(),
+            actual,
+        });
+    }
+    Ok(())
+}
+
+/// Signs a record with the trainer's key (its id is checked first: only what it claims to be
+/// is signed).
+pub fn sign(rec: &mut ModelRecord, signer: &Signer) -> Result<(), ModelFileError> {
+    verify_id(rec)?;
+    let d = content_digest(rec);
+    rec.signer_key = signer.public_key().to_vec();
+    rec.signature = signer.sign(MODEL_DOMAIN, &d).to_vec();
+    Ok(())
+}
+
+/// Checks a record's id and that one of `trust`'s keys signed it; returns the signer's name.
+pub fn check_signature<'t>(
+    rec: &ModelRecord,
+    trust: &'t TrustSet,
+) -> Result<&'t str, ModelFileError> {
+    verify_id(rec)?;
+    let d = content_digest(rec);
+    trust
+        .verify(MODEL_DOMAIN, &d, &rec.signer_key, &rec.signature)
+        .map_err(|why| ModelFileError::Untrusted {
+            model: rec.header.model_id.clone(),
+            why,
+        })
+}
+
+/// Migrates a v1 record: its FNV id is checked against what that id covered (weights, JSON
+/// configuration, name), then it gets its v2 id, unsigned.
+pub fn upgrade(v1: ModelRecordV1) -> Result<ModelRecord, ModelFileError> {
+    let h = &v1.header;
+    let expected = v1_id(&h.name, &v1.weights, &h.config_json);
+    if expected != h.model_id {
+        return Err(ModelFileError::Id {
+            claimed: h.model_id.clone(),
+            actual: expected,
+        });
+    }
+    let mut rec = ModelRecord {
+        header: v1.header,
+        weights: v1.weights,
+        signer_key: Vec::new(),
+        signature: Vec::new(),
+    };
+    rec.header.model_id = content_id(&rec);
+    Ok(rec)
+}
+
+/// A record at either version as a v2 record (v1 migrated).
+pub fn from_any(rec: AnyModelRecord) -> Result<ModelRecord, ModelFileError> {
+    match rec {
+        AnyModelRecord::V2(r) => Ok(r),
+        AnyModelRecord::V1(r) => upgrade(r),
+    }
 }
 
 /// Packs a network, its normalisation and its description into a record.
@@ -127,20 +240,13 @@ pub fn pack(
         .to_vec();
     let config_json =
         serde_json::to_string(meta).map_err(|e| ModelFileError::Header(e.to_string()))?;
-    let mut h = fnv(&weights);
-    h = fnv(&[
-        h.to_le_bytes().as_slice(),
-        config_json.as_bytes(),
-        name.as_bytes(),
-    ]
-    .concat());
     let created_unix_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as u64);
-    Ok(ModelRecord {
+    let mut rec = ModelRecord {
         header: ModelHeader {
             name: name.to_owned(),
-            model_id: format!("{name}-{:012x}", h & 0xffff_ffff_ffff),
+            model_id: String::new(),
             created_unix_ms,
             sl: meta.model.sl as u32,
             channels: meta.model.channels as u32,
@@ -150,11 +256,17 @@ pub fn pack(
             config_json,
         },
         weights,
-    })
+        signer_key: Vec::new(),
+        signature: Vec::new(),
+    };
+    rec.header.model_id = content_id(&rec);
+    Ok(rec)
 }
 
 /// Checks a record's header and builds the network from its weights.
+/// The id is verified first: a record changed after it was made is refused, signed or not.
 pub fn load(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileError> {
+    verify_id(&rec)?;
     let h = &rec.header;
     let meta: ModelMeta = serde_json::from_str(&h.config_json)
         .map_err(|e| ModelFileError::Header(format!("config_json: {e}")))?;
@@ -223,8 +335,9 @@ pub fn load(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileE
     })
 }
 
+/// Decodes a model file's bytes (v2, or v1 migrated).
 pub fn decode(bytes: &[u8]) -> Result<ModelRecord, ModelFileError> {
-    Ok(codec::decode::<ModelRecord>(bytes)?)
+    from_any(AnyModelRecord::decode(None, bytes)?)
 }
 
 pub fn read(path: &Path, device: &Device) -> Result<LoadedModel, ModelFileError> {
@@ -298,12 +411,80 @@ mod tests {
     }
 
     #[test]
+    fn a_changed_record_is_refused_and_only_trusted_signatures_pass() {
+        let dev = Device::flex();
+        let net = WakeNet::new(&meta().model, &dev);
+        let rec = pack(&net, "signed", &paper_labels(), &norm(), &meta()).expect("packs");
+        assert_eq!(rec.header.model_id, content_id(&rec));
+        // The digest is that of the record encoded with id, signer and signature emptied.
+        let mut bare = rec.clone();
+        bare.header.model_id.clear();
+        assert_eq!(
+            content_digest(&rec),
+            wakeline_trust::digest(&[&codec::encode(&bare)])
+        );
+        // The attack of issue 14: the shipped weights with a shifted normalisation, old id.
+        let mut shifted = rec.clone();
+        shifted.header.norm_mean[0] += 5000.0;
+        let e = load(shifted.clone(), &dev)
+            .expect_err("tampered")
+            .to_string();
+        assert!(e.contains("does not match its content"), "{e}");
+        let trainer = Signer::generate("trainer").expect("key");
+        let other = Signer::generate("other").expect("key");
+        let trust = TrustSet::of(&[&trainer]);
+        let untrusted = |r: &ModelRecord| match check_signature(r, &trust) {
+            Err(ModelFileError::Untrusted { why, .. }) => why,
+            other => panic!("expected a refusal, got {other:?}"),
+        };
+        assert_eq!(untrusted(&rec), Refusal::Unsigned);
+        let mut by_other = rec.clone();
+        sign(&mut by_other, &other).expect("signs");
+        assert!(matches!(untrusted(&by_other), Refusal::UnknownKey(_)));
+        let mut good = rec.clone();
+        sign(&mut good, &trainer).expect("signs");
+        assert_eq!(check_signature(&good, &trust).expect("trusted"), "trainer");
+        assert!(load(good.clone(), &dev).is_ok());
+        // Signed, then changed and re-identified: the id matches, the signature does not.
+        let mut forged = good.clone();
+        forged.header.norm_mean[0] += 5000.0;
+        forged.header.model_id = content_id(&forged);
+        assert!(matches!(untrusted(&forged), Refusal::BadSignature(_)));
+        // A signed record survives its file.
+        let back = decode(&codec::encode(&good)).expect("decodes");
+        assert_eq!(check_signature(&back, &trust).expect("trusted"), "trainer");
+    }
+
+    #[test]
+    fn a_v1_record_is_migrated_when_its_id_holds() {
+        let dev = Device::flex();
+        let net = WakeNet::new(&meta().model, &dev);
+        let v2 = pack(&net, "old", &paper_labels(), &norm(), &meta()).expect("packs");
+        let mut v1 = ModelRecordV1 {
+            header: v2.header.clone(),
+            weights: v2.weights.clone(),
+        };
+        v1.header.model_id = v1_id("old", &v1.weights, &v1.header.config_json);
+        let bytes = codec::encode(&v1);
+        let migrated = decode(&bytes).expect("migrates");
+        assert_eq!(migrated.header.model_id, v2.header.model_id);
+        assert!(load(migrated, &dev).is_ok());
+        let mut bad = v1.clone();
+        bad.weights[0] ^= 1;
+        let e = decode(&codec::encode(&bad))
+            .expect_err("changed")
+            .to_string();
+        assert!(e.contains("does not match"), "{e}");
+    }
+
+    #[test]
     fn mismatches_are_named() {
         let dev = Device::flex();
         let net = WakeNet::new(&meta().model, &dev);
         let mut rec = pack(&net, "bad", &paper_labels(), &norm(), &meta()).expect("packs");
         rec.header.sl = 48;
         rec.header.labels.speed_classes_mm_min.pop();
+        rec.header.model_id = content_id(&rec);
         let e = load(rec.clone(), &dev).expect_err("mismatch").to_string();
         assert!(e.contains("header sl 48 but architecture sl 64"), "{e}");
         assert!(
@@ -316,6 +497,7 @@ mod tests {
         let small = WakeNet::new(&other.model, &dev);
         let mut rec2 = pack(&small, "bad", &paper_labels(), &norm(), &other).expect("packs");
         rec2.header.config_json = serde_json::to_string(&meta()).expect("json");
+        rec2.header.model_id = content_id(&rec2);
         let e = load(rec2, &dev).expect_err("wrong weights").to_string();
         assert!(e.contains("do not fit"), "{e}");
         let e = decode(b"garbage").expect_err("not a record").to_string();

@@ -348,16 +348,75 @@ pub struct ModelHeader {
     pub config_json: String,
 }
 
-/// A model record as published on `wakeline/models/<name>`: header plus weights.
+/// A model record as published on `wakeline/models/<name>`: header plus weights, and the
+/// trainer's ed25519 signature over its content digest (both byte strings empty: unsigned).
+///
+/// `header.model_id` is `<name>-<first 6 bytes of the digest in hex>`; the digest is SHA-256
+/// over the record encoded with an empty `model_id`, signer and signature, so a loader
+/// recomputes it and refuses a record whose id does not match what it carries.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
 pub struct ModelRecord {
     pub header: ModelHeader,
     /// burn record bytes.
     pub weights: Vec<u8>,
+    /// The signer's ed25519 public key (32 bytes), or empty.
+    pub signer_key: Vec<u8>,
+    /// The ed25519 signature (64 bytes) over `"wakeline model record v2\0"` and the digest, or
+    /// empty.
+    pub signature: Vec<u8>,
 }
 
 impl Message for ModelRecord {
     const NAME: &'static str = "ModelRecord";
+    /// v2: `signer_key`, `signature`, and an id that is the content's SHA-256.
+    const VERSION: u32 = 2;
+}
+
+/// The v1 layout of a model record (no signature; an FNV id over the weights, the JSON
+/// configuration and the name), read only to migrate older files and publishers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRecordV1 {
+    pub header: ModelHeader,
+    pub weights: Vec<u8>,
+}
+
+impl Message for ModelRecordV1 {
+    const NAME: &'static str = "ModelRecord";
     const VERSION: u32 = 1;
+}
+
+/// A model record at either version, and which it was.
+#[derive(Debug, Clone, PartialEq)]
+pub enum AnyModelRecord {
+    V1(ModelRecordV1),
+    V2(ModelRecord),
+}
+
+impl AnyModelRecord {
+    /// Decodes a record, from its zenoh encoding when it has one (a file has none: the layouts
+    /// cannot be mistaken for each other, v2 being v1 followed by two byte strings).
+    pub fn decode(encoding: Option<&str>, bytes: &[u8]) -> Result<Self, crate::DecodeError> {
+        use crate::codec::{check_encoding, decode};
+        match encoding {
+            Some(enc) => match check_encoding::<ModelRecord>(enc) {
+                Ok(()) => decode(bytes).map(Self::V2),
+                Err(crate::DecodeError::UnsupportedVersion { got, .. }) if got == "1" => {
+                    decode(bytes).map(Self::V1)
+                }
+                Err(e) => Err(e),
+            },
+            None => match decode::<ModelRecord>(bytes) {
+                Ok(r) => Ok(Self::V2(r)),
+                Err(e2) => decode::<ModelRecordV1>(bytes).map(Self::V1).map_err(|_| e2),
+            },
+        }
+    }
+
+    pub fn header(&self) -> &ModelHeader {
+        match self {
+            Self::V1(r) => &r.header,
+            Self::V2(r) => &r.header,
+        }
+    }
 }

@@ -228,6 +228,8 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                     config_json: "{\"sl\":64}".into(),
                 },
                 weights: vec![0, 1, 2, 254, 255],
+                signer_key: vec![7; 32],
+                signature: vec![9; 64],
             },
         ),
     ]

@@ -173,6 +173,17 @@ fn schema_md() -> String {
          `{ENCODING_PREFIX};wakeline.<Type>.v<N>`. A reader refuses another type or version \
          than it reads; a layout change is a new version.\n"
     );
+    let _ = writeln!(
+        w,
+        "## Signatures\n\n\
+         A `ModelRecord` (v2) carries the trainer's ed25519 public key and signature over \
+         `\"wakeline model record v2\" 0x00` followed by the SHA-256 of the record encoded with an \
+         empty `model_id`, `signer_key` and `signature`; `model_id` is `<name>-` and the first 6 \
+         bytes of that digest in hex, so a loader recomputes it and refuses a changed record. A \
+         v1 record (no signature, an FNV id) is migrated on reading. A signed `TrialEvent` carries \
+         its signature as the zenoh attachment: the 32-byte public key then the 64-byte signature \
+         over `\"wakeline trial event v1\" 0x00`, the key expression, `0x00`, and the payload.\n"
+    );
     let _ = writeln!(w, "## Messages\n");
     let _ = writeln!(w, "| message | version | encoding | keys |");
     let _ = writeln!(w, "|---|---|---|---|");

@@ -8,7 +8,7 @@ services use, subscriptions that yield ``(robot, message)``, the storage queries
 
 The demo's edge listens on ``tcp/127.0.0.1:17447`` and every other service connects to it as a
 peer; in a lab the services are clients of a router (``connect(endpoint, mode="client")``, or a
-zenoh config file such as ``deploy/zenoh/client-*.json5`` with ``config_file=``).
+client config made by ``deploy/tls/make-lab``, ``clients/<identity>.json5``, with ``config_file=``).
 """
 
 from __future__ import annotations

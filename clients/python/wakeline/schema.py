@@ -310,9 +310,11 @@ class ModelHeader(_Wire):
 @dataclass(frozen=True)
 class ModelRecord(_Wire):
     NAME: ClassVar[str] = "ModelRecord"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     header: ModelHeader
     weights: bytes
+    signer_key: bytes
+    signature: bytes
 
 
 #: Every message of the keyspace by name.

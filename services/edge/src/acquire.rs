@@ -56,6 +56,9 @@ pub struct AcqCounters {
     /// Counter jumps beyond the horizon that the next frame confirmed: a new epoch, not lost frames.
     pub resyncs: u64,
     pub trial_events: u64,
+    /// Remote trial events not obeyed: malformed, or (with `--trust`) unsigned, signed by an
+    /// unknown key, changed, stale or replayed.
+    pub trial_events_refused: u64,
     /// Discontinuities: the epoch number published with every sample.
     pub epoch: u32,
 }

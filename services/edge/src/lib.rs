@@ -5,6 +5,7 @@
 
 pub mod acquire;
 pub mod clock;
+pub mod control;
 pub mod debias;
 pub mod frame;
 pub mod link;

@@ -12,6 +12,7 @@ use wakeline_schema::{RobotId, ServiceStatus, TrialEvent};
 use zenoh::qos::CongestionControl;
 
 use crate::acquire::{AcqConfig, AcqCounters, Acquisition};
+use crate::control::TrialGate;
 use crate::frame::FrameCounters;
 use crate::link::LinkSpec;
 use crate::publish::ZenohSink;
@@ -40,6 +41,11 @@ pub struct EdgeConfig {
     /// subscription declared elsewhere reaches a new session a moment after it connects, and
     /// what is put before that, or while gossip links come up, can be lost. Zero: do not wait.
     pub subscriber_wait: Duration,
+    /// Obey only remote trial events signed by one of these keys (None: every event that
+    /// decodes; see `control`).
+    pub trust: Option<wakeline_trust::TrustSet>,
+    /// How far a signed event's host time may be from this host's clock.
+    pub trial_max_skew: Duration,
 }
 
 impl EdgeConfig {
@@ -59,6 +65,8 @@ impl EdgeConfig {
             wait_for_port: false,
             exit_at_end,
             subscriber_wait: Duration::from_secs(2),
+            trust: None,
+            trial_max_skew: Duration::from_secs(30),
         }
     }
 }
@@ -117,6 +125,7 @@ fn status(
             ("counter_outliers", a.counter_outliers),
             ("resyncs", a.resyncs),
             ("trial_events", a.trial_events),
+            ("trial_events_refused", a.trial_events_refused),
             ("epoch", u64::from(a.epoch)),
             ("publish_errors", publish_errors),
         ],
@@ -146,21 +155,26 @@ pub async fn run(
         .declare_token(cfg.robot.alive("edge")?)
         .await
         .map_err(|e| anyhow::anyhow!("declaring liveliness token: {e}"))?;
-    // Trial events from the trial controller (not our own publications) drive the baseline too.
-    let (trial_tx, trial_rx) = std::sync::mpsc::channel::<TrialEvent>();
+    // Trial events from the trial controller (not our own publications) drive the baseline too,
+    // once the gate admits them; a refusal goes to the loop as its reason, to be counted.
+    let (trial_tx, trial_rx) = std::sync::mpsc::channel::<Result<TrialEvent, String>>();
+    let gate = std::sync::Mutex::new(TrialGate::new(cfg.trust.clone(), cfg.trial_max_skew));
     let _trial_sub = session
         .declare_subscriber(cfg.robot.trial())
         .allowed_origin(zenoh::sample::Locality::Remote)
         .callback(move |s| {
-            match wakeline_schema::decode_with_encoding::<TrialEvent>(
-                &s.encoding().to_string(),
-                &s.payload().to_bytes(),
-            ) {
-                Ok(e) => {
-                    let _ = trial_tx.send(e);
-                }
-                Err(e) => tracing::warn!(error = %e, "ignoring a malformed trial event"),
-            }
+            let attachment = s.attachment().map(|a| a.to_bytes());
+            let verdict = match gate.lock() {
+                Ok(mut g) => g.admit(
+                    s.key_expr().as_str(),
+                    &s.encoding().to_string(),
+                    &s.payload().to_bytes(),
+                    attachment.as_deref(),
+                    wakeline_common::unix_ns(),
+                ),
+                Err(_) => Err("trial gate poisoned".into()),
+            };
+            let _ = trial_tx.send(verdict);
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to trial events: {e}"))?;
@@ -186,7 +200,7 @@ fn acquisition_loop(
     cfg: EdgeConfig,
     mut sink: ZenohSink<'static>,
     shutdown: Arc<AtomicBool>,
-    trials: std::sync::mpsc::Receiver<TrialEvent>,
+    trials: std::sync::mpsc::Receiver<Result<TrialEvent, String>>,
 ) -> Result<EdgeReport> {
     let mut acq = Acquisition::new(AcqConfig {
         robot: cfg.robot.clone(),
@@ -225,8 +239,14 @@ fn acquisition_loop(
             if shutdown.load(Ordering::Relaxed) {
                 break 'outer;
             }
-            while let Ok(e) = trials.try_recv() {
-                acq.external_trial_event(&e);
+            while let Ok(verdict) = trials.try_recv() {
+                match verdict {
+                    Ok(e) => acq.external_trial_event(&e),
+                    Err(why) => {
+                        acq.counters.trial_events_refused += 1;
+                        tracing::warn!(why = %why, refused = acq.counters.trial_events_refused, "ignoring a remote trial event");
+                    }
+                }
             }
             match link.read(&mut buf) {
                 Ok(0) if cfg.exit_at_end => {

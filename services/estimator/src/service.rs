@@ -10,9 +10,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
-use wakeline_schema::{
-    decode_with_encoding, encode, keys, Estimate, ModelRecord, RobotId, ServiceStatus,
-};
+use wakeline_schema::{encode, keys, AnyModelRecord, Estimate, RobotId, ServiceStatus};
+use wakeline_trust::TrustSet;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -33,6 +32,8 @@ pub struct EstimatorConfig {
     pub status_interval: Duration,
     /// Swap in every model published on `wakeline/models/<name>` (None: keep the model).
     pub follow: Option<String>,
+    /// Swap in only models signed by one of these keys (None: any model whose id holds).
+    pub trust: Option<TrustSet>,
 }
 
 impl EstimatorConfig {
@@ -45,6 +46,7 @@ impl EstimatorConfig {
             queue: 65_536,
             status_interval: Duration::from_secs(1),
             follow: None,
+            trust: None,
         }
     }
 }
@@ -122,15 +124,15 @@ pub async fn run(
         .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", cfg.key))?;
     // New models arrive as records on wakeline/models/<name>; the worker swaps between batches.
     // A record that does not decode is passed on as its error, so the worker counts the refusal.
-    let (model_tx, model_rx) = std::sync::mpsc::channel::<Result<ModelRecord, String>>();
+    let (model_tx, model_rx) = std::sync::mpsc::channel::<Result<AnyModelRecord, String>>();
     let _model_sub = match &cfg.follow {
         Some(name) => {
             let key = keys::model(name)?;
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |s| {
-                    match decode_with_encoding::<ModelRecord>(
-                        &s.encoding().to_string(),
+                    match AnyModelRecord::decode(
+                        Some(&s.encoding().to_string()),
                         &s.payload().to_bytes(),
                     ) {
                         Ok(r) => {
@@ -166,13 +168,28 @@ pub async fn run(
     Ok(report)
 }
 
+/// A published record as a model ready to swap in: migrated if it is v1, its id verified, its
+/// signature checked against `trust` when there is one, its header and weights checked.
+fn admit(
+    rec: AnyModelRecord,
+    trust: Option<&TrustSet>,
+    device: &Device,
+) -> Result<LoadedModel, modelfile::ModelFileError> {
+    let rec = modelfile::from_any(rec)?;
+    if let Some(trust) = trust {
+        let signer = modelfile::check_signature(&rec, trust)?;
+        tracing::info!(model = %rec.header.model_id, signer, "model signed by a trusted key");
+    }
+    modelfile::load(rec, device)
+}
+
 fn worker(
     cfg: EstimatorConfig,
     model: LoadedModel,
     device: Device,
     session: zenoh::Session,
     rx: Receiver<Delivery>,
-    models: Receiver<Result<ModelRecord, String>>,
+    models: Receiver<Result<AnyModelRecord, String>>,
     shutdown: Arc<AtomicBool>,
 ) -> Result<EstimatorReport> {
     let started = Instant::now();
@@ -191,8 +208,8 @@ fn worker(
         while let Ok(rec) = models.try_recv() {
             let refusal = match rec {
                 Ok(rec) => {
-                    let name = rec.header.model_id.clone();
-                    modelfile::load(rec, &device)
+                    let name = rec.header().model_id.clone();
+                    admit(rec, cfg.trust.as_ref(), &device)
                         .and_then(|m| engine.swap(m))
                         .err()
                         .map(|e| format!("{name}: {e}"))

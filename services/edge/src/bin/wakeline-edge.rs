@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Parser, ValueEnum};
 use wakeline_common::ZenohArgs;
 use wakeline_edge::link::LinkSpec;
@@ -67,6 +67,14 @@ struct Cli {
     /// What zenoh does under congestion.
     #[arg(long, value_enum, default_value = "block")]
     congestion: Congestion,
+    /// Public key file(s) of trial controllers: obey only remote trial events signed by one of
+    /// them (`wakeline trial --sign`), recent and not replayed. The board's own markers need no
+    /// signature. Repeatable.
+    #[arg(long = "trust")]
+    trust: Vec<PathBuf>,
+    /// With --trust: how far a signed event's time may be from this host's clock, s.
+    #[arg(long, default_value_t = 30.0)]
+    trial_max_skew: f64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -176,6 +184,12 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
         Congestion::Block => CongestionControl::Block,
         Congestion::Drop => CongestionControl::Drop,
     };
+    if !cli.trust.is_empty() {
+        let t = wakeline_trust::TrustSet::read(&cli.trust).context("--trust")?;
+        tracing::info!(keys = ?t.names(), "obeying only remote trial events signed by these keys");
+        cfg.trust = Some(t);
+    }
+    cfg.trial_max_skew = secs("trial-max-skew", cli.trial_max_skew)?;
     Ok(cfg)
 }
 

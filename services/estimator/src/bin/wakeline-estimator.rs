@@ -44,6 +44,10 @@ enum Cmd {
         /// Keep the loaded model; ignore published ones.
         #[arg(long, conflicts_with = "follow")]
         no_follow: bool,
+        /// Public key file(s) of trainers (`wakeline-trainer keygen`): load only models signed
+        /// by one of them, at start-up (--model) and when published. Repeatable.
+        #[arg(long = "trust")]
+        trust: Vec<PathBuf>,
         #[command(flatten)]
         device: DeviceArgs,
         #[command(flatten)]
@@ -91,6 +95,7 @@ fn main() {
                 max_batch,
                 follow,
                 no_follow,
+                trust,
                 device,
                 zenoh,
             } => {
@@ -101,7 +106,15 @@ fn main() {
                 wakeline_common::validate_key_expr("--key", &key)?;
                 let mut cfg = EstimatorConfig::new(RobotId::new(&node).context("--node")?);
                 let device = device.device()?;
-                let model = load_model(model.as_deref(), &device)?;
+                let trust = if trust.is_empty() {
+                    None
+                } else {
+                    let t = wakeline_trust::TrustSet::read(&trust).context("--trust")?;
+                    tracing::info!(keys = ?t.names(), "loading only models signed by these keys");
+                    Some(t)
+                };
+                let model = load_model(model.as_deref(), trust.as_ref(), &device)?;
+                cfg.trust = trust;
                 cfg.key = key;
                 cfg.max_batch = max_batch;
                 cfg.follow = if no_follow {
@@ -130,8 +143,18 @@ fn which(path: Option<&Path>) -> String {
     })
 }
 
-fn load_model(path: Option<&Path>, device: &burn::tensor::Device) -> Result<LoadedModel> {
+/// Loads the start-up model. With a trust set a model file must be signed by one of its keys;
+/// the model built into the binary is trusted as the binary is.
+fn load_model(
+    path: Option<&Path>,
+    trust: Option<&wakeline_trust::TrustSet>,
+    device: &burn::tensor::Device,
+) -> Result<LoadedModel> {
     let rec = modelfile::record_at(path).with_context(|| which(path))?;
+    if let (Some(trust), Some(_)) = (trust, path) {
+        let signer = modelfile::check_signature(&rec, trust).with_context(|| which(path))?;
+        tracing::info!(signer, "start-up model signed by a trusted key");
+    }
     let m = modelfile::load(rec, device).with_context(|| which(path))?;
     tracing::info!(model = %m.id(), sl = m.cfg().sl, data = %m.meta.data, "model loaded");
     Ok(m)
@@ -140,9 +163,17 @@ fn load_model(path: Option<&Path>, device: &burn::tensor::Device) -> Result<Load
 fn inspect(path: Option<&Path>) -> Result<()> {
     let rec = modelfile::record_at(path).with_context(|| which(path))?;
     let weights = rec.weights.len();
+    let signed = if rec.signature.is_empty() {
+        "unsigned".to_owned()
+    } else {
+        format!(
+            "signed by key {}",
+            wakeline_trust::fingerprint(&rec.signer_key)
+        )
+    };
     let m = modelfile::load(rec, &cpu()).with_context(|| which(path))?;
     let h = &m.header;
-    println!("model {} (name {})", h.model_id, h.name);
+    println!("model {} (name {}), {signed}", h.model_id, h.name);
     println!(
         "  created {} ms after the Unix epoch; {weights} bytes of weights",
         h.created_unix_ms

@@ -126,6 +126,37 @@ enum Cmd {
         name: String,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Sign the model with this secret key.
+        #[arg(long, requires = "out")]
+        sign: Option<PathBuf>,
+    },
+    /// Make a signing key: the secret at OUT (mode 0600, never overwritten; keep it out of git)
+    /// and the public key at OUT.pub, for estimators' `--trust`.
+    Keygen {
+        #[arg(long)]
+        out: PathBuf,
+        /// The key's name in its public file (default: the file's stem).
+        #[arg(long)]
+        name: Option<String>,
+    },
+    /// Sign a model file with a secret key (its id is verified first).
+    Sign {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        key: PathBuf,
+        /// Where to write the signed model (default: over the input).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Publish a model file on wakeline/models/<name> (signing it first with --sign).
+    Publish {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        sign: Option<PathBuf>,
+        #[command(flatten)]
+        zenoh: wakeline_common::ZenohArgs,
     },
     /// One markdown report (`<dir>/report.md`) of everything `run-experiments` wrote under a
     /// directory, with the paper's result figures drawn from its runs (`<dir>/figures/`).
@@ -208,7 +239,9 @@ fn main() {
                 seed,
                 name,
                 out,
+                sign,
             } => {
+                let signer = paper::read_signer(sign.as_deref())?;
                 let lf = wakeline_trainer::csvimport::LabelFile::read(&labels)?;
                 let ds = wakeline_trainer::csvimport::dataset(&files, &lf, sl)?;
                 let names = lf.class_names();
@@ -263,11 +296,54 @@ fn main() {
                         files.len(),
                         lf.description
                     );
-                    let rec = t.record(&name, &ds.spec, &what)?;
+                    let mut rec = t.record(&name, &ds.spec, &what)?;
+                    paper::seal(&mut rec, signer.as_ref())?;
                     modelfile::write(p, &rec)?;
                     println!("model {} → {}", rec.header.model_id, p.display());
                 }
                 Ok(())
+            }
+            Cmd::Keygen { out, name } => {
+                let name = match name {
+                    Some(n) => n,
+                    None => out
+                        .file_stem()
+                        .map(|s| s.to_string_lossy().into_owned())
+                        .context("--out names no file")?,
+                };
+                let key = wakeline_trust::Signer::generate(&name)?;
+                let public = key.write(&out)?;
+                println!(
+                    "key {name} ({}): secret {}, public {}",
+                    wakeline_trust::fingerprint(&key.public_key()),
+                    out.display(),
+                    public.display()
+                );
+                Ok(())
+            }
+            Cmd::Sign { model, key, out } => {
+                let signer = wakeline_trust::Signer::read(&key).context("--key")?;
+                let mut rec = modelfile::record_at(Some(&model))
+                    .with_context(|| format!("model {}", model.display()))?;
+                paper::seal(&mut rec, Some(&signer))?;
+                let out = out.unwrap_or(model);
+                modelfile::write(&out, &rec)?;
+                println!("→ {}", out.display());
+                Ok(())
+            }
+            Cmd::Publish { model, sign, zenoh } => {
+                let signer = paper::read_signer(sign.as_deref())?;
+                let mut rec = modelfile::record_at(Some(&model))
+                    .with_context(|| format!("model {}", model.display()))?;
+                modelfile::verify_id(&rec).with_context(|| format!("model {}", model.display()))?;
+                paper::seal(&mut rec, signer.as_ref())?;
+                let session = zenoh.open_connected().await?;
+                wakeline_trainer::remote::publish_model(&session, &rec).await?;
+                println!(
+                    "published {} on wakeline/models/{}",
+                    rec.header.model_id, rec.header.name
+                );
+                wakeline_common::close(session).await
             }
             Cmd::Baselines { study } => study.baselines(),
             Cmd::Seqlen { sls, study } => study.seqlen(&sls),

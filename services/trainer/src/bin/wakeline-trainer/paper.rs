@@ -164,8 +164,35 @@ pub struct TrainCmd {
     /// written for trials from zenoh unless given).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Sign the model with this secret key (`wakeline-trainer keygen`) before it is written
+    /// or published: estimators started with `--trust` load only signed models.
+    #[arg(long)]
+    sign: Option<PathBuf>,
     #[command(flatten)]
     zenoh: wakeline_common::ZenohArgs,
+}
+
+/// The key of `--sign`, read before any work so a wrong path fails at once.
+pub fn read_signer(path: Option<&Path>) -> Result<Option<wakeline_trust::Signer>> {
+    path.map(|p| wakeline_trust::Signer::read(p).context("--sign"))
+        .transpose()
+}
+
+/// Signs a record when there is a key.
+pub fn seal(
+    rec: &mut wakeline_schema::ModelRecord,
+    signer: Option<&wakeline_trust::Signer>,
+) -> Result<()> {
+    if let Some(k) = signer {
+        modelfile::sign(rec, k)?;
+        println!(
+            "signed {} with key {} ({})",
+            rec.header.model_id,
+            k.name(),
+            wakeline_trust::fingerprint(&k.public_key())
+        );
+    }
+    Ok(())
 }
 
 impl TrainCmd {
@@ -173,9 +200,11 @@ impl TrainCmd {
         let tc = self.train.config()?;
         // The name goes into the file and the key: refused now, not after a training.
         wakeline_schema::keys::model(&self.name).context("--name")?;
+        let signer = read_signer(self.sign.as_deref())?;
         if self.storage.is_none() && self.live.is_none() {
             let (trials, what) = self.data.load()?;
-            let (rec, r) = self.fit(&trials, &tc, &what)?;
+            let (mut rec, r) = self.fit(&trials, &tc, &what)?;
+            seal(&mut rec, signer.as_ref())?;
             let out = self
                 .out
                 .clone()
@@ -226,7 +255,8 @@ impl TrainCmd {
             (None, None) => unreachable!("handled above"),
         };
         let what = format!("{} trials from {source}", trials.len());
-        let (rec, r) = self.fit(&trials, &tc, &what)?;
+        let (mut rec, r) = self.fit(&trials, &tc, &what)?;
+        seal(&mut rec, signer.as_ref())?;
         if let Some(p) = &self.out {
             modelfile::write(p, &rec).with_context(|| format!("writing {}", p.display()))?;
         }
@@ -448,6 +478,9 @@ pub struct CalibrateCmd {
     /// Start from the default per-pass parameters rather than the model's own.
     #[arg(long)]
     reset: bool,
+    /// Sign the calibrated model with this secret key.
+    #[arg(long)]
+    sign: Option<PathBuf>,
 }
 
 impl CalibrateCmd {
@@ -455,6 +488,7 @@ impl CalibrateCmd {
         if self.seed == wakeline_trainer::experiment::FRESH_SEED {
             bail!("--seed {}: that is the fresh test trials' seed", self.seed);
         }
+        let signer = read_signer(self.sign.as_deref())?;
         let dev = cpu();
         let m = load_model(self.model.as_deref(), &dev)?;
         let (grid, ds, reps) = replay_grid(
@@ -477,7 +511,8 @@ impl CalibrateCmd {
             m.meta.data,
             grid.describe()
         );
-        let rec = modelfile::pack(&m.net, &m.header.name, &m.header.labels, &m.norm, &meta)?;
+        let mut rec = modelfile::pack(&m.net, &m.header.name, &m.header.labels, &m.norm, &meta)?;
+        seal(&mut rec, signer.as_ref())?;
         modelfile::write(&self.out, &rec)
             .with_context(|| format!("writing {}", self.out.display()))?;
         println!(

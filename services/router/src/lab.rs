@@ -1,0 +1,570 @@
+//! Everything a lab needs to run the router, made offline in one command: a lab CA, the
+//! router's certificate, one client certificate and one user (random password) per robot and per
+//! service, the router's config with an ACL per role, and one client config per identity.
+//!
+//! ```text
+//! <out>/tls/ca.pem ca-key.pem                  the lab CA (keep ca-key.pem offline)
+//! <out>/tls/router.pem router-key.pem          the router's certificate (SANs: --host)
+//! <out>/tls/<identity>.pem <identity>-key.pem  each client's certificate (CN = identity)
+//! <out>/users.txt                              user:password per line (mode 0600)
+//! <out>/router.json5                           the router's config: TLS only, mTLS, ACLs
+//! <out>/clients/<identity>.json5               a client config per identity (mode 0600)
+//! <out>/keys/trainer.key .pub                  the trainer's model-signing key
+//! <out>/keys/controller.key .pub               the trial controller's signing key
+//! ```
+//!
+//! Identities: `robot-<R>` (robot R's edge), `estimator-<R>` (an estimator for robot R),
+//! `estimator` (one estimator for every robot), `trainer`, `storage`, `controller` (the trial
+//! controller), and `monitor`. Roles and what each may do are in [`role_rules`].
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use rcgen::{
+    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
+    KeyUsagePurpose,
+};
+use serde_json::{json, Value};
+use wakeline_schema::RobotId;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LabError {
+    #[error("{0}: {1}")]
+    Io(String, std::io::Error),
+    #[error("certificate: {0}")]
+    Cert(#[from] rcgen::Error),
+    #[error("no randomness from the operating system: {0}")]
+    Random(String),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// What to make.
+#[derive(Debug, Clone)]
+pub struct LabSpec {
+    pub robots: Vec<RobotId>,
+    /// Names the router is reached by (certificate SANs); the first is what clients connect to.
+    pub hosts: Vec<String>,
+    pub port: u16,
+    /// Where the files will be on the hosts (paths inside the configs); default: `out` itself.
+    pub install_dir: Option<PathBuf>,
+}
+
+/// One identity: its user name and role.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Identity {
+    pub user: String,
+    pub role: Role,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Role {
+    Robot(RobotId),
+    Estimator(Option<RobotId>),
+    Trainer,
+    Storage,
+    Controller,
+    Monitor,
+}
+
+impl LabSpec {
+    pub fn identities(&self) -> Vec<Identity> {
+        let mut v = Vec::new();
+        for r in &self.robots {
+            v.push(Identity {
+                user: format!("robot-{r}"),
+                role: Role::Robot(r.clone()),
+            });
+            v.push(Identity {
+                user: format!("estimator-{r}"),
+                role: Role::Estimator(Some(r.clone())),
+            });
+        }
+        for (user, role) in [
+            ("estimator", Role::Estimator(None)),
+            ("trainer", Role::Trainer),
+            ("storage", Role::Storage),
+            ("controller", Role::Controller),
+            ("monitor", Role::Monitor),
+        ] {
+            v.push(Identity {
+                user: user.into(),
+                role,
+            });
+        }
+        v
+    }
+}
+
+fn rule(id: &str, permission: &str, flows: &[&str], messages: &[&str], keys: &[String]) -> Value {
+    json!({
+        "id": id,
+        "permission": permission,
+        "flows": flows,
+        "messages": messages,
+        "key_exprs": keys,
+    })
+}
+
+const IN: &[&str] = &["ingress"];
+const OUT: &[&str] = &["egress"];
+const BOTH: &[&str] = &["ingress", "egress"];
+
+/// Reading keys: declaring a subscriber and receiving what is put there, seeing who subscribes
+/// (matching) and liveliness.
+fn read_rules(id: &str, keys: &[String]) -> Vec<Value> {
+    vec![
+        rule(
+            &format!("{id}-subscribe"),
+            "allow",
+            BOTH,
+            &[
+                "declare_subscriber",
+                "declare_liveliness_subscriber",
+                "liveliness_query",
+            ],
+            keys,
+        ),
+        rule(
+            &format!("{id}-receive"),
+            "allow",
+            OUT,
+            &["put", "delete", "liveliness_token", "reply"],
+            keys,
+        ),
+    ]
+}
+
+/// Writing keys: putting there, and learning whether anyone subscribes.
+fn write_rules(id: &str, keys: &[String]) -> Vec<Value> {
+    vec![
+        rule(&format!("{id}-put"), "allow", IN, &["put", "delete"], keys),
+        rule(
+            &format!("{id}-matching"),
+            "allow",
+            OUT,
+            &["declare_subscriber"],
+            keys,
+        ),
+    ]
+}
+
+fn token_rule(id: &str, keys: &[String]) -> Value {
+    rule(id, "allow", IN, &["liveliness_token"], keys)
+}
+
+fn ks(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| (*s).to_owned()).collect()
+}
+
+/// The rules of one identity. Every message not allowed here is denied (the default).
+pub fn role_rules(who: &Identity) -> Vec<Value> {
+    let id = who.user.as_str();
+    let mut rules = Vec::new();
+    match &who.role {
+        Role::Robot(r) => {
+            // Robot R publishes only under wakeline/R/, never its estimate; it hears trial
+            // control on its trial key.
+            rules.extend(write_rules(id, &[format!("wakeline/{r}/**")]));
+            rules.push(rule(
+                &format!("{id}-not-estimate"),
+                "deny",
+                IN,
+                &["put", "delete"],
+                &[format!("wakeline/{r}/estimate")],
+            ));
+            rules.push(token_rule(
+                &format!("{id}-alive"),
+                &[format!("wakeline/{r}/alive/**")],
+            ));
+            rules.extend(read_rules(
+                &format!("{id}-trial"),
+                &[format!("wakeline/{r}/trial")],
+            ));
+        }
+        Role::Estimator(robot) => {
+            let r = robot.as_ref().map_or("*".to_owned(), ToString::to_string);
+            rules.extend(read_rules(
+                id,
+                &[
+                    format!("wakeline/{r}/all/**"),
+                    format!("wakeline/{r}/trial"),
+                    "wakeline/models/**".into(),
+                ],
+            ));
+            rules.extend(write_rules(
+                &format!("{id}-out"),
+                &[
+                    format!("wakeline/{r}/estimate"),
+                    format!("wakeline/{r}/status/estimator"),
+                ],
+            ));
+            rules.push(token_rule(
+                &format!("{id}-alive"),
+                &[format!("wakeline/{r}/alive/estimator")],
+            ));
+        }
+        Role::Trainer => {
+            rules.extend(write_rules(id, &ks(&["wakeline/models/**"])));
+            rules.extend(read_rules(&format!("{id}-read"), &ks(&["wakeline/**"])));
+            rules.push(rule(
+                &format!("{id}-query"),
+                "allow",
+                IN,
+                &["query"],
+                &ks(&["wakeline/storage/**"]),
+            ));
+        }
+        Role::Storage => {
+            rules.extend(read_rules(id, &ks(&["wakeline/**"])));
+            rules.push(rule(
+                &format!("{id}-answer"),
+                "allow",
+                BOTH,
+                &["declare_queryable", "query", "reply"],
+                &ks(&["wakeline/storage/**"]),
+            ));
+            rules.extend(write_rules(
+                &format!("{id}-status"),
+                &ks(&["wakeline/storage/*/status"]),
+            ));
+            rules.push(token_rule(
+                &format!("{id}-alive"),
+                &ks(&["wakeline/storage/*/alive"]),
+            ));
+        }
+        Role::Controller => {
+            rules.extend(write_rules(id, &ks(&["wakeline/*/trial"])));
+            rules.extend(read_rules(&format!("{id}-read"), &ks(&["wakeline/**"])));
+        }
+        Role::Monitor => {
+            rules.extend(read_rules(id, &ks(&["wakeline/**"])));
+            rules.push(rule(
+                &format!("{id}-query"),
+                "allow",
+                IN,
+                &["query"],
+                &ks(&["wakeline/storage/**"]),
+            ));
+        }
+    }
+    rules
+}
+
+/// The `access_control` section for every identity.
+pub fn access_control(ids: &[Identity]) -> Value {
+    let mut rules = Vec::new();
+    let mut subjects = Vec::new();
+    let mut policies = Vec::new();
+    for who in ids {
+        let rs = role_rules(who);
+        let names: Vec<Value> = rs.iter().map(|r| r["id"].clone()).collect();
+        rules.extend(rs);
+        subjects.push(json!({ "id": who.user, "usernames": [who.user] }));
+        policies.push(json!({ "id": who.user, "rules": names, "subjects": [who.user] }));
+    }
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
+}
+
+fn path_str(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// The router's config.
+pub fn router_config(spec: &LabSpec, dir: &Path, ids: &[Identity]) -> Value {
+    let tls = dir.join("tls");
+    json!({
+        "mode": "router",
+        "listen": { "endpoints": [format!("tls/[::]:{}", spec.port)] },
+        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": path_str(&tls.join("ca.pem")),
+                    "listen_private_key": path_str(&tls.join("router-key.pem")),
+                    "listen_certificate": path_str(&tls.join("router.pem")),
+                    "enable_mtls": true,
+                },
+            },
+            "auth": { "usrpwd": { "dictionary_file": path_str(&dir.join("users.txt")) } },
+        },
+        "access_control": access_control(ids),
+    })
+}
+
+/// One identity's client config.
+pub fn client_config(spec: &LabSpec, dir: &Path, user: &str, password: &str) -> Value {
+    let tls = dir.join("tls");
+    let host = spec.hosts.first().map_or("localhost", String::as_str);
+    json!({
+        "mode": "client",
+        "connect": { "endpoints": [format!("tls/{host}:{}", spec.port)] },
+        "scouting": { "multicast": { "enabled": false } },
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": path_str(&tls.join("ca.pem")),
+                    "connect_private_key": path_str(&tls.join(format!("{user}-key.pem"))),
+                    "connect_certificate": path_str(&tls.join(format!("{user}.pem"))),
+                    "enable_mtls": true,
+                },
+            },
+            "auth": { "usrpwd": { "user": user, "password": password } },
+        },
+    })
+}
+
+fn password() -> Result<String, LabError> {
+    let mut b = [0u8; 18];
+    getrandom::getrandom(&mut b).map_err(|e| LabError::Random(e.to_string()))?;
+    Ok(hex::encode(b))
+}
+
+fn write(path: &Path, text: &str, secret: bool) -> Result<(), LabError> {
+    let io = |e| LabError::Io(path.display().to_string(), e);
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    if secret {
+        use std::os::unix::fs::OpenOptionsExt;
+        opts.mode(0o600);
+    }
+    let _ = secret;
+    use std::io::Write;
+    let mut f = opts.open(path).map_err(io)?;
+    f.write_all(text.as_bytes()).map_err(io)
+}
+
+fn ca() -> Result<(KeyPair, CertificateParams, String), LabError> {
+    let key = KeyPair::generate()?;
+    let mut p = CertificateParams::new(Vec::<String>::new())?;
+    p.distinguished_name
+        .push(DnType::CommonName, "wakeline lab CA");
+    p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    p.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
+    let pem = p.self_signed(&key)?.pem();
+    Ok((key, p, pem))
+}
+
+fn leaf(
+    issuer: &Issuer<'_, &KeyPair>,
+    cn: &str,
+    sans: Vec<String>,
+    usage: ExtendedKeyUsagePurpose,
+) -> Result<(String, String), LabError> {
+    let key = KeyPair::generate()?;
+    let mut p = CertificateParams::new(sans)?;
+    p.distinguished_name.push(DnType::CommonName, cn);
+    p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+    p.extended_key_usages = vec![usage];
+    let cert = p.signed_by(&key, issuer)?;
+    Ok((cert.pem(), key.serialize_pem()))
+}
+
+/// What [`generate`] made.
+#[derive(Debug, Clone)]
+pub struct LabFiles {
+    pub dir: PathBuf,
+    pub identities: Vec<Identity>,
+    pub router_config: PathBuf,
+}
+
+impl LabFiles {
+    pub fn client_config(&self, user: &str) -> PathBuf {
+        self.dir.join("clients").join(format!("{user}.json5"))
+    }
+}
+
+/// Makes the CA, certificates, users and configs under `out` (which must not hold a CA
+/// already: a lab's CA is made once, and remaking it would orphan every host's certificate).
+pub fn generate(spec: &LabSpec, out: &Path) -> Result<LabFiles, LabError> {
+    if spec.hosts.is_empty() {
+        return Err(LabError::Invalid(
+            "at least one router host name is needed".into(),
+        ));
+    }
+    let tls = out.join("tls");
+    if tls.join("ca.pem").exists() {
+        return Err(LabError::Invalid(format!(
+            "{} already holds a lab CA; remove it or choose another directory",
+            tls.display()
+        )));
+    }
+    let mkdir =
+        |p: &Path| std::fs::create_dir_all(p).map_err(|e| LabError::Io(p.display().to_string(), e));
+    mkdir(&tls)?;
+    mkdir(&out.join("clients"))?;
+    let install = spec
+        .install_dir
+        .clone()
+        .unwrap_or_else(|| out.to_path_buf());
+    let (ca_key, ca_params, ca_pem) = ca()?;
+    write(&tls.join("ca.pem"), &ca_pem, false)?;
+    write(&tls.join("ca-key.pem"), &ca_key.serialize_pem(), true)?;
+    let issuer = Issuer::from_params(&ca_params, &ca_key);
+    let (cert, key) = leaf(
+        &issuer,
+        "wakeline router",
+        spec.hosts.clone(),
+        ExtendedKeyUsagePurpose::ServerAuth,
+    )?;
+    write(&tls.join("router.pem"), &cert, false)?;
+    write(&tls.join("router-key.pem"), &key, true)?;
+    let ids = spec.identities();
+    let mut users = String::new();
+    for who in &ids {
+        let (cert, key) = leaf(
+            &issuer,
+            &who.user,
+            vec![who.user.clone()],
+            ExtendedKeyUsagePurpose::ClientAuth,
+        )?;
+        write(&tls.join(format!("{}.pem", who.user)), &cert, false)?;
+        write(&tls.join(format!("{}-key.pem", who.user)), &key, true)?;
+        let pw = password()?;
+        let _ = writeln!(users, "{}:{pw}", who.user);
+        let cfg = client_config(spec, &install, &who.user, &pw);
+        write(
+            &out.join("clients").join(format!("{}.json5", who.user)),
+            &pretty(&cfg),
+            true,
+        )?;
+    }
+    write(&out.join("users.txt"), &users, true)?;
+    let keys = out.join("keys");
+    mkdir(&keys)?;
+    for who in ["trainer", "controller"] {
+        wakeline_trust::Signer::generate(who)
+            .and_then(|k| k.write(&keys.join(format!("{who}.key"))))
+            .map_err(|e| LabError::Invalid(e.to_string()))?;
+    }
+    let router = out.join("router.json5");
+    write(
+        &router,
+        &pretty(&router_config(spec, &install, &ids)),
+        false,
+    )?;
+    Ok(LabFiles {
+        dir: out.to_path_buf(),
+        identities: ids,
+        router_config: router,
+    })
+}
+
+fn pretty(v: &Value) -> String {
+    let mut s = String::from(
+        "// Made by `wakeline-router lab` (deploy/tls/make-lab). Regenerate rather than edit.\n",
+    );
+    s.push_str(&serde_json::to_string_pretty(v).unwrap_or_default());
+    s.push('\n');
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> LabSpec {
+        LabSpec {
+            robots: vec![
+                RobotId::new("r1").expect("id"),
+                RobotId::new("r2").expect("id"),
+            ],
+            hosts: vec!["localhost".into()],
+            port: 7448,
+            install_dir: None,
+        }
+    }
+
+    /// deploy/zenoh/router.json5 is what the generator makes for the example lab (robots r1 and
+    /// r2, router at wakeline-router.lab, files under /etc/wakeline): its ACLs cannot drift from
+    /// the roles here. `WAKELINE_BLESS=1` rewrites it.
+    #[test]
+    fn the_shipped_router_config_is_the_generators() {
+        let spec = LabSpec {
+            hosts: vec!["wakeline-router.lab".into()],
+            ..spec()
+        };
+        let dir = Path::new("/etc/wakeline");
+        let made = pretty(&router_config(&spec, dir, &spec.identities()));
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/zenoh/router.json5");
+        if std::env::var_os("WAKELINE_BLESS").is_some() {
+            std::fs::write(&path, &made).expect("bless");
+        }
+        let shipped = std::fs::read_to_string(&path).expect("deploy/zenoh/router.json5");
+        assert_eq!(
+            shipped, made,
+            "regenerate with WAKELINE_BLESS=1 cargo test -p wakeline-router"
+        );
+        assert!(!shipped.contains("tcp/"), "the router listens on TLS only");
+        let parsed = zenoh::Config::from_json5(&made).expect("zenoh parses it");
+        drop(parsed);
+    }
+
+    #[test]
+    fn every_identity_has_a_policy_and_robots_are_confined_to_their_keys() {
+        let ids = spec().identities();
+        let users: Vec<&str> = ids.iter().map(|i| i.user.as_str()).collect();
+        assert_eq!(
+            users,
+            [
+                "robot-r1",
+                "estimator-r1",
+                "robot-r2",
+                "estimator-r2",
+                "estimator",
+                "trainer",
+                "storage",
+                "controller",
+                "monitor"
+            ]
+        );
+        let acl = access_control(&ids);
+        assert_eq!(acl["default_permission"], "deny");
+        assert_eq!(acl["policies"].as_array().map(Vec::len), Some(ids.len()));
+        let r1 = role_rules(&ids[0]);
+        let puts: Vec<String> = r1
+            .iter()
+            .filter(|r| {
+                r["permission"] == "allow"
+                    && r["messages"]
+                        .as_array()
+                        .is_some_and(|m| m.contains(&json!("put")))
+                    && r["flows"]
+                        .as_array()
+                        .is_some_and(|f| f.contains(&json!("ingress")))
+            })
+            .flat_map(|r| r["key_exprs"].as_array().cloned().unwrap_or_default())
+            .filter_map(|k| k.as_str().map(str::to_owned))
+            .collect();
+        assert_eq!(puts, ["wakeline/r1/**"]);
+        assert!(r1.iter().any(
+            |r| r["permission"] == "deny" && r["key_exprs"] == json!(["wakeline/r1/estimate"])
+        ));
+        // Nobody but the trainer puts models.
+        for who in &ids {
+            let can = role_rules(who).iter().any(|r| {
+                r["permission"] == "allow"
+                    && r["flows"]
+                        .as_array()
+                        .is_some_and(|f| f.contains(&json!("ingress")))
+                    && r["messages"]
+                        .as_array()
+                        .is_some_and(|m| m.contains(&json!("put")))
+                    && r["key_exprs"].as_array().is_some_and(|k| {
+                        k.iter().any(|k| {
+                            let k = k.as_str().unwrap_or("");
+                            k.starts_with("wakeline/models") || k == "wakeline/**"
+                        })
+                    })
+            });
+            assert_eq!(can, who.role == Role::Trainer, "{}", who.user);
+        }
+    }
+}
