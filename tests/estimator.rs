@@ -371,6 +371,8 @@ fn the_live_engine_sees_the_inputs_the_trainer_trained_on() {
         ModelConfig::reference(3, sl, 5, 2),
         InputStage::recommended(),
     );
+    // Seeded: the per-pass stage's in-range turnaround detector reads the untrained net's x̂.
+    dev.seed(31);
     let net = WakeNet::new(&meta.model, &dev);
     let norm = Norm {
         mean: vec![0.0; 3],
@@ -446,9 +448,13 @@ fn the_live_engine_sees_the_inputs_the_trainer_trained_on() {
         }
     }
     assert_eq!(compared, ends.len(), "one live estimate per offline window");
-    // One round trip: the wake comes and goes twice (an untrained net's x̂ does not matter for
-    // the segmentation, which follows the input stage's wake detector).
-    assert_eq!(passes, 2, "passes seen live");
-    assert_eq!(engine.counters.passes, 2, "and counted on the status");
+    // One round trip: the wake comes and goes twice, so at least two passes (the untrained
+    // net's x̂ may add an in-range turnaround), and the status counts what was published.
+    assert!(passes >= 2, "passes seen live: {passes}");
+    assert_eq!(
+        engine.counters.passes,
+        u64::from(passes),
+        "and counted on the status"
+    );
     assert_eq!(engine.counters.invalid_samples, 1, "the faulty reading");
 }

@@ -374,11 +374,57 @@ async fn the_lab_router_delivers_what_roles_allow_and_refuses_the_rest() {
         delivered.is_empty(),
         "forbidden flows delivered: {delivered:?}"
     );
+    // Storage answers the trainer and monitors, and nobody else.
+    let node_dir = temp("matrix-storage");
+    let mut scfg = wakeline_storage::service::StorageConfig::new(node_dir.clone());
+    scfg.node = "lab".into();
+    let stop = Arc::new(AtomicBool::new(false));
+    let storage_task = {
+        let (s, f) = (storage.clone(), stop.clone());
+        tokio::spawn(async move { wakeline_storage::service::run(scfg, &s, f).await })
+    };
+    let index = "wakeline/storage/lab/trials/index";
+    let replies = |s: zenoh::Session| async move {
+        let r = s
+            .get(index)
+            .timeout(Duration::from_secs(3))
+            .await
+            .expect("get");
+        let mut n = 0;
+        while let Ok(reply) = r.recv_async().await {
+            n += usize::from(reply.result().is_ok());
+        }
+        n
+    };
+    // The queryable is declared a moment after the service starts.
+    let t0 = Instant::now();
+    while replies(trainer.clone()).await == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "storage never answered the trainer"
+        );
+    }
+    let queries = [
+        ("trainer", &trainer, true),
+        ("monitor", &monitor_s, true),
+        ("robot r1", &robot1, false),
+        ("estimator r1", &est1, false),
+        ("controller", &controller, false),
+    ];
+    for (who, s, allowed) in &queries {
+        let n = replies((*s).clone()).await;
+        assert_eq!(n > 0, *allowed, "{who} asking storage's index: {n} replies");
+    }
+    stop.store(true, Ordering::SeqCst);
+    storage_task.await.expect("joins").expect("storage ran");
+    let _ = std::fs::remove_dir_all(&node_dir);
     eprintln!(
-        "lab matrix: {} refused connections, {} allowed flows delivered, {} forbidden flows refused",
+        "lab matrix: {} refused connections, {} allowed flows delivered, {} forbidden flows refused, storage queries answered for {} of {} identities (trainer, monitor)",
         refused.len(),
         allowed.len(),
-        forbidden.len()
+        forbidden.len(),
+        queries.iter().filter(|q| q.2).count(),
+        queries.len()
     );
     for s in [storage, robot1, est1, controller, trainer, monitor_s] {
         let _ = s.close().await;
