@@ -78,18 +78,26 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
         .await
         .expect("edge ran");
     }
-    let listed = wait_until(Duration::from_secs(10), || {
-        std::fs::read_dir(dir.join("tr"))
-            .map(|d| {
-                d.filter_map(Result::ok)
-                    .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
-                    .count()
-                    >= 2
-            })
-            .unwrap_or(false)
-    })
-    .await;
-    assert!(listed, "two trial files written");
+    // Storage's index (what the trainer is served) takes a finished file in a moment after it
+    // is renamed on disk: wait on the index, not the directory.
+    let t0 = std::time::Instant::now();
+    loop {
+        let entries = remote::list_trials(&trainer_s, "remote", Some("tr"))
+            .await
+            .unwrap_or_default();
+        let finished = entries
+            .iter()
+            .filter(|e| e.is_trial && e.status == wakeline_storage::index::FileStatus::Complete)
+            .count();
+        if finished >= 2 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "storage's index lists {finished} finished trials of 2"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 
     // The estimator runs the shipped model and follows wakeline/models/remote-test.
     let shipped = modelfile::shipped(&cpu()).expect("shipped");
@@ -129,7 +137,14 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
         let trials = remote::fetch_trials(&trainer_s, "remote", Some("tr"))
             .await
             .expect("trials from storage");
-        assert_eq!(trials.len(), 2);
+        let files: Vec<String> = std::fs::read_dir(dir.join("tr"))
+            .map(|d| {
+                d.filter_map(Result::ok)
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+            .unwrap_or_default();
+        assert_eq!(trials.len(), 2, "trials from storage; its files: {files:?}");
         let ds = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
         let mut cfg = ModelConfig::reference(3, 64, 5, 2);
         (cfg.conv, cfg.hidden, cfg.trunk) = (vec![8, 16], 16, 16);

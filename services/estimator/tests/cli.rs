@@ -87,3 +87,67 @@ fn inspect_describes_the_shipped_model_and_refuses_junk() {
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("not a wakeline model"), "{err}");
 }
+
+/// With `--trust`, a start-up model file must carry a trusted signature and an id that matches
+/// its content; `inspect` says who signed a file.
+#[test]
+fn a_trusting_estimator_refuses_unsigned_and_changed_model_files() {
+    use wakeline_model::modelfile;
+    use wakeline_trust::Signer;
+    let dir = std::env::temp_dir().join(format!("wakeline-trust-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let key = Signer::generate("trainer").expect("key");
+    let public = key.write(&dir.join("trainer.key")).expect("writes");
+    let other = Signer::generate("other").expect("key");
+    let other_pub = other.write(&dir.join("other.key")).expect("writes");
+    let base = modelfile::decode(modelfile::SHIPPED).expect("record");
+    let unsigned = dir.join("unsigned.wlm");
+    modelfile::write(&unsigned, &base).expect("write");
+    let mut rec = base.clone();
+    modelfile::sign(&mut rec, &key).expect("signs");
+    let signed = dir.join("signed.wlm");
+    modelfile::write(&signed, &rec).expect("write");
+    let mut changed = rec.clone();
+    changed.header.norm_mean[0] += 5000.0;
+    let tampered = dir.join("tampered.wlm");
+    modelfile::write(&tampered, &changed).expect("write");
+    let s = |p: &std::path::Path| p.to_str().expect("utf8").to_owned();
+    let run = |model: &std::path::Path, trust: &std::path::Path| {
+        estimator(&[
+            "run",
+            "--model",
+            &s(model),
+            "--trust",
+            &s(trust),
+            "--connect",
+            "tcp/127.0.0.1:9",
+        ])
+    };
+    let (code, err) = run(&unsigned, &public);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("refused: unsigned"), "{err}");
+    let (code, err) = run(&signed, &other_pub);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("not trusted"), "{err}");
+    let (code, err) = run(&tampered, &public);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("does not match its content"), "{err}");
+    // A secret key is not a trust file.
+    let (code, err) = run(&signed, &dir.join("trainer.key"));
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("--trust") && err.contains("secret"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_wakeline-estimator"))
+        .args(["inspect", "--model", &s(&signed)])
+        .output()
+        .expect("run inspect");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains(&format!(
+            "signed by key {}",
+            wakeline_trust::fingerprint(&key.public_key())
+        )),
+        "{text}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -586,11 +586,33 @@ async fn a_signed_model_reaches_an_estimator_under_its_own_role() {
     for seq in half..2 * half {
         stream.put(pressure(seq)).wait().expect("put");
     }
+    // The estimator makes one estimate per full window (its status counts them); the monitor
+    // receives them through the router. A zenoh publisher's first puts can precede its route to
+    // a subscriber, so the monitor's run must be contiguous from where it starts to the last
+    // window, across the swap, not necessarily from the first.
     let expected = 2 * half - (sl - 1);
-    wait_for("every window estimated", 60, || {
-        estimates.lock().expect("lock").len() as u64 >= expected
-    })
-    .await;
+    let last = 2 * half - 1;
+    let t0 = Instant::now();
+    loop {
+        let got_last = estimates
+            .lock()
+            .expect("lock")
+            .iter()
+            .any(|e| e.seq == last);
+        if counter("estimates") == Some(expected) && got_last {
+            break;
+        }
+        let n = estimates.lock().expect("lock").len();
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "{n} estimates received; status: received {:?}, estimates {:?} of {expected}, duplicates {:?}, gaps {:?}",
+            counter("received"),
+            counter("estimates"),
+            counter("duplicates"),
+            counter("gaps")
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     assert_eq!(
         counter("models_refused"),
         Some(unsigned + 2),
@@ -598,30 +620,33 @@ async fn a_signed_model_reaches_an_estimator_under_its_own_role() {
     );
     flag.store(true, Ordering::SeqCst);
     let report = task.await.expect("joins").expect("estimator ran");
+    assert_eq!(
+        report.counters.estimates, expected,
+        "one estimate per full window, none lost"
+    );
     let est_list = estimates.lock().expect("lock").clone();
     let new_id = good.header.model_id.clone();
     let after = est_list.iter().filter(|e| e.model_id == new_id).count() as u64;
-    assert_eq!(
-        est_list.len() as u64,
-        expected,
-        "one estimate per full window, none lost"
-    );
+    let seqs: Vec<u64> = est_list.iter().map(|e| e.seq).collect();
+    let first = seqs.first().copied().unwrap_or(last);
     assert!(
-        after >= half,
-        "the new model estimates after the swap ({after})"
+        first < half,
+        "the monitor's estimates begin before the swap (at {first})"
     );
-    let mut seqs: Vec<u64> = est_list.iter().map(|e| e.seq).collect();
-    seqs.dedup();
     assert_eq!(
         seqs,
-        (sl - 1..2 * half).collect::<Vec<_>>(),
-        "every window, in order"
+        (first..=last).collect::<Vec<_>>(),
+        "contiguous across the swap"
+    );
+    assert_eq!(
+        after, half,
+        "the signed model made every estimate after the swap"
     );
     eprintln!(
-        "estimator-r1 under the router: {} samples received ({} repeats of the first), {} estimates (of {expected} full windows: 0 dropped), {after} by the signed model; models loaded {}, refused {} (unsigned {unsigned}, wrong key 1, tampered 1)",
+        "estimator-r1 under the router: {} samples received ({} repeats of the first), {} estimates (of {expected} full windows: 0 dropped); the monitor received seq {first}..={last} contiguously, {after} by the signed model; models loaded {}, refused {} (unsigned {unsigned}, wrong key 1, tampered 1)",
         report.counters.received,
         report.counters.duplicates,
-        est_list.len(),
+        report.counters.estimates,
         report.counters.models_loaded,
         report.counters.models_refused
     );
