@@ -97,12 +97,27 @@ async fn sigkill_loses_nothing_reported_flushed_and_the_restart_serves_and_recor
         host_time_ns: 0,
         config,
     };
-    session
-        .put("wakeline/k1/trial", encode(&start))
+    // Storage's subscription reaches this session a moment after it connects: the Start is put
+    // once storage is known to hear it (otherwise the trial is never opened).
+    let trial_pub = session
+        .declare_publisher("wakeline/k1/trial")
         .encoding(wakeline_common::encoding::<TrialEvent>())
         .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .expect("put");
+        .await
+        .expect("publisher");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !trial_pub
+        .matching_status()
+        .await
+        .is_ok_and(|m| m.matching())
+    {
+        assert!(
+            Instant::now() < deadline,
+            "storage never subscribed to trial events"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    trial_pub.put(encode(&start)).wait().expect("put");
     // A sample, then a 2 ms sleep, for 3 s; then SIGKILL as soon as storage has said it flushed
     // something (no sleep: the kill lands while the last samples may still be unflushed).
     let t0 = Instant::now();
