@@ -147,8 +147,11 @@ pub fn content_digest(rec: &ModelRecord) -> [u8; 32] {
 
 /// The id a record's content gives it: `<name>-<12 hex digits of the digest>`.
 pub fn content_id(rec: &ModelRecord) -> String {
-    let d = content_digest(rec);
-    format!("{}-{}", rec.header.name, hex_prefix(&d))
+    id_of(&rec.header.name, &content_digest(rec))
+}
+
+fn id_of(name: &str, digest: &[u8; 32]) -> String {
+    format!("{name}-{}", hex_prefix(digest))
 }
 
 fn hex_prefix(d: &[u8; 32]) -> String {
@@ -157,7 +160,12 @@ fn hex_prefix(d: &[u8; 32]) -> String {
 
 /// Refuses a record whose id is not its content's.
 pub fn verify_id(rec: &ModelRecord) -> Result<(), ModelFileError> {
-    let actual = content_id(rec);
+    check_id(rec, &content_digest(rec))
+}
+
+/// [`verify_id`] with the digest already at hand (it is what a signature covers too).
+fn check_id(rec: &ModelRecord, digest: &[u8; 32]) -> Result<(), ModelFileError> {
+    let actual = id_of(&rec.header.name, digest);
     if actual != rec.header.model_id {
         return Err(ModelFileError::Id {
             claimed: rec.header.model_id.clone(),
@@ -170,8 +178,8 @@ pub fn verify_id(rec: &ModelRecord) -> Result<(), ModelFileError> {
 /// Signs a record with the trainer's key (its id is checked first: only what it claims to be
 /// is signed).
 pub fn sign(rec: &mut ModelRecord, signer: &Signer) -> Result<(), ModelFileError> {
-    verify_id(rec)?;
     let d = content_digest(rec);
+    check_id(rec, &d)?;
     rec.signer_key = signer.public_key().to_vec();
     rec.signature = signer.sign(MODEL_DOMAIN, &d).to_vec();
     Ok(())
@@ -182,8 +190,8 @@ pub fn check_signature<'t>(
     rec: &ModelRecord,
     trust: &'t TrustSet,
 ) -> Result<&'t str, ModelFileError> {
-    verify_id(rec)?;
     let d = content_digest(rec);
+    check_id(rec, &d)?;
     trust
         .verify(MODEL_DOMAIN, &d, &rec.signer_key, &rec.signature)
         .map_err(|why| ModelFileError::Untrusted {

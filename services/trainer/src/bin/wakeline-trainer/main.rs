@@ -335,8 +335,12 @@ fn main() {
                 let signer = paper::read_signer(sign.as_deref())?;
                 let mut rec = modelfile::record_at(Some(&model))
                     .with_context(|| format!("model {}", model.display()))?;
-                modelfile::verify_id(&rec).with_context(|| format!("model {}", model.display()))?;
-                paper::seal(&mut rec, signer.as_ref())?;
+                // Signing checks the id first; an unsigned record is checked here.
+                match &signer {
+                    Some(_) => paper::seal(&mut rec, signer.as_ref())?,
+                    None => modelfile::verify_id(&rec)
+                        .with_context(|| format!("model {}", model.display()))?,
+                }
                 let session = zenoh.open_connected().await?;
                 wakeline_trainer::remote::publish_model(&session, &rec).await?;
                 println!(
