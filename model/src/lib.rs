@@ -6,6 +6,7 @@
 //! on the schema and burn only.
 
 pub mod baselines;
+pub mod fused;
 pub mod fusion;
 pub mod labels;
 pub mod metrics;

@@ -17,6 +17,7 @@ use burn::tensor::activation::{log_softmax, relu, sigmoid, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::fused::Engine;
 use crate::labels::Label;
 
 /// Architecture. `ModelConfig::reference` is DESIGN.md's reference size (≈ 82k parameters).
@@ -89,8 +90,8 @@ impl ModelConfig {
 
 #[derive(Module, Debug)]
 pub struct ConvBlock {
-    conv: Conv1d,
-    bn: BatchNorm,
+    pub(crate) conv: Conv1d,
+    pub(crate) bn: BatchNorm,
 }
 
 impl ConvBlock {
@@ -124,10 +125,10 @@ impl ConvBlock {
 #[derive(Module, Debug)]
 pub struct BiLstm {
     /// Input weights `[2, d_in, 4·hidden]` and gate biases `[2, 1, 4·hidden]` (forward, backward).
-    input: Param<Tensor<3>>,
-    bias: Param<Tensor<3>>,
+    pub(crate) input: Param<Tensor<3>>,
+    pub(crate) bias: Param<Tensor<3>>,
     /// Recurrent weights `[2, hidden, 4·hidden]`.
-    recurrent: Param<Tensor<3>>,
+    pub(crate) recurrent: Param<Tensor<3>>,
     hidden: usize,
 }
 
@@ -211,13 +212,13 @@ pub struct Output {
 
 #[derive(Module, Debug)]
 pub struct WakeNet {
-    blocks: Vec<ConvBlock>,
-    lstm: BiLstm,
-    dropout: Dropout,
-    trunk: Linear,
-    head_x: Linear,
-    head_speed: Linear,
-    head_dir: Linear,
+    pub(crate) blocks: Vec<ConvBlock>,
+    pub(crate) lstm: BiLstm,
+    pub(crate) dropout: Dropout,
+    pub(crate) trunk: Linear,
+    pub(crate) head_x: Linear,
+    pub(crate) head_speed: Linear,
+    pub(crate) head_dir: Linear,
 }
 
 /// A network with the three heads: the paper's CNN-BiLSTM (`WakeNet`) and the baselines
@@ -226,6 +227,15 @@ pub trait Net: Module + std::fmt::Debug + Sized {
     fn build(cfg: &ModelConfig, device: &Device) -> Self;
     /// `x`: normalised pressure `[b, channels, sl]`.
     fn forward(&self, x: Tensor<3>) -> Output;
+    /// The hand-written engine holding this network's weights, where there is one
+    /// ([`WakeNet`]; the baselines run on burn alone).
+    fn engine(&self, _cfg: &ModelConfig) -> Option<Engine> {
+        None
+    }
+    /// This network with an engine's weights (inference mode), where there is an engine.
+    fn from_engine(_engine: &Engine, _device: &Device) -> Option<Self> {
+        None
+    }
 }
 
 impl Net for WakeNet {
@@ -234,6 +244,12 @@ impl Net for WakeNet {
     }
     fn forward(&self, x: Tensor<3>) -> Output {
         WakeNet::forward(self, x)
+    }
+    fn engine(&self, cfg: &ModelConfig) -> Option<Engine> {
+        Some(Engine::from_net(self, cfg))
+    }
+    fn from_engine(engine: &Engine, device: &Device) -> Option<Self> {
+        Some(engine.to_net(device))
     }
 }
 
@@ -375,8 +391,26 @@ impl Prediction {
     }
 }
 
-/// Runs the network on `[b, channels, sl]` inputs (row-major) and decodes probabilities.
+/// Runs the network on `[b, channels, sl]` inputs (row-major) and decodes probabilities: on the
+/// CPU with the fused engine where the network has one (see [`crate::fused`]), otherwise with
+/// burn on `device`. A caller that predicts often keeps the engine (as
+/// [`crate::modelfile::LoadedModel`] does) instead of converting the weights on every call.
 pub fn predict<N: Net>(
+    model: &N,
+    inputs: &[f32],
+    cfg: &ModelConfig,
+    device: &Device,
+) -> Vec<Prediction> {
+    if *device == Device::flex() {
+        if let Some(engine) = model.engine(cfg) {
+            return engine.predict(inputs);
+        }
+    }
+    predict_burn(model, inputs, cfg, device)
+}
+
+/// [`predict`] through burn's tensor ops on `device`, whatever the network.
+pub fn predict_burn<N: Net>(
     model: &N,
     inputs: &[f32],
     cfg: &ModelConfig,

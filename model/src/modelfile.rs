@@ -11,8 +11,9 @@ use serde::{Deserialize, Serialize};
 use wakeline_schema::{codec, AnyModelRecord, LabelSpec, ModelHeader, ModelRecord, ModelRecordV1};
 use wakeline_trust::{Refusal, Signer, TrustSet, MODEL_DOMAIN};
 
+use crate::fused::Engine;
 use crate::metrics::Metrics;
-use crate::model::{ModelConfig, WakeNet};
+use crate::model::{ModelConfig, Prediction, WakeNet};
 use crate::norm::Norm;
 use crate::pass::PassConfig;
 use crate::rebase::InputStage;
@@ -77,12 +78,24 @@ impl ModelMeta {
 #[derive(Debug)]
 pub struct LoadedModel {
     pub net: WakeNet,
+    /// The same weights in the fused engine (what runs on the CPU).
+    pub engine: Engine,
     pub header: ModelHeader,
     pub meta: ModelMeta,
     pub norm: Norm,
 }
 
 impl LoadedModel {
+    /// Predictions for `[b, channels, sl]` normalised inputs: the fused engine on the CPU,
+    /// burn on any other device.
+    pub fn predict(&self, inputs: &[f32], device: &Device) -> Vec<Prediction> {
+        if *device == Device::flex() {
+            self.engine.predict(inputs)
+        } else {
+            crate::model::predict_burn(&self.net, inputs, self.cfg(), device)
+        }
+    }
+
     pub fn cfg(&self) -> &ModelConfig {
         &self.meta.model
     }
@@ -335,8 +348,10 @@ pub fn load(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileE
         mean: rec.header.norm_mean.clone(),
         std: rec.header.norm_std.clone(),
     };
+    let engine = Engine::from_net(&net, m);
     Ok(LoadedModel {
         net,
+        engine,
         header: rec.header,
         meta,
         norm,

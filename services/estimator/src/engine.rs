@@ -9,7 +9,6 @@ use burn::tensor::Device;
 use wakeline_schema::{codec, keys, DecodeError, Estimate, PressureSample, RobotId};
 
 use wakeline_model::fusion::{single_state, Fuser, FusionConfig};
-use wakeline_model::model::predict;
 use wakeline_model::modelfile::{LoadedModel, ModelFileError};
 use wakeline_model::norm::window_into;
 use wakeline_model::pass::PassEstimator;
@@ -246,12 +245,7 @@ impl Engine {
             return Vec::new();
         }
         self.counters.batches += 1;
-        let preds = predict(
-            &self.model.net,
-            &self.inputs,
-            self.model.cfg(),
-            &self.device,
-        );
+        let preds = self.model.predict(&self.inputs, &self.device);
         let clip = self.model.header.labels.x_clip_mm;
         let mut out = Vec::with_capacity(ready.len());
         for (r, p) in ready.iter().zip(&preds) {

@@ -1,7 +1,7 @@
 //! A small, fully specified PRNG (xoshiro256++ seeded by SplitMix64) and normal deviates, so
 //! that the same seed gives the same bytes on every platform and every dependency version.
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Rng {
     s: [u64; 4],
     spare: Option<f64>,

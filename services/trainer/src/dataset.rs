@@ -273,7 +273,9 @@ fn slope(t: &[f64], x: &[f32]) -> Option<f64> {
 }
 
 /// A window: the series and the index of its last sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
 pub struct WindowRef {
     pub series: u32,
     pub end: u32,

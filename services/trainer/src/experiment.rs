@@ -6,7 +6,7 @@ use wakeline_testbed::TestbedParams;
 
 use crate::dataset::{paper_labels, Dataset, InputStage, SplitKind};
 use crate::eval::{evaluate_fused, Evaluation};
-use crate::train::{train, EpochLog, TrainConfig, TrainError, Trained};
+use crate::train::{train_resumable, Checkpointing, EpochLog, TrainConfig, TrainError, Trained};
 use crate::trial::{grid_params, Trial, TrialError};
 use wakeline_model::fusion::FusionConfig;
 use wakeline_model::metrics::Metrics;
@@ -135,9 +135,10 @@ pub fn train_and_score<N: Net>(
     model_cfg: &ModelConfig,
     tc: &TrainConfig,
     fusion: &FusionConfig,
+    ckpt: Option<&Checkpointing>,
     progress: &mut dyn FnMut(&EpochLog),
 ) -> Result<(Trained<N>, RunResult), RunError> {
-    let trained = train::<N>(ds, model_cfg, tc, progress)?;
+    let trained = train_resumable::<N>(ds, model_cfg, tc, ckpt, progress)?;
     let test = evaluate_fused(
         &trained.model,
         ds,

@@ -2,12 +2,14 @@
 //! validation fitness g. A plain loop (burn 0.22's `Learner` is heavier than many short
 //! trainings need). Deterministic under a seed for a given thread count.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 pub use wakeline_model::cpu;
+use wakeline_model::fused::{Adam, DropoutRng, Engine};
 use wakeline_model::metrics::{Metrics, Scored};
 pub use wakeline_model::model::targets;
 use wakeline_model::model::{losses, predict, to_vec, ModelConfig, Net, Prediction, WakeNet};
@@ -30,6 +32,8 @@ pub enum TrainError {
     EmptySplit(&'static str),
     #[error("training diverged (loss {0}) at epoch {1}")]
     Diverged(f32, usize),
+    #[error("checkpoint {0}: {1}")]
+    Checkpoint(String, String),
 }
 
 /// What one epoch did.
@@ -127,6 +131,103 @@ pub fn train<N: Net>(
     tc: &TrainConfig,
     progress: &mut dyn FnMut(&EpochLog),
 ) -> Result<Trained<N>, TrainError> {
+    train_resumable(ds, model_cfg, tc, None, progress)
+}
+
+/// Where a training keeps its checkpoint, and whether it continues from it.
+#[derive(Debug, Clone)]
+pub struct Checkpointing {
+    /// Written (atomically) at the end of every epoch.
+    pub path: PathBuf,
+    /// Continue from the checkpoint at `path` if there is one (a fresh start if not). Without
+    /// it an existing checkpoint is refused rather than overwritten.
+    pub resume: bool,
+    /// Stop after this many epochs in this call (the checkpoint says where to go on).
+    pub stop_after: Option<usize>,
+}
+
+const CHECKPOINT_FORMAT: u32 = 1;
+
+/// Everything a fused training needs to go on exactly where it stopped.
+#[derive(Debug, Serialize, Deserialize)]
+struct Checkpoint {
+    format: u32,
+    /// The training it belongs to: configurations (as JSON) and the split.
+    model_cfg: String,
+    train_cfg: String,
+    split: [u64; 3],
+    epochs_done: usize,
+    finished: bool,
+    order: Vec<WindowRef>,
+    rng: Rng,
+    engine: Engine,
+    adam: Adam,
+    dropout: DropoutRng,
+    best: Option<(f64, usize, Engine, Metrics)>,
+    history: Vec<EpochLog>,
+    elapsed_s: f64,
+}
+
+/// A fingerprint of a list of windows (FNV-1a over series and end).
+fn windows_digest(ws: &[WindowRef]) -> u64 {
+    ws.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, w| {
+        let h = (h ^ u64::from(w.series)).wrapping_mul(0x0000_0100_0000_01b3);
+        (h ^ u64::from(w.end)).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
+impl Checkpoint {
+    fn read(path: &Path) -> Result<Option<Self>, TrainError> {
+        let bytes = match std::fs::read(path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => {
+                return Err(TrainError::Checkpoint(
+                    path.display().to_string(),
+                    e.to_string(),
+                ))
+            }
+        };
+        let bad = |why: String| TrainError::Checkpoint(path.display().to_string(), why);
+        let c: Self = bincode::deserialize(&bytes).map_err(|e| bad(format!("unreadable: {e}")))?;
+        if c.format != CHECKPOINT_FORMAT {
+            return Err(bad(format!(
+                "format {} (this trainer writes {CHECKPOINT_FORMAT})",
+                c.format
+            )));
+        }
+        c.engine.check().map_err(|e| bad(format!("weights: {e}")))?;
+        if let Some((g, _, e, _)) = &c.best {
+            e.check().map_err(|e| bad(format!("best weights: {e}")))?;
+            if !g.is_finite() {
+                return Err(bad("best fitness is not finite".into()));
+            }
+        }
+        if !c.adam.fits(c.engine.num_params()) {
+            return Err(bad("the optimiser state does not fit the weights".into()));
+        }
+        Ok(Some(c))
+    }
+
+    fn write(&self, path: &Path) -> Result<(), TrainError> {
+        let bad = |e: String| TrainError::Checkpoint(path.display().to_string(), e);
+        let bytes = bincode::serialize(self).map_err(|e| bad(e.to_string()))?;
+        let tmp = path.with_extension("partial");
+        std::fs::write(&tmp, bytes).map_err(|e| bad(e.to_string()))?;
+        std::fs::rename(&tmp, path).map_err(|e| bad(e.to_string()))
+    }
+}
+
+/// [`train`], keeping a checkpoint each epoch and continuing from one (`ckpt`). A resumed
+/// training gives the same model, bit for bit, as one that never stopped. Only networks with
+/// a fused engine can be checkpointed.
+pub fn train_resumable<N: Net>(
+    ds: &Dataset,
+    model_cfg: &ModelConfig,
+    tc: &TrainConfig,
+    ckpt: Option<&Checkpointing>,
+    progress: &mut dyn FnMut(&EpochLog),
+) -> Result<Trained<N>, TrainError> {
     model_cfg.check().map_err(TrainError::Config)?;
     if model_cfg.sl != ds.sl || model_cfg.channels != ds.channels {
         return Err(TrainError::Config(format!(
@@ -147,14 +248,96 @@ pub fn train<N: Net>(
     dev.seed(tc.seed);
     let mut model = N::build(model_cfg, &dev);
     let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
+    // The fused engine trains the networks that have one (the same arithmetic, see
+    // `wakeline_model::fused`), from burn's seeded initial weights; burn trains the others.
+    let mut fused = model.engine(model_cfg).map(|e| {
+        let adam = e.adam(tc.adam_epsilon);
+        (e, adam, DropoutRng::new(tc.seed))
+    });
     let mut rng = Rng::fork(tc.seed, 0x7a11);
     let (ns, nd) = (model_cfg.speed_classes, model_cfg.direction_classes);
     let mut order = split.train.clone();
     let mut inputs = Vec::new();
     let mut best: Option<(f64, usize, N, Metrics)> = None;
+    let mut best_engine: Option<Engine> = None;
     let mut history = Vec::new();
     let (c, sl) = (ds.channels, ds.sl);
-    for epoch in 1..=tc.max_epochs {
+    let identity = (
+        serde_json::to_string(model_cfg).map_err(|e| TrainError::Config(e.to_string()))?,
+        serde_json::to_string(tc).map_err(|e| TrainError::Config(e.to_string()))?,
+        [
+            windows_digest(&split.train),
+            windows_digest(&split.val),
+            windows_digest(&split.test),
+        ],
+    );
+    let mut first_epoch = 1;
+    let mut finished = false;
+    let mut elapsed_before = 0.0;
+    if let Some(ck) = ckpt {
+        if fused.is_none() {
+            return Err(TrainError::Config(
+                "only networks with a fused engine (the CNN-BiLSTM) can be checkpointed".into(),
+            ));
+        }
+        match Checkpoint::read(&ck.path)? {
+            Some(_) if !ck.resume => {
+                return Err(TrainError::Checkpoint(
+                    ck.path.display().to_string(),
+                    "it exists: continue it with --resume, or remove it".into(),
+                ))
+            }
+            Some(saved) => {
+                let other = |what: &str| {
+                    TrainError::Checkpoint(
+                        ck.path.display().to_string(),
+                        format!("it is of another training (its {what} differs)"),
+                    )
+                };
+                if saved.model_cfg != identity.0 {
+                    return Err(other("model configuration"));
+                }
+                if saved.train_cfg != identity.1 {
+                    return Err(other("training configuration"));
+                }
+                if saved.split != identity.2 || saved.order.len() != split.train.len() {
+                    return Err(other("data split"));
+                }
+                let mut sorted = saved.order.clone();
+                sorted.sort_unstable();
+                let mut want = split.train.clone();
+                want.sort_unstable();
+                if sorted != want {
+                    return Err(other("training windows"));
+                }
+                if let Some((g, at, e, m)) = &saved.best {
+                    let net = N::from_engine(e, &cpu())
+                        .ok_or(TrainError::Config("the network lost its engine".into()))?;
+                    best = Some((*g, *at, net, m.clone()));
+                    best_engine = Some(e.clone());
+                }
+                fused = Some((saved.engine, saved.adam, saved.dropout));
+                order = saved.order;
+                rng = saved.rng;
+                history = saved.history;
+                first_epoch = saved.epochs_done + 1;
+                finished = saved.finished;
+                elapsed_before = saved.elapsed_s;
+                tracing::info!(
+                    "resuming {} after epoch {}",
+                    ck.path.display(),
+                    saved.epochs_done
+                );
+            }
+            None => {}
+        }
+    }
+    let mut ran = 0usize;
+    for epoch in first_epoch..=tc.max_epochs {
+        if finished || ckpt.and_then(|c| c.stop_after).is_some_and(|n| ran >= n) {
+            break;
+        }
+        ran += 1;
         let t0 = Instant::now();
         shuffle(&mut order, &mut rng);
         let take = tc
@@ -169,22 +352,30 @@ pub fn train<N: Net>(
             }
             ds.inputs(chunk, &norm, &mut inputs);
             let labels: Vec<Label> = chunk.iter().map(|w| ds.label(*w)).collect();
-            let x: Tensor<3> = Tensor::from_data(
-                TensorData::new(std::mem::take(&mut inputs), [chunk.len(), c, sl]),
-                &dev,
-            );
-            let targets = targets(&labels, ns, nd, &dev);
-            let out = model.forward(x);
-            let l = losses(&out, &targets, tc.lambda);
-            let parts = to_vec(Tensor::cat(
-                vec![
-                    l.total.clone().detach(),
-                    l.mse.detach(),
-                    l.ce_speed.detach(),
-                    l.ce_dir.detach(),
-                ],
-                0,
-            ));
+            let parts = if let Some((engine, adam, drop)) = fused.as_mut() {
+                let l = engine.train_step(&inputs, &labels, tc.lambda, tc.lr, adam, drop);
+                [l.total, l.mse, l.ce_speed, l.ce_dir]
+            } else {
+                let x: Tensor<3> = Tensor::from_data(
+                    TensorData::new(std::mem::take(&mut inputs), [chunk.len(), c, sl]),
+                    &dev,
+                );
+                let targets = targets(&labels, ns, nd, &dev);
+                let out = model.forward(x);
+                let l = losses(&out, &targets, tc.lambda);
+                let parts = to_vec(Tensor::cat(
+                    vec![
+                        l.total.clone().detach(),
+                        l.mse.detach(),
+                        l.ce_speed.detach(),
+                        l.ce_dir.detach(),
+                    ],
+                    0,
+                ));
+                let grads = GradientsParams::from_grads(l.total.backward(), &model);
+                model = optim.step(tc.lr, model, grads);
+                [parts[0], parts[1], parts[2], parts[3]]
+            };
             if !parts[0].is_finite() {
                 return Err(TrainError::Diverged(parts[0], epoch));
             }
@@ -193,15 +384,18 @@ pub fn train<N: Net>(
             sum_s += f64::from(parts[2]);
             sum_d += f64::from(parts[3]);
             batches += 1;
-            let grads = GradientsParams::from_grads(l.total.backward(), &model);
-            model = optim.step(tc.lr, model, grads);
         }
         let train_s = t0.elapsed().as_secs_f64();
-        let valid = model.valid();
+        let valid = match &fused {
+            Some((engine, _, _)) => N::from_engine(engine, &cpu())
+                .ok_or(TrainError::Config("the network lost its engine".into()))?,
+            None => model.valid(),
+        };
         let (_, val) = evaluate(&valid, ds, &norm, &split.val, model_cfg);
         let better = best.as_ref().is_none_or(|b| val.fitness < b.0);
         if better {
             best = Some((val.fitness, epoch, valid, val.clone()));
+            best_engine = fused.as_ref().map(|f| f.0.clone());
         }
         let (best_g, best_epoch) = best.as_ref().map_or((f64::NAN, 0), |b| (b.0, b.1));
         let epoch_s = t0.elapsed().as_secs_f64();
@@ -222,8 +416,28 @@ pub fn train<N: Net>(
         };
         progress(&log);
         history.push(log);
-        if epoch - best_epoch >= tc.patience {
-            break;
+        finished = epoch - best_epoch >= tc.patience;
+        if let (Some(ck), Some((engine, adam, dropout))) = (ckpt, fused.as_ref()) {
+            Checkpoint {
+                format: CHECKPOINT_FORMAT,
+                model_cfg: identity.0.clone(),
+                train_cfg: identity.1.clone(),
+                split: identity.2,
+                epochs_done: epoch,
+                finished,
+                order: order.clone(),
+                rng: rng.clone(),
+                engine: engine.clone(),
+                adam: adam.clone(),
+                dropout: dropout.clone(),
+                best: best
+                    .as_ref()
+                    .zip(best_engine.as_ref())
+                    .map(|(b, e)| (b.0, b.1, e.clone(), b.3.clone())),
+                history: history.clone(),
+                elapsed_s: elapsed_before + t_start.elapsed().as_secs_f64(),
+            }
+            .write(&ck.path)?;
         }
     }
     let (_, best_epoch, model, val) = best.ok_or(TrainError::EmptySplit("training"))?;
@@ -236,7 +450,7 @@ pub fn train<N: Net>(
         history,
         best_epoch,
         val,
-        train_s: t_start.elapsed().as_secs_f64(),
+        train_s: elapsed_before + t_start.elapsed().as_secs_f64(),
         input: ds.input.clone(),
         pass: PassConfig::default(),
     })
@@ -368,5 +582,98 @@ mod tests {
         )
         .expect("trains");
         assert_eq!(again.history[0].loss, t.history[0].loss);
+    }
+
+    #[test]
+    fn an_interrupted_training_resumes_to_the_same_model() {
+        let ds = tiny_dataset();
+        let tc = TrainConfig {
+            lr: 3e-3,
+            max_epochs: 4,
+            patience: 10,
+            stride: 4,
+            eval_stride: 4,
+            max_windows_per_epoch: Some(600),
+            ..TrainConfig::default()
+        };
+        let path =
+            std::env::temp_dir().join(format!("wakeline-resume-{}.ckpt", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let ck = |resume, stop_after| Checkpointing {
+            path: path.clone(),
+            resume,
+            stop_after,
+        };
+        let straight: Trained = train(&ds, &small_model(), &tc, &mut |_| {}).expect("trains");
+        let first: Trained = train_resumable(
+            &ds,
+            &small_model(),
+            &tc,
+            Some(&ck(false, Some(2))),
+            &mut |_| {},
+        )
+        .expect("first two epochs");
+        assert_eq!(first.history.len(), 2);
+        // An existing checkpoint is never overwritten by a fresh start.
+        let err = train_resumable::<WakeNet>(
+            &ds,
+            &small_model(),
+            &tc,
+            Some(&ck(false, None)),
+            &mut |_| {},
+        )
+        .expect_err("refused");
+        assert!(err.to_string().contains("--resume"), "{err}");
+        // Nor continued by another training.
+        let other = TrainConfig {
+            lr: 1e-3,
+            ..tc.clone()
+        };
+        let err = train_resumable::<WakeNet>(
+            &ds,
+            &small_model(),
+            &other,
+            Some(&ck(true, None)),
+            &mut |_| {},
+        )
+        .expect_err("refused");
+        assert!(err.to_string().contains("training configuration"), "{err}");
+        let mut epochs = Vec::new();
+        let resumed: Trained =
+            train_resumable(&ds, &small_model(), &tc, Some(&ck(true, None)), &mut |l| {
+                epochs.push(l.epoch)
+            })
+            .expect("resumes");
+        assert_eq!(epochs, [3, 4], "it went on after epoch 2");
+        assert_eq!(resumed.history.len(), 4);
+        for (a, b) in resumed.history.iter().zip(&straight.history) {
+            assert_eq!(
+                (a.loss, a.val.fitness),
+                (b.loss, b.val.fitness),
+                "epoch {}",
+                a.epoch
+            );
+        }
+        assert_eq!(resumed.best_epoch, straight.best_epoch);
+        let cfg = small_model();
+        assert_eq!(
+            Engine::from_net(&resumed.model, &cfg),
+            Engine::from_net(&straight.model, &cfg),
+            "the same weights, bit for bit"
+        );
+        // A damaged checkpoint is refused with its reason.
+        let mut bytes = std::fs::read(&path).expect("written");
+        bytes.truncate(bytes.len() / 2);
+        std::fs::write(&path, &bytes).expect("writes");
+        let err = train_resumable::<WakeNet>(
+            &ds,
+            &small_model(),
+            &tc,
+            Some(&ck(true, None)),
+            &mut |_| {},
+        )
+        .expect_err("refused");
+        assert!(err.to_string().contains("unreadable"), "{err}");
+        let _ = std::fs::remove_file(&path);
     }
 }

@@ -129,6 +129,8 @@ enum Cmd {
         /// Sign the model with this secret key.
         #[arg(long, requires = "out")]
         sign: Option<PathBuf>,
+        #[command(flatten)]
+        checkpoint: paper::CheckpointArgs,
     },
     /// Make a signing key: the secret at OUT (mode 0600, never overwritten; keep it out of git)
     /// and the public key at OUT.pub, for estimators' `--trust`.
@@ -240,6 +242,7 @@ fn main() {
                 name,
                 out,
                 sign,
+                checkpoint,
             } => {
                 let signer = paper::read_signer(sign.as_deref())?;
                 let lf = wakeline_trainer::csvimport::LabelFile::read(&labels)?;
@@ -255,9 +258,13 @@ fn main() {
                     seed,
                     ..TrainConfig::default()
                 };
-                let t = train::<wakeline_model::model::WakeNet>(&ds, &cfg, &tc, &mut |l| {
-                    tracing::info!("{}", l.line())
-                })?;
+                let t = wakeline_trainer::train::train_resumable::<wakeline_model::model::WakeNet>(
+                    &ds,
+                    &cfg,
+                    &tc,
+                    checkpoint.get().as_ref(),
+                    &mut |l| tracing::info!("{}", l.line()),
+                )?;
                 let (_, m) =
                     wakeline_trainer::train::evaluate(&t.model, &ds, &t.norm, &t.split.test, &cfg);
                 let sweeps = |ws: &[wakeline_trainer::dataset::WindowRef]| {

@@ -169,7 +169,35 @@ pub struct TrainCmd {
     #[arg(long)]
     sign: Option<PathBuf>,
     #[command(flatten)]
+    checkpoint: CheckpointArgs,
+    #[command(flatten)]
     zenoh: wakeline_common::ZenohArgs,
+}
+
+/// A training's checkpoint: `--checkpoint FILE` writes one at the end of every epoch,
+/// `--resume` continues from it (an interrupted training goes on where it stopped and ends
+/// with the same model as one that never stopped).
+#[derive(clap::Args, Debug, Clone)]
+pub struct CheckpointArgs {
+    /// Write the training's state here at the end of every epoch (refused if the file exists,
+    /// unless --resume).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Continue from --checkpoint if it exists (it must be of the same data and settings).
+    #[arg(long, requires = "checkpoint")]
+    resume: bool,
+}
+
+impl CheckpointArgs {
+    pub fn get(&self) -> Option<wakeline_trainer::train::Checkpointing> {
+        self.checkpoint
+            .clone()
+            .map(|path| wakeline_trainer::train::Checkpointing {
+                path,
+                resume: self.resume,
+                stop_after: None,
+            })
+    }
 }
 
 /// The key of `--sign`, read before any work so a wrong path fails at once.
@@ -290,6 +318,7 @@ impl TrainCmd {
             &model_cfg,
             tc,
             &FusionConfig::default(),
+            self.checkpoint.get().as_ref(),
             &mut |l| tracing::info!("{}", l.line()),
         )?;
         if tc.split == SplitKind::Trial {
@@ -751,10 +780,15 @@ fn table1(
                 let cfg = ModelConfig::reference(d.channels, 64, 5, 2);
                 let label = format!("y={y}");
                 tracing::info!(case = y, ?split, seed, "training");
-                let (trained, mut r) =
-                    train_and_score(&label, d, &cfg, &tc, &FusionConfig::default(), &mut |l| {
-                        tracing::info!("{}", l.line())
-                    })?;
+                let (trained, mut r) = train_and_score(
+                    &label,
+                    d,
+                    &cfg,
+                    &tc,
+                    &FusionConfig::default(),
+                    None,
+                    &mut |l| tracing::info!("{}", l.line()),
+                )?;
                 r.fresh = Some(score_fresh(&trained, fd, &FusionConfig::default()));
                 let mut grid = Grid::paper(y, data_seed);
                 grid.repetitions = repetitions;
