@@ -6,6 +6,7 @@
 //!
 //!     tools/bench-vs-torch                  # installs torch into its own venv, then runs this
 //!     cargo bench -p wakeline-model --bench model_speed -- [--torch PYTHON] [--rounds 3]
+//!         [--engine burn|fused]...   # only these (e.g. under `perf record`)
 //!
 //! The statistics are torch_ref.py's, for every engine: training windows/s at batch 64 is the
 //! mean over 200 timed steps (forward, loss, backward, Adam; 20 untimed first), batch-1 latency
@@ -20,7 +21,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use wakeline_model::fused::{DropoutRng, Engine};
 use wakeline_model::labels::Label;
@@ -240,6 +241,7 @@ fn mmm(v: &[f64]) -> (f64, f64, f64) {
 fn main() {
     let mut torch: Option<PathBuf> = None;
     let mut rounds = 3usize;
+    let mut only: Vec<String> = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -254,10 +256,11 @@ fn main() {
                         std::process::exit(2)
                     })
             }
+            "--engine" => only.extend(args.next()),
             "--bench" => {}
             other => {
                 eprintln!(
-                    "unknown argument {other:?}; usage: model_speed [--torch PYTHON] [--rounds N]"
+                    "unknown argument {other:?}; usage: model_speed [--torch PYTHON] [--rounds N] [--engine burn|fused]..."
                 );
                 std::process::exit(2)
             }
@@ -273,6 +276,9 @@ fn main() {
         WakeNet::new(&cfg, &Device::flex()).num_params()
     );
     let mut all: Vec<(&str, Vec<Figures>)> = vec![("burn", vec![]), ("fused", vec![])];
+    if !only.is_empty() {
+        all.retain(|(name, _)| only.iter().any(|o| o == name));
+    }
     if torch.is_some() {
         all.insert(0, ("PyTorch", vec![]));
     }

@@ -246,10 +246,107 @@ struct Tape {
     x: Vec<f32>,
     speed: Vec<f32>,
     dir: Vec<f32>,
+    /// Working buffers kept only for their capacity: the channel-last input and each block's
+    /// pooled output, the final states `[b, 2h]`.
+    input: Vec<f32>,
+    pooled: Vec<Vec<f32>>,
+    z0: Vec<f32>,
 }
 
+/// One LSTM direction's backward buffers (kept for their capacity).
+#[derive(Debug, Default)]
+struct DirBack {
+    /// Gate gradients `[t·b, 4h]`, by time.
+    dg: Vec<f32>,
+    /// The input sequence's gradient `[t·b, d]`.
+    dseq: Vec<f32>,
+    /// `[dWi | db | dWr]`.
+    grads: Vec<f32>,
+}
+
+/// What a step allocates, kept between steps: allocating these afresh each time (megabytes at
+/// batch 256) cost a third of the time in page faults and zeroing.
+#[derive(Debug, Default)]
+struct Scratch {
+    tape: Tape,
+    g: Vec<f32>,
+    back: [DirBack; 2],
+    dy: Vec<f32>,
+    dcol: Vec<f32>,
+    da: Vec<f32>,
+    dnext: Vec<f32>,
+}
+
+/// The engine's scratch memory: a cache, not state, so it neither compares, clones nor saves.
+#[derive(Default)]
+struct Arena(std::sync::Mutex<Scratch>);
+
+impl Arena {
+    fn take(&self) -> Scratch {
+        std::mem::take(&mut *self.0.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+
+    fn keep(&self, s: Scratch) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = s;
+    }
+}
+
+impl Clone for Arena {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for Arena {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for Arena {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Arena")
+    }
+}
+
+/// `slot`'s vector (its capacity) holding `n` zeros.
+fn reuse<T: Copy + Default>(slot: &mut Vec<T>, n: usize) -> Vec<T> {
+    let mut v = std::mem::take(slot);
+    v.clear();
+    v.resize(n, T::default());
+    v
+}
+
+/// e^x to within 2 ulp for |x| < 87 (Cephes' `expf`: x = n·ln 2 + r, a degree-6 polynomial
+/// in r, 2ⁿ through the exponent bits), without branches or libm calls so that the loops over
+/// gates vectorise; libm's scalar `expm1f` behind `tanhf` was the largest cost of a step.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding and subtracting it rounds to an integer
+    let x = x.clamp(-87.0, 87.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = ((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1;
+    let e = p * r * r + r + 1.0;
+    // n ∈ [−126, 126] after the clamp, so the biased exponent is a normal one.
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp(-x))
+}
+
+/// tanh x = 2σ(2x) − 1 (absolute error ≈ 1e-7).
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    2.0 / (1.0 + exp(-2.0 * x)) - 1.0
 }
 
 /// Adds `bias[j]` to every row of `y` (`[rows, bias.len()]`).
@@ -283,6 +380,8 @@ pub struct Engine {
     /// Not saved: the rayon pool's size where it is loaded.
     #[serde(skip, default = "pool_threads")]
     threads: usize,
+    #[serde(skip)]
+    arena: Arena,
 }
 
 fn pool_threads() -> usize {
@@ -331,6 +430,7 @@ impl Engine {
             bn_eps,
             bn_momentum,
             threads: pool_threads(),
+            arena: Arena::default(),
         }
     }
 
@@ -463,27 +563,41 @@ impl Engine {
         b: usize,
         train: bool,
         dropout: Option<&mut DropoutRng>,
+        mut old: Tape,
     ) -> Tape {
         let cfg = &self.cfg;
         let (c0, l0, k) = (cfg.channels, cfg.sl, cfg.kernel);
         assert_eq!(input.len(), b * c0 * l0, "input size");
         let pad = k / 2;
+        let nb = cfg.conv.len();
         // [b, c, l] → channel-last [b, l, c].
-        let mut a = vec![0.0; b * l0 * c0];
+        let mut first = reuse(&mut old.input, b * l0 * c0);
         for bi in 0..b {
             for c in 0..c0 {
                 for t in 0..l0 {
-                    a[(bi * l0 + t) * c0 + c] = input[(bi * c0 + c) * l0 + t];
+                    first[(bi * l0 + t) * c0 + c] = input[(bi * c0 + c) * l0 + t];
                 }
             }
         }
+        let mut pooled = std::mem::take(&mut old.pooled);
+        pooled.resize_with(nb, Vec::new);
         let mut tape = Tape::default();
         let (mut c_in, mut l) = (c0, l0);
-        let nb = cfg.conv.len();
         for (j, &c_out) in cfg.conv.iter().enumerate() {
             let n = b * l;
             let ck = c_in * k;
-            let mut col = vec![0.0; n * ck];
+            let mut ob = old
+                .blocks
+                .get_mut(j)
+                .map(std::mem::take)
+                .unwrap_or_default();
+            let mut out_slot = if j + 1 == nb {
+                std::mem::take(&mut old.seq)
+            } else {
+                std::mem::take(&mut pooled[j])
+            };
+            let a: &[f32] = if j == 0 { &first } else { &pooled[j - 1] };
+            let mut col = reuse(&mut ob.col, n * ck);
             for bi in 0..b {
                 for t in 0..l {
                     let row = &mut col[(bi * l + t) * ck..(bi * l + t + 1) * ck];
@@ -499,7 +613,7 @@ impl Engine {
                 }
             }
             // y = col · Wᵀ, W `[c_out, c_in·k]`.
-            let mut y = vec![0.0; n * c_out];
+            let mut y = reuse(&mut ob.r, n * c_out);
             mm(
                 Mm::new(&mut y, n, c_out),
                 M::new(&col, n, ck),
@@ -531,7 +645,7 @@ impl Engine {
             let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + self.bn_eps).sqrt()).collect();
             let (gamma, beta) = (self.p(self.lay.bn_g[j]), self.p(self.lay.bn_b[j]));
             let mut r = y; // reused: xhat is written to `xhat`, the activation in place
-            let mut xhat = vec![0.0; n * c_out];
+            let mut xhat = reuse(&mut ob.xhat, n * c_out);
             for (row, xr) in r.chunks_exact_mut(c_out).zip(xhat.chunks_exact_mut(c_out)) {
                 for c in 0..c_out {
                     let xh = (row[c] - mean[c]) * inv_std[c];
@@ -541,8 +655,8 @@ impl Engine {
             }
             // Max-pool by pairs; the last block writes the LSTM's time-major layout.
             let lh = l / 2;
-            let mut out = vec![0.0; b * lh * c_out];
-            let mut arg = vec![0u8; b * lh * c_out];
+            let mut out = reuse(&mut out_slot, b * lh * c_out);
+            let mut arg = reuse(&mut ob.arg, b * lh * c_out);
             for bi in 0..b {
                 for t2 in 0..lh {
                     let r0 = &r[(bi * l + 2 * t2) * c_out..(bi * l + 2 * t2 + 1) * c_out];
@@ -570,23 +684,34 @@ impl Engine {
                 mean,
                 var,
             });
-            a = out;
+            if j + 1 == nb {
+                tape.seq = out;
+            } else {
+                pooled[j] = out;
+            }
             c_in = c_out;
             l = lh;
         }
-        tape.seq = a;
+        tape.input = first;
+        tape.pooled = pooled;
         // The BiLSTM: both directions at once on two threads when the batch is worth it.
         let (t_steps, d, h) = (l, c_in, cfg.hidden);
         let threads = self.threads;
-        let run =
-            |dir: usize, threads: usize| self.lstm_forward(&tape.seq, b, t_steps, d, dir, threads);
+        let [old0, old1] = std::mem::take(&mut old.dirs);
+        let seq = &tape.seq;
+        let run = |dir: usize, threads: usize, old: DirTape| {
+            self.lstm_forward(seq, b, t_steps, d, dir, threads, old)
+        };
         let (f, r) = if threads > 1 && b >= 8 {
-            rayon::join(|| run(0, threads / 2), || run(1, threads - threads / 2))
+            rayon::join(
+                || run(0, threads / 2, old0),
+                || run(1, threads - threads / 2, old1),
+            )
         } else {
-            (run(0, threads), run(1, threads))
+            (run(0, threads, old0), run(1, threads, old1))
         };
         // Final states: forward then backward, [b, 2h].
-        let mut z0 = vec![0.0; b * 2 * h];
+        let mut z0 = reuse(&mut old.z0, b * 2 * h);
         for (dir, hfinal) in [&f.1, &r.1].into_iter().enumerate() {
             for bi in 0..b {
                 z0[bi * 2 * h + dir * h..bi * 2 * h + (dir + 1) * h]
@@ -595,16 +720,20 @@ impl Engine {
         }
         tape.dirs = [f.0, r.0];
         let p = cfg.dropout as f32;
-        let mut mask = vec![1.0; b * 2 * h];
+        let mut mask = reuse(&mut old.mask, b * 2 * h);
+        mask.fill(1.0);
         if let Some(rng) = dropout.filter(|_| train && p > 0.0) {
             let keep = 1.0 / (1.0 - p);
             for m in &mut mask {
                 *m = if rng.uniform() < p { 0.0 } else { keep };
             }
         }
-        let z1: Vec<f32> = z0.iter().zip(&mask).map(|(z, m)| z * m).collect();
+        let mut z1 = reuse(&mut old.z1, b * 2 * h);
+        for ((o, z), m) in z1.iter_mut().zip(&z0).zip(&mask) {
+            *o = z * m;
+        }
         let tr = cfg.trunk;
-        let mut ua = vec![0.0; b * tr];
+        let mut ua = reuse(&mut old.a, b * tr);
         mm(
             Mm::new(&mut ua, b, tr),
             M::new(&z1, b, 2 * h),
@@ -630,7 +759,7 @@ impl Engine {
         };
         let mut x = head(self.lay.xw, self.lay.xb, 1);
         for v in &mut x {
-            *v = v.tanh();
+            *v = tanh(*v);
         }
         tape.speed = head(self.lay.sw, self.lay.sb, cfg.speed_classes);
         tape.dir = head(self.lay.dw, self.lay.db, cfg.direction_classes);
@@ -638,6 +767,7 @@ impl Engine {
         tape.mask = mask;
         tape.z1 = z1;
         tape.a = ua;
+        tape.z0 = z0;
         tape
     }
 
@@ -650,6 +780,7 @@ impl Engine {
         d: usize,
         dir: usize,
         threads: usize,
+        mut old: DirTape,
     ) -> (DirTape, Vec<f32>) {
         let h = self.cfg.hidden;
         let g4 = 4 * h;
@@ -658,7 +789,7 @@ impl Engine {
         let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
         let rows = t_steps * b;
         // The input projection of every step in one product.
-        let mut gates = vec![0.0; rows * g4];
+        let mut gates = reuse(&mut old.gates, rows * g4);
         mm(
             Mm::new(&mut gates, rows, g4),
             M::new(seq, rows, d),
@@ -667,9 +798,9 @@ impl Engine {
             threads,
         );
         add_bias(&mut gates, bias);
-        let mut tc = vec![0.0; rows * h];
-        let mut cprev = vec![0.0; rows * h];
-        let mut hprev = vec![0.0; rows * h];
+        let mut tc = reuse(&mut old.tc, rows * h);
+        let mut cprev = reuse(&mut old.cprev, rows * h);
+        let mut hprev = reuse(&mut old.hprev, rows * h);
         let mut hcur = vec![0.0; b * h];
         let mut ccur = vec![0.0; b * h];
         for s in 0..t_steps {
@@ -687,20 +818,24 @@ impl Engine {
             let tct = &mut tc[t * b * h..(t + 1) * b * h];
             for bi in 0..b {
                 let gr = &mut g[bi * g4..(bi + 1) * g4];
+                let (sig, cand) = gr.split_at_mut(3 * h);
+                for v in sig.iter_mut() {
+                    *v = sigmoid(*v);
+                }
+                for v in cand.iter_mut() {
+                    *v = tanh(*v);
+                }
+                let (i, rest) = sig.split_at(h);
+                let (f, o) = rest.split_at(h);
+                let cc = &mut ccur[bi * h..(bi + 1) * h];
+                let tr = &mut tct[bi * h..(bi + 1) * h];
+                let hr = &mut hcur[bi * h..(bi + 1) * h];
                 for j in 0..h {
-                    let i = sigmoid(gr[j]);
-                    let f = sigmoid(gr[h + j]);
-                    let o = sigmoid(gr[2 * h + j]);
-                    let cand = gr[3 * h + j].tanh();
-                    gr[j] = i;
-                    gr[h + j] = f;
-                    gr[2 * h + j] = o;
-                    gr[3 * h + j] = cand;
-                    let c = f * ccur[bi * h + j] + i * cand;
-                    let tcv = c.tanh();
-                    ccur[bi * h + j] = c;
-                    tct[bi * h + j] = tcv;
-                    hcur[bi * h + j] = o * tcv;
+                    let c = f[j] * cc[j] + i[j] * cand[j];
+                    let tcv = tanh(c);
+                    cc[j] = c;
+                    tr[j] = tcv;
+                    hr[j] = o[j] * tcv;
                 }
             }
         }
@@ -728,13 +863,14 @@ impl Engine {
         d: usize,
         dir: usize,
         threads: usize,
-    ) -> (Vec<f32>, Vec<f32>) {
+        mut bufs: DirBack,
+    ) -> DirBack {
         let h = self.cfg.hidden;
         let g4 = 4 * h;
         let wi = &self.p(self.lay.wi)[dir * d * g4..(dir + 1) * d * g4];
         let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
         let rows = t_steps * b;
-        let mut dg = vec![0.0; rows * g4];
+        let mut dg = reuse(&mut bufs.dg, rows * g4);
         let mut dh = dh_final;
         let mut dc = vec![0.0; b * h];
         for s in (0..t_steps).rev() {
@@ -771,7 +907,7 @@ impl Engine {
             }
         }
         // [dWi (d·4h) | db (4h) | dWr (h·4h)]
-        let mut grads = vec![0.0; d * g4 + g4 + h * g4];
+        let mut grads = reuse(&mut bufs.grads, d * g4 + g4 + h * g4);
         let (gwi, rest) = grads.split_at_mut(d * g4);
         let (gb, gwr) = rest.split_at_mut(g4);
         mm(
@@ -789,7 +925,7 @@ impl Engine {
             false,
             threads,
         );
-        let mut dseq = vec![0.0; rows * d];
+        let mut dseq = reuse(&mut bufs.dseq, rows * d);
         mm(
             Mm::new(&mut dseq, rows, d),
             M::new(&dg, rows, g4),
@@ -797,7 +933,7 @@ impl Engine {
             false,
             threads,
         );
-        (grads, dseq)
+        DirBack { dg, dseq, grads }
     }
 
     /// Losses and the gradient of the weighted loss for one batch (training mode), and the
@@ -808,10 +944,11 @@ impl Engine {
         labels: &[Label],
         lambda: [f64; 3],
         dropout: Option<&mut DropoutRng>,
-    ) -> (StepLoss, Vec<f32>, Tape) {
+        mut s: Scratch,
+    ) -> (StepLoss, Scratch) {
         let cfg = &self.cfg;
         let b = labels.len();
-        let tape = self.forward(input, b, true, dropout);
+        let tape = self.forward(input, b, true, dropout, std::mem::take(&mut s.tape));
         let (ns, nd, tr, h) = (
             cfg.speed_classes,
             cfg.direction_classes,
@@ -819,7 +956,7 @@ impl Engine {
             cfg.hidden,
         );
         let lay = &self.lay;
-        let mut g = vec![0.0; lay.total];
+        let mut g = reuse(&mut s.g, lay.total);
         let bf = b as f32;
         let (l0, l1, l2) = (lambda[0] as f32, lambda[1] as f32, lambda[2] as f32);
         // Losses and the heads' output gradients.
@@ -838,12 +975,12 @@ impl Engine {
             for (i, lab) in labels.iter().enumerate() {
                 let row = &logits[i * n..(i + 1) * n];
                 let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let se: f32 = row.iter().map(|v| (v - mx).exp()).sum();
+                let se: f32 = row.iter().map(|v| exp(v - mx)).sum();
                 let lse = mx + se.ln();
                 let y = usize::from(pick(lab));
                 loss -= row[y] - lse;
                 for c in 0..n {
-                    let p = (row[c] - lse).exp();
+                    let p = exp(row[c] - lse);
                     d[i * n + c] = w * (p - if c == y { 1.0 } else { 0.0 }) / bf;
                 }
             }
@@ -918,7 +1055,7 @@ impl Engine {
             v
         };
         let threads = self.threads;
-        let back = |dir: usize, th: usize| {
+        let back = |dir: usize, th: usize, bufs: DirBack| {
             self.lstm_backward(
                 &tape.dirs[dir],
                 &tape.seq,
@@ -928,22 +1065,31 @@ impl Engine {
                 d,
                 dir,
                 th,
+                bufs,
             )
         };
-        let ((gf, sf), (gr, sr)) = if threads > 1 && b >= 8 {
-            rayon::join(|| back(0, threads / 2), || back(1, threads - threads / 2))
+        let [b0, b1] = std::mem::take(&mut s.back);
+        let (bf_, br) = if threads > 1 && b >= 8 {
+            rayon::join(
+                || back(0, threads / 2, b0),
+                || back(1, threads - threads / 2, b1),
+            )
         } else {
-            (back(0, threads), back(1, threads))
+            (back(0, threads, b0), back(1, threads, b1))
         };
         let g4 = 4 * h;
-        for (dir, gd) in [gf, gr].iter().enumerate() {
+        for (dir, gd) in [&bf_.grads, &br.grads].into_iter().enumerate() {
             let (gwi, rest) = gd.split_at(d * g4);
             let (gb, gwr) = rest.split_at(g4);
             g[lay.wi.at + dir * d * g4..lay.wi.at + (dir + 1) * d * g4].copy_from_slice(gwi);
             g[lay.lb.at + dir * g4..lay.lb.at + (dir + 1) * g4].copy_from_slice(gb);
             g[lay.wr.at + dir * h * g4..lay.wr.at + (dir + 1) * h * g4].copy_from_slice(gwr);
         }
-        let mut dnext: Vec<f32> = sf.iter().zip(&sr).map(|(a, b)| a + b).collect();
+        let mut dnext = reuse(&mut s.dnext, bf_.dseq.len());
+        for ((o, a), b) in dnext.iter_mut().zip(&bf_.dseq).zip(&br.dseq) {
+            *o = a + b;
+        }
+        s.back = [bf_, br];
         // Conv blocks, last first. `dnext` is the gradient of the block's pooled output.
         let k = cfg.kernel;
         let pad = k / 2;
@@ -959,7 +1105,7 @@ impl Engine {
             let lh = l / 2;
             let n = b * l;
             // Un-pool and ReLU.
-            let mut dy = vec![0.0; n * c_out];
+            let mut dy = reuse(&mut s.dy, n * c_out);
             for bi in 0..b {
                 for t2 in 0..lh {
                     let src = if j + 1 == nbk {
@@ -1007,9 +1153,10 @@ impl Engine {
             );
             add_col_sums(&mut g[lay.conv_b[j].range()], &dy);
             if j == 0 {
+                s.dy = dy;
                 break;
             }
-            let mut dcol = vec![0.0; n * ck];
+            let mut dcol = reuse(&mut s.dcol, n * ck);
             mm(
                 Mm::new(&mut dcol, n, ck),
                 M::new(&dy, n, c_out),
@@ -1018,7 +1165,7 @@ impl Engine {
                 self.threads,
             );
             // col2im into the previous block's pooled output, channel-last [b, l, c_in].
-            let mut da = vec![0.0; n * c_in];
+            let mut da = reuse(&mut s.da, n * c_in);
             for bi in 0..b {
                 for t in 0..l {
                     let row = &dcol[(bi * l + t) * ck..(bi * l + t + 1) * ck];
@@ -1033,9 +1180,14 @@ impl Engine {
                     }
                 }
             }
-            dnext = da;
+            s.dy = dy;
+            s.dcol = dcol;
+            s.da = std::mem::replace(&mut dnext, da);
         }
-        (loss, g, tape)
+        s.dnext = dnext;
+        s.g = g;
+        s.tape = tape;
+        (loss, s)
     }
 
     /// One training step: forward and backward on the batch, burn's running-statistic update,
@@ -1049,9 +1201,10 @@ impl Engine {
         adam: &mut Adam,
         dropout: &mut DropoutRng,
     ) -> StepLoss {
-        let (loss, g, tape) = self.loss_and_grad(input, labels, lambda, Some(dropout));
+        let scratch = self.arena.take();
+        let (loss, scratch) = self.loss_and_grad(input, labels, lambda, Some(dropout), scratch);
         let m = self.bn_momentum;
-        for (run, bt) in self.running.iter_mut().zip(&tape.blocks) {
+        for (run, bt) in self.running.iter_mut().zip(&scratch.tape.blocks) {
             for (r, v) in run.0.iter_mut().zip(&bt.mean) {
                 *r = *r * (1.0 - m) + v * m;
             }
@@ -1059,7 +1212,8 @@ impl Engine {
                 *r = *r * (1.0 - m) + v * m;
             }
         }
-        adam.step(lr as f32, &mut self.w, &g);
+        adam.step(lr as f32, &mut self.w, &scratch.g);
+        self.arena.keep(scratch);
         loss
     }
 
@@ -1071,21 +1225,31 @@ impl Engine {
         if b == 0 {
             return Vec::new();
         }
-        let tape = self.forward(&inputs[..b * per], b, false, None);
+        let mut scratch = self.arena.take();
+        let tape = self.forward(
+            &inputs[..b * per],
+            b,
+            false,
+            None,
+            std::mem::take(&mut scratch.tape),
+        );
         let softmax = |row: &[f32]| -> Vec<f32> {
             let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let e: Vec<f32> = row.iter().map(|v| (v - mx).exp()).collect();
+            let e: Vec<f32> = row.iter().map(|v| exp(v - mx)).collect();
             let s: f32 = e.iter().sum();
             e.iter().map(|v| v / s).collect()
         };
         let (ns, nd) = (self.cfg.speed_classes, self.cfg.direction_classes);
-        (0..b)
+        let out = (0..b)
             .map(|i| Prediction {
                 x_norm: tape.x[i],
                 speed_probs: softmax(&tape.speed[i * ns..(i + 1) * ns]),
                 direction_probs: softmax(&tape.dir[i * nd..(i + 1) * nd]),
             })
-            .collect()
+            .collect();
+        scratch.tape = tape;
+        self.arena.keep(scratch);
+        out
     }
 }
 

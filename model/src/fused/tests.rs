@@ -135,7 +135,8 @@ fn training_loss_and_gradients_match_burn() {
     ];
     let grads = l.total.backward();
     let want = burn_grads(&net, &grads, &e.lay);
-    let (loss, got, _) = e.loss_and_grad(&x, &labels, lambda, None);
+    let (loss, s) = e.loss_and_grad(&x, &labels, lambda, None, Scratch::default());
+    let got = s.g;
     close(
         "losses",
         &[loss.total, loss.mse, loss.ce_speed, loss.ce_dir],
@@ -238,7 +239,7 @@ fn dropout_drops_at_its_rate_and_rescales() {
     let e = Engine::from_net(&WakeNet::new(&c, &dev), &c);
     let (x, _) = batch(64, &c, 4);
     let mut rng = DropoutRng::new(9);
-    let tape = e.forward(&x, 64, true, Some(&mut rng));
+    let tape = e.forward(&x, 64, true, Some(&mut rng), Tape::default());
     let dropped = tape.mask.iter().filter(|m| **m == 0.0).count() as f64;
     let rate = dropped / tape.mask.len() as f64;
     assert!((rate - 0.25).abs() < 0.05, "drop rate {rate}");
@@ -247,7 +248,7 @@ fn dropout_drops_at_its_rate_and_rescales() {
         .iter()
         .all(|m| *m == 0.0 || (*m - 1.0 / 0.75).abs() < 1e-6));
     // Inference never drops.
-    let tape = e.forward(&x, 64, false, Some(&mut rng));
+    let tape = e.forward(&x, 64, false, Some(&mut rng), tape);
     assert!(tape.mask.iter().all(|m| *m == 1.0));
 }
 
@@ -287,6 +288,24 @@ fn the_reference_size_matches_burn_too() {
     let l = losses(&out, &targets(&labels, 5, 2, &dev), [1.0; 3]);
     let grads = l.total.backward();
     let want = burn_grads(&net, &grads, &e.lay);
-    let (_, got, _) = e.loss_and_grad(&x, &labels, [1.0; 3], None);
+    let (_, s) = e.loss_and_grad(&x, &labels, [1.0; 3], None, Scratch::default());
+    let got = s.g;
     close("gradients (reference size)", &got, &want, 1e-5);
+}
+
+#[test]
+fn the_exponential_and_its_activations_are_accurate() {
+    let mut worst = (0.0f32, 0.0f32, 0.0f32);
+    for i in -80_000..=80_000 {
+        let x = i as f32 * 1e-3;
+        let rel = ((exp(x) - x.exp()) / x.exp()).abs();
+        worst.0 = worst.0.max(rel);
+        worst.1 = worst.1.max((tanh(x) - x.tanh()).abs());
+        worst.2 = worst.2.max((sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs());
+    }
+    assert!(worst.0 < 3e-7, "exp relative error {}", worst.0);
+    assert!(worst.1 < 3e-7, "tanh absolute error {}", worst.1);
+    assert!(worst.2 < 2e-7, "sigmoid absolute error {}", worst.2);
+    assert_eq!(exp(-1000.0), (-87f32).exp().max(exp(-87.0)));
+    assert!(exp(1000.0).is_finite() && tanh(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
 }

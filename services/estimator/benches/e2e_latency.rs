@@ -1,11 +1,17 @@
-//! End-to-end latency of the estimator service on loopback zenoh: from a pressure sample's
-//! publish to the receipt of its estimate, with 1 robot and with 100 robots at 50 Hz each, then
-//! how many robots at 50 Hz one estimator process keeps up with (shipped model, CPU).
+//! End-to-end latency and capacity of the estimator service on loopback zenoh: from a pressure
+//! sample's publish to the receipt of its estimate, robots sampling at 50 Hz each (shipped
+//! model, CPU, the fused engine).
 //!
-//!     cargo bench -p wakeline-estimator --bench e2e_latency
+//!     cargo bench -p wakeline-estimator --bench e2e_latency -- [--every N]... [--robots N]...
+//!         [--knee-step 50] [--secs 8]
 //!
-//! The samples are synthetic (the model's cost does not depend on the values); three sessions
-//! (publisher, estimator, subscriber) run in this process, connected over TCP on 127.0.0.1.
+//! For each `--every` (default: 1 and 5) it runs the `--robots` loads (default 1, 100, 500,
+//! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
+//! due estimate arrives (one per robot every N samples) and p99 stays within 20 ms of the sample;
+//! at the knee it prints where the estimator's time went (decode and windowing, inference,
+//! fusion, publishing). The samples are synthetic (the model's cost does not depend on the
+//! values); three sessions (publisher, estimator, subscriber) run in this process, connected
+//! over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the cores too.
 
 use std::collections::HashMap;
 use std::sync::atomic::AtomicBool;
@@ -49,14 +55,25 @@ fn sample(seq: u64, k: u64) -> PressureSample {
 }
 
 struct Outcome {
-    sent: u64,
+    /// Estimates due (one per robot every `every` samples once its window is full).
+    due: u64,
     received: u64,
     p50_ms: f64,
     p99_ms: f64,
+    report: Option<service::EstimatorReport>,
+    /// The estimator's lifetime in this run, s.
+    wall_s: f64,
+}
+
+impl Outcome {
+    /// Every due estimate arrived, 99 % of them within 20 ms of their sample.
+    fn keeps_up(&self) -> bool {
+        self.received == self.due && self.p99_ms <= 20.0
+    }
 }
 
 /// Publishes `robots` streams at 50 Hz for `secs`, after a warm-up of one window.
-async fn run(robots: usize, secs: f64, port: u16) -> Outcome {
+async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
     let ep = format!("tcp/127.0.0.1:{port}");
     let est_session = ZenohArgs::loopback(vec![ep.clone()], vec![])
         .open()
@@ -100,7 +117,8 @@ async fn run(robots: usize, secs: f64, port: u16) -> Outcome {
     let flag = Arc::new(AtomicBool::new(false));
     let task = {
         let (s, f) = (est_session.clone(), flag.clone());
-        let cfg = EstimatorConfig::new(RobotId::new("bench").expect("id"));
+        let mut cfg = EstimatorConfig::new(RobotId::new("bench").expect("id"));
+        cfg.every = every as usize;
         tokio::spawn(async move { service::run(cfg, model, cpu(), &s, f).await })
     };
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -115,6 +133,7 @@ async fn run(robots: usize, secs: f64, port: u16) -> Outcome {
                 .expect("publisher"),
         );
     }
+    let t_run = Instant::now();
     let ticks = (secs * 50.0) as u64 + sl;
     let mut interval = tokio::time::interval(Duration::from_millis(20));
     let mut sent = 0u64;
@@ -122,7 +141,7 @@ async fn run(robots: usize, secs: f64, port: u16) -> Outcome {
         interval.tick().await;
         for (k, p) in pubs.iter().enumerate() {
             let bytes = encode(&sample(seq, k as u64));
-            if seq + 1 >= sl {
+            if seq + 1 >= sl && (seq + 1 - sl) % every == 0 {
                 sent_at
                     .lock()
                     .expect("lock")
@@ -134,14 +153,17 @@ async fn run(robots: usize, secs: f64, port: u16) -> Outcome {
     }
     tokio::time::sleep(Duration::from_secs(2)).await;
     flag.store(true, std::sync::atomic::Ordering::Relaxed);
-    let _ = task.await;
+    let report = task.await.ok().and_then(|r| r.ok());
+    let wall_s = t_run.elapsed().as_secs_f64() + 0.5;
     let mut l = std::mem::take(&mut *lat.lock().expect("lock"));
     let received = l.len() as u64;
     let out = Outcome {
-        sent,
+        due: sent,
         received,
         p50_ms: pct(&mut l, 0.5),
         p99_ms: pct(&mut l, 0.99),
+        report,
+        wall_s,
     };
     for s in [est_session, pub_session, sub_session] {
         let _ = s.close().await;
@@ -149,40 +171,120 @@ async fn run(robots: usize, secs: f64, port: u16) -> Outcome {
     out
 }
 
+fn line(robots: usize, every: u64, o: &Outcome) -> String {
+    format!(
+        "{robots:>5} robots, every {every}: {:>7} of {:>7} due estimates, p50 {:>8.2} ms, p99 {:>8.2} ms → {}",
+        o.received,
+        o.due,
+        o.p50_ms,
+        o.p99_ms,
+        if o.keeps_up() { "keeps up" } else { "falls behind" }
+    )
+}
+
+fn where_time_went(o: &Outcome) -> String {
+    let Some(r) = &o.report else {
+        return "no report from the estimator".into();
+    };
+    let k = &r.counters;
+    let share = |us: u64| 100.0 * us as f64 * 1e-6 / o.wall_s;
+    format!(
+        "estimator busy (% of one core over the run): decode + window {:.0} %, inference {:.0} %, fusion + pass {:.0} %, publishing (own thread) {:.0} %; {} batches, {:.1} windows per batch",
+        share(k.prepare_us),
+        share(k.infer_us),
+        share(k.fuse_us),
+        share(r.publish_us),
+        k.batches,
+        k.estimates as f64 / k.batches.max(1) as f64
+    )
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
-    let port = 27_400 + (std::process::id() % 500) as u16;
-    let one = run(1, 20.0, port).await;
-    println!(
-        "1 robot at 50 Hz: {} estimates of {} windows, publish → estimate p50 {:.2} ms, p99 {:.2} ms",
-        one.received, one.sent, one.p50_ms, one.p99_ms
-    );
-    let hundred = run(100, 10.0, port + 1).await;
-    println!(
-        "100 robots at 50 Hz: {} estimates of {} windows, p50 {:.1} ms, p99 {:.1} ms",
-        hundred.received, hundred.sent, hundred.p50_ms, hundred.p99_ms
-    );
-    // Capacity: the largest load at which every window is estimated and p99 stays under 1 s.
-    let mut best = if hundred.received == hundred.sent && hundred.p99_ms < 1000.0 {
-        100
-    } else {
-        0
-    };
-    for (i, robots) in [150usize, 200, 300, 400].into_iter().enumerate() {
-        let o = run(robots, 8.0, port + 2 + i as u16).await;
-        let ok = o.received == o.sent && o.p99_ms < 1000.0;
-        println!(
-            "{robots} robots at 50 Hz: {} of {} estimated, p50 {:.1} ms, p99 {:.1} ms → {}",
-            o.received,
-            o.sent,
-            o.p50_ms,
-            o.p99_ms,
-            if ok { "keeps up" } else { "falls behind" }
-        );
-        if !ok {
-            break;
+    let mut everies: Vec<u64> = Vec::new();
+    let mut loads: Vec<usize> = Vec::new();
+    let mut step = 50usize;
+    let mut secs = 8.0f64;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut num = |what: &str| -> f64 {
+            args.next()
+                .and_then(|v| v.parse::<f64>().ok())
+                .filter(|v| *v > 0.0)
+                .unwrap_or_else(|| {
+                    eprintln!("{what} takes a positive number");
+                    std::process::exit(2)
+                })
+        };
+        match a.as_str() {
+            "--every" => everies.push(num("--every") as u64),
+            "--robots" => loads.push(num("--robots") as usize),
+            "--knee-step" => step = num("--knee-step") as usize,
+            "--secs" => secs = num("--secs"),
+            "--bench" => {}
+            other => {
+                eprintln!("unknown argument {other:?}");
+                std::process::exit(2)
+            }
         }
-        best = robots;
     }
-    println!("one estimator process keeps up with {best} robots at 50 Hz (the largest load tried that it kept up with)");
+    if everies.is_empty() {
+        everies = vec![1, 5];
+    }
+    if loads.is_empty() {
+        loads = vec![1, 100, 500, 1000];
+    }
+    let mut port = 27_400 + (std::process::id() % 400) as u16 * 50;
+    let mut next_port = || {
+        port += 1;
+        port
+    };
+    for every in everies {
+        println!(
+            "— estimating every {every} sample(s) ({} estimates per robot per second)",
+            50 / every.max(1)
+        );
+        let mut known: Vec<(usize, bool)> = Vec::new();
+        for &robots in &loads {
+            let o = run(robots, secs, next_port(), every).await;
+            println!("{}", line(robots, every, &o));
+            known.push((robots, o.keeps_up()));
+        }
+        // The knee: the most robots (a multiple of the step) that keep up, by bisection between
+        // the largest load that kept up and the smallest that did not.
+        let mut lo = known.iter().filter(|k| k.1).map(|k| k.0).max().unwrap_or(0);
+        let mut hi = known.iter().filter(|k| !k.1 && k.0 > lo).map(|k| k.0).min();
+        let mut at_knee: Option<Outcome> = None;
+        while let Some(h) = hi {
+            let mid = ((lo + h) / 2 / step) * step;
+            if mid <= lo || mid >= h {
+                break;
+            }
+            let o = run(mid, secs, next_port(), every).await;
+            println!("{}", line(mid, every, &o));
+            if o.keeps_up() {
+                lo = mid;
+                at_knee = Some(o);
+            } else {
+                hi = Some(mid);
+            }
+        }
+        match hi {
+            Some(h) => {
+                println!("knee at every {every}: {lo} robots keep up, {h} do not (step {step})")
+            }
+            None => println!(
+                "knee at every {every}: at least {lo} robots keep up (the largest load tried)"
+            ),
+        }
+        let o = match at_knee {
+            Some(o) => o,
+            None => run(lo.max(1), secs, next_port(), every).await,
+        };
+        println!(
+            "at the knee ({} robots): {}",
+            lo.max(1),
+            where_time_went(&o)
+        );
+    }
 }

@@ -50,6 +50,11 @@ pub struct EngineCounters {
     /// Models swapped in while running, and models refused.
     pub models_loaded: u64,
     pub models_refused: u64,
+    /// Where the worker's time went, µs: decoding and windowing, inference, fusion and the
+    /// per-pass stage.
+    pub prepare_us: u64,
+    pub infer_us: u64,
+    pub fuse_us: u64,
 }
 
 /// Samples kept per robot beyond the window, so a model with a longer window can be swapped in
@@ -67,6 +72,8 @@ struct RobotState {
     input: Rebaser,
     fuser: Fuser,
     pass: PassEstimator,
+    /// Full windows to pass over before the next estimate (`--every`).
+    skip: usize,
 }
 
 /// A robot's window ready for inference.
@@ -93,6 +100,8 @@ pub struct Engine {
     inputs: Vec<f32>,
     /// One sample's debiased pressures (scratch).
     raw: Vec<f32>,
+    /// Estimate each robot at every `every`-th sample.
+    every: usize,
 }
 
 impl Engine {
@@ -105,7 +114,26 @@ impl Engine {
             counters: EngineCounters::default(),
             inputs: Vec::new(),
             raw: Vec::new(),
+            every: 1,
         }
+    }
+
+    /// Estimates each robot at every `every`-th sample only (1: at every sample). The fuser
+    /// weighs each estimate by the samples it stands for (`every / sl` of an independent look
+    /// instead of `1 / sl`) and counts a turnaround over the same time span, so its memory in
+    /// seconds is unchanged; the per-pass stage is timed by the board's clock already.
+    pub fn with_every(mut self, every: usize) -> Self {
+        self.every = every.max(1);
+        let looks = self.looks(self.model.cfg().sl);
+        for st in self.robots.values_mut() {
+            st.fuser = Fuser::new(self.fusion.clone(), &self.model.header.labels, looks);
+        }
+        self
+    }
+
+    /// The window length the fuser is told: windows between two independent looks.
+    fn looks(&self, sl: usize) -> usize {
+        (sl / self.every).max(1)
     }
 
     pub fn model(&self) -> &LoadedModel {
@@ -126,7 +154,11 @@ impl Engine {
             || model.meta.pass != self.model.meta.pass
         {
             for st in self.robots.values_mut() {
-                st.fuser = Fuser::new(self.fusion.clone(), &model.header.labels, model.cfg().sl);
+                st.fuser = Fuser::new(
+                    self.fusion.clone(),
+                    &model.header.labels,
+                    (model.cfg().sl / self.every).max(1),
+                );
                 st.pass = PassEstimator::new(model.meta.pass.clone(), &model.header.labels);
             }
         }
@@ -146,7 +178,10 @@ impl Engine {
     /// Decodes and windows a batch of deliveries, runs one inference over every ready window
     /// and returns the estimates (robot, estimate) in arrival order.
     pub fn process(&mut self, batch: &[Delivery]) -> Vec<(RobotId, Estimate)> {
+        let t_start = Instant::now();
         let (c, sl) = (self.model.cfg().channels, self.model.cfg().sl);
+        let looks = self.looks(sl);
+        let every = self.every;
         let mut ready = Vec::new();
         self.inputs.clear();
         for d in batch {
@@ -186,8 +221,9 @@ impl Engine {
                     window: Vec::with_capacity(sl.max(HISTORY) * c + c),
                     last: None,
                     input: stage.start(c),
-                    fuser: Fuser::new(fusion.clone(), labels, sl),
+                    fuser: Fuser::new(fusion.clone(), labels, looks),
                     pass: PassEstimator::new(pass_cfg.clone(), labels),
+                    skip: 0,
                 });
             match st.last {
                 Some((q, e)) if e == s.epoch && s.seq <= q => {
@@ -198,6 +234,7 @@ impl Engine {
                     // Never mix discontinuous data: start the window afresh.
                     self.counters.gaps += 1;
                     st.window.clear();
+                    st.skip = 0;
                     st.fuser.reset();
                     st.pass.reset();
                 }
@@ -207,12 +244,14 @@ impl Engine {
             if !s.baseline_ready {
                 self.counters.not_debiased += 1;
                 st.window.clear();
+                st.skip = 0;
                 continue;
             }
             if !s.sensors.iter().all(|r| r.is_good()) {
                 // Never let a bad value into a window: the window starts afresh after it.
                 self.counters.invalid_samples += 1;
                 st.window.clear();
+                st.skip = 0;
                 continue;
             }
             let at = st.window.len();
@@ -226,6 +265,11 @@ impl Engine {
                 st.window.drain(..excess);
             }
             if st.window.len() >= sl * c {
+                if st.skip > 0 {
+                    st.skip -= 1;
+                    continue;
+                }
+                st.skip = every - 1;
                 let off = self.inputs.len();
                 self.inputs.resize(off + sl * c, 0.0);
                 let w = &st.window[st.window.len() - sl * c..];
@@ -241,11 +285,15 @@ impl Engine {
                 });
             }
         }
+        let t_infer = Instant::now();
+        self.counters.prepare_us += (t_infer - t_start).as_micros() as u64;
         if ready.is_empty() {
             return Vec::new();
         }
         self.counters.batches += 1;
         let preds = self.model.predict(&self.inputs, &self.device);
+        let t_fuse = Instant::now();
+        self.counters.infer_us += (t_fuse - t_infer).as_micros() as u64;
         let clip = self.model.header.labels.x_clip_mm;
         let mut out = Vec::with_capacity(ready.len());
         for (r, p) in ready.iter().zip(&preds) {
@@ -286,6 +334,7 @@ impl Engine {
                 },
             ));
         }
+        self.counters.fuse_us += t_fuse.elapsed().as_micros() as u64;
         out
     }
 }

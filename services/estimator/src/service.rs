@@ -3,7 +3,7 @@
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -28,6 +28,8 @@ pub struct EstimatorConfig {
     pub fusion: FusionConfig,
     /// Most deliveries taken into one inference batch.
     pub max_batch: usize,
+    /// Estimate each robot at every `every`-th sample.
+    pub every: usize,
     pub queue: usize,
     pub status_interval: Duration,
     /// Swap in every model published on `wakeline/models/<name>` (None: keep the model).
@@ -43,6 +45,7 @@ impl EstimatorConfig {
             key: keys::ALL_PRESSURE.to_owned(),
             fusion: FusionConfig::default(),
             max_batch: 256,
+            every: 1,
             queue: 65_536,
             status_interval: Duration::from_secs(1),
             follow: None,
@@ -56,6 +59,8 @@ pub struct EstimatorReport {
     pub counters: EngineCounters,
     pub robots: usize,
     pub publish_errors: u64,
+    /// Time the publisher thread spent encoding and putting estimates, µs.
+    pub publish_us: u64,
 }
 
 fn status(
@@ -95,6 +100,9 @@ fn status(
             ("models_loaded", k.models_loaded),
             ("models_refused", k.models_refused),
             ("publish_errors", publish_errors),
+            ("prepare_us", k.prepare_us),
+            ("infer_us", k.infer_us),
+            ("fuse_us", k.fuse_us),
         ],
     )
 }
@@ -168,6 +176,50 @@ pub async fn run(
     Ok(report)
 }
 
+/// Encodes and puts every estimate the worker hands over, declaring a publisher per robot on
+/// its first estimate; ends when the worker drops its sender (after the last batch is out).
+fn publish_loop(
+    session: &zenoh::Session,
+    rx: Receiver<Vec<(RobotId, Estimate)>>,
+    errors: &AtomicU64,
+    busy_us: &AtomicU64,
+) {
+    let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
+    for batch in rx {
+        let t0 = Instant::now();
+        for (robot, est) in batch {
+            let key = robot.estimate();
+            if !publishers.contains_key(&key) {
+                match session
+                    .declare_publisher(key.clone())
+                    .encoding(wakeline_common::encoding::<Estimate>())
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                {
+                    Ok(p) => {
+                        tracing::info!(robot = %robot, "estimating for a new robot");
+                        publishers.insert(key.clone(), p);
+                    }
+                    Err(e) => {
+                        errors.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(error = %e, key, "cannot declare estimate publisher");
+                        continue;
+                    }
+                }
+            }
+            if let Some(p) = publishers.get(&key) {
+                if let Err(e) = p.put(encode(&est)).wait() {
+                    let n = errors.fetch_add(1, Ordering::Relaxed) + 1;
+                    if n % 1000 == 1 {
+                        tracing::warn!(error = %e, publish_errors = n, "publish failed");
+                    }
+                }
+            }
+        }
+        busy_us.fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
+    }
+}
+
 /// A published record as a model ready to swap in: migrated if it is v1, its id verified, its
 /// signature checked against `trust` when there is one, its header and weights checked.
 fn admit(
@@ -198,9 +250,19 @@ fn worker(
         .encoding(wakeline_common::encoding::<ServiceStatus>())
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring status publisher: {e}"))?;
-    let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
-    let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone());
-    let mut publish_errors = 0u64;
+    // Estimates are encoded and put by their own thread, so inference never waits on zenoh
+    // (a bounded queue: a publisher that falls behind slows the worker rather than losing).
+    let errors = Arc::new(AtomicU64::new(0));
+    let publish_us = Arc::new(AtomicU64::new(0));
+    let (out_tx, out_rx) = sync_channel::<Vec<(RobotId, Estimate)>>(64);
+    let publisher = {
+        let (session, errors, busy) = (session.clone(), errors.clone(), publish_us.clone());
+        std::thread::Builder::new()
+            .name("estimate-publisher".into())
+            .spawn(move || publish_loop(&session, out_rx, &errors, &busy))
+            .context("starting the publisher thread")?
+    };
+    let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone()).with_every(cfg.every);
     let mut last_refusal: Option<String> = None;
     let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
@@ -234,35 +296,11 @@ fn worker(
                 Err(_) => break,
             }
         }
-        for (robot, est) in engine.process(&batch) {
-            let key = robot.estimate();
-            if !publishers.contains_key(&key) {
-                match session
-                    .declare_publisher(key.clone())
-                    .encoding(wakeline_common::encoding::<Estimate>())
-                    .congestion_control(CongestionControl::Block)
-                    .wait()
-                {
-                    Ok(p) => {
-                        tracing::info!(robot = %robot, "estimating for a new robot");
-                        publishers.insert(key.clone(), p);
-                    }
-                    Err(e) => {
-                        publish_errors += 1;
-                        tracing::warn!(error = %e, key, "cannot declare estimate publisher");
-                        continue;
-                    }
-                }
-            }
-            if let Some(p) = publishers.get(&key) {
-                if let Err(e) = p.put(encode(&est)).wait() {
-                    publish_errors += 1;
-                    if publish_errors % 1000 == 1 {
-                        tracing::warn!(error = %e, publish_errors, "publish failed");
-                    }
-                }
-            }
+        let estimates = engine.process(&batch);
+        if !estimates.is_empty() && out_tx.send(estimates).is_err() {
+            anyhow::bail!("the publisher thread stopped");
         }
+        let publish_errors = errors.load(Ordering::Relaxed);
         if last_status.elapsed() >= cfg.status_interval {
             last_status = Instant::now();
             let st = status(
@@ -276,6 +314,11 @@ fn worker(
             let _ = status_pub.put(encode(&st)).wait();
         }
     }
+    drop(out_tx);
+    if publisher.join().is_err() {
+        tracing::error!("the publisher thread panicked");
+    }
+    let publish_errors = errors.load(Ordering::Relaxed);
     let st = status(
         &cfg,
         started,
@@ -289,5 +332,6 @@ fn worker(
         counters: engine.counters,
         robots: engine.robots(),
         publish_errors,
+        publish_us: publish_us.load(Ordering::Relaxed),
     })
 }

@@ -38,6 +38,10 @@ enum Cmd {
         /// Most samples per inference batch.
         #[arg(long, default_value_t = 256)]
         max_batch: usize,
+        /// Estimate each robot at every N-th sample (1: every sample; 5 at 50 Hz: 10 a second).
+        /// The fusion weighs each estimate by the samples it stands for.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
         /// Swap in models published on wakeline/models/NAME (default: the loaded model's name).
         #[arg(long)]
         follow: Option<String>,
@@ -93,6 +97,7 @@ fn main() {
                 node,
                 key,
                 max_batch,
+                every,
                 follow,
                 no_follow,
                 trust,
@@ -102,6 +107,9 @@ fn main() {
                 // Every local argument before the network.
                 if max_batch == 0 {
                     bail!("--max-batch must be at least 1");
+                }
+                if every == 0 {
+                    bail!("--every must be at least 1");
                 }
                 wakeline_common::validate_key_expr("--key", &key)?;
                 let mut cfg = EstimatorConfig::new(RobotId::new(&node).context("--node")?);
@@ -117,6 +125,7 @@ fn main() {
                 cfg.trust = trust;
                 cfg.key = key;
                 cfg.max_batch = max_batch;
+                cfg.every = every;
                 cfg.follow = if no_follow {
                     None
                 } else {

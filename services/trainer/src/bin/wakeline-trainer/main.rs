@@ -603,6 +603,7 @@ impl WeightsRun {
                         &cfg,
                         &tc,
                         &FusionConfig::default(),
+                        None,
                         &mut |l| tracing::info!("{}", l.line()),
                     )?;
                     result.fresh = Some(score_fresh(&trained, &fresh, &FusionConfig::default()));
@@ -839,6 +840,7 @@ impl StudyArgs {
             &cfg,
             &self.budget.train_config(seed),
             &FusionConfig::default(),
+            None,
             &mut |l| tracing::info!("{}", l.line()),
         )?;
         r.fresh = Some(score_fresh(&trained, fresh, &FusionConfig::default()));
