@@ -28,6 +28,34 @@ impl std::str::FromStr for SplitKind {
     }
 }
 
+/// What computes the training steps. The arithmetic is the same network's either way
+/// (`wakeline_model::fused` checks its gradients against burn's); the dropout masks come from
+/// different generators, so two trainings of one seed differ by as much as two seeds do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainEngine {
+    /// The hand-written forward, backward and Adam (`wakeline_model::fused`), where the network
+    /// has one (the CNN-BiLSTM); burn for the baselines.
+    Fused,
+    /// burn's autodiff and optimiser (what every model file before the fused engine records).
+    Burn,
+}
+
+impl std::str::FromStr for TrainEngine {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fused" => Ok(Self::Fused),
+            "burn" => Ok(Self::Burn),
+            _ => Err(format!("unknown engine {s:?} (fused or burn)")),
+        }
+    }
+}
+
+fn trained_by_burn() -> TrainEngine {
+    TrainEngine::Burn
+}
+
 /// Training hyper-parameters (DESIGN.md: Adam, lr 1e-4, batch 64, up to 200 epochs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -48,6 +76,9 @@ pub struct TrainConfig {
     pub adam_epsilon: f32,
     /// At most this many training windows per epoch (a random subset each epoch).
     pub max_windows_per_epoch: Option<usize>,
+    /// What trained it (absent in files written before there was a choice: burn).
+    #[serde(default = "trained_by_burn")]
+    pub engine: TrainEngine,
 }
 
 impl Default for TrainConfig {
@@ -64,6 +95,7 @@ impl Default for TrainConfig {
             eval_stride: 2,
             adam_epsilon: 1e-8,
             max_windows_per_epoch: None,
+            engine: TrainEngine::Fused,
         }
     }
 }

@@ -16,7 +16,7 @@ use wakeline_model::model::{losses, predict, to_vec, ModelConfig, Net, Predictio
 use wakeline_model::modelfile::{self, ModelFileError, ModelMeta};
 use wakeline_model::pass::PassConfig;
 use wakeline_model::rebase::InputStage;
-pub use wakeline_model::recipe::TrainConfig;
+pub use wakeline_model::recipe::{TrainConfig, TrainEngine};
 use wakeline_schema::{LabelSpec, ModelRecord};
 use wakeline_testbed::rng::Rng;
 
@@ -250,7 +250,11 @@ pub fn train_resumable<N: Net>(
     let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
     // The fused engine trains the networks that have one (the same arithmetic, see
     // `wakeline_model::fused`), from burn's seeded initial weights; burn trains the others.
-    let mut fused = model.engine(model_cfg).map(|e| {
+    let mut fused = match tc.engine {
+        TrainEngine::Fused => model.engine(model_cfg),
+        TrainEngine::Burn => None,
+    }
+    .map(|e| {
         let adam = e.adam(tc.adam_epsilon);
         (e, adam, DropoutRng::new(tc.seed))
     });

@@ -131,6 +131,9 @@ enum Cmd {
         sign: Option<PathBuf>,
         #[command(flatten)]
         checkpoint: paper::CheckpointArgs,
+        /// fused (default) or burn (the engine before, for comparison).
+        #[arg(long, default_value = "fused")]
+        engine: wakeline_trainer::train::TrainEngine,
     },
     /// Make a signing key: the secret at OUT (mode 0600, never overwritten; keep it out of git)
     /// and the public key at OUT.pub, for estimators' `--trust`.
@@ -243,7 +246,9 @@ fn main() {
                 out,
                 sign,
                 checkpoint,
+                engine,
             } => {
+                checkpoint.check(engine)?;
                 let signer = paper::read_signer(sign.as_deref())?;
                 let lf = wakeline_trainer::csvimport::LabelFile::read(&labels)?;
                 let ds = wakeline_trainer::csvimport::dataset(&files, &lf, sl)?;
@@ -256,6 +261,7 @@ fn main() {
                     stride: stride.max(1),
                     eval_stride: 1,
                     seed,
+                    engine,
                     ..TrainConfig::default()
                 };
                 let t = wakeline_trainer::train::train_resumable::<wakeline_model::model::WakeNet>(

@@ -101,6 +101,10 @@ pub struct TrainArgs {
     /// At most this many training windows per epoch (random each epoch).
     #[arg(long)]
     max_windows: Option<usize>,
+    /// fused (the hand-written engine, default) or burn (burn's autodiff: the engine before,
+    /// kept for comparison).
+    #[arg(long, default_value = "fused")]
+    engine: wakeline_trainer::train::TrainEngine,
 }
 
 impl TrainArgs {
@@ -129,6 +133,7 @@ impl TrainArgs {
             stride: self.stride,
             eval_stride: self.eval_stride,
             max_windows_per_epoch: self.max_windows,
+            engine: self.engine,
             ..TrainConfig::default()
         })
     }
@@ -189,6 +194,16 @@ pub struct CheckpointArgs {
 }
 
 impl CheckpointArgs {
+    /// Refused with burn's engine, before any work.
+    pub fn check(&self, engine: wakeline_trainer::train::TrainEngine) -> Result<()> {
+        if self.checkpoint.is_some() && engine == wakeline_trainer::train::TrainEngine::Burn {
+            bail!("--checkpoint needs the fused engine (burn's optimiser state is not saved)");
+        }
+        Ok(())
+    }
+}
+
+impl CheckpointArgs {
     pub fn get(&self) -> Option<wakeline_trainer::train::Checkpointing> {
         self.checkpoint
             .clone()
@@ -226,6 +241,7 @@ pub fn seal(
 impl TrainCmd {
     pub async fn run(self) -> Result<()> {
         let tc = self.train.config()?;
+        self.checkpoint.check(tc.engine)?;
         // The name goes into the file and the key: refused now, not after a training.
         wakeline_schema::keys::model(&self.name).context("--name")?;
         let signer = read_signer(self.sign.as_deref())?;
