@@ -20,6 +20,7 @@
 //! length]`.
 
 mod mm;
+mod simd;
 
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -816,28 +817,7 @@ impl Engine {
             hprev[t * b * h..(t + 1) * b * h].copy_from_slice(&hcur);
             cprev[t * b * h..(t + 1) * b * h].copy_from_slice(&ccur);
             let tct = &mut tc[t * b * h..(t + 1) * b * h];
-            for bi in 0..b {
-                let gr = &mut g[bi * g4..(bi + 1) * g4];
-                let (sig, cand) = gr.split_at_mut(3 * h);
-                for v in sig.iter_mut() {
-                    *v = sigmoid(*v);
-                }
-                for v in cand.iter_mut() {
-                    *v = tanh(*v);
-                }
-                let (i, rest) = sig.split_at(h);
-                let (f, o) = rest.split_at(h);
-                let cc = &mut ccur[bi * h..(bi + 1) * h];
-                let tr = &mut tct[bi * h..(bi + 1) * h];
-                let hr = &mut hcur[bi * h..(bi + 1) * h];
-                for j in 0..h {
-                    let c = f[j] * cc[j] + i[j] * cand[j];
-                    let tcv = tanh(c);
-                    cc[j] = c;
-                    tr[j] = tcv;
-                    hr[j] = o[j] * tcv;
-                }
-            }
+            simd::lstm_step(g, h, &mut ccur, tct, &mut hcur);
         }
         (
             DirTape {

@@ -189,13 +189,49 @@ fn where_time_went(o: &Outcome) -> String {
     let k = &r.counters;
     let share = |us: u64| 100.0 * us as f64 * 1e-6 / o.wall_s;
     format!(
-        "estimator busy (% of one core over the run): decode + window {:.0} %, inference {:.0} %, fusion + pass {:.0} %, publishing (own thread) {:.0} %; {} batches, {:.1} windows per batch",
+        "estimator's time (% of one core): decode + window {:.0} %, inference {:.0} %, fusion + pass {:.0} %, publishing (its own thread) {:.0} %; {} batches of {:.1} windows",
         share(k.prepare_us),
         share(k.infer_us),
         share(k.fuse_us),
         share(r.publish_us),
         k.batches,
         k.estimates as f64 / k.batches.max(1) as f64
+    )
+}
+
+/// The estimator's own path without zenoh: `robots` streams of 50 Hz samples fed to the engine
+/// in batches of one tick (every robot's sample of the same instant), as fast as it takes them.
+/// Returns samples per second and estimates per second.
+fn engine_alone(robots: usize, every: usize, ticks: u64) -> (f64, f64) {
+    use wakeline_estimator::engine::{Delivery, Engine};
+    let model = modelfile::shipped(&cpu()).expect("shipped model");
+    let mut engine = Engine::new(model, Default::default(), cpu()).with_every(every);
+    let encoding = wakeline_common::encoding::<PressureSample>().to_string();
+    let keys: Vec<String> = (0..robots)
+        .map(|k| format!("wakeline/r{k}/all/pressure"))
+        .collect();
+    let mut spent = 0.0;
+    let mut estimates = 0usize;
+    for seq in 0..ticks {
+        let batch: Vec<Delivery> = keys
+            .iter()
+            .enumerate()
+            .map(|(k, key)| Delivery {
+                key: key.clone(),
+                encoding: encoding.clone(),
+                payload: encode(&sample(seq, k as u64)),
+                received: Instant::now(),
+            })
+            .collect();
+        let t = Instant::now();
+        for chunk in batch.chunks(256) {
+            estimates += engine.process(chunk).len();
+        }
+        spent += t.elapsed().as_secs_f64();
+    }
+    (
+        (robots as u64 * ticks) as f64 / spent,
+        estimates as f64 / spent,
     )
 }
 
@@ -239,52 +275,51 @@ async fn main() {
         port += 1;
         port
     };
+    for &every in &everies {
+        let (sps, eps) = engine_alone(1000, every as usize, 400);
+        println!(
+            "engine alone (no zenoh), 1000 robots, every {every}: {sps:.0} samples/s and {eps:.0} estimates/s → {:.0} robots at 50 Hz",
+            sps / 50.0
+        );
+    }
     for every in everies {
         println!(
             "— estimating every {every} sample(s) ({} estimates per robot per second)",
             50 / every.max(1)
         );
         let mut known: Vec<(usize, bool)> = Vec::new();
+        let trial = |robots: usize, o: &Outcome| {
+            println!("{}", line(robots, every, o));
+            println!("        {}", where_time_went(o));
+            o.keeps_up()
+        };
         for &robots in &loads {
             let o = run(robots, secs, next_port(), every).await;
-            println!("{}", line(robots, every, &o));
-            known.push((robots, o.keeps_up()));
+            known.push((robots, trial(robots, &o)));
         }
-        // The knee: the most robots (a multiple of the step) that keep up, by bisection between
-        // the largest load that kept up and the smallest that did not.
+        // The knee: the most robots that keep up, by bisection between the largest load that
+        // kept up and the smallest that did not, to a multiple of the step (a tenth of it when
+        // the knee lies below one step).
         let mut lo = known.iter().filter(|k| k.1).map(|k| k.0).max().unwrap_or(0);
         let mut hi = known.iter().filter(|k| !k.1 && k.0 > lo).map(|k| k.0).min();
-        let mut at_knee: Option<Outcome> = None;
         while let Some(h) = hi {
-            let mid = ((lo + h) / 2 / step) * step;
+            let res = if h <= step { (step / 10).max(1) } else { step };
+            let mid = ((lo + h) / 2 / res) * res;
             if mid <= lo || mid >= h {
                 break;
             }
             let o = run(mid, secs, next_port(), every).await;
-            println!("{}", line(mid, every, &o));
-            if o.keeps_up() {
+            if trial(mid, &o) {
                 lo = mid;
-                at_knee = Some(o);
             } else {
                 hi = Some(mid);
             }
         }
         match hi {
-            Some(h) => {
-                println!("knee at every {every}: {lo} robots keep up, {h} do not (step {step})")
-            }
+            Some(h) => println!("knee at every {every}: {lo} robots keep up, {h} do not"),
             None => println!(
                 "knee at every {every}: at least {lo} robots keep up (the largest load tried)"
             ),
         }
-        let o = match at_knee {
-            Some(o) => o,
-            None => run(lo.max(1), secs, next_port(), every).await,
-        };
-        println!(
-            "at the knee ({} robots): {}",
-            lo.max(1),
-            where_time_went(&o)
-        );
     }
 }
