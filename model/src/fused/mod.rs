@@ -383,6 +383,9 @@ pub struct Engine {
     threads: usize,
     #[serde(skip)]
     arena: Arena,
+    /// The second half of a large inference batch.
+    #[serde(skip)]
+    arena2: Arena,
 }
 
 fn pool_threads() -> usize {
@@ -432,6 +435,7 @@ impl Engine {
             bn_momentum,
             threads: pool_threads(),
             arena: Arena::default(),
+            arena2: Arena::default(),
         }
     }
 
@@ -565,6 +569,7 @@ impl Engine {
         train: bool,
         dropout: Option<&mut DropoutRng>,
         mut old: Tape,
+        threads: usize,
     ) -> Tape {
         let cfg = &self.cfg;
         let (c0, l0, k) = (cfg.channels, cfg.sl, cfg.kernel);
@@ -620,7 +625,7 @@ impl Engine {
                 M::new(&col, n, ck),
                 M::new(self.p(self.lay.conv_w[j]), c_out, ck).t(),
                 false,
-                self.threads,
+                threads,
             );
             add_bias(&mut y, self.p(self.lay.conv_b[j]));
             let (mean, var) = if train {
@@ -697,7 +702,6 @@ impl Engine {
         tape.pooled = pooled;
         // The BiLSTM: both directions at once on two threads when the batch is worth it.
         let (t_steps, d, h) = (l, c_in, cfg.hidden);
-        let threads = self.threads;
         let [old0, old1] = std::mem::take(&mut old.dirs);
         let seq = &tape.seq;
         let run = |dir: usize, threads: usize, old: DirTape| {
@@ -740,7 +744,7 @@ impl Engine {
             M::new(&z1, b, 2 * h),
             M::new(self.p(self.lay.tw), 2 * h, tr),
             false,
-            self.threads,
+            threads,
         );
         add_bias(&mut ua, self.p(self.lay.tb));
         for v in &mut ua {
@@ -928,7 +932,14 @@ impl Engine {
     ) -> (StepLoss, Scratch) {
         let cfg = &self.cfg;
         let b = labels.len();
-        let tape = self.forward(input, b, true, dropout, std::mem::take(&mut s.tape));
+        let tape = self.forward(
+            input,
+            b,
+            true,
+            dropout,
+            std::mem::take(&mut s.tape),
+            self.threads,
+        );
         let (ns, nd, tr, h) = (
             cfg.speed_classes,
             cfg.direction_classes,
@@ -1205,32 +1216,54 @@ impl Engine {
         if b == 0 {
             return Vec::new();
         }
-        let mut scratch = self.arena.take();
-        let tape = self.forward(
-            &inputs[..b * per],
-            b,
-            false,
-            None,
-            std::mem::take(&mut scratch.tape),
-        );
-        let softmax = |row: &[f32]| -> Vec<f32> {
-            let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let e: Vec<f32> = row.iter().map(|v| exp(v - mx)).collect();
-            let s: f32 = e.iter().sum();
-            e.iter().map(|v| v / s).collect()
+        let run = |x: &[f32], n: usize, arena: &Arena, threads: usize| {
+            let mut scratch = arena.take();
+            let tape = self.forward(
+                x,
+                n,
+                false,
+                None,
+                std::mem::take(&mut scratch.tape),
+                threads,
+            );
+            let out = decode(&tape, n, self.cfg.speed_classes, self.cfg.direction_classes);
+            scratch.tape = tape;
+            arena.keep(scratch);
+            out
         };
-        let (ns, nd) = (self.cfg.speed_classes, self.cfg.direction_classes);
-        let out = (0..b)
-            .map(|i| Prediction {
-                x_norm: tape.x[i],
-                speed_probs: softmax(&tape.speed[i * ns..(i + 1) * ns]),
-                direction_probs: softmax(&tape.dir[i * nd..(i + 1) * nd]),
-            })
-            .collect();
-        scratch.tape = tape;
-        self.arena.keep(scratch);
-        out
+        // A large batch in two halves, one per thread (inference has no batch statistics, so
+        // the halves are independent): every stage runs on both cores, not only the products.
+        if self.threads > 1 && b >= 32 {
+            let half = b / 2;
+            let (xa, xb) = inputs[..b * per].split_at(half * per);
+            let t = self.threads;
+            let (mut a, bb) = rayon::join(
+                || run(xa, half, &self.arena, t / 2),
+                || run(xb, b - half, &self.arena2, t - t / 2),
+            );
+            a.extend(bb);
+            a
+        } else {
+            run(&inputs[..b * per], b, &self.arena, self.threads)
+        }
     }
+}
+
+/// The decoded predictions of a forward pass over `b` windows.
+fn decode(tape: &Tape, b: usize, ns: usize, nd: usize) -> Vec<Prediction> {
+    let softmax = |row: &[f32]| -> Vec<f32> {
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let e: Vec<f32> = row.iter().map(|v| exp(v - mx)).collect();
+        let s: f32 = e.iter().sum();
+        e.iter().map(|v| v / s).collect()
+    };
+    (0..b)
+        .map(|i| Prediction {
+            x_norm: tape.x[i],
+            speed_probs: softmax(&tape.speed[i * ns..(i + 1) * ns]),
+            direction_probs: softmax(&tape.dir[i * nd..(i + 1) * nd]),
+        })
+        .collect()
 }
 
 fn bias_vec(b: &Option<Param<Tensor<1>>>, len: usize) -> Vec<f32> {
