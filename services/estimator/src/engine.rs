@@ -417,6 +417,23 @@ mod tests {
     }
 
     #[test]
+    fn every_n_estimates_each_robot_at_every_nth_full_window() {
+        let mut e = engine(32).with_every(5);
+        let out = e.process(&(0..52).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
+        // Full at sample 31, then every 5th sample: 31, 36, 41, 46, 51.
+        let seqs: Vec<u64> = out.iter().map(|o| o.1.seq).collect();
+        assert_eq!(seqs, [31, 36, 41, 46, 51]);
+        // Each robot keeps its own count.
+        let out = e.process(&(0..37).map(|s| sample("beta", s, 0)).collect::<Vec<_>>());
+        assert_eq!(out.iter().map(|o| o.1.seq).collect::<Vec<_>>(), [31, 36]);
+        // A gap restarts the window and the count: estimated as soon as it is full again.
+        let out = e.process(&(60..92).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
+        assert_eq!(out.iter().map(|o| o.1.seq).collect::<Vec<_>>(), [91]);
+        assert_eq!(e.counters.gaps, 1);
+        assert_eq!(e.counters.estimates, 8);
+    }
+
+    #[test]
     fn a_swap_keeps_every_sample_and_refuses_other_channels() {
         let mut e = engine(32);
         let out = e.process(&(0..40).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
