@@ -350,6 +350,21 @@ fn tanh(x: f32) -> f32 {
     2.0 / (1.0 + exp(-2.0 * x)) - 1.0
 }
 
+/// The input position a "same"-padded kernel's tap `kk` reads for output `t` (None: padding).
+fn tap(t: usize, kk: usize, pad: usize, l: usize) -> Option<usize> {
+    (t + kk).checked_sub(pad).filter(|&s| s < l)
+}
+
+/// The row of pooled element (`bi`, `t2`) in a block's output: time-major `[t, b]` for the last
+/// block (the LSTM's layout), batch-major `[b, t]` otherwise.
+fn pooled_at(last: bool, b: usize, lh: usize, bi: usize, t2: usize) -> usize {
+    if last {
+        t2 * b + bi
+    } else {
+        bi * lh + t2
+    }
+}
+
 /// Adds `bias[j]` to every row of `y` (`[rows, bias.len()]`).
 fn add_bias(y: &mut [f32], bias: &[f32]) {
     for row in y.chunks_exact_mut(bias.len()) {
@@ -608,7 +623,7 @@ impl Engine {
                 for t in 0..l {
                     let row = &mut col[(bi * l + t) * ck..(bi * l + t + 1) * ck];
                     for kk in 0..k {
-                        let Some(src) = (t + kk).checked_sub(pad).filter(|&s| s < l) else {
+                        let Some(src) = tap(t, kk, pad, l) else {
                             continue;
                         };
                         let from = &a[(bi * l + src) * c_in..(bi * l + src + 1) * c_in];
@@ -667,11 +682,7 @@ impl Engine {
                 for t2 in 0..lh {
                     let r0 = &r[(bi * l + 2 * t2) * c_out..(bi * l + 2 * t2 + 1) * c_out];
                     let r1 = &r[(bi * l + 2 * t2 + 1) * c_out..(bi * l + 2 * t2 + 2) * c_out];
-                    let o = if j + 1 == nb {
-                        (t2 * b + bi) * c_out
-                    } else {
-                        (bi * lh + t2) * c_out
-                    };
+                    let o = pooled_at(j + 1 == nb, b, lh, bi, t2) * c_out;
                     let ai = (bi * lh + t2) * c_out;
                     for c in 0..c_out {
                         let second = r1[c] > r0[c];
@@ -1099,11 +1110,7 @@ impl Engine {
             let mut dy = reuse(&mut s.dy, n * c_out);
             for bi in 0..b {
                 for t2 in 0..lh {
-                    let src = if j + 1 == nbk {
-                        (t2 * b + bi) * c_out
-                    } else {
-                        (bi * lh + t2) * c_out
-                    };
+                    let src = pooled_at(j + 1 == nbk, b, lh, bi, t2) * c_out;
                     let ai = (bi * lh + t2) * c_out;
                     for c in 0..c_out {
                         let t = 2 * t2 + usize::from(bt.arg[ai + c]);
@@ -1161,7 +1168,7 @@ impl Engine {
                 for t in 0..l {
                     let row = &dcol[(bi * l + t) * ck..(bi * l + t + 1) * ck];
                     for kk in 0..k {
-                        let Some(src) = (t + kk).checked_sub(pad).filter(|&s| s < l) else {
+                        let Some(src) = tap(t, kk, pad, l) else {
                             continue;
                         };
                         let to = &mut da[(bi * l + src) * c_in..(bi * l + src + 1) * c_in];

@@ -153,12 +153,9 @@ impl Engine {
         if model.header.labels != self.model.header.labels
             || model.meta.pass != self.model.meta.pass
         {
+            let looks = self.looks(model.cfg().sl);
             for st in self.robots.values_mut() {
-                st.fuser = Fuser::new(
-                    self.fusion.clone(),
-                    &model.header.labels,
-                    (model.cfg().sl / self.every).max(1),
-                );
+                st.fuser = Fuser::new(self.fusion.clone(), &model.header.labels, looks);
                 st.pass = PassEstimator::new(model.meta.pass.clone(), &model.header.labels);
             }
         }

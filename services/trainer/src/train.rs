@@ -12,7 +12,7 @@ pub use wakeline_model::cpu;
 use wakeline_model::fused::{Adam, DropoutRng, Engine};
 use wakeline_model::metrics::{Metrics, Scored};
 pub use wakeline_model::model::targets;
-use wakeline_model::model::{losses, predict, to_vec, ModelConfig, Net, Prediction, WakeNet};
+use wakeline_model::model::{losses, predict_burn, to_vec, ModelConfig, Net, Prediction, WakeNet};
 use wakeline_model::modelfile::{self, ModelFileError, ModelMeta};
 use wakeline_model::pass::PassConfig;
 use wakeline_model::rebase::InputStage;
@@ -492,11 +492,16 @@ pub fn predict_windows<N: Net>(
     cfg: &ModelConfig,
 ) -> Vec<Prediction> {
     let dev = cpu();
+    // The weights go into the fused engine once, not once per batch.
+    let engine = model.engine(cfg);
     let mut out = Vec::with_capacity(windows.len());
     let mut inputs = Vec::new();
     for chunk in windows.chunks(256) {
         ds.inputs(chunk, norm, &mut inputs);
-        out.extend(predict(model, &inputs, cfg, &dev));
+        out.extend(match &engine {
+            Some(e) => e.predict(&inputs),
+            None => predict_burn(model, &inputs, cfg, &dev),
+        });
     }
     out
 }
