@@ -4,6 +4,7 @@
 //! testbed serves an emulated Arduino on a pseudo-terminal, the edge reads that port and publishes
 //! on loopback zenoh, and this process subscribes and shows the live data.
 
+mod formation;
 mod monitor;
 mod retrain;
 
@@ -34,6 +35,9 @@ enum Cmd {
     /// them over zenoh, trains and publishes a model, a running estimator swaps to it; counts
     /// the samples dropped across the swap.
     Retrain(retrain::RetrainArgs),
+    /// A column of robots following robots in closed loop on the simulated testbed: testbed,
+    /// one edge per follower, one estimator, storage and the formation service as processes.
+    Formation(formation::FormationArgs),
     /// Publish a trial event as the trial controller (an operator, or the guide's PC): the real
     /// firmware relays no markers, so this is how a tank trial gets its structure and its
     /// still-water baseline.
@@ -269,6 +273,12 @@ impl Service {
         Ok(Self { name, child })
     }
 
+    /// SIGKILL: the service dies as a crashed process does.
+    fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
     /// SIGTERM, so the service flushes and reports; SIGKILL if it does not stop.
     fn stop(mut self) {
         let pid = self.child.id().to_string();
@@ -414,6 +424,7 @@ async fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Demo(a) => demo(a).await,
         Cmd::Retrain(a) => retrain::run(a).await,
+        Cmd::Formation(a) => formation::run(a).await,
         Cmd::Trial(c) => trial(c).await,
         Cmd::Monitor {
             key,

@@ -6,10 +6,13 @@
 //! | `wakeline/<robot>/all/range` | [`crate::RangeSample`] |
 //! | `wakeline/<robot>/trial` | [`crate::TrialEvent`] |
 //! | `wakeline/<robot>/estimate` | [`crate::Estimate`] |
+//! | `wakeline/<robot>/cmd/lateral` | [`crate::LateralCommand`] |
 //! | `wakeline/<robot>/status/<service>` | [`crate::ServiceStatus`] |
 //! | `wakeline/<robot>/alive/<service>` | liveliness token |
 //! | `wakeline/storage/<node>/trials/**` | storage queryables |
 //! | `wakeline/models/<name>` | [`crate::ModelRecord`] |
+//! | `wakeline/formation/<name>/spec` | [`crate::FormationSpec`] |
+//! | `wakeline/formation/<name>/state` | [`crate::FormationState`] |
 
 use std::fmt;
 
@@ -66,6 +69,9 @@ impl RobotId {
     pub fn estimate(&self) -> String {
         format!("{ROOT}/{}/estimate", self.0)
     }
+    pub fn cmd_lateral(&self) -> String {
+        format!("{ROOT}/{}/cmd/lateral", self.0)
+    }
     pub fn status(&self, service: &str) -> Result<String, KeyError> {
         validate_name("service", service)?;
         Ok(format!("{ROOT}/{}/status/{service}", self.0))
@@ -96,6 +102,7 @@ pub enum RobotTopic {
     Range,
     Trial,
     Estimate,
+    CmdLateral,
     Status(String),
     Alive(String),
 }
@@ -114,6 +121,7 @@ pub fn parse_robot_key(key: &str) -> Result<(RobotId, RobotTopic), KeyError> {
         ["all", "range"] => RobotTopic::Range,
         ["trial"] => RobotTopic::Trial,
         ["estimate"] => RobotTopic::Estimate,
+        ["cmd", "lateral"] => RobotTopic::CmdLateral,
         ["status", s] if validate_name("service", s).is_ok() => RobotTopic::Status((*s).to_owned()),
         ["alive", s] if validate_name("service", s).is_ok() => RobotTopic::Alive((*s).to_owned()),
         _ => return Err(bad()),
@@ -137,6 +145,27 @@ pub fn storage_status(node: &str) -> Result<String, KeyError> {
     validate_name("storage node", node)?;
     Ok(format!("{ROOT}/storage/{node}/status"))
 }
+
+/// `wakeline/formation/<name>/spec`: the formation's [`crate::FormationSpec`].
+pub fn formation_spec(name: &str) -> Result<String, KeyError> {
+    validate_name("formation name", name)?;
+    Ok(format!("{ROOT}/formation/{name}/spec"))
+}
+
+/// `wakeline/formation/<name>/state`: the formation's [`crate::FormationState`].
+pub fn formation_state(name: &str) -> Result<String, KeyError> {
+    validate_name("formation name", name)?;
+    Ok(format!("{ROOT}/formation/{name}/state"))
+}
+
+/// `wakeline/formation/<name>/status`: the formation service's [`crate::ServiceStatus`].
+pub fn formation_status(name: &str) -> Result<String, KeyError> {
+    validate_name("formation name", name)?;
+    Ok(format!("{ROOT}/formation/{name}/status"))
+}
+
+/// Every robot's lateral commands.
+pub const ALL_LATERAL_COMMANDS: &str = "wakeline/*/cmd/lateral";
 
 /// `wakeline/models/<name>`.
 pub fn model(name: &str) -> Result<String, KeyError> {
@@ -176,6 +205,10 @@ mod tests {
             parse_robot_key(&r.estimate()),
             Ok((r.clone(), RobotTopic::Estimate))
         );
+        assert_eq!(
+            parse_robot_key(&r.cmd_lateral()),
+            Ok((r.clone(), RobotTopic::CmdLateral))
+        );
         let s = r.status("edge").expect("valid");
         assert_eq!(
             parse_robot_key(&s),
@@ -190,5 +223,10 @@ mod tests {
         assert!(parse_robot_key("other/f1/all/pressure").is_err());
         assert!(parse_robot_key("wakeline/f1/all").is_err());
         assert!(model("ref-64").is_ok() && model("Ref").is_err());
+        assert_eq!(
+            formation_state("column").as_deref(),
+            Ok("wakeline/formation/column/state")
+        );
+        assert!(formation_spec("a/b").is_err());
     }
 }

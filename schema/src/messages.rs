@@ -420,3 +420,123 @@ impl AnyModelRecord {
         }
     }
 }
+
+/// What a lateral command asks of a follower's actuator.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub enum LateralTarget {
+    /// Move at this lateral velocity, mm/s (+x towards the guide's +x).
+    Velocity { mm_s: f32 },
+    /// Move to this lateral position of the robot's own frame, mm.
+    Position { mm: f32 },
+}
+
+/// A lateral command for one robot, on `wakeline/<robot>/cmd/lateral`.
+///
+/// A command is valid from `host_time_ns` for `horizon_ms`: a robot ignores one that is older
+/// than that when it arrives, and holds (stops its lateral motion) once the newest valid command
+/// has expired, so a silent controller never leaves a robot running away.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct LateralCommand {
+    /// The robot to move (the one in the key; a robot refuses a mismatch).
+    pub robot: String,
+    /// Who sends it (a formation's name), for the robot's log.
+    pub source: String,
+    /// Increases with every command of one source; a robot refuses one older than its last.
+    pub seq: u64,
+    /// When the command was made, ns since the Unix epoch.
+    pub host_time_ns: u64,
+    /// Host time of the newest sensor sample the command rests on (the estimate's sample), ns:
+    /// the robot measures sample-to-actuator latency from it (0: none).
+    pub based_on_ns: u64,
+    /// How long it stays valid, ms (1..=5000).
+    pub horizon_ms: u32,
+    pub target: LateralTarget,
+}
+
+impl Message for LateralCommand {
+    const NAME: &'static str = "LateralCommand";
+    const VERSION: u32 = 1;
+}
+
+/// One link of a formation: `follower` carries the ALL and follows `leader`, `y_mm` behind it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct FormationLink {
+    pub follower: String,
+    pub leader: String,
+    /// Propeller (of the leader) to cylinder (of the follower), mm.
+    pub y_mm: f32,
+}
+
+/// A formation: which robot follows which, on `wakeline/formation/<name>/spec`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct FormationSpec {
+    pub name: String,
+    /// The links; every follower appears once, and following them from any follower reaches
+    /// the head (a robot that follows nobody) without a cycle.
+    pub links: Vec<FormationLink>,
+}
+
+impl Message for FormationSpec {
+    const NAME: &'static str = "FormationSpec";
+    const VERSION: u32 = 1;
+}
+
+/// One link's health and estimate as the formation service sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct LinkState {
+    pub follower: String,
+    pub leader: String,
+    /// The leader's lateral offset from the follower (leader − follower), mm: the controller's
+    /// filtered x̂.
+    pub offset_mm: f32,
+    /// Its standard deviation, mm.
+    pub offset_sigma_mm: f32,
+    /// The leader's lateral velocity, mm/s, as the controller estimates it.
+    pub leader_velocity_mm_s: f32,
+    /// Time since the newest estimate arrived, ms (`u32::MAX`: none yet).
+    pub estimate_age_ms: u32,
+    /// Estimates received, and the gaps (a sequence jump, or longer than the stale limit
+    /// without one) seen so far.
+    pub estimates: u64,
+    pub gaps: u64,
+    /// Whether the follower's edge and an estimator hold their liveliness tokens.
+    pub edge_alive: bool,
+    pub estimator_alive: bool,
+    /// No estimate within the stale limit: no command is sent and the follower holds.
+    pub stale: bool,
+    /// The velocity last commanded, mm/s (0 while stale).
+    pub command_mm_s: f32,
+}
+
+/// A robot's place in the column, chained from the links' estimates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct RobotPlace {
+    pub robot: String,
+    /// Lateral offset of this robot from the head of its column, mm (the head: 0).
+    pub offset_from_head_mm: f32,
+    /// Its standard deviation, mm (the links' added in quadrature); infinite past a stale link.
+    pub sigma_mm: f32,
+}
+
+/// The formation's state, on `wakeline/formation/<name>/state`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+pub struct FormationState {
+    pub name: String,
+    pub host_time_ns: u64,
+    /// Whether the service closes the loop (false: it only watches).
+    pub closed_loop: bool,
+    pub links: Vec<LinkState>,
+    pub robots: Vec<RobotPlace>,
+}
+
+impl Message for FormationState {
+    const NAME: &'static str = "FormationState";
+    const VERSION: u32 = 1;
+}

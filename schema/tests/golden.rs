@@ -232,6 +232,82 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                 signature: vec![9; 64],
             },
         ),
+        ex(
+            "LateralCommand",
+            LateralCommand {
+                robot: "f1".into(),
+                source: "column".into(),
+                seq: 42,
+                host_time_ns: 1_765_000_000_123_456_789,
+                based_on_ns: 1_765_000_000_100_000_000,
+                horizon_ms: 300,
+                target: LateralTarget::Velocity { mm_s: -6.5 },
+            },
+        ),
+        ex(
+            "LateralCommand-position",
+            LateralCommand {
+                robot: "f1".into(),
+                source: "operator".into(),
+                seq: 1,
+                host_time_ns: 5,
+                based_on_ns: 0,
+                horizon_ms: 5000,
+                target: LateralTarget::Position { mm: 12.25 },
+            },
+        ),
+        ex(
+            "FormationSpec",
+            FormationSpec {
+                name: "column".into(),
+                links: vec![
+                    FormationLink {
+                        follower: "f1".into(),
+                        leader: "lead".into(),
+                        y_mm: 250.0,
+                    },
+                    FormationLink {
+                        follower: "f2".into(),
+                        leader: "f1".into(),
+                        y_mm: 300.0,
+                    },
+                ],
+            },
+        ),
+        ex(
+            "FormationState",
+            FormationState {
+                name: "column".into(),
+                host_time_ns: 9,
+                closed_loop: true,
+                links: vec![LinkState {
+                    follower: "f1".into(),
+                    leader: "lead".into(),
+                    offset_mm: 3.5,
+                    offset_sigma_mm: 4.0,
+                    leader_velocity_mm_s: -13.25,
+                    estimate_age_ms: 21,
+                    estimates: 1000,
+                    gaps: 1,
+                    edge_alive: true,
+                    estimator_alive: true,
+                    stale: false,
+                    command_mm_s: -12.5,
+                }],
+                robots: vec![
+                    RobotPlace {
+                        robot: "lead".into(),
+                        offset_from_head_mm: 0.0,
+                        sigma_mm: 0.0,
+                    },
+                    RobotPlace {
+                        robot: "f1".into(),
+                        offset_from_head_mm: -3.5,
+                        sigma_mm: 4.0,
+                    },
+                ],
+            },
+        ),
     ]
 }
 
@@ -329,6 +405,9 @@ mod fuzz {
         let _ = decode::<Estimate>(data);
         let _ = decode::<ServiceStatus>(data);
         let _ = decode::<ModelRecord>(data);
+        let _ = decode::<LateralCommand>(data);
+        let _ = decode::<FormationSpec>(data);
+        let _ = decode::<FormationState>(data);
     }
 
     /// The corruptions the Python suite makes too: a bool of 2, a string that is not UTF-8, an
@@ -368,7 +447,7 @@ mod fuzz {
 
         /// Mutated valid messages (the hard case: plausible prefixes) never panic either.
         #[test]
-        fn mutated_golden(idx in 0usize..16, pos in any::<prop::sample::Index>(), byte in any::<u8>(), cut in any::<prop::sample::Index>()) {
+        fn mutated_golden(idx in 0usize..20, pos in any::<prop::sample::Index>(), byte in any::<u8>(), cut in any::<prop::sample::Index>()) {
             let ex = examples();
             let (_, mut bytes, _) = ex[idx % ex.len()].clone();
             let p = pos.index(bytes.len());

@@ -10,8 +10,9 @@ use std::path::PathBuf;
 use serde_reflection::{ContainerFormat, Format, Named, Tracer, TracerConfig, VariantFormat};
 use wakeline_schema::codec::{ENCODING_PREFIX, MAX_MESSAGE_BYTES};
 use wakeline_schema::{
-    Direction, Estimate, Message, ModelRecord, PressureSample, RangeSample, ServiceStatus,
-    TrialEvent, TrialEventKind, TrialSource,
+    Direction, Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, Message,
+    ModelRecord, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
+    TrialSource,
 };
 
 /// The messages of the keyspace: (name, version, where they travel).
@@ -28,6 +29,9 @@ fn messages() -> Vec<(&'static str, u32, &'static str)> {
             "`wakeline/<robot>/status/<service>`, `wakeline/<node>/status/estimator`, `wakeline/storage/<node>/status`",
         ),
         m::<ModelRecord>("`wakeline/models/<name>`"),
+        m::<LateralCommand>("`wakeline/<robot>/cmd/lateral`"),
+        m::<FormationSpec>("`wakeline/formation/<name>/spec`"),
+        m::<FormationState>("`wakeline/formation/<name>/state`"),
     ]
 }
 
@@ -44,12 +48,16 @@ fn registry() -> BTreeMap<String, ContainerFormat> {
     t.trace_simple_type::<TrialEventKind>().expect("traces");
     t.trace_simple_type::<TrialSource>().expect("traces");
     t.trace_simple_type::<Direction>().expect("traces");
+    t.trace_simple_type::<LateralTarget>().expect("traces");
     t.trace_simple_type::<PressureSample>().expect("traces");
     t.trace_simple_type::<RangeSample>().expect("traces");
     t.trace_simple_type::<TrialEvent>().expect("traces");
     t.trace_simple_type::<Estimate>().expect("traces");
     t.trace_simple_type::<ServiceStatus>().expect("traces");
     t.trace_simple_type::<ModelRecord>().expect("traces");
+    t.trace_simple_type::<LateralCommand>().expect("traces");
+    t.trace_simple_type::<FormationSpec>().expect("traces");
+    t.trace_simple_type::<FormationState>().expect("traces");
     t.registry().expect("every type traced completely")
 }
 

@@ -45,6 +45,20 @@ def estimate(r: str) -> str:
     return f"{ROOT}/{validate_name('robot id', r)}/estimate"
 
 
+def cmd_lateral(r: str) -> str:
+    """Lateral commands for one robot (``LateralCommand``)."""
+    return f"{ROOT}/{validate_name('robot id', r)}/cmd/lateral"
+
+
+def formation_spec(name: str) -> str:
+    return f"{ROOT}/formation/{validate_name('formation name', name)}/spec"
+
+
+def formation_state(name: str) -> str:
+    """A formation's state (``FormationState``): links' health, robots' places in the column."""
+    return f"{ROOT}/formation/{validate_name('formation name', name)}/state"
+
+
 def status(r: str, service: str) -> str:
     return f"{ROOT}/{validate_name('robot id', r)}/status/{validate_name('service', service)}"
 
@@ -83,7 +97,8 @@ def model(name: str) -> str:
 
 def parse_robot_key(key: str) -> tuple[str, str, str | None]:
     """``wakeline/<robot>/<topic>`` -> (robot, topic, service): topic is ``pressure``, ``range``,
-    ``trial``, ``estimate``, ``status`` or ``alive`` (the last two with their service)."""
+    ``trial``, ``estimate``, ``cmd_lateral``, ``status`` or ``alive`` (the last two with their
+    service)."""
     parts = key.split("/")
     bad = KeyError_(f"key {key!r} is not a wakeline robot key")
     if len(parts) < 3 or parts[0] != ROOT or not _NAME.fullmatch(parts[1]):
@@ -97,6 +112,8 @@ def parse_robot_key(key: str) -> tuple[str, str, str | None]:
         return parts[1], "trial", None
     if rest == ["estimate"]:
         return parts[1], "estimate", None
+    if rest == ["cmd", "lateral"]:
+        return parts[1], "cmd_lateral", None
     if len(rest) == 2 and rest[0] in ("status", "alive") and _NAME.fullmatch(rest[1]):
         return parts[1], rest[0], rest[1]
     raise bad

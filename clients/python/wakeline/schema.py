@@ -317,9 +317,86 @@ class ModelRecord(_Wire):
     signature: bytes
 
 
+@dataclass(frozen=True)
+class Velocity(_Variant):
+    mm_s: F32
+
+
+@dataclass(frozen=True)
+class Position(_Variant):
+    mm: F32
+
+
+#: What a lateral command asks of a follower's actuator (tags in this order).
+LateralTarget = Union[Velocity, Position]
+
+
+@dataclass(frozen=True)
+class LateralCommand(_Wire):
+    NAME: ClassVar[str] = "LateralCommand"
+    VERSION: ClassVar[int] = 1
+    robot: str
+    source: str
+    seq: U64
+    host_time_ns: U64
+    based_on_ns: U64
+    horizon_ms: U32
+    target: LateralTarget
+
+
+@dataclass(frozen=True)
+class FormationLink(_Wire):
+    follower: str
+    leader: str
+    y_mm: F32
+
+
+@dataclass(frozen=True)
+class FormationSpec(_Wire):
+    NAME: ClassVar[str] = "FormationSpec"
+    VERSION: ClassVar[int] = 1
+    name: str
+    links: list[FormationLink]
+
+
+@dataclass(frozen=True)
+class LinkState(_Wire):
+    follower: str
+    leader: str
+    offset_mm: F32
+    offset_sigma_mm: F32
+    leader_velocity_mm_s: F32
+    estimate_age_ms: U32
+    estimates: U64
+    gaps: U64
+    edge_alive: bool
+    estimator_alive: bool
+    stale: bool
+    command_mm_s: F32
+
+
+@dataclass(frozen=True)
+class RobotPlace(_Wire):
+    robot: str
+    offset_from_head_mm: F32
+    sigma_mm: F32
+
+
+@dataclass(frozen=True)
+class FormationState(_Wire):
+    NAME: ClassVar[str] = "FormationState"
+    VERSION: ClassVar[int] = 1
+    name: str
+    host_time_ns: U64
+    closed_loop: bool
+    links: list[LinkState]
+    robots: list[RobotPlace]
+
+
 #: Every message of the keyspace by name.
 MESSAGES: dict[str, type] = {m.NAME: m for m in (PressureSample, RangeSample, TrialEvent, Estimate,
-                                                  ServiceStatus, ModelRecord)}
+                                                  ServiceStatus, ModelRecord, LateralCommand,
+                                                  FormationSpec, FormationState)}
 #: Every named type (messages, their parts and enums), as schema/schema.json names them.
 TYPES: dict[str, Any] = {
     "PressureSample": PressureSample, "SensorReading": SensorReading, "RangeSample": RangeSample,
@@ -327,6 +404,9 @@ TYPES: dict[str, Any] = {
     "TrialSource": TrialSource, "Direction": Direction, "Estimate": Estimate,
     "StateEstimate": StateEstimate, "PassEstimate": PassEstimate, "ServiceStatus": ServiceStatus,
     "Counter": Counter, "ModelRecord": ModelRecord, "ModelHeader": ModelHeader, "LabelSpec": LabelSpec,
+    "LateralCommand": LateralCommand, "LateralTarget": LateralTarget, "FormationSpec": FormationSpec,
+    "FormationLink": FormationLink, "FormationState": FormationState, "LinkState": LinkState,
+    "RobotPlace": RobotPlace,
 }
 #: Message name -> the version this package reads.
 VERSIONS: dict[str, int] = {n: m.VERSION for n, m in MESSAGES.items()}

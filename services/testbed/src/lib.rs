@@ -3,6 +3,8 @@
 //! protocol (over a pseudo-terminal or in process). Same seed, same bytes.
 
 pub mod cli;
+pub mod column;
+pub mod column_serve;
 pub mod emulator;
 pub mod firmware;
 pub mod guide;

@@ -49,13 +49,13 @@ pub enum ServeError {
     },
 }
 
-struct Port {
-    master: TTYPort,
+pub(crate) struct Port {
+    pub(crate) master: TTYPort,
     // Held open so the line settings (raw mode) persist and the pty never hangs up under a reader.
     _slave: TTYPort,
 }
 
-fn plug(link: &Path) -> Result<Port, ServeError> {
+pub(crate) fn plug(link: &Path) -> Result<Port, ServeError> {
     let (mut master, slave) = TTYPort::pair()?;
     master.set_timeout(Duration::from_millis(200))?;
     let name = slave.name().unwrap_or_default();

@@ -9,7 +9,8 @@ use wakeline_schema::serial::RawSample;
 use wakeline_schema::Direction;
 use wakeline_sensors::{laser, ms5837};
 
-use crate::guide::{Carriage, Marker, Phase, Timeline};
+use crate::column::ColumnView;
+use crate::guide::{Marker, Phase, Timeline};
 use crate::jet::{cp_subcritical, Jet};
 use crate::params::{ParamError, TestbedParams};
 use crate::rng::{Ou, Rng};
@@ -79,6 +80,8 @@ pub struct Simulator {
     // Time.
     frame: u64,
     t_last: f64,
+    /// In a formation: where the leader and this robot are (the guide's carriage otherwise).
+    column: Option<ColumnView>,
 }
 
 impl std::fmt::Debug for Simulator {
@@ -168,7 +171,33 @@ impl Simulator {
             slosh_phase0,
             frame: 0,
             t_last: 0.0,
+            column: None,
         })
+    }
+
+    /// The ALL of one follower in a column: the wake is its leader's, emitted where the leader
+    /// was one transport delay earlier and seen from where this robot is now; the laser reads
+    /// the true relative offset (for scoring only). The timeline gives still water and the
+    /// propeller's spin-up; the run lasts until `view.end_s`, and no pass markers are sent.
+    pub fn in_column(p: TestbedParams, seed: u64, view: ColumnView) -> Result<Self, ParamError> {
+        let mut s = Self::new(p, seed)?;
+        s.column = Some(view);
+        Ok(s)
+    }
+
+    /// The wake's axis relative to the cylinder, mm: the wake emitted at `t_emit`, seen at `t_now`.
+    fn axis_mm(&self, t_emit: f64, t_now: f64) -> f64 {
+        match &self.column {
+            None => self.timeline.carriage(t_emit).x_mm,
+            Some(c) => c.offset_mm(t_emit, t_now),
+        }
+    }
+
+    /// End of the run, s.
+    fn end_s(&self) -> f64 {
+        self.column
+            .as_ref()
+            .map_or(self.timeline.end_s, |c| c.end_s)
     }
 
     pub fn params(&self) -> &TestbedParams {
@@ -189,11 +218,18 @@ impl Simulator {
     }
     /// Trial markers in time order.
     pub fn markers(&self) -> Vec<(f64, Marker)> {
-        self.timeline.markers()
+        match &self.column {
+            None => self.timeline.markers(),
+            Some(c) => vec![
+                (0.0, Marker::Start),
+                (self.timeline.propeller_on_s, Marker::PropellerOn),
+                (c.end_s, Marker::Stop),
+            ],
+        }
     }
     /// Number of frames in the whole trial.
     pub fn frame_count(&self) -> u64 {
-        (self.timeline.end_s / self.p.sensors.frame_period_s).floor() as u64 + 1
+        (self.end_s() / self.p.sensors.frame_period_s).floor() as u64 + 1
     }
     /// Trial time of the next frame.
     pub fn next_time(&self) -> f64 {
@@ -220,7 +256,7 @@ impl Simulator {
         if rate <= 0.0 {
             return 0.0;
         }
-        let axis = self.timeline.carriage(te).x_mm * 1e-3 + meander_m;
+        let axis = self.axis_mm(te, t) * 1e-3 + meander_m;
         rate * self.jet.velocity(y, x - axis)
     }
 
@@ -303,8 +339,7 @@ impl Simulator {
             for (s, c) in common.iter().enumerate() {
                 let ts = t0 + (s as f64 + 0.5) * sub_dt;
                 let u = self.mean_velocity(g.x, g.y, g.delay, ts, meander_m);
-                let axis_r =
-                    (g.x - (self.timeline.carriage(ts - g.delay).x_mm * 1e-3 + meander_m)) / b;
+                let axis_r = (g.x - (self.axis_mm(ts - g.delay, ts) * 1e-3 + meander_m)) / b;
                 let ti = jp.ti_core + (jp.ti_shear - jp.ti_core) * (1.0 - (-axis_r * axis_r).exp());
                 let own = self.own[i].step(&mut self.rng, if s == 0 { gap } else { sub_dt });
                 let turb = ti * (wc * c + wo * own);
@@ -329,12 +364,22 @@ impl Simulator {
 
         // Laser, read at the end of the cycle.
         let t_laser = t + 2.0 * self.conv_s;
-        let car: Carriage = self.timeline.carriage(t_laser);
-        let range_mm =
-            self.p.laser.centre_mm + car.x_mm + self.p.laser.noise_mm * self.rng.normal();
+        let range_mm = self.p.laser.centre_mm
+            + self.axis_mm(t_laser, t_laser)
+            + self.p.laser.noise_mm * self.rng.normal();
         let laser_adc = laser::mm_to_adc(range_mm);
 
-        let now = self.timeline.carriage(t);
+        let mut now = self.timeline.carriage(t);
+        if let Some(c) = &self.column {
+            // Relative motion has no passes: labels come from the guide's protocol only.
+            now.x_mm = c.offset_mm(t, t);
+            now.v_mm_s = c.relative_velocity_mm_s(t);
+            now.pass = None;
+            now.direction = None;
+            if t >= self.timeline.propeller_on_s {
+                now.phase = Phase::Cruising;
+            }
+        }
         self.frame += 1;
         Some(Cycle {
             d,

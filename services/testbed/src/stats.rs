@@ -66,3 +66,18 @@ mod tests {
         assert!((change - 199.0).abs() < 2.0, "{change}");
     }
 }
+
+/// Percentiles (0–100) of `v` by the nearest-rank method; NaN for an empty `v`.
+pub fn percentiles(v: &[f64], ps: &[f64]) -> Vec<f64> {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    s.sort_by(f64::total_cmp);
+    ps.iter()
+        .map(|p| {
+            if s.is_empty() {
+                return f64::NAN;
+            }
+            let rank = ((p / 100.0) * s.len() as f64).ceil() as usize;
+            s[rank.clamp(1, s.len()) - 1]
+        })
+        .collect()
+}

@@ -53,6 +53,78 @@ enum Cmd {
     },
     /// Print the default parameters as JSON (edit and pass back with --params).
     Params,
+    /// A column of robots (a formation) in real time: a scripted leader and followers that move
+    /// on `wakeline/<robot>/cmd/lateral`, each follower's emulated Arduino on its own pty.
+    Column(ColumnArgs),
+}
+
+#[derive(Args, Debug)]
+struct ColumnArgs {
+    /// Robots, head first, comma-separated (default: lead, f1, f2... for --count).
+    #[arg(long, value_delimiter = ',')]
+    robots: Vec<String>,
+    /// Robots in the column when --robots is not given.
+    #[arg(long, default_value_t = 3)]
+    count: usize,
+    /// Leader's propeller to follower's cylinder, mm: one value for every link, or one per link.
+    #[arg(long, value_delimiter = ',', default_value = "250")]
+    y: Vec<f64>,
+    /// The leader's lateral motion.
+    #[arg(long, value_enum, default_value = "sweep")]
+    script: ScriptKind,
+    /// Sweep amplitude (or the random script's range), mm.
+    #[arg(long, default_value_t = 100.0)]
+    amplitude: f64,
+    /// Leader speeds, mm/min (a sweep cycles through them per pass).
+    #[arg(long, value_delimiter = ',', default_value = "400,500,600,700,800")]
+    speeds: Vec<f64>,
+    /// Dwell at each end of a sweep (the random script's longest), s.
+    #[arg(long, default_value_t = 2.0)]
+    dwell: f64,
+    /// Seed of the random script.
+    #[arg(long, default_value_t = 1)]
+    script_seed: u64,
+    /// How long the leader moves, s (after still water and spin-up).
+    #[arg(long, default_value_t = 60.0)]
+    duration: f64,
+    /// Seed of the followers' sensors, offsets, drift and turbulence.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Still water before the propellers start (the edges' baseline), s.
+    #[arg(long, default_value_t = 5.0)]
+    still_water: f64,
+    /// Propeller on to the leader's first move, s.
+    #[arg(long, default_value_t = 3.0)]
+    spinup: f64,
+    /// JSON file of testbed parameters (see `wakeline-testbed params`).
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// JSON file of actuator parameters (defaults: 20 mm/s, 20 mm/s², lag 0.3 s).
+    #[arg(long)]
+    actuator: Option<PathBuf>,
+    /// Folder of the ptys' links (`<dir>/<robot>.tty`).
+    #[arg(long, default_value = "/tmp/wakeline-column")]
+    dir: PathBuf,
+    /// Wait before streaming, s (time to start the edges).
+    #[arg(long, default_value_t = 1.5)]
+    start_delay: f64,
+    /// Write every robot's true lateral position here (CSV: t_s, one column per robot).
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Write the run's report here (JSON: scores, latencies, holds, command counters).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Seconds after the leader starts before scoring.
+    #[arg(long, default_value_t = 5.0)]
+    settle: f64,
+    #[command(flatten)]
+    zenoh: wakeline_common::ZenohArgs,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum ScriptKind {
+    Sweep,
+    Random,
 }
 
 #[derive(Args, Debug)]
@@ -105,6 +177,7 @@ fn run() -> Result<()> {
         Cmd::Dump { trial, out } => dump(&trial, &out),
         Cmd::Plot { trial, out } => plot_trial(&trial, &out),
         Cmd::Compare { data, seed } => compare(&data, seed),
+        Cmd::Column(a) => column(a),
         Cmd::Params => {
             println!(
                 "{}",
@@ -383,5 +456,133 @@ fn compare(data: &PathBuf, seed: u64) -> Result<()> {
         jet.transport_delay(0.25),
         jet.transport_delay(0.30)
     );
+    Ok(())
+}
+
+fn column(a: ColumnArgs) -> Result<()> {
+    use wakeline_schema::RobotId;
+    use wakeline_testbed::column::{ActuatorParams, LeaderScript};
+    use wakeline_testbed::column_serve::{serve_column, ColumnConfig};
+    use zenoh::Wait;
+    let names: Vec<String> = if a.robots.is_empty() {
+        if a.count < 2 {
+            bail!("--count {}: a column has at least 2 robots", a.count);
+        }
+        std::iter::once("lead".to_string())
+            .chain((1..a.count).map(|i| format!("f{i}")))
+            .collect()
+    } else {
+        a.robots.clone()
+    };
+    let robots = names
+        .iter()
+        .map(|r| RobotId::new(r))
+        .collect::<Result<Vec<_>, _>>()?;
+    let links = robots.len().saturating_sub(1);
+    let y_mm = match a.y.len() {
+        1 => vec![a.y[0]; links],
+        n if n == links => a.y.clone(),
+        n => bail!("--y: {n} values for {links} links (give one, or one per link)"),
+    };
+    let mut params: TestbedParams = match &a.params {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => TestbedParams::default(),
+    };
+    params.trial.still_water_s = a.still_water;
+    params.trial.spinup_s = a.spinup;
+    let actuator: ActuatorParams = match &a.actuator {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => ActuatorParams::default(),
+    };
+    let script = match a.script {
+        ScriptKind::Sweep => LeaderScript::Sweep {
+            amplitude_mm: a.amplitude,
+            speeds_mm_min: a.speeds.clone(),
+            dwell_s: a.dwell,
+        },
+        ScriptKind::Random => LeaderScript::Random {
+            seed: a.script_seed,
+            amplitude_mm: a.amplitude,
+            speeds_mm_min: a.speeds.clone(),
+            max_dwell_s: a.dwell,
+        },
+    };
+    std::fs::create_dir_all(&a.dir).with_context(|| format!("creating {}", a.dir.display()))?;
+    let cfg = ColumnConfig {
+        robots: robots.clone(),
+        y_mm,
+        params,
+        seed: a.seed,
+        script,
+        actuator,
+        duration_s: a.duration,
+        dir: a.dir.clone(),
+        start_delay: Duration::from_secs_f64(a.start_delay.max(0.0)),
+    };
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let session = zenoh::open(a.zenoh.config()?)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    std::thread::spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            rt.block_on(wakeline_common::shutdown_signal());
+            s2.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    });
+    let report = serve_column(&cfg, &session, &|| {
+        stop.load(std::sync::atomic::Ordering::Relaxed)
+    })?;
+    let _ = session.close().wait();
+    if let Some(p) = &a.truth {
+        std::fs::write(p, report.truth_csv(&robots))
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    let scores = report.scores(a.settle);
+    println!(
+        "column of {}: {} samples sent, {} dropped; true offset from the robot ahead, from {:.0} s after the leader starts:",
+        robots.len(),
+        report.samples_sent,
+        report.samples_dropped,
+        a.settle
+    );
+    for (s, f) in scores.iter().zip(&report.followers) {
+        let lat = wakeline_testbed::stats::percentiles(&f.sample_to_actuator_ms, &[50.0, 99.0]);
+        println!(
+            "  {} behind {}: RMS {:.1} mm, max {:.1} mm, from the head RMS {:.1} mm; sample->actuator p50 {:.0} ms p99 {:.0} ms ({} commands); holds {}, resumes {}",
+            robots[s.follower],
+            robots[s.leader],
+            s.rms_mm,
+            s.max_mm,
+            s.from_head_rms_mm,
+            lat[0],
+            lat[1],
+            f.sample_to_actuator_ms.len(),
+            f.holds.len(),
+            f.resumes.len()
+        );
+    }
+    if let Some(p) = &a.report {
+        let json = serde_json::json!({
+            "robots": names,
+            "move_start_s": report.move_start_s,
+            "end_s": report.end_s,
+            "settle_s": a.settle,
+            "scores": scores,
+            "followers": report.followers,
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
     Ok(())
 }

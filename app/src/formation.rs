@@ -1,0 +1,512 @@
+//! `wakeline formation`: a column of robots in closed loop on the simulated testbed, every
+//! service a process: the testbed's column (one emulated Arduino per follower, each on its own
+//! pty), one edge per follower, one estimator for all of them, storage, and the formation
+//! service. Prints each follower's true and estimated offset from the robot ahead twice a
+//! second; writes an SVG of every robot's lateral position and of each link's true against
+//! estimated offset, and the run's report.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use wakeline_common::ZenohArgs;
+use wakeline_schema::keys::{parse_robot_key, RobotTopic};
+use wakeline_schema::{decode_with_encoding, FormationState, RangeSample, RobotId};
+use wakeline_testbed::plot::{self, Panel, Series};
+
+use crate::{peer_flags, sibling, Service};
+
+#[derive(clap::Args, Debug)]
+pub struct FormationArgs {
+    /// Robots in the column (the head and N − 1 followers).
+    #[arg(long, default_value_t = 3)]
+    robots: usize,
+    /// Distance per link, mm (the shipped model knows 250 and 300).
+    #[arg(long, default_value_t = 250.0)]
+    y: f64,
+    /// How long the leader moves, s.
+    #[arg(long, default_value_t = 60.0)]
+    duration: f64,
+    /// The leader's script: sweep (the paper's ±x passes) or random.
+    #[arg(long, default_value = "sweep", value_parser = ["sweep", "random"])]
+    script: String,
+    /// Sweep amplitude, mm.
+    #[arg(long, default_value_t = 100.0)]
+    amplitude: f64,
+    /// Leader speeds, mm/min (a sweep cycles through them).
+    #[arg(long, default_value = "400,500,600,700,800")]
+    speeds: String,
+    /// Seed of the sensors, drift and turbulence (and of the random script).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Open loop: the formation service watches but commands nothing.
+    #[arg(long)]
+    open_loop: bool,
+    /// Kill the estimator this many seconds after the leader starts (the fault run).
+    #[arg(long)]
+    kill_estimator_at: Option<f64>,
+    /// Restart it this many seconds later.
+    #[arg(long, default_value_t = 10.0)]
+    kill_for: f64,
+    /// Loopback port this process listens on (every service connects to it).
+    #[arg(long, default_value_t = 17547)]
+    port: u16,
+    /// Where storage records the trials (none: no storage).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Model file for the estimator (default: the shipped model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The SVG to write.
+    #[arg(long, default_value = "formation.svg")]
+    svg: PathBuf,
+    /// The run's report (JSON: the testbed's scores and latencies, the formation's states).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Print nothing live (the summary only).
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// What the watcher saw: per follower, the laser's true offset and the formation's estimate,
+/// over wall time since the start.
+#[derive(Default)]
+struct Seen {
+    truth: BTreeMap<String, (f64, f32)>,
+    states: Vec<(f64, FormationState)>,
+}
+
+pub async fn run(a: FormationArgs) -> Result<()> {
+    if !(2..=16).contains(&a.robots) {
+        bail!("--robots {}: a column has 2 to 16", a.robots);
+    }
+    let names: Vec<String> = std::iter::once("lead".to_string())
+        .chain((1..a.robots).map(|i| format!("f{i}")))
+        .collect();
+    let robots: Vec<RobotId> = names
+        .iter()
+        .map(|n| RobotId::new(n))
+        .collect::<Result<_, _>>()?;
+    let dir = std::env::temp_dir().join(format!("wakeline-formation-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let endpoint = format!("tcp/127.0.0.1:{}", a.port);
+    let z = ZenohArgs::loopback(vec![endpoint.clone()], vec![]);
+    let session = z.open().await?;
+    let connect = peer_flags(&[], &[&endpoint]);
+    let (still, spinup) = (5.0, 3.0);
+    println!(
+        "wakeline formation: {} robots ({}), y = {} mm, leader {} ±{} mm at {} mm/min for {} s, seed {}, {}",
+        a.robots,
+        names.join(" <- "),
+        a.y,
+        a.script,
+        a.amplitude,
+        a.speeds,
+        a.duration,
+        a.seed,
+        if a.open_loop { "open loop" } else { "closed loop" }
+    );
+    let truth_csv = dir.join("truth.csv");
+    let column_json = dir.join("column.json");
+    let mut tb_args: Vec<String> = vec![
+        "column".into(),
+        "--robots".into(),
+        names.join(","),
+        "--y".into(),
+        a.y.to_string(),
+        "--script".into(),
+        a.script.clone(),
+        "--amplitude".into(),
+        a.amplitude.to_string(),
+        "--speeds".into(),
+        a.speeds.clone(),
+        "--duration".into(),
+        a.duration.to_string(),
+        "--seed".into(),
+        a.seed.to_string(),
+        "--script-seed".into(),
+        a.seed.to_string(),
+        "--still-water".into(),
+        still.to_string(),
+        "--spinup".into(),
+        spinup.to_string(),
+        "--dir".into(),
+        dir.display().to_string(),
+        "--start-delay".into(),
+        "3".into(),
+        "--truth".into(),
+        truth_csv.display().to_string(),
+        "--report".into(),
+        column_json.display().to_string(),
+    ];
+    tb_args.extend(connect.iter().cloned());
+    let mut tb = Service::spawn("testbed", &sibling("wakeline-testbed")?, &tb_args)?;
+    let t0 = Instant::now();
+    // The ptys, then one edge per follower.
+    for r in &robots[1..] {
+        let link = dir.join(format!("{r}.tty"));
+        for _ in 0..200 {
+            if link.exists() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    let mut services = Vec::new();
+    for r in &robots[1..] {
+        let mut args = vec![
+            "--robot".to_string(),
+            r.to_string(),
+            "--port".into(),
+            dir.join(format!("{r}.tty")).display().to_string(),
+        ];
+        args.extend(connect.iter().cloned());
+        services.push(Service::spawn("edge", &sibling("wakeline-edge")?, &args)?);
+    }
+    let mut est_args: Vec<String> = vec!["run".into()];
+    est_args.extend(connect.iter().cloned());
+    if let Some(m) = &a.model {
+        est_args.extend(["--model".into(), m.display().to_string()]);
+    }
+    let estimator_bin = sibling("wakeline-estimator")?;
+    let mut estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
+    if let Some(rec) = &a.record {
+        let mut args = vec![
+            "run".to_string(),
+            "--dir".into(),
+            rec.display().to_string(),
+            "--node".into(),
+            "formation".into(),
+        ];
+        args.extend(connect.iter().cloned());
+        services.push(Service::spawn(
+            "storage",
+            &sibling("wakeline-storage")?,
+            &args,
+        )?);
+    }
+    let mut fm_args = vec![
+        "run".to_string(),
+        "--column".into(),
+        names.join(","),
+        "--y".into(),
+        a.y.to_string(),
+    ];
+    if a.open_loop {
+        fm_args.push("--observe".into());
+    }
+    fm_args.extend(connect.iter().cloned());
+    services.push(Service::spawn(
+        "formation",
+        &sibling("wakeline-formation")?,
+        &fm_args,
+    )?);
+
+    let seen = Arc::new(Mutex::new(Seen::default()));
+    let s1 = seen.clone();
+    let _range = session
+        .declare_subscriber("wakeline/*/all/range")
+        .callback(move |s| {
+            let Ok((r, RobotTopic::Range)) = parse_robot_key(s.key_expr().as_str()) else {
+                return;
+            };
+            if let Ok(m) = decode_with_encoding::<RangeSample>(
+                &s.encoding().to_string(),
+                &s.payload().to_bytes(),
+            ) {
+                if m.x_mm.is_finite() {
+                    let t = t0.elapsed().as_secs_f64();
+                    s1.lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .truth
+                        .insert(r.to_string(), (t, m.x_mm));
+                }
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribing to range: {e}"))?;
+    let s2 = seen.clone();
+    let _state = session
+        .declare_subscriber("wakeline/formation/column/state")
+        .callback(move |s| {
+            if let Ok(m) = decode_with_encoding::<FormationState>(
+                &s.encoding().to_string(),
+                &s.payload().to_bytes(),
+            ) {
+                let t = t0.elapsed().as_secs_f64();
+                s2.lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .states
+                    .push((t, m));
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribing to the formation's state: {e}"))?;
+
+    // The leader starts moving at still + spin-up after the testbed's start delay.
+    let move_start = 3.0 + still + spinup;
+    let kill_at = a.kill_estimator_at.map(|k| move_start + k);
+    let mut killed_at: Option<f64> = None;
+    let stop = wakeline_common::shutdown_signal();
+    tokio::pin!(stop);
+    let result = loop {
+        tokio::select! {
+            _ = &mut stop => break Ok(()),
+            _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+        }
+        let t = t0.elapsed().as_secs_f64();
+        if let (Some(k), None) = (kill_at, killed_at) {
+            if t >= k {
+                if let Some(e) = estimator.take() {
+                    println!("t = {t:5.1} s: estimator killed (SIGKILL)");
+                    e.kill();
+                }
+                killed_at = Some(t);
+            }
+        }
+        if let Some(k) = killed_at {
+            if estimator.is_none() && t >= k + a.kill_for {
+                println!("t = {t:5.1} s: estimator restarted");
+                estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
+            }
+        }
+        if !a.quiet {
+            let g = seen.lock().unwrap_or_else(|e| e.into_inner());
+            let mut line = format!("t = {:5.1} s |", t - move_start);
+            if let Some((_, st)) = g.states.last() {
+                for l in &st.links {
+                    let truth = g.truth.get(&l.follower).map(|x| f64::from(x.1));
+                    let tr = truth.map_or("   -  ".into(), |x| format!("{x:+6.1}"));
+                    let flag = if l.stale { " STALE" } else { "" };
+                    line.push_str(&format!(
+                        " {}: true {tr} est {:+6.1} err {} cmd {:+5.1}{flag} |",
+                        l.follower,
+                        l.offset_mm,
+                        truth.map_or("  -  ".into(), |x| format!(
+                            "{:5.1}",
+                            (x - f64::from(l.offset_mm)).abs()
+                        )),
+                        l.command_mm_s
+                    ));
+                }
+            } else {
+                line.push_str(" waiting for the formation's state");
+            }
+            println!("{line}");
+        }
+        match tb.child.try_wait() {
+            Ok(Some(st)) if st.success() => break Ok(()),
+            Ok(Some(st)) => break Err(anyhow::anyhow!("testbed exited with {st}")),
+            Ok(None) => {}
+            Err(e) => break Err(e.into()),
+        }
+    };
+    for s in services {
+        s.stop();
+    }
+    if let Some(e) = estimator {
+        e.stop();
+    }
+    let _ = tb.child.kill();
+    let _ = tb.child.wait();
+    result?;
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&column_json)
+            .with_context(|| format!("reading the testbed's report {}", column_json.display()))?,
+    )?;
+    let truth = std::fs::read_to_string(&truth_csv)
+        .with_context(|| format!("reading {}", truth_csv.display()))?;
+    let states = std::mem::take(&mut seen.lock().unwrap_or_else(|e| e.into_inner()).states);
+    summary(&report, &names, &states, move_start, a.open_loop);
+    // Testbed time runs from the end of its start delay (3 s).
+    let svg = render(&truth, &names, &states, 3.0, a.open_loop)?;
+    std::fs::write(&a.svg, svg).with_context(|| format!("writing {}", a.svg.display()))?;
+    println!("wrote {}", a.svg.display());
+    if let Some(p) = &a.report {
+        let st: Vec<_> = states
+            .iter()
+            .map(|(t, s)| {
+                serde_json::json!({
+                    "t_s": t - move_start,
+                    "links": s.links.iter().map(|l| serde_json::json!({
+                        "follower": l.follower, "offset_mm": l.offset_mm, "stale": l.stale,
+                        "age_ms": l.estimate_age_ms, "command_mm_s": l.command_mm_s,
+                    })).collect::<Vec<_>>(),
+                })
+            })
+            .collect();
+        let out = serde_json::json!({ "column": report, "states": st, "killed_at_s": killed_at.map(|k| k - move_start) });
+        std::fs::write(p, serde_json::to_string_pretty(&out)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    wakeline_common::close(session).await
+}
+
+fn summary(
+    report: &serde_json::Value,
+    names: &[String],
+    states: &[(f64, FormationState)],
+    move_start: f64,
+    open: bool,
+) {
+    println!(
+        "\n{} loop: true offset of each follower from the robot ahead, from {} s after the leader starts:",
+        if open { "open" } else { "closed" },
+        report["settle_s"]
+    );
+    let empty = vec![];
+    let scores = report["scores"].as_array().unwrap_or(&empty);
+    let followers = report["followers"].as_array().unwrap_or(&empty);
+    for (s, f) in scores.iter().zip(followers) {
+        let name = |k: &str| {
+            s[k].as_u64()
+                .and_then(|i| names.get(i as usize))
+                .cloned()
+                .unwrap_or_default()
+        };
+        let lat: Vec<f64> = f["sample_to_actuator_ms"]
+            .as_array()
+            .map(|v| v.iter().filter_map(|x| x.as_f64()).collect())
+            .unwrap_or_default();
+        let pc = wakeline_testbed::stats::percentiles(&lat, &[50.0, 99.0]);
+        println!(
+            "  {} behind {}: RMS {:.1} mm, max {:.1} mm, from the head RMS {:.1} mm; sample -> actuator p50 {:.0} ms, p99 {:.0} ms ({} commands)",
+            name("follower"),
+            name("leader"),
+            s["rms_mm"].as_f64().unwrap_or(f64::NAN),
+            s["max_mm"].as_f64().unwrap_or(f64::NAN),
+            s["from_head_rms_mm"].as_f64().unwrap_or(f64::NAN),
+            pc[0],
+            pc[1],
+            lat.len()
+        );
+        let holds = f["holds"].as_array().map_or(0, Vec::len);
+        if holds > 0 {
+            println!(
+                "    holds {holds} (first at {:?}), resumes {}",
+                f["holds"][0],
+                f["resumes"].as_array().map_or(0, Vec::len)
+            );
+        }
+    }
+    // Stale spells as the formation's state showed them.
+    let mut stale_from: BTreeMap<&str, f64> = BTreeMap::new();
+    for (t, s) in states {
+        for l in &s.links {
+            match (l.stale, stale_from.get(l.follower.as_str())) {
+                (true, None) if *t > move_start => {
+                    stale_from.insert(&l.follower, *t);
+                }
+                (false, Some(&from)) => {
+                    println!(
+                        "  {}: stale for {:.1} s from t = {:.1} s",
+                        l.follower,
+                        t - from,
+                        from - move_start
+                    );
+                    stale_from.remove(l.follower.as_str());
+                }
+                _ => {}
+            }
+        }
+    }
+}
+
+/// Every robot's lateral position; each link's true offset against the formation's estimate.
+fn render(
+    truth: &str,
+    names: &[String],
+    states: &[(f64, FormationState)],
+    t_offset: f64,
+    open: bool,
+) -> Result<String> {
+    let colours = [
+        "#000", "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2",
+        "#17becf",
+    ];
+    let mut t = Vec::new();
+    let mut x: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    for line in truth.lines().skip(1) {
+        let v: Vec<f64> = line.split(',').filter_map(|f| f.parse().ok()).collect();
+        if v.len() != names.len() + 1 {
+            bail!(
+                "truth CSV: a row of {} fields for {} robots",
+                v.len(),
+                names.len()
+            );
+        }
+        t.push(v[0]);
+        for (i, xi) in v[1..].iter().enumerate() {
+            x[i].push(*xi);
+        }
+    }
+    let mut panels = vec![Panel {
+        title: "every robot's lateral position (truth)".into(),
+        unit: "mm".into(),
+        series: names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Series {
+                label: n.clone(),
+                colour: colours[i % colours.len()],
+                y: x[i].clone(),
+            })
+            .collect(),
+    }];
+    for i in 1..names.len() {
+        // The estimate held between states, on the truth's time grid (testbed time).
+        let mut est = Vec::with_capacity(t.len());
+        let mut j = 0;
+        let mut cur = f64::NAN;
+        for &ti in &t {
+            while j < states.len() && states[j].0 - t_offset <= ti {
+                if let Some(l) = states[j].1.links.iter().find(|l| l.follower == names[i]) {
+                    cur = if l.stale {
+                        f64::NAN
+                    } else {
+                        f64::from(l.offset_mm)
+                    };
+                }
+                j += 1;
+            }
+            est.push(cur);
+        }
+        let tru: Vec<f64> = x[i - 1].iter().zip(&x[i]).map(|(l, f)| l - f).collect();
+        panels.push(Panel {
+            title: format!(
+                "{} behind {}: offset of the robot ahead",
+                names[i],
+                names[i - 1]
+            ),
+            unit: "mm".into(),
+            series: vec![
+                Series {
+                    label: "true".into(),
+                    colour: "#000",
+                    y: tru,
+                },
+                Series {
+                    label: "estimated".into(),
+                    colour: "#d62728",
+                    y: est
+                        .iter()
+                        .map(|v| if v.is_finite() { *v } else { 0.0 })
+                        .collect(),
+                },
+            ],
+        });
+    }
+    Ok(plot::render(
+        &format!(
+            "wakeline formation: {} robots, {}",
+            names.len(),
+            if open { "open loop" } else { "closed loop" }
+        ),
+        &t,
+        &panels,
+    ))
+}

@@ -1,0 +1,136 @@
+//! `wakeline-formation`: closed-loop lateral control of a formation's followers from their
+//! estimates, and the formation's state.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use wakeline_common::ZenohArgs;
+use wakeline_formation::{ControlConfig, Formation, FormationConfig};
+use wakeline_schema::RobotId;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "wakeline-formation",
+    version,
+    about = "Formation control: followers keep behind the robot ahead from their wake estimates"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run the formation: estimates in, lateral commands and the formation's state out.
+    Run(RunArgs),
+    /// Check a spec file and print the formation it describes.
+    Check {
+        /// Formation spec (JSON or JSON5: {name, links: [{follower, leader, y_mm}]}).
+        spec: PathBuf,
+    },
+    /// Print the default control configuration as JSON (edit and pass back with --control).
+    Defaults,
+}
+
+#[derive(clap::Args, Debug)]
+struct RunArgs {
+    /// Formation spec file (JSON or JSON5).
+    #[arg(long, conflicts_with = "column")]
+    spec: Option<PathBuf>,
+    /// A column instead of a spec file: robots head first, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    column: Vec<String>,
+    /// The column's name (with --column).
+    #[arg(long, default_value = "column")]
+    name: String,
+    /// The column's distance per link, mm (with --column).
+    #[arg(long, default_value_t = 250.0)]
+    y: f32,
+    /// Control configuration (JSON; see `defaults`).
+    #[arg(long)]
+    control: Option<PathBuf>,
+    /// Watch only: publish the state, send no command (open loop).
+    #[arg(long)]
+    observe: bool,
+    /// Accept a new spec published on wakeline/formation/<name>/spec.
+    #[arg(long)]
+    follow_spec_key: bool,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Defaults => {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&ControlConfig::default())?
+            );
+            Ok(())
+        }
+        Cmd::Check { spec } => {
+            let f = Formation::read(&spec)?;
+            println!("formation {}: {} links", f.spec.name, f.links().len());
+            for r in f.robots() {
+                let chain = f.chain(&r)?;
+                match chain.first() {
+                    Some(l) => println!(
+                        "  {r} follows {} at y = {} mm ({} from the head)",
+                        l.leader,
+                        l.y_mm,
+                        chain.len()
+                    ),
+                    None => println!("  {r}: head"),
+                }
+            }
+            Ok(())
+        }
+        Cmd::Run(a) => {
+            let formation = match (&a.spec, a.column.is_empty()) {
+                (Some(p), _) => Formation::read(p)?,
+                (None, false) => {
+                    let robots = a
+                        .column
+                        .iter()
+                        .map(|r| RobotId::new(r))
+                        .collect::<Result<Vec<_>, _>>()?;
+                    Formation::column(&a.name, &robots, a.y)?
+                }
+                (None, true) => bail!("give --spec FILE or --column ROBOT,ROBOT,..."),
+            };
+            let control: ControlConfig = match &a.control {
+                Some(p) => serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("parsing {}", p.display()))?,
+                None => ControlConfig::default(),
+            };
+            control.validate().map_err(anyhow::Error::msg)?;
+            let session = a.zenoh.open().await?;
+            let report = wakeline_formation::run(
+                FormationConfig {
+                    formation,
+                    control,
+                    closed_loop: !a.observe,
+                    follow_spec_key: a.follow_spec_key,
+                },
+                &session,
+                wakeline_common::shutdown_signal(),
+            )
+            .await?;
+            let counters: Vec<String> = report
+                .counters
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect();
+            println!("formation stopped: {}", counters.join(", "));
+            wakeline_common::close(session).await
+        }
+    }
+}
+
+fn main() {
+    wakeline_common::run_main("wakeline-formation", run(Cli::parse()));
+}

@@ -1,0 +1,452 @@
+//! The formation service: per link, the follower's estimates in, lateral commands out; the
+//! column's state and each link's health on `wakeline/formation/<name>/state`.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use wakeline_common::unix_ns;
+use wakeline_schema::keys::{self, parse_robot_key, RobotTopic};
+use wakeline_schema::{
+    Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, LinkState, RobotId,
+    RobotPlace, ServiceStatus,
+};
+
+use crate::control::{ControlConfig, LinkController, Measurement};
+use crate::spec::Formation;
+
+/// How the service runs.
+#[derive(Debug, Clone)]
+pub struct FormationConfig {
+    pub formation: Formation,
+    pub control: ControlConfig,
+    /// false: watch and publish the state, but send no command (open loop).
+    pub closed_loop: bool,
+    /// Accept a new spec published on `wakeline/formation/<name>/spec` by others.
+    pub follow_spec_key: bool,
+}
+
+/// What the service did.
+#[derive(Debug, Clone, Default)]
+pub struct FormationReport {
+    pub counters: BTreeMap<&'static str, u64>,
+    /// Per follower: the estimate's sample to the command sent, ms.
+    pub sample_to_command_ms: BTreeMap<String, Vec<f64>>,
+}
+
+struct Link {
+    robot: RobotId,
+    ctl: LinkController,
+    /// Host time of the newest estimate's sample, ns.
+    last_sample_ns: u64,
+    last_seq: Option<(u32, u64)>,
+    seq: u64,
+}
+
+struct Inner {
+    formation: Formation,
+    links: BTreeMap<String, Link>,
+    alive: BTreeSet<String>,
+    counters: BTreeMap<&'static str, u64>,
+    lat: BTreeMap<String, Vec<f64>>,
+}
+
+const COUNTERS: [&str; 9] = [
+    "estimates_received",
+    "estimates_used",
+    "estimates_refused_malformed",
+    "estimates_refused_mismatch",
+    "estimates_refused_invalid",
+    "estimates_other_robot",
+    "commands_sent",
+    "stale_events",
+    "specs_refused",
+];
+
+fn secs(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+impl Inner {
+    fn new(formation: Formation, control: &ControlConfig) -> Result<Self> {
+        let mut s = Self {
+            formation: formation.clone(),
+            links: BTreeMap::new(),
+            alive: BTreeSet::new(),
+            counters: COUNTERS.iter().map(|c| (*c, 0)).collect(),
+            lat: BTreeMap::new(),
+        };
+        s.set_formation(formation, control)?;
+        Ok(s)
+    }
+
+    /// A new spec: links that stay keep their controller, new ones start stale.
+    fn set_formation(&mut self, f: Formation, control: &ControlConfig) -> Result<()> {
+        let now = secs(unix_ns());
+        let mut links = BTreeMap::new();
+        for l in f.links() {
+            let link = match self.links.remove(&l.follower) {
+                Some(old) => old,
+                None => Link {
+                    robot: RobotId::new(&l.follower)?,
+                    ctl: LinkController::new(control.clone(), now),
+                    last_sample_ns: 0,
+                    last_seq: None,
+                    seq: 0,
+                },
+            };
+            links.insert(l.follower.clone(), link);
+        }
+        self.links = links;
+        self.formation = f;
+        Ok(())
+    }
+
+    fn bump(&mut self, c: &'static str) {
+        *self.counters.entry(c).or_insert(0) += 1;
+    }
+
+    /// One estimate payload from `key`.
+    fn estimate(&mut self, key: &str, encoding: &str, bytes: &[u8], now_ns: u64) {
+        self.bump("estimates_received");
+        let Ok((robot, RobotTopic::Estimate)) = parse_robot_key(key) else {
+            self.bump("estimates_refused_mismatch");
+            return;
+        };
+        let e: Estimate = match wakeline_schema::decode_with_encoding(encoding, bytes) {
+            Ok(e) => e,
+            Err(err) => {
+                tracing::debug!(key, error = %err, "estimate refused");
+                self.bump("estimates_refused_malformed");
+                return;
+            }
+        };
+        if e.robot != robot.as_str() {
+            self.bump("estimates_refused_mismatch");
+            return;
+        }
+        let x = e.single.x_mm;
+        let plausible_time = e.host_time_ns <= now_ns.saturating_add(1_000_000_000)
+            && e.host_time_ns.saturating_add(10_000_000_000) >= now_ns;
+        if !(x.is_finite() && x.abs() <= 1000.0 && plausible_time) {
+            self.bump("estimates_refused_invalid");
+            return;
+        }
+        let Some(link) = self.links.get_mut(robot.as_str()) else {
+            self.bump("estimates_other_robot");
+            return;
+        };
+        if let Some((ep, sq)) = link.last_seq {
+            // Never go back in time; an older estimate (reordered, replayed) is refused.
+            if e.epoch == ep && e.seq <= sq {
+                self.bump("estimates_refused_invalid");
+                return;
+            }
+        }
+        link.last_seq = Some((e.epoch, e.seq));
+        link.last_sample_ns = e.host_time_ns;
+        link.ctl.observe(
+            Measurement {
+                t: secs(e.host_time_ns),
+                x_mm: f64::from(x),
+                reliable: e.x_reliable,
+            },
+            secs(now_ns),
+        );
+        self.bump("estimates_used");
+    }
+
+    /// One control tick: the commands to send.
+    fn tick(
+        &mut self,
+        now_ns: u64,
+        closed_loop: bool,
+        horizon_ms: u32,
+        name: &str,
+    ) -> Vec<(String, LateralCommand)> {
+        let now = secs(now_ns);
+        let mut out = Vec::new();
+        let mut stale_events = 0;
+        for (follower, link) in self.links.iter_mut() {
+            let was = link.ctl.stale();
+            let cmd = link.ctl.command(now, closed_loop);
+            if link.ctl.stale() && !was {
+                stale_events += 1;
+                tracing::warn!(
+                    follower,
+                    "link stale: no estimate; commands stop, the follower holds"
+                );
+            } else if !link.ctl.stale() && was {
+                tracing::info!(follower, "link fresh: control resumes");
+            }
+            let Some(v) = cmd else { continue };
+            if !closed_loop {
+                continue;
+            }
+            link.seq += 1;
+            out.push((
+                link.robot.cmd_lateral(),
+                LateralCommand {
+                    robot: follower.clone(),
+                    source: name.to_owned(),
+                    seq: link.seq,
+                    host_time_ns: now_ns,
+                    based_on_ns: link.last_sample_ns,
+                    horizon_ms,
+                    target: LateralTarget::Velocity { mm_s: v as f32 },
+                },
+            ));
+            self.lat
+                .entry(follower.clone())
+                .or_default()
+                .push(now_ns.saturating_sub(link.last_sample_ns) as f64 * 1e-6);
+        }
+        for _ in 0..stale_events {
+            self.bump("stale_events");
+        }
+        out
+    }
+
+    fn state(&self, now_ns: u64, closed_loop: bool) -> FormationState {
+        let now = secs(now_ns);
+        let estimator_alive = self.alive.iter().any(|k| k.ends_with("/alive/estimator"));
+        let mut links = Vec::new();
+        let mut per: BTreeMap<&str, (f64, f64, bool)> = BTreeMap::new();
+        for l in self.formation.links() {
+            let Some(link) = self.links.get(&l.follower) else {
+                continue;
+            };
+            let stale = link.ctl.stale();
+            let (off, sd, vel) = link.ctl.offset(now).unwrap_or((0.0, f64::INFINITY, 0.0));
+            per.insert(l.follower.as_str(), (off, sd, stale));
+            let age = link.ctl.last_arrival().map_or(u32::MAX, |t| {
+                ((now - t).max(0.0) * 1e3).min(f64::from(u32::MAX - 1)) as u32
+            });
+            links.push(LinkState {
+                follower: l.follower.clone(),
+                leader: l.leader.clone(),
+                offset_mm: off as f32,
+                offset_sigma_mm: if stale { f32::INFINITY } else { sd as f32 },
+                leader_velocity_mm_s: vel as f32,
+                estimate_age_ms: age,
+                estimates: link.ctl.estimates,
+                gaps: link.ctl.gaps,
+                edge_alive: self
+                    .alive
+                    .contains(&format!("wakeline/{}/alive/edge", l.follower)),
+                estimator_alive,
+                stale,
+                command_mm_s: link.ctl.last_command() as f32,
+            });
+        }
+        let robots = self
+            .formation
+            .robots()
+            .into_iter()
+            .map(|r| {
+                // Offset from the head: minus the sum of the links' (leader − follower).
+                let (mut off, mut var, mut broken) = (0.0, 0.0, false);
+                for l in self.formation.chain(&r).unwrap_or_default() {
+                    match per.get(l.follower.as_str()) {
+                        Some((o, sd, stale)) => {
+                            off -= o;
+                            var += sd * sd;
+                            broken |= *stale;
+                        }
+                        None => broken = true,
+                    }
+                }
+                RobotPlace {
+                    robot: r,
+                    offset_from_head_mm: off as f32,
+                    sigma_mm: if broken {
+                        f32::INFINITY
+                    } else {
+                        var.sqrt() as f32
+                    },
+                }
+            })
+            .collect();
+        FormationState {
+            name: self.formation.spec.name.clone(),
+            host_time_ns: now_ns,
+            closed_loop,
+            links,
+            robots,
+        }
+    }
+}
+
+fn lock(m: &Mutex<Inner>) -> std::sync::MutexGuard<'_, Inner> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Runs the service until `shutdown` resolves.
+pub async fn run(
+    cfg: FormationConfig,
+    session: &zenoh::Session,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<FormationReport> {
+    cfg.control.validate().map_err(anyhow::Error::msg)?;
+    let name = cfg.formation.spec.name.clone();
+    let inner = Arc::new(Mutex::new(Inner::new(cfg.formation.clone(), &cfg.control)?));
+    let spec_key = keys::formation_spec(&name)?;
+    let state_key = keys::formation_state(&name)?;
+    let status_key = keys::formation_status(&name)?;
+
+    let i2 = inner.clone();
+    let _est = session
+        .declare_subscriber(keys::ALL_ESTIMATES)
+        .callback(move |s| {
+            let now = unix_ns();
+            let key = s.key_expr().as_str().to_owned();
+            let enc = s.encoding().to_string();
+            let bytes = s.payload().to_bytes();
+            lock(&i2).estimate(&key, &enc, &bytes, now);
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribing to estimates: {e}"))?;
+    let i3 = inner.clone();
+    let _alive = session
+        .liveliness()
+        .declare_subscriber("wakeline/*/alive/*")
+        .history(true)
+        .callback(move |s| {
+            let key = s.key_expr().as_str().to_owned();
+            let mut g = lock(&i3);
+            match s.kind() {
+                zenoh::sample::SampleKind::Put => g.alive.insert(key),
+                zenoh::sample::SampleKind::Delete => g.alive.remove(&key),
+            };
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribing to liveliness: {e}"))?;
+    let _spec_sub = if cfg.follow_spec_key {
+        let i4 = inner.clone();
+        let control = cfg.control.clone();
+        let want = name.clone();
+        Some(
+            session
+                .declare_subscriber(&spec_key)
+                .callback(move |s| {
+                    let enc = s.encoding().to_string();
+                    let bytes = s.payload().to_bytes();
+                    let f = wakeline_schema::decode_with_encoding::<FormationSpec>(&enc, &bytes)
+                        .map_err(|e| e.to_string())
+                        .and_then(|spec| {
+                            if spec.name != want {
+                                return Err(format!("spec for {}", spec.name));
+                            }
+                            Formation::new(spec).map_err(|e| e.to_string())
+                        });
+                    let mut g = lock(&i4);
+                    match f {
+                        Ok(f) if f != g.formation => {
+                            tracing::info!(links = f.links().len(), "new formation spec");
+                            if g.set_formation(f, &control).is_err() {
+                                g.bump("specs_refused");
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(why) => {
+                            tracing::warn!(why, "formation spec refused");
+                            g.bump("specs_refused");
+                        }
+                    }
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribing to {spec_key}: {e}"))?,
+        )
+    } else {
+        None
+    };
+    // Others learn the spec from its key.
+    session
+        .put(&spec_key, wakeline_schema::encode(&cfg.formation.spec))
+        .encoding(wakeline_common::encoding::<FormationSpec>())
+        .await
+        .map_err(|e| anyhow::anyhow!("publishing the spec: {e}"))?;
+    let _token = session
+        .liveliness()
+        .declare_token(format!("wakeline/formation/{name}/alive"))
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring liveliness: {e}"))?;
+    tracing::info!(
+        formation = %name,
+        links = cfg.formation.links().len(),
+        closed_loop = cfg.closed_loop,
+        "formation service running"
+    );
+    let started = Instant::now();
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.control.rate_hz));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut ticks = 0u64;
+    let state_every = ((cfg.control.rate_hz / 10.0).round() as u64).max(1);
+    let status_every = (cfg.control.rate_hz.round() as u64).max(1);
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            _ = tick.tick() => {}
+        }
+        ticks += 1;
+        let now = unix_ns();
+        let (cmds, state) = {
+            let mut g = lock(&inner);
+            let cmds = g.tick(now, cfg.closed_loop, cfg.control.horizon_ms, &name);
+            let state = (ticks % state_every == 0).then(|| g.state(now, cfg.closed_loop));
+            (cmds, state)
+        };
+        let n = cmds.len() as u64;
+        for (key, c) in cmds {
+            session
+                .put(&key, wakeline_schema::encode(&c))
+                .encoding(wakeline_common::encoding::<LateralCommand>())
+                .congestion_control(zenoh::qos::CongestionControl::Drop)
+                .express(true)
+                .await
+                .map_err(|e| anyhow::anyhow!("publishing on {key}: {e}"))?;
+        }
+        lock(&inner)
+            .counters
+            .entry("commands_sent")
+            .and_modify(|c| *c += n);
+        if let Some(st) = state {
+            session
+                .put(&state_key, wakeline_schema::encode(&st))
+                .encoding(wakeline_common::encoding::<FormationState>())
+                .await
+                .map_err(|e| anyhow::anyhow!("publishing on {state_key}: {e}"))?;
+        }
+        if ticks % status_every == 0 {
+            let counters: Vec<(&str, u64)> = lock(&inner)
+                .counters
+                .iter()
+                .map(|(k, v)| (*k, *v))
+                .collect();
+            let st = wakeline_common::service_status(
+                "formation",
+                &name,
+                started,
+                if cfg.closed_loop {
+                    "closed-loop"
+                } else {
+                    "open-loop"
+                }
+                .into(),
+                &counters,
+            );
+            session
+                .put(&status_key, wakeline_schema::encode(&st))
+                .encoding(wakeline_common::encoding::<ServiceStatus>())
+                .await
+                .map_err(|e| anyhow::anyhow!("publishing on {status_key}: {e}"))?;
+        }
+    }
+    let g = lock(&inner);
+    Ok(FormationReport {
+        counters: g.counters.clone(),
+        sample_to_command_ms: g.lat.clone(),
+    })
+}
