@@ -44,6 +44,9 @@ pub struct FormationArgs {
     /// Open loop: the formation service watches but commands nothing.
     #[arg(long)]
     open_loop: bool,
+    /// The formation service's control configuration (JSON; `wakeline-formation defaults`).
+    #[arg(long)]
+    control: Option<PathBuf>,
     /// Kill the estimator this many seconds after the leader starts (the fault run).
     #[arg(long)]
     kill_estimator_at: Option<f64>,
@@ -197,6 +200,11 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     if a.open_loop {
         fm_args.push("--observe".into());
     }
+    if let Some(c) = &a.control {
+        fm_args.extend(["--control".into(), c.display().to_string()]);
+    }
+    let formation_json = dir.join("formation.json");
+    fm_args.extend(["--report".into(), formation_json.display().to_string()]);
     fm_args.extend(connect.iter().cloned());
     services.push(Service::spawn(
         "formation",
@@ -249,6 +257,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let move_start = 3.0 + still + spinup;
     let kill_at = a.kill_estimator_at.map(|k| move_start + k);
     let mut killed_at: Option<f64> = None;
+    let mut restarted_at: Option<f64> = None;
     let stop = wakeline_common::shutdown_signal();
     tokio::pin!(stop);
     let result = loop {
@@ -270,6 +279,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
             if estimator.is_none() && t >= k + a.kill_for {
                 println!("t = {t:5.1} s: estimator restarted");
                 estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
+                restarted_at = Some(t);
             }
         }
         if !a.quiet {
@@ -319,7 +329,16 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let truth = std::fs::read_to_string(&truth_csv)
         .with_context(|| format!("reading {}", truth_csv.display()))?;
     let states = std::mem::take(&mut seen.lock().unwrap_or_else(|e| e.into_inner()).states);
+    // The formation service writes its report when it stops (it did, above).
+    let fm: serde_json::Value = std::fs::read_to_string(&formation_json)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
     summary(&report, &names, &states, move_start, a.open_loop);
+    if let Some(k) = killed_at {
+        fault(&report, &states, k, restarted_at);
+    }
+    budget(&report, &fm);
     // Testbed time runs from the end of its start delay (3 s).
     let svg = render(&truth, &names, &states, 3.0, a.open_loop)?;
     std::fs::write(&a.svg, svg).with_context(|| format!("writing {}", a.svg.display()))?;
@@ -337,7 +356,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
                 })
             })
             .collect();
-        let out = serde_json::json!({ "column": report, "states": st, "killed_at_s": killed_at.map(|k| k - move_start) });
+        let out = serde_json::json!({ "column": report, "formation": fm, "states": st, "killed_at_s": killed_at.map(|k| k - move_start) });
         std::fs::write(p, serde_json::to_string_pretty(&out)?)
             .with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
@@ -413,6 +432,107 @@ fn summary(
                 _ => {}
             }
         }
+    }
+}
+
+/// The fault run: when each link went stale and each robot held after the estimator died, and
+/// when control resumed after its restart. Wall time here is testbed time plus its 3 s start
+/// delay.
+fn fault(
+    column: &serde_json::Value,
+    states: &[(f64, FormationState)],
+    killed: f64,
+    restarted: Option<f64>,
+) {
+    println!(
+        "fault: estimator killed at {killed:.1} s (wall), restarted at {}",
+        restarted.map_or("never".into(), |r| format!("{r:.1} s"))
+    );
+    let links: Vec<String> = states
+        .last()
+        .map(|s| s.1.links.iter().map(|l| l.follower.clone()).collect())
+        .unwrap_or_default();
+    for f in &links {
+        let stale = states
+            .iter()
+            .find(|(t, s)| *t >= killed && s.links.iter().any(|l| &l.follower == f && l.stale))
+            .map(|x| x.0);
+        let fresh = restarted.and_then(|r| {
+            states
+                .iter()
+                .find(|(t, s)| *t >= r && s.links.iter().any(|l| &l.follower == f && !l.stale))
+                .map(|x| x.0)
+        });
+        let rep = column["followers"]
+            .as_array()
+            .and_then(|v| v.iter().find(|x| x["robot"] == f.as_str()));
+        let hold = rep.and_then(|r| r["holds"].as_array()).and_then(|h| {
+            h.iter()
+                .filter_map(|x| Some((x[0].as_f64()? + 3.0, x[1].as_f64()?)))
+                .find(|x| x.0 >= killed)
+        });
+        let resume = rep.and_then(|r| r["resumes"].as_array()).and_then(|h| {
+            h.iter()
+                .filter_map(|x| x.as_f64().map(|t| t + 3.0))
+                .find(|t| restarted.is_some_and(|r| *t >= r))
+        });
+        println!(
+            "  {f}: stale {} after the kill; held {} after the kill ({} after its newest command's horizon); fresh again {} and moving {} after the restart",
+            stale.map_or("never".into(), |t| format!("{:.2} s", t - killed)),
+            hold.map_or("never".into(), |h| format!("{:.2} s", h.0 - killed)),
+            hold.map_or("-".into(), |h| format!("{:.0} ms", h.1)),
+            fresh.zip(restarted).map_or("never".into(), |(t, r)| format!("{:.2} s", t - r)),
+            resume.zip(restarted).map_or("never".into(), |(t, r)| format!("{:.2} s", t - r)),
+        );
+    }
+}
+
+/// The latency budget over every follower: sample → estimate at the formation service →
+/// command sent → command at the robot → applied by its actuator.
+fn budget(column: &serde_json::Value, fm: &serde_json::Value) {
+    let all = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_object()
+            .map(|m| {
+                m.values()
+                    .flat_map(|a| a.as_array().cloned().unwrap_or_default())
+                    .filter_map(|x| x.as_f64())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let followers = |k: &str| -> Vec<f64> {
+        column["followers"]
+            .as_array()
+            .map(|fs| {
+                fs.iter()
+                    .flat_map(|f| f[k].as_array().cloned().unwrap_or_default())
+                    .filter_map(|x| x.as_f64())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    println!(
+        "latency from the pressure sample an estimate ends at, every follower (p50 / p99 ms):"
+    );
+    for (what, v) in [
+        (
+            "estimate at the formation service",
+            all(&fm["sample_to_estimate_ms"]),
+        ),
+        ("command sent", all(&fm["sample_to_command_ms"])),
+        ("command at the robot", followers("sample_to_arrival_ms")),
+        (
+            "applied by the actuator",
+            followers("sample_to_actuator_ms"),
+        ),
+    ] {
+        let p = wakeline_testbed::stats::percentiles(&v, &[50.0, 99.0]);
+        println!(
+            "  {what:<36} {:6.1} / {:6.1}  ({} values)",
+            p[0],
+            p[1],
+            v.len()
+        );
     }
 }
 

@@ -32,6 +32,10 @@ pub struct ControlConfig {
     pub k_per_s: f64,
     /// Weight of the leader's velocity feed-forward (1: all of it, 0: pure proportional).
     pub feed_forward: f64,
+    /// When the leader is itself a follower of this formation, feed forward its velocity as
+    /// this service commands it (its actuator model) instead of the filter's: exact where the
+    /// filter's is noisy, so errors do not grow down the column as fast.
+    pub predecessor_feed_forward: bool,
     /// The follower actuator's limits and lag (what the robot publishes; the testbed's defaults).
     pub max_speed_mm_s: f64,
     pub max_accel_mm_s2: f64,
@@ -58,6 +62,7 @@ impl Default for ControlConfig {
         Self {
             k_per_s: 0.8,
             feed_forward: 0.5,
+            predecessor_feed_forward: true,
             max_speed_mm_s: 20.0,
             max_accel_mm_s2: 20.0,
             actuator_lag_s: 0.3,
@@ -288,7 +293,7 @@ impl LinkController {
     /// The command at `now` (mm/s), or `None` while stale: the follower then holds once the last
     /// command expires, and the model assumes so. `applied`: whether the command is sent (open
     /// loop: it is not, and the model stays where the follower stays).
-    pub fn command(&mut self, now: f64, applied: bool) -> Option<f64> {
+    pub fn command(&mut self, now: f64, applied: bool, predecessor_v: Option<f64>) -> Option<f64> {
         let stale = self.check_stale(now);
         let c = &self.cfg;
         let horizon = f64::from(self.cfg.horizon_ms) * 1e-3;
@@ -306,7 +311,11 @@ impl LinkController {
             return None;
         };
         let (lp, v, _) = l.predict(c.accel_psd, now);
-        let want = (c.feed_forward * v + c.k_per_s * (lp - self.model.x_at(now)))
+        let ff = match predecessor_v {
+            Some(vp) if c.predecessor_feed_forward => vp,
+            _ => c.feed_forward * v,
+        };
+        let want = (ff + c.k_per_s * (lp - self.model.x_at(now)))
             .clamp(-c.max_speed_mm_s, c.max_speed_mm_s);
         // Slew at the actuator's acceleration: a resumed link starts from rest, not a step.
         let dt = 1.0 / c.rate_hz;
@@ -342,6 +351,12 @@ impl LinkController {
 
     pub fn last_command(&self) -> f64 {
         self.cmd
+    }
+
+    /// The follower's velocity as this controller's model has it (what it was commanded, through
+    /// the actuator's lag and limits), mm/s.
+    pub fn model_velocity(&self) -> f64 {
+        self.model.v
     }
 }
 
@@ -452,7 +467,7 @@ mod tests {
                 }
             }
             if k % 50 == 0 {
-                match ctl.command(t, true) {
+                match ctl.command(t, true, None) {
                     Some(c) => {
                         target = c;
                         last_cmd = t;
@@ -470,6 +485,106 @@ mod tests {
             }
         }
         ((s2 / n as f64).sqrt(), trace)
+    }
+
+    /// A column of `n` followers behind the sweep, each with its own noisy, late estimates of
+    /// the robot ahead: RMS offset of each follower from the head after 20 s.
+    fn chain(cfg: &ControlConfig, n: usize, speed: f64, delay: f64, sigma: f64) -> Vec<f64> {
+        let dt = 0.001;
+        let mut ctl: Vec<LinkController> = (0..n)
+            .map(|_| LinkController::new(cfg.clone(), 0.0))
+            .collect();
+        let mut x = vec![0.0; n + 1];
+        let mut v = vec![0.0; n + 1];
+        let mut target = vec![0.0; n];
+        let mut hist: Vec<std::collections::VecDeque<(f64, f64)>> = vec![Default::default(); n];
+        let mut noise = vec![0.0; n];
+        let mut seed = 987654321u64;
+        let mut gauss = || {
+            let mut u = || {
+                seed ^= seed << 13;
+                seed ^= seed >> 7;
+                seed ^= seed << 17;
+                (seed >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let (a, b) = (u().max(1e-12), u());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        };
+        let rho: f64 = (-0.02f64 / 1.28).exp();
+        let mut sweep = Sweep::new();
+        let mut s2 = vec![0.0; n];
+        let mut count = 0usize;
+        for k in 0..120_000 {
+            let t = k as f64 * dt;
+            x[0] = sweep.step(speed, dt);
+            for i in 0..n {
+                hist[i].push_back((t, x[i] - x[i + 1]));
+            }
+            if k % 20 == 0 {
+                for i in 0..n {
+                    noise[i] = rho * noise[i] + (1.0 - rho * rho).sqrt() * sigma * gauss();
+                    while hist[i].front().is_some_and(|h| h.0 < t - delay) {
+                        hist[i].pop_front();
+                    }
+                    if t > delay {
+                        let (ts, e) = hist[i].front().copied().unwrap_or((t, 0.0));
+                        ctl[i].observe(
+                            Measurement {
+                                t: ts,
+                                x_mm: e + noise[i],
+                                reliable: true,
+                            },
+                            t,
+                        );
+                    }
+                }
+            }
+            if k % 50 == 0 {
+                for i in 0..n {
+                    let pred = (i > 0).then(|| ctl[i - 1].model_velocity());
+                    if let Some(c) = ctl[i].command(t, true, pred) {
+                        target[i] = c;
+                    }
+                }
+            }
+            for i in 0..n {
+                let (mut xi, mut vi) = (x[i + 1], v[i + 1]);
+                actuate(cfg, &mut xi, &mut vi, target[i], dt);
+                x[i + 1] = xi;
+                v[i + 1] = vi;
+            }
+            if t > 20.0 {
+                for i in 0..n {
+                    s2[i] += (x[0] - x[i + 1]).powi(2);
+                }
+                count += 1;
+            }
+        }
+        s2.iter().map(|s| (s / count as f64).sqrt()).collect()
+    }
+
+    #[test]
+    fn feeding_the_predecessors_commanded_velocity_forward_slows_the_growth_down_the_column() {
+        let with = ControlConfig::default();
+        let without = ControlConfig {
+            predecessor_feed_forward: false,
+            ..ControlConfig::default()
+        };
+        let a = chain(&with, 7, 600.0 / 60.0, 0.35, 10.0);
+        let b = chain(&without, 7, 600.0 / 60.0, 0.35, 10.0);
+        eprintln!("from the head, with: {a:.1?}\nwithout: {b:.1?}");
+        assert_eq!(
+            a[0], b[0],
+            "the first follower's leader is the head: nothing to feed forward"
+        );
+        assert!(
+            a[6] < b[6],
+            "last follower: {:.1} with, {:.1} without",
+            a[6],
+            b[6]
+        );
+        // Errors still grow down the column (each link adds its own estimate noise).
+        assert!(a[6] > a[0]);
     }
 
     #[test]

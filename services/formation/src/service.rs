@@ -31,6 +31,8 @@ pub struct FormationConfig {
 #[derive(Debug, Clone, Default)]
 pub struct FormationReport {
     pub counters: BTreeMap<&'static str, u64>,
+    /// Per follower: the estimate's sample to its arrival here, ms.
+    pub sample_to_estimate_ms: BTreeMap<String, Vec<f64>>,
     /// Per follower: the estimate's sample to the command sent, ms.
     pub sample_to_command_ms: BTreeMap<String, Vec<f64>>,
 }
@@ -50,6 +52,7 @@ struct Inner {
     alive: BTreeSet<String>,
     counters: BTreeMap<&'static str, u64>,
     lat: BTreeMap<String, Vec<f64>>,
+    est_lat: BTreeMap<String, Vec<f64>>,
 }
 
 const COUNTERS: [&str; 9] = [
@@ -76,6 +79,7 @@ impl Inner {
             alive: BTreeSet::new(),
             counters: COUNTERS.iter().map(|c| (*c, 0)).collect(),
             lat: BTreeMap::new(),
+            est_lat: BTreeMap::new(),
         };
         s.set_formation(formation, control)?;
         Ok(s)
@@ -146,6 +150,10 @@ impl Inner {
         }
         link.last_seq = Some((e.epoch, e.seq));
         link.last_sample_ns = e.host_time_ns;
+        self.est_lat
+            .entry(e.robot.clone())
+            .or_default()
+            .push(now_ns.saturating_sub(e.host_time_ns) as f64 * 1e-6);
         link.ctl.observe(
             Measurement {
                 t: secs(e.host_time_ns),
@@ -157,7 +165,8 @@ impl Inner {
         self.bump("estimates_used");
     }
 
-    /// One control tick: the commands to send.
+    /// One control tick: the commands to send. Links run head first, so a link whose leader is
+    /// itself a follower sees that leader's command of this tick.
     fn tick(
         &mut self,
         now_ns: u64,
@@ -168,9 +177,26 @@ impl Inner {
         let now = secs(now_ns);
         let mut out = Vec::new();
         let mut stale_events = 0;
-        for (follower, link) in self.links.iter_mut() {
+        let order: Vec<(String, String)> = self
+            .formation
+            .robots()
+            .into_iter()
+            .filter_map(|r| {
+                let leader = self.formation.chain(&r).ok()?.first()?.leader.clone();
+                Some((r, leader))
+            })
+            .collect();
+        for (follower, leader) in order {
+            let predecessor = self
+                .links
+                .get(&leader)
+                .filter(|l| !l.ctl.stale())
+                .map(|l| l.ctl.model_velocity());
+            let Some(link) = self.links.get_mut(&follower) else {
+                continue;
+            };
             let was = link.ctl.stale();
-            let cmd = link.ctl.command(now, closed_loop);
+            let cmd = link.ctl.command(now, closed_loop, predecessor);
             if link.ctl.stale() && !was {
                 stale_events += 1;
                 tracing::warn!(
@@ -447,6 +473,7 @@ pub async fn run(
     let g = lock(&inner);
     Ok(FormationReport {
         counters: g.counters.clone(),
+        sample_to_estimate_ms: g.est_lat.clone(),
         sample_to_command_ms: g.lat.clone(),
     })
 }

@@ -15,7 +15,8 @@
 //!
 //! Identities: `robot-<R>` (robot R's edge), `estimator-<R>` (an estimator for robot R),
 //! `estimator` (one estimator for every robot), `trainer`, `storage`, `controller` (the trial
-//! controller), and `monitor`. Roles and what each may do are in [`role_rules`].
+//! controller), `formation` (the formation service: the only identity that commands robots),
+//! and `monitor`. Roles and what each may do are in [`role_rules`].
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -64,6 +65,7 @@ pub enum Role {
     Trainer,
     Storage,
     Controller,
+    Formation,
     Monitor,
 }
 
@@ -85,6 +87,7 @@ impl LabSpec {
             ("trainer", Role::Trainer),
             ("storage", Role::Storage),
             ("controller", Role::Controller),
+            ("formation", Role::Formation),
             ("monitor", Role::Monitor),
         ] {
             v.push(Identity {
@@ -163,15 +166,18 @@ pub fn role_rules(who: &Identity) -> Vec<Value> {
     let mut rules = Vec::new();
     match &who.role {
         Role::Robot(r) => {
-            // Robot R publishes only under wakeline/R/, never its estimate; it hears trial
-            // control on its trial key.
+            // Robot R publishes only under wakeline/R/, never its estimate or its own commands;
+            // it hears trial control on its trial key and lateral commands on its command key.
             rules.extend(write_rules(id, &[format!("wakeline/{r}/**")]));
             rules.push(rule(
                 &format!("{id}-not-estimate"),
                 "deny",
                 IN,
                 &["put", "delete"],
-                &[format!("wakeline/{r}/estimate")],
+                &[
+                    format!("wakeline/{r}/estimate"),
+                    format!("wakeline/{r}/cmd/**"),
+                ],
             ));
             rules.push(token_rule(
                 &format!("{id}-alive"),
@@ -179,7 +185,10 @@ pub fn role_rules(who: &Identity) -> Vec<Value> {
             ));
             rules.extend(read_rules(
                 &format!("{id}-trial"),
-                &[format!("wakeline/{r}/trial")],
+                &[
+                    format!("wakeline/{r}/trial"),
+                    format!("wakeline/{r}/cmd/lateral"),
+                ],
             ));
         }
         Role::Estimator(robot) => {
@@ -236,6 +245,25 @@ pub fn role_rules(who: &Identity) -> Vec<Value> {
         Role::Controller => {
             rules.extend(write_rules(id, &ks(&["wakeline/*/trial"])));
             rules.extend(read_rules(&format!("{id}-read"), &ks(&["wakeline/**"])));
+        }
+        Role::Formation => {
+            // Estimates and liveliness in; lateral commands and the formation's keys out.
+            rules.extend(read_rules(
+                id,
+                &ks(&[
+                    "wakeline/*/estimate",
+                    "wakeline/*/alive/**",
+                    "wakeline/formation/**",
+                ]),
+            ));
+            rules.extend(write_rules(
+                &format!("{id}-out"),
+                &ks(&["wakeline/*/cmd/lateral", "wakeline/formation/**"]),
+            ));
+            rules.push(token_rule(
+                &format!("{id}-alive"),
+                &ks(&["wakeline/formation/*/alive"]),
+            ));
         }
         Role::Monitor => {
             rules.extend(read_rules(id, &ks(&["wakeline/**"])));
@@ -522,6 +550,7 @@ mod tests {
                 "trainer",
                 "storage",
                 "controller",
+                "formation",
                 "monitor"
             ]
         );
@@ -544,9 +573,8 @@ mod tests {
             .filter_map(|k| k.as_str().map(str::to_owned))
             .collect();
         assert_eq!(puts, ["wakeline/r1/**"]);
-        assert!(r1.iter().any(
-            |r| r["permission"] == "deny" && r["key_exprs"] == json!(["wakeline/r1/estimate"])
-        ));
+        assert!(r1.iter().any(|r| r["permission"] == "deny"
+            && r["key_exprs"] == json!(["wakeline/r1/estimate", "wakeline/r1/cmd/**"])));
         // Nobody but the trainer puts models.
         for who in &ids {
             let can = role_rules(who).iter().any(|r| {
@@ -565,6 +593,40 @@ mod tests {
                     })
             });
             assert_eq!(can, who.role == Role::Trainer, "{}", who.user);
+        }
+        // Nobody but the formation service commands a robot; a robot never commands itself.
+        fn matches(pattern: &str, key: &str) -> bool {
+            let (p, k): (Vec<&str>, Vec<&str>) =
+                (pattern.split('/').collect(), key.split('/').collect());
+            p.iter()
+                .enumerate()
+                .all(|(i, s)| *s == "**" || k.get(i).is_some_and(|k| s == k || *s == "*"))
+                && (p.len() == k.len() || p.last() == Some(&"**"))
+        }
+        let key = "wakeline/r1/cmd/lateral";
+        for who in &ids {
+            let rs = role_rules(who);
+            let puts = |permission: &str| {
+                rs.iter().any(|r| {
+                    r["permission"] == permission
+                        && r["messages"]
+                            .as_array()
+                            .is_some_and(|m| m.contains(&json!("put")))
+                        && r["flows"]
+                            .as_array()
+                            .is_some_and(|f| f.contains(&json!("ingress")))
+                        && r["key_exprs"].as_array().is_some_and(|k| {
+                            k.iter()
+                                .any(|k| k.as_str().is_some_and(|k| matches(k, key)))
+                        })
+                })
+            };
+            assert_eq!(
+                puts("allow") && !puts("deny"),
+                who.role == Role::Formation,
+                "{}",
+                who.user
+            );
         }
     }
 }

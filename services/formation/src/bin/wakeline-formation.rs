@@ -56,6 +56,10 @@ struct RunArgs {
     /// Accept a new spec published on wakeline/formation/<name>/spec.
     #[arg(long)]
     follow_spec_key: bool,
+    /// At exit, write the counters and latencies here (JSON: per follower, sample to estimate
+    /// and sample to command, ms).
+    #[arg(long)]
+    report: Option<PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -126,6 +130,15 @@ async fn run(cli: Cli) -> Result<()> {
                 .map(|(k, v)| format!("{k} {v}"))
                 .collect();
             println!("formation stopped: {}", counters.join(", "));
+            if let Some(p) = &a.report {
+                let json = serde_json::json!({
+                    "counters": report.counters,
+                    "sample_to_estimate_ms": report.sample_to_estimate_ms,
+                    "sample_to_command_ms": report.sample_to_command_ms,
+                });
+                std::fs::write(p, serde_json::to_string(&json)?)
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
             wakeline_common::close(session).await
         }
     }
