@@ -27,6 +27,37 @@ fn ids(names: &[&str]) -> Vec<RobotId> {
     names.iter().map(|n| RobotId::new(n).expect("id")).collect()
 }
 
+/// The formation service for a column of `robots` on `session`, closed loop with the default
+/// control; it stops when the sender is sent to or dropped.
+fn spawn_formation(
+    session: &zenoh::Session,
+    name: &str,
+    robots: &[RobotId],
+) -> (
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<anyhow::Result<wakeline_formation::FormationReport>>,
+) {
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let s = session.clone();
+    let formation = Formation::column(name, robots, 250.0).expect("column");
+    let task = tokio::spawn(async move {
+        wakeline_formation::run(
+            FormationConfig {
+                formation,
+                control: ControlConfig::default(),
+                closed_loop: true,
+                follow_spec_key: false,
+            },
+            &s,
+            async {
+                let _ = rx.await;
+            },
+        )
+        .await
+    });
+    (tx, task)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_three_robot_column_converges_in_closed_loop() {
     let port = port(14);
@@ -70,26 +101,7 @@ async fn a_three_robot_column_converges_in_closed_loop() {
         })
     };
     let fm_session = connector(port).await;
-    let (fm_tx, fm_rx) = tokio::sync::oneshot::channel::<()>();
-    let fm_task = {
-        let s = fm_session.clone();
-        let formation = Formation::column("c3", &robots, 250.0).expect("column");
-        tokio::spawn(async move {
-            wakeline_formation::run(
-                FormationConfig {
-                    formation,
-                    control: ControlConfig::default(),
-                    closed_loop: true,
-                    follow_spec_key: false,
-                },
-                &s,
-                async {
-                    let _ = fm_rx.await;
-                },
-            )
-            .await
-        })
-    };
+    let (fm_tx, fm_task) = spawn_formation(&fm_session, "c3", &robots);
     let watch = connector(port).await;
     let states = Collector::<FormationState>::new(&watch, "wakeline/formation/c3/state").await;
     let status = Collector::<ServiceStatus>::new(&watch, "wakeline/c3-f1/status/actuator").await;
@@ -263,26 +275,7 @@ async fn a_silent_link_goes_stale_holds_and_resumes_and_bad_estimates_are_counte
     let port = port(15);
     let hub = listener(port).await;
     let robots = ids(&["sl-lead", "sl-f1"]);
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let task = {
-        let s = hub.clone();
-        let formation = Formation::column("sl", &robots, 250.0).expect("column");
-        tokio::spawn(async move {
-            wakeline_formation::run(
-                FormationConfig {
-                    formation,
-                    control: ControlConfig::default(),
-                    closed_loop: true,
-                    follow_spec_key: false,
-                },
-                &s,
-                async {
-                    let _ = rx.await;
-                },
-            )
-            .await
-        })
-    };
+    let (tx, task) = spawn_formation(&hub, "sl", &robots);
     let client = connector(port).await;
     let cmds = Collector::<LateralCommand>::new(&client, &robots[1].cmd_lateral()).await;
     let states = Collector::<FormationState>::new(&client, "wakeline/formation/sl/state").await;

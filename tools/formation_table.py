@@ -36,11 +36,22 @@ def main(out):
         r["head"].append(sc[-1]["from_head_rms_mm"])
         r["lat"] += lat
         r["seeds"] += 1
+        r.setdefault("chain", []).append([(x["rms_mm"], x["from_head_rms_mm"]) for x in sc])
     print("| N | loop | seeds | first follower RMS [mm] | last follower RMS [mm] | last from head RMS [mm] | sample→actuator p50 / p99 [ms] |")
     print("|---|---|---|---|---|---|---|")
     for (n, mode), r in sorted(rows.items()):
         lat = f"{pct(r['lat'], 50):.0f} / {pct(r['lat'], 99):.0f}" if r["lat"] else "-"
         print(f"| {n} | {mode} | {r['seeds']} | {span(r['first'])} | {span(r['last'])} | {span(r['head'])} | {lat} |")
+    for (n, mode), r in sorted(rows.items()):
+        if mode != "closed" or n < 3:
+            continue
+        print(f"\nN = {n}, closed loop, down the column (mean over {r['seeds']} seeds):\n")
+        print("| follower | RMS from the robot ahead [mm] | RMS from the head [mm] |")
+        print("|---|---|---|")
+        for i in range(n - 1):
+            link = [c[i][0] for c in r["chain"]]
+            head = [c[i][1] for c in r["chain"]]
+            print(f"| f{i + 1} | {span(link)} | {span(head)} |")
 
 
 if __name__ == "__main__":

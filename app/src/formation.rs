@@ -269,7 +269,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         if let (Some(k), None) = (kill_at, killed_at) {
             if t >= k {
                 if let Some(e) = estimator.take() {
-                    println!("t = {t:5.1} s: estimator killed (SIGKILL)");
+                    println!("t = {:5.1} s: estimator killed (SIGKILL)", t - move_start);
                     e.kill();
                 }
                 killed_at = Some(t);
@@ -277,7 +277,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         }
         if let Some(k) = killed_at {
             if estimator.is_none() && t >= k + a.kill_for {
-                println!("t = {t:5.1} s: estimator restarted");
+                println!("t = {:5.1} s: estimator restarted", t - move_start);
                 estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
                 restarted_at = Some(t);
             }
@@ -336,7 +336,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         .unwrap_or(serde_json::Value::Null);
     summary(&report, &names, &states, move_start, a.open_loop);
     if let Some(k) = killed_at {
-        fault(&report, &states, k, restarted_at);
+        fault(&report, &states, move_start, k, restarted_at);
     }
     budget(&report, &fm);
     // Testbed time runs from the end of its start delay (3 s).
@@ -403,12 +403,18 @@ fn summary(
             pc[1],
             lat.len()
         );
-        let holds = f["holds"].as_array().map_or(0, Vec::len);
-        if holds > 0 {
+        let holds: Vec<(f64, f64)> = f["holds"]
+            .as_array()
+            .map(|h| {
+                h.iter()
+                    .filter_map(|x| Some((x[0].as_f64()?, x[1].as_f64()?)))
+                    .collect()
+            })
+            .unwrap_or_default();
+        for (t, late) in &holds {
             println!(
-                "    holds {holds} (first at {:?}), resumes {}",
-                f["holds"][0],
-                f["resumes"].as_array().map_or(0, Vec::len)
+                "    held at t = {:.1} s, {late:.0} ms after its newest command's horizon",
+                t + 3.0 - move_start
             );
         }
     }
@@ -441,12 +447,14 @@ fn summary(
 fn fault(
     column: &serde_json::Value,
     states: &[(f64, FormationState)],
+    move_start: f64,
     killed: f64,
     restarted: Option<f64>,
 ) {
     println!(
-        "fault: estimator killed at {killed:.1} s (wall), restarted at {}",
-        restarted.map_or("never".into(), |r| format!("{r:.1} s"))
+        "fault: estimator killed {:.1} s after the leader started, restarted {}",
+        killed - move_start,
+        restarted.map_or("never".into(), |r| format!("{:.1} s later", r - killed))
     );
     let links: Vec<String> = states
         .last()

@@ -413,6 +413,31 @@ mod tests {
         }
     }
 
+    /// Estimate noise: Gaussian (Box-Muller on a xorshift), as an AR(1) process sampled at
+    /// 50 Hz and correlated over one window (1.28 s), as successive windows' errors are.
+    struct Noise(u64);
+
+    impl Noise {
+        fn new(seed: u64) -> Self {
+            Self(seed)
+        }
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self) -> f64 {
+            let (a, b) = (self.uniform().max(1e-12), self.uniform());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        }
+        /// The next value after `prev` of an AR(1) process with standard deviation `sigma`.
+        fn ar1(&mut self, prev: f64, sigma: f64) -> f64 {
+            let rho = (-0.02f64 / 1.28).exp();
+            rho * prev + (1.0 - rho * rho).sqrt() * sigma * self.gauss()
+        }
+    }
+
     /// The loop in discrete time: estimates at 50 Hz of the true offset `delay` old, with AR(1)
     /// noise of `sigma` mm correlated over a window (1.28 s); returns the RMS true offset.
     fn closed_loop(
@@ -427,19 +452,7 @@ mod tests {
         let dt = 0.001;
         let mut hist: std::collections::VecDeque<(f64, f64)> = Default::default();
         let mut noise = 0.0;
-        let mut seed = 12345u64;
-        let mut gauss = || {
-            // Box-Muller from a xorshift.
-            let mut u = || {
-                seed ^= seed << 13;
-                seed ^= seed >> 7;
-                seed ^= seed << 17;
-                (seed >> 11) as f64 / (1u64 << 53) as f64
-            };
-            let (a, b) = (u().max(1e-12), u());
-            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-        };
-        let rho: f64 = (-0.02f64 / 1.28).exp();
+        let mut src = Noise::new(12345);
         let (mut target, mut last_cmd) = (0.0, 0.0);
         let (mut s2, mut n) = (0.0, 0);
         let mut trace = Vec::new();
@@ -449,7 +462,7 @@ mod tests {
             let xl = sweep.step(speed, dt);
             hist.push_back((t, xl - x));
             if k % 20 == 0 {
-                noise = rho * noise + (1.0 - rho * rho).sqrt() * sigma * gauss();
+                noise = src.ar1(noise, sigma);
                 let silent = stop_at.is_some_and(|(a, b)| t >= a && t < b);
                 if !silent && t > delay {
                     while hist.front().is_some_and(|h| h.0 < t - delay) {
@@ -499,18 +512,7 @@ mod tests {
         let mut target = vec![0.0; n];
         let mut hist: Vec<std::collections::VecDeque<(f64, f64)>> = vec![Default::default(); n];
         let mut noise = vec![0.0; n];
-        let mut seed = 987654321u64;
-        let mut gauss = || {
-            let mut u = || {
-                seed ^= seed << 13;
-                seed ^= seed >> 7;
-                seed ^= seed << 17;
-                (seed >> 11) as f64 / (1u64 << 53) as f64
-            };
-            let (a, b) = (u().max(1e-12), u());
-            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-        };
-        let rho: f64 = (-0.02f64 / 1.28).exp();
+        let mut src = Noise::new(987654321);
         let mut sweep = Sweep::new();
         let mut s2 = vec![0.0; n];
         let mut count = 0usize;
@@ -522,7 +524,7 @@ mod tests {
             }
             if k % 20 == 0 {
                 for i in 0..n {
-                    noise[i] = rho * noise[i] + (1.0 - rho * rho).sqrt() * sigma * gauss();
+                    noise[i] = src.ar1(noise[i], sigma);
                     while hist[i].front().is_some_and(|h| h.0 < t - delay) {
                         hist[i].pop_front();
                     }
