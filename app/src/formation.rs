@@ -53,6 +53,12 @@ pub struct FormationArgs {
     /// Restart it this many seconds later.
     #[arg(long, default_value_t = 10.0)]
     kill_for: f64,
+    /// Kill this follower's edge (SIGKILL, never restarted: a robot leaving the column)...
+    #[arg(long)]
+    kill_edge: Option<String>,
+    /// ...this many seconds after the leader starts.
+    #[arg(long, default_value_t = 25.0)]
+    kill_edge_at: f64,
     /// Loopback port this process listens on (every service connects to it).
     #[arg(long, default_value_t = 17547)]
     port: u16,
@@ -157,7 +163,16 @@ pub async fn run(a: FormationArgs) -> Result<()> {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
+    if let Some(k) = &a.kill_edge {
+        if !names[1..].contains(k) {
+            bail!(
+                "--kill-edge {k}: not a follower of this column ({})",
+                names[1..].join(", ")
+            );
+        }
+    }
     let mut services = Vec::new();
+    let mut edges = BTreeMap::new();
     for r in &robots[1..] {
         let mut args = vec![
             "--robot".to_string(),
@@ -166,7 +181,10 @@ pub async fn run(a: FormationArgs) -> Result<()> {
             dir.join(format!("{r}.tty")).display().to_string(),
         ];
         args.extend(connect.iter().cloned());
-        services.push(Service::spawn("edge", &sibling("wakeline-edge")?, &args)?);
+        edges.insert(
+            r.to_string(),
+            Service::spawn("edge", &sibling("wakeline-edge")?, &args)?,
+        );
     }
     let mut est_args: Vec<String> = vec!["run".into()];
     est_args.extend(connect.iter().cloned());
@@ -275,7 +293,19 @@ pub async fn run(a: FormationArgs) -> Result<()> {
                 killed_at = Some(t);
             }
         }
-        if let Some(k) = killed_at {
+        if let Some(r) = &a.kill_edge {
+            if t >= move_start + a.kill_edge_at {
+                if let Some(e) = edges.remove(r) {
+                    println!(
+                        "t = {:5.1} s: {r}'s edge killed (SIGKILL; the robot has left)",
+                        t - move_start
+                    );
+                    e.kill();
+                    killed_at.get_or_insert(t);
+                }
+            }
+        }
+        if let Some(k) = killed_at.filter(|_| a.kill_estimator_at.is_some()) {
             if estimator.is_none() && t >= k + a.kill_for {
                 println!("t = {:5.1} s: estimator restarted", t - move_start);
                 estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
@@ -313,7 +343,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
             Err(e) => break Err(e.into()),
         }
     };
-    for s in services {
+    for s in edges.into_values().chain(services) {
         s.stop();
     }
     if let Some(e) = estimator {
@@ -336,7 +366,11 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         .unwrap_or(serde_json::Value::Null);
     summary(&report, &names, &states, move_start, a.open_loop);
     if let Some(k) = killed_at {
-        fault(&report, &states, move_start, k, restarted_at);
+        let what = a
+            .kill_edge
+            .as_ref()
+            .map_or("the estimator".to_string(), |r| format!("{r}'s edge"));
+        fault(&report, &states, move_start, k, restarted_at, &what);
     }
     budget(&report, &fm);
     // Testbed time runs from the end of its start delay (3 s).
@@ -450,9 +484,10 @@ fn fault(
     move_start: f64,
     killed: f64,
     restarted: Option<f64>,
+    what: &str,
 ) {
     println!(
-        "fault: estimator killed {:.1} s after the leader started, restarted {}",
+        "fault: {what} killed {:.1} s after the leader started, restarted {}",
         killed - move_start,
         restarted.map_or("never".into(), |r| format!("{:.1} s later", r - killed))
     );
@@ -484,14 +519,23 @@ fn fault(
                 .filter_map(|x| x.as_f64().map(|t| t + 3.0))
                 .find(|t| restarted.is_some_and(|r| *t >= r))
         });
-        println!(
-            "  {f}: stale {} after the kill; held {} after the kill ({} after its newest command's horizon); fresh again {} and moving {} after the restart",
-            stale.map_or("never".into(), |t| format!("{:.2} s", t - killed)),
-            hold.map_or("never".into(), |h| format!("{:.2} s", h.0 - killed)),
-            hold.map_or("-".into(), |h| format!("{:.0} ms", h.1)),
-            fresh.zip(restarted).map_or("never".into(), |(t, r)| format!("{:.2} s", t - r)),
-            resume.zip(restarted).map_or("never".into(), |(t, r)| format!("{:.2} s", t - r)),
-        );
+        let after = match restarted {
+            Some(r) => format!(
+                "; fresh again {} and moving {} after the restart",
+                fresh.map_or("never".into(), |t| format!("{:.2} s", t - r)),
+                resume.map_or("never".into(), |t| format!("{:.2} s", t - r)),
+            ),
+            None => String::new(),
+        };
+        match (stale, hold) {
+            (None, None) => println!("  {f}: never stale, never held: carried on"),
+            _ => println!(
+                "  {f}: stale {} after the kill; held {} after the kill ({} after its newest command's horizon){after}",
+                stale.map_or("never".into(), |t| format!("{:.2} s", t - killed)),
+                hold.map_or("never".into(), |h| format!("{:.2} s", h.0 - killed)),
+                hold.map_or("-".into(), |h| format!("{:.0} ms", h.1)),
+            ),
+        }
     }
 }
 

@@ -208,7 +208,12 @@ pub fn serve_column(
         let sim = Simulator::in_column(p, cfg.seed.wrapping_mul(1009).wrapping_add(i as u64), view)
             .map_err(|e| ColumnError::Config(e.to_string()))?;
         let emu = Emulator::new(Firmware::new(sim), FaultPlan::default());
-        let port = pty::plug(&link_path(&cfg.dir, &robot))?;
+        let mut port = pty::plug(&link_path(&cfg.dir, &robot))?;
+        // A follower whose edge died must not stall the column: a full pty drops its frames
+        // (counted) instead of blocking the loop every robot shares.
+        port.master
+            .set_timeout(Duration::from_millis(2))
+            .map_err(ServeError::Pty)?;
         let gate = Arc::new(Mutex::new(CommandGate::new(robot.as_str())));
         let g = gate.clone();
         let sub = session
