@@ -62,9 +62,12 @@ pub struct FormationArgs {
     /// Loopback port this process listens on (every service connects to it).
     #[arg(long, default_value_t = 17547)]
     port: u16,
-    /// Where storage records the trials (none: no storage).
+    /// Where storage records every follower's trial.
+    #[arg(long, default_value = "wakeline-data")]
+    record: PathBuf,
+    /// Do not start the storage service.
     #[arg(long)]
-    record: Option<PathBuf>,
+    no_record: bool,
     /// Model file for the estimator (default: the shipped model).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -193,7 +196,8 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     }
     let estimator_bin = sibling("wakeline-estimator")?;
     let mut estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
-    if let Some(rec) = &a.record {
+    if !a.no_record {
+        let rec = &a.record;
         let mut args = vec![
             "run".to_string(),
             "--dir".into(),
