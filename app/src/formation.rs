@@ -381,6 +381,13 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let svg = render(&truth, &names, &states, 3.0, a.open_loop)?;
     std::fs::write(&a.svg, svg).with_context(|| format!("writing {}", a.svg.display()))?;
     println!("wrote {}", a.svg.display());
+    if !a.no_record {
+        println!(
+            "recorded every follower's trial in {} (wakeline-storage list --dir {})",
+            a.record.display(),
+            a.record.display()
+        );
+    }
     if let Some(p) = &a.report {
         let st: Vec<_> = states
             .iter()
