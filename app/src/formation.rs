@@ -16,7 +16,7 @@ use wakeline_schema::keys::{parse_robot_key, RobotTopic};
 use wakeline_schema::{decode_with_encoding, FormationState, RangeSample, RobotId};
 use wakeline_testbed::plot::{self, Panel, Series};
 
-use crate::{peer_flags, sibling, Service};
+use crate::{peer_flags, sibling, RecordArgs, Service};
 
 #[derive(clap::Args, Debug)]
 pub struct FormationArgs {
@@ -62,12 +62,8 @@ pub struct FormationArgs {
     /// Loopback port this process listens on (every service connects to it).
     #[arg(long, default_value_t = 17547)]
     port: u16,
-    /// Where storage records every follower's trial.
-    #[arg(long, default_value = "wakeline-data")]
-    record: PathBuf,
-    /// Do not start the storage service.
-    #[arg(long)]
-    no_record: bool,
+    #[command(flatten)]
+    record: RecordArgs,
     /// Model file for the estimator (default: the shipped model).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -196,22 +192,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     }
     let estimator_bin = sibling("wakeline-estimator")?;
     let mut estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
-    if !a.no_record {
-        let rec = &a.record;
-        let mut args = vec![
-            "run".to_string(),
-            "--dir".into(),
-            rec.display().to_string(),
-            "--node".into(),
-            "formation".into(),
-        ];
-        args.extend(connect.iter().cloned());
-        services.push(Service::spawn(
-            "storage",
-            &sibling("wakeline-storage")?,
-            &args,
-        )?);
-    }
+    services.extend(a.record.spawn("formation", &connect)?);
     let mut fm_args = vec![
         "run".to_string(),
         "--column".into(),
@@ -381,11 +362,11 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let svg = render(&truth, &names, &states, 3.0, a.open_loop)?;
     std::fs::write(&a.svg, svg).with_context(|| format!("writing {}", a.svg.display()))?;
     println!("wrote {}", a.svg.display());
-    if !a.no_record {
+    if !a.record.no_record {
         println!(
             "recorded every follower's trial in {} (wakeline-storage list --dir {})",
-            a.record.display(),
-            a.record.display()
+            a.record.dir.display(),
+            a.record.dir.display()
         );
     }
     if let Some(p) = &a.report {

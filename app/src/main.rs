@@ -216,15 +216,44 @@ struct DemoArgs {
     /// Robot id.
     #[arg(long, default_value = "follower")]
     robot: String,
-    /// Where the storage service records the trial.
-    #[arg(long, default_value = "wakeline-data")]
-    record: PathBuf,
-    /// Do not start the storage service.
-    #[arg(long)]
-    no_record: bool,
+    #[command(flatten)]
+    record: RecordArgs,
     /// Model file for the estimator (default: the model shipped with the repository).
     #[arg(long)]
     model: Option<PathBuf>,
+}
+
+/// Where a demo's storage service records (`--record DIR`, `--no-record`).
+#[derive(clap::Args, Debug)]
+struct RecordArgs {
+    /// Where the storage service records the trials.
+    #[arg(long = "record", default_value = "wakeline-data")]
+    dir: PathBuf,
+    /// Do not start the storage service.
+    #[arg(long)]
+    no_record: bool,
+}
+
+impl RecordArgs {
+    /// Starts `wakeline-storage run` as node `node` with these zenoh flags, unless `--no-record`.
+    fn spawn(&self, node: &str, zenoh: &[String]) -> Result<Option<Service>> {
+        if self.no_record {
+            return Ok(None);
+        }
+        let mut args = vec![
+            "run".to_string(),
+            "--dir".into(),
+            self.dir.display().to_string(),
+            "--node".into(),
+            node.into(),
+        ];
+        args.extend(zenoh.iter().cloned());
+        Ok(Some(Service::spawn(
+            "storage",
+            &sibling("wakeline-storage")?,
+            &args,
+        )?))
+    }
 }
 
 /// The zenoh flags of a local peer listening on and connecting to these endpoints, without
@@ -351,24 +380,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
         .chain(peer_flags(&[&endpoint], &[]))
         .collect::<Vec<_>>(),
     )?;
-    let storage = if a.no_record {
-        None
-    } else {
-        Some(Service::spawn(
-            "storage",
-            &sibling("wakeline-storage")?,
-            &[
-                "run".into(),
-                "--dir".into(),
-                a.record.display().to_string(),
-                "--node".into(),
-                "demo".into(),
-            ]
-            .into_iter()
-            .chain(peer_flags(&[], &[&endpoint]))
-            .collect::<Vec<_>>(),
-        )?)
-    };
+    let storage = a.record.spawn("demo", &peer_flags(&[], &[&endpoint]))?;
     let mut est_args: Vec<String> = vec!["run".into()];
     est_args.extend(peer_flags(&[], &[&endpoint]));
     if let Some(m) = &a.model {
@@ -400,12 +412,12 @@ async fn demo(a: DemoArgs) -> Result<()> {
         st.stop();
         println!(
             "\nrecorded in {} (wakeline-storage list --dir {}):",
-            a.record.display(),
-            a.record.display()
+            a.record.dir.display(),
+            a.record.dir.display()
         );
         let _ = Command::new(sibling("wakeline-storage")?)
             .args(["list", "--dir"])
-            .arg(&a.record)
+            .arg(&a.record.dir)
             .args(["--robot", &a.robot])
             .status();
     }

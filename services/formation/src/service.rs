@@ -48,6 +48,8 @@ struct Link {
 
 struct Inner {
     formation: Formation,
+    /// (follower, leader) per link, heads first: the order a tick runs them in.
+    order: Vec<(String, String)>,
     links: BTreeMap<String, Link>,
     alive: BTreeSet<String>,
     counters: BTreeMap<&'static str, u64>,
@@ -75,6 +77,7 @@ impl Inner {
     fn new(formation: Formation, control: &ControlConfig) -> Result<Self> {
         let mut s = Self {
             formation: formation.clone(),
+            order: Vec::new(),
             links: BTreeMap::new(),
             alive: BTreeSet::new(),
             counters: COUNTERS.iter().map(|c| (*c, 0)).collect(),
@@ -103,6 +106,14 @@ impl Inner {
             links.insert(l.follower.clone(), link);
         }
         self.links = links;
+        self.order = f
+            .robots()
+            .into_iter()
+            .filter_map(|r| {
+                let leader = f.chain(&r).ok()?.first()?.leader.clone();
+                Some((r, leader))
+            })
+            .collect();
         self.formation = f;
         Ok(())
     }
@@ -177,22 +188,13 @@ impl Inner {
         let now = secs(now_ns);
         let mut out = Vec::new();
         let mut stale_events = 0;
-        let order: Vec<(String, String)> = self
-            .formation
-            .robots()
-            .into_iter()
-            .filter_map(|r| {
-                let leader = self.formation.chain(&r).ok()?.first()?.leader.clone();
-                Some((r, leader))
-            })
-            .collect();
-        for (follower, leader) in order {
+        for (follower, leader) in &self.order {
             let predecessor = self
                 .links
-                .get(&leader)
+                .get(leader.as_str())
                 .filter(|l| !l.ctl.stale())
                 .map(|l| l.ctl.model_velocity());
-            let Some(link) = self.links.get_mut(&follower) else {
+            let Some(link) = self.links.get_mut(follower.as_str()) else {
                 continue;
             };
             let was = link.ctl.stale();

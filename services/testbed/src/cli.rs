@@ -36,6 +36,13 @@ pub struct TrialArgs {
     pub faults: String,
 }
 
+/// A JSON parameter file (`--params`, `--actuator`), with the file named in any error.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
 impl TrialArgs {
     /// Defaults with this seed and these overrides (for programs that build trials themselves).
     pub fn with(seed: u64, y: Option<f64>, repetitions: Option<u32>) -> Self {
@@ -50,12 +57,7 @@ impl TrialArgs {
     /// The parameter file (or the defaults) with the flags applied, validated.
     pub fn params(&self) -> Result<TestbedParams> {
         let mut p: TestbedParams = match &self.params {
-            Some(path) => {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("reading {}", path.display()))?;
-                serde_json::from_str(&text)
-                    .with_context(|| format!("parsing {}", path.display()))?
-            }
+            Some(path) => read_json(path)?,
             None => TestbedParams::default(),
         };
         if let Some(y) = self.y {

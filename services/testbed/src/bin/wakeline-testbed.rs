@@ -485,19 +485,13 @@ fn column(a: ColumnArgs) -> Result<()> {
         n => bail!("--y: {n} values for {links} links (give one, or one per link)"),
     };
     let mut params: TestbedParams = match &a.params {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing {}", p.display()))?,
+        Some(p) => wakeline_testbed::cli::read_json(p)?,
         None => TestbedParams::default(),
     };
     params.trial.still_water_s = a.still_water;
     params.trial.spinup_s = a.spinup;
     let actuator: ActuatorParams = match &a.actuator {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing {}", p.display()))?,
+        Some(p) => wakeline_testbed::cli::read_json(p)?,
         None => ActuatorParams::default(),
     };
     let script = match a.script {
