@@ -340,8 +340,8 @@ pub fn load(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileE
     }
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(rec.weights))
         .map_err(|e| ModelFileError::Weights(e.to_string()))?;
-    let net = WakeNet::new(m, device)
-        .try_load_record(record)
+    // Loading over lazily initialised parameters may draw from burn's one generator.
+    let net = crate::with_burn_rng(|| WakeNet::new(m, device).try_load_record(record))
         .map_err(|e| ModelFileError::Weights(e.to_string()))?
         .valid();
     let norm = Norm {

@@ -456,6 +456,12 @@ impl Engine {
 
     /// A burn module (inference mode) holding this engine's weights and running statistics.
     pub fn to_net(&self, device: &Device) -> WakeNet {
+        // Replacing a lazily initialised parameter draws its initial values first, from burn's
+        // one generator (see `crate::with_burn_rng`).
+        crate::with_burn_rng(|| self.to_net_unlocked(device))
+    }
+
+    fn to_net_unlocked(&self, device: &Device) -> WakeNet {
         let net = WakeNet::new(&self.cfg, device);
         let w = &self.w;
         let t = |s: Span, shape: &[usize]| -> TensorData {

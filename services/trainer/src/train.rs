@@ -245,8 +245,7 @@ pub fn train_resumable<N: Net>(
     let norm = ds.fit_norm(&split.train);
     let t_start = Instant::now();
     let dev = cpu().autodiff();
-    dev.seed(tc.seed);
-    let mut model = N::build(model_cfg, &dev);
+    let mut model: N = wakeline_model::seeded(model_cfg, &dev, tc.seed);
     let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
     // The fused engine trains the networks that have one (the same arithmetic, see
     // `wakeline_model::fused`), from burn's seeded initial weights; burn trains the others.
@@ -365,7 +364,9 @@ pub fn train_resumable<N: Net>(
                     &dev,
                 );
                 let targets = targets(&labels, ns, nd, &dev);
-                let out = model.forward(x);
+                // burn's dropout draws from its process-wide generator: a training on another
+                // thread would otherwise shift this one's masks.
+                let out = wakeline_model::with_burn_rng(|| model.forward(x));
                 let l = losses(&out, &targets, tc.lambda);
                 let parts = to_vec(Tensor::cat(
                     vec![
