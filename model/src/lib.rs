@@ -55,7 +55,7 @@ pub fn with_burn_rng<T>(f: impl FnOnce() -> T) -> T {
 /// initialises a parameter lazily, where it is first read, so every parameter is read here, under
 /// the lock, in the module's order.
 pub fn seeded<N: Net>(cfg: &ModelConfig, device: &burn::tensor::Device, seed: u64) -> N {
-    use burn::module::{Module, ModuleVisitor, Param};
+    use burn::module::{ModuleVisitor, Param};
     use burn::tensor::Tensor;
     struct Touch;
     impl ModuleVisitor for Touch {

@@ -19,6 +19,7 @@
 //! time-major `[time, batch, features]` inside the LSTM; the input is burn's `[batch, channels,
 //! length]`.
 
+mod infer;
 mod mm;
 mod simd;
 
@@ -270,6 +271,7 @@ struct DirBack {
 #[derive(Debug, Default)]
 struct Scratch {
     tape: Tape,
+    infer: infer::InferBufs,
     g: Vec<f32>,
     back: [DirBack; 2],
     dy: Vec<f32>,
@@ -1231,18 +1233,14 @@ impl Engine {
         }
         let run = |x: &[f32], n: usize, arena: &Arena, threads: usize| {
             let mut scratch = arena.take();
-            let tape = self.forward(
-                x,
-                n,
-                false,
-                None,
-                std::mem::take(&mut scratch.tape),
-                threads,
-            );
-            let out = decode(&tape, n, self.cfg.speed_classes, self.cfg.direction_classes);
-            scratch.tape = tape;
+            let heads = self.infer(x, n, &mut scratch.infer, threads);
             arena.keep(scratch);
-            out
+            decode(
+                &heads,
+                n,
+                self.cfg.speed_classes,
+                self.cfg.direction_classes,
+            )
         };
         // A large batch in two halves, one per thread (inference has no batch statistics, so
         // the halves are independent): every stage runs on both cores, not only the products.
@@ -1263,7 +1261,7 @@ impl Engine {
 }
 
 /// The decoded predictions of a forward pass over `b` windows.
-fn decode(tape: &Tape, b: usize, ns: usize, nd: usize) -> Vec<Prediction> {
+fn decode(tape: &infer::Heads, b: usize, ns: usize, nd: usize) -> Vec<Prediction> {
     let softmax = |row: &[f32]| -> Vec<f32> {
         let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let e: Vec<f32> = row.iter().map(|v| exp(v - mx)).collect();
