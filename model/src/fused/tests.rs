@@ -102,8 +102,10 @@ fn inference_matches_burn() {
     net = net.clone();
     let valid = net.valid();
     let e = Engine::from_net(&valid, &cfg);
-    for b in [1, 7, 40] {
-        let (x, _) = batch(b, &cfg, 10 + b as u64);
+    // Each size twice in a row on other windows: the second pass runs on the first one's
+    // buffers, stale values and all.
+    for (k, b) in [1, 7, 7, 40, 40, 1].into_iter().enumerate() {
+        let (x, _) = batch(b, &cfg, 10 + k as u64);
         let want = predict_burn(&valid, &x, &cfg, &Device::flex());
         let got = e.predict(&x);
         assert_eq!(got.len(), b);
