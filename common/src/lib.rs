@@ -277,6 +277,61 @@ pub fn encoding<M: wakeline_schema::Message>() -> zenoh::bytes::Encoding {
 
 pub use anyhow;
 
+/// The keys heard on a wildcard subscription (`wakeline/*/all/pressure`), each declared to the
+/// session the first time it is heard. zenoh caches a sample's route on the key's resource in
+/// its routing tables, but only a declared key has one: the sample of an undeclared key is
+/// matched afresh against every key the session knows, and with a thousand robots that matching
+/// took most of a core on each receiving session. Declaring is local (nothing is sent to the
+/// peers) and is kept for at most `max` keys, so a stream of made-up keys costs a bounded table.
+#[derive(Debug)]
+pub struct KnownKeys {
+    max: usize,
+    declared: std::collections::HashMap<String, zenoh::key_expr::KeyExpr<'static>>,
+}
+
+impl KnownKeys {
+    pub fn new(max: usize) -> Self {
+        Self {
+            max,
+            declared: std::collections::HashMap::new(),
+        }
+    }
+
+    /// The declared key expression of `key`, declaring it if it is new and there is room; `None`
+    /// when the table is full or zenoh refuses it (the key still works, undeclared).
+    pub fn learn(
+        &mut self,
+        session: &zenoh::Session,
+        key: &str,
+    ) -> Option<zenoh::key_expr::KeyExpr<'static>> {
+        use zenoh::Wait;
+        if let Some(k) = self.declared.get(key) {
+            return Some(k.clone());
+        }
+        if self.declared.len() >= self.max {
+            return None;
+        }
+        match session.declare_keyexpr(key.to_owned()).wait() {
+            Ok(k) => {
+                self.declared.insert(key.to_owned(), k.clone());
+                Some(k)
+            }
+            Err(e) => {
+                tracing::debug!(key, error = %e, "cannot declare a key expression");
+                None
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.declared.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.declared.is_empty()
+    }
+}
+
 /// Context helper re-exported for binaries.
 pub trait ResultExt<T> {
     fn ctx(self, what: &str) -> Result<T>;

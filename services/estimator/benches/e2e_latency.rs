@@ -55,7 +55,8 @@ fn sample(seq: u64, k: u64) -> PressureSample {
 }
 
 struct Outcome {
-    /// Estimates due (one per robot every `every` samples once its window is full).
+    /// Estimates due (one per robot every `every` samples, at its phase, once its window is
+    /// full).
     due: u64,
     received: u64,
     p50_ms: f64,
@@ -133,6 +134,10 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
                 .expect("publisher"),
         );
     }
+    // Each robot is estimated at its own phase among the samples (see `engine::phase_of`).
+    let phases: Vec<u64> = (0..robots)
+        .map(|k| wakeline_estimator::engine::phase_of(&format!("r{k}")) % every)
+        .collect();
     let t_run = Instant::now();
     let ticks = (secs * 50.0) as u64 + sl;
     let mut interval = tokio::time::interval(Duration::from_millis(20));
@@ -141,7 +146,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         interval.tick().await;
         for (k, p) in pubs.iter().enumerate() {
             let bytes = encode(&sample(seq, k as u64));
-            if seq + 1 >= sl && (seq + 1 - sl) % every == 0 {
+            if seq + 1 >= sl && (seq + phases[k]) % every == 0 {
                 sent_at
                     .lock()
                     .expect("lock")

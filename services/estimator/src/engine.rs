@@ -72,8 +72,18 @@ struct RobotState {
     input: Rebaser,
     fuser: Fuser,
     pass: PassEstimator,
-    /// Full windows to pass over before the next estimate (`--every`).
-    skip: usize,
+    /// This robot's phase among the samples (`--every`): it is estimated at the full windows
+    /// whose sequence number plus `phase` is a multiple of `every`.
+    phase: u64,
+}
+
+/// A robot's phase for `--every`: its id's FNV-1a hash. Robots that start together (every robot
+/// of a trial) are estimated at different samples, so each batch holds about 1/every of them
+/// rather than all of them every `every`-th sample and none in between.
+pub fn phase_of(robot: &str) -> u64 {
+    robot.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 /// A robot's window ready for inference.
@@ -220,7 +230,7 @@ impl Engine {
                     input: stage.start(c),
                     fuser: Fuser::new(fusion.clone(), labels, looks),
                     pass: PassEstimator::new(pass_cfg.clone(), labels),
-                    skip: 0,
+                    phase: phase_of(robot.as_str()),
                 });
             match st.last {
                 Some((q, e)) if e == s.epoch && s.seq <= q => {
@@ -231,7 +241,6 @@ impl Engine {
                     // Never mix discontinuous data: start the window afresh.
                     self.counters.gaps += 1;
                     st.window.clear();
-                    st.skip = 0;
                     st.fuser.reset();
                     st.pass.reset();
                 }
@@ -241,14 +250,12 @@ impl Engine {
             if !s.baseline_ready {
                 self.counters.not_debiased += 1;
                 st.window.clear();
-                st.skip = 0;
                 continue;
             }
             if !s.sensors.iter().all(|r| r.is_good()) {
                 // Never let a bad value into a window: the window starts afresh after it.
                 self.counters.invalid_samples += 1;
                 st.window.clear();
-                st.skip = 0;
                 continue;
             }
             let at = st.window.len();
@@ -262,11 +269,10 @@ impl Engine {
                 st.window.drain(..excess);
             }
             if st.window.len() >= sl * c {
-                if st.skip > 0 {
-                    st.skip -= 1;
+                let every = every as u64;
+                if (s.seq % every + st.phase % every) % every != 0 {
                     continue;
                 }
-                st.skip = every - 1;
                 let off = self.inputs.len();
                 self.inputs.resize(off + sl * c, 0.0);
                 let w = &st.window[st.window.len() - sl * c..];
@@ -416,18 +422,32 @@ mod tests {
     #[test]
     fn every_n_estimates_each_robot_at_every_nth_full_window() {
         let mut e = engine(32).with_every(5);
-        let out = e.process(&(0..52).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
-        // Full at sample 31, then every 5th sample: 31, 36, 41, 46, 51.
-        let seqs: Vec<u64> = out.iter().map(|o| o.1.seq).collect();
-        assert_eq!(seqs, [31, 36, 41, 46, 51]);
-        // Each robot keeps its own count.
-        let out = e.process(&(0..37).map(|s| sample("beta", s, 0)).collect::<Vec<_>>());
-        assert_eq!(out.iter().map(|o| o.1.seq).collect::<Vec<_>>(), [31, 36]);
-        // A gap restarts the window and the count: estimated as soon as it is full again.
-        let out = e.process(&(60..92).map(|s| sample("alpha", s, 0)).collect::<Vec<_>>());
-        assert_eq!(out.iter().map(|o| o.1.seq).collect::<Vec<_>>(), [91]);
+        // Full at sample 31, then every 5th sample at the robot's own phase.
+        let seqs = |e: &mut Engine, robot: &str, from: u64, to: u64| -> Vec<u64> {
+            let out = e.process(&(from..to).map(|s| sample(robot, s, 0)).collect::<Vec<_>>());
+            out.iter().map(|o| o.1.seq).collect()
+        };
+        let on_phase = |robot: &str, s: u64| (s + phase_of(robot) % 5) % 5 == 0;
+        let want: Vec<u64> = (31..52).filter(|&s| on_phase("alpha", s)).collect();
+        assert_eq!(seqs(&mut e, "alpha", 0, 52), want);
+        assert!(want[0] < 36 && want.len() >= 4, "{want:?}");
+        // Each robot has its own phase: over ten robots, at least three of the five.
+        let mut phases = std::collections::BTreeSet::new();
+        for r in 0..10 {
+            let got = seqs(&mut e, &format!("r{r}"), 0, 36);
+            assert_eq!(got.len(), 1, "one full window of five: {got:?}");
+            phases.insert(got[0] % 5);
+        }
+        assert!(phases.len() >= 3, "{phases:?}");
+        // A gap restarts the window; the phase stays the robot's.
+        let got = seqs(&mut e, "alpha", 60, 97);
+        assert_eq!(
+            got,
+            (91..97)
+                .filter(|&s| on_phase("alpha", s))
+                .collect::<Vec<_>>()
+        );
         assert_eq!(e.counters.gaps, 1);
-        assert_eq!(e.counters.estimates, 8);
     }
 
     #[test]

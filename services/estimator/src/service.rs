@@ -107,6 +107,10 @@ fn status(
     )
 }
 
+/// The most pressure keys declared to the session for their cached routes (see
+/// [`wakeline_common::KnownKeys`]); robots beyond it are estimated all the same.
+const MAX_KNOWN_KEYS: usize = 4096;
+
 /// Runs the estimator until `shutdown` is set.
 pub async fn run(
     cfg: EstimatorConfig,
@@ -185,13 +189,26 @@ fn publish_loop(
     busy_us: &AtomicU64,
 ) {
     let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
+    let mut keys = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
     for batch in rx {
         let t0 = Instant::now();
         for (robot, est) in batch {
             let key = robot.estimate();
             if !publishers.contains_key(&key) {
+                // On a declared key expression, for zenoh's cached route.
+                let ke = match keys.learn(session, &key) {
+                    Some(ke) => ke,
+                    None => match zenoh::key_expr::KeyExpr::new(key.clone()) {
+                        Ok(ke) => ke,
+                        Err(e) => {
+                            errors.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!(error = %e, key, "not a key expression");
+                            continue;
+                        }
+                    },
+                };
                 match session
-                    .declare_publisher(key.clone())
+                    .declare_publisher(ke)
                     .encoding(wakeline_common::encoding::<Estimate>())
                     .congestion_control(CongestionControl::Block)
                     .wait()
@@ -266,6 +283,7 @@ fn worker(
     let mut last_refusal: Option<String> = None;
     let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
+    let mut routes = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
     while !shutdown.load(Ordering::Relaxed) {
         while let Ok(rec) = models.try_recv() {
             let refusal = match rec {
@@ -295,6 +313,9 @@ fn worker(
                 Ok(d) => batch.push(d),
                 Err(_) => break,
             }
+        }
+        for d in &batch {
+            routes.learn(&session, &d.key);
         }
         let estimates = engine.process(&batch);
         if !estimates.is_empty() && out_tx.send(estimates).is_err() {
