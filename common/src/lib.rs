@@ -347,6 +347,31 @@ impl<T, E: std::fmt::Display> ResultExt<T> for std::result::Result<T, E> {
 mod tests {
     use super::*;
 
+    /// Keys are declared once, up to the cap; a key zenoh refuses is not kept.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn known_keys_are_declared_once_and_bounded() {
+        let s = ZenohArgs::loopback(vec![], vec![])
+            .open()
+            .await
+            .expect("session");
+        let mut k = KnownKeys::new(2);
+        let a = k.learn(&s, "wakeline/r1/all/pressure").expect("declared");
+        assert_eq!(a.as_str(), "wakeline/r1/all/pressure");
+        assert!(k.learn(&s, "wakeline/r1/all/pressure").is_some());
+        assert_eq!(k.len(), 1);
+        assert!(
+            k.learn(&s, "wakeline//bad").is_none(),
+            "not a key expression"
+        );
+        assert_eq!(k.len(), 1);
+        assert!(k.learn(&s, "wakeline/r2/all/pressure").is_some());
+        assert!(k.learn(&s, "wakeline/r3/all/pressure").is_none(), "full");
+        assert_eq!(k.len(), 2);
+        // The known ones still are.
+        assert!(k.learn(&s, "wakeline/r1/all/pressure").is_some());
+        s.close().await.expect("close");
+    }
+
     #[test]
     fn flags_build_the_config_they_name() {
         let z = ZenohArgs::loopback(
