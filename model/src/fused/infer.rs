@@ -7,7 +7,7 @@
 #![allow(unsafe_code)]
 
 use super::mm::{mm, Mm, M};
-use super::{add_bias, pooled_at, simd, tanh, tap, Engine};
+use super::{add_bias, channel_last, im2col, pooled_at, simd, Engine};
 
 /// `slot`'s vector holding `n` values for the caller to overwrite every one of: kept as it is
 /// when it already holds `n` (zeroing a buffer the next product overwrites cost 5 % of a pass).
@@ -78,17 +78,9 @@ impl Engine {
         let cfg = &self.cfg;
         let (c0, l0, k) = (cfg.channels, cfg.sl, cfg.kernel);
         assert_eq!(input.len(), b * c0 * l0, "input size");
-        let pad = k / 2;
         let nb = cfg.conv.len();
-        // [b, c, l] → channel-last [b, l, c].
         let mut first = sized(&mut bufs.input, b * l0 * c0);
-        for (bi, win) in input.chunks_exact(c0 * l0).enumerate() {
-            for (c, chan) in win.chunks_exact(l0).enumerate() {
-                for (t, v) in chan.iter().enumerate() {
-                    first[(bi * l0 + t) * c0 + c] = *v;
-                }
-            }
-        }
+        channel_last(input, c0, l0, &mut first);
         let mut pooled = std::mem::take(&mut bufs.pooled);
         pooled.resize_with(nb, Vec::new);
         bufs.cols.resize_with(nb, Vec::new);
@@ -102,20 +94,7 @@ impl Engine {
             // Zeros where it is new, else as the last call of this size left it: the padding taps
             // (never written, the same for the same size) are still zero.
             let mut col = sized(&mut bufs.cols[j], n * ck);
-            for bi in 0..b {
-                for t in 0..l {
-                    let row = &mut col[(bi * l + t) * ck..(bi * l + t + 1) * ck];
-                    for kk in 0..k {
-                        let Some(src) = tap(t, kk, pad, l) else {
-                            continue;
-                        };
-                        let from = &a[(bi * l + src) * c_in..(bi * l + src + 1) * c_in];
-                        for (i, v) in from.iter().enumerate() {
-                            row[i * k + kk] = *v;
-                        }
-                    }
-                }
-            }
+            im2col(a, b, l, c_in, k, &mut col);
             // BatchNorm folded into the convolution.
             let (mean, var) = &self.running[j];
             let (gamma, beta) = (self.p(self.lay.bn_g[j]), self.p(self.lay.bn_b[j]));
@@ -209,40 +188,11 @@ impl Engine {
         bufs.h = hcur;
         bufs.c = ccur;
         // Dropout is the identity here; the trunk, then the heads.
-        let tr = cfg.trunk;
-        let mut ua = sized(&mut bufs.a, b * tr);
-        mm(
-            Mm::new(&mut ua, b, tr),
-            M::new(&z, b, 2 * h),
-            M::new(self.p(self.lay.tw), 2 * h, tr),
-            false,
-            threads,
-        );
-        add_bias(&mut ua, self.p(self.lay.tb));
-        for v in &mut ua {
-            *v = v.max(0.0);
-        }
-        let head = |ws, bs, n: usize| {
-            let mut o = vec![0.0; b * n];
-            mm(
-                Mm::new(&mut o, b, n),
-                M::new(&ua, b, tr),
-                M::new(self.p(ws), tr, n),
-                false,
-                1,
-            );
-            add_bias(&mut o, self.p(bs));
-            o
-        };
-        let mut x = head(self.lay.xw, self.lay.xb, 1);
-        for v in &mut x {
-            *v = tanh(*v);
-        }
-        let speed = head(self.lay.sw, self.lay.sb, cfg.speed_classes);
-        let dir = head(self.lay.dw, self.lay.db, cfg.direction_classes);
+        let mut ua = sized(&mut bufs.a, b * cfg.trunk);
+        let heads = self.trunk_and_heads(&z, b, &mut ua, threads);
         bufs.z = z;
         bufs.a = ua;
         bufs.pooled = pooled;
-        Heads { x, speed, dir }
+        heads
     }
 }

@@ -357,6 +357,40 @@ fn tap(t: usize, kk: usize, pad: usize, l: usize) -> Option<usize> {
     (t + kk).checked_sub(pad).filter(|&s| s < l)
 }
 
+/// `[b, c, l]` windows (burn's layout) into channel-last `[b, l, c]`.
+#[inline(always)]
+fn channel_last(input: &[f32], c: usize, l: usize, out: &mut [f32]) {
+    for (bi, win) in input.chunks_exact(c * l).enumerate() {
+        for (ci, chan) in win.chunks_exact(l).enumerate() {
+            for (t, v) in chan.iter().enumerate() {
+                out[(bi * l + t) * c + ci] = *v;
+            }
+        }
+    }
+}
+
+/// The im2col of channel-last `a` `[b, l, c_in]` for a "same"-padded kernel of `k` taps:
+/// row `(bi, t)` of `col` `[b·l, c_in·k]` holds tap `kk` of channel `i` at `i·k + kk`. Padding
+/// taps are not written (the caller's zeros).
+#[inline(always)]
+fn im2col(a: &[f32], b: usize, l: usize, c_in: usize, k: usize, col: &mut [f32]) {
+    let ck = c_in * k;
+    for bi in 0..b {
+        for t in 0..l {
+            let row = &mut col[(bi * l + t) * ck..(bi * l + t + 1) * ck];
+            for kk in 0..k {
+                let Some(src) = tap(t, kk, k / 2, l) else {
+                    continue;
+                };
+                let from = &a[(bi * l + src) * c_in..(bi * l + src + 1) * c_in];
+                for (i, v) in from.iter().enumerate() {
+                    row[i * k + kk] = *v;
+                }
+            }
+        }
+    }
+}
+
 /// The row of pooled element (`bi`, `t2`) in a block's output: time-major `[t, b]` for the last
 /// block (the LSTM's layout), batch-major `[b, t]` otherwise.
 fn pooled_at(last: bool, b: usize, lh: usize, bi: usize, t2: usize) -> usize {
@@ -597,17 +631,9 @@ impl Engine {
         let cfg = &self.cfg;
         let (c0, l0, k) = (cfg.channels, cfg.sl, cfg.kernel);
         assert_eq!(input.len(), b * c0 * l0, "input size");
-        let pad = k / 2;
         let nb = cfg.conv.len();
-        // [b, c, l] → channel-last [b, l, c].
         let mut first = reuse(&mut old.input, b * l0 * c0);
-        for bi in 0..b {
-            for c in 0..c0 {
-                for t in 0..l0 {
-                    first[(bi * l0 + t) * c0 + c] = input[(bi * c0 + c) * l0 + t];
-                }
-            }
-        }
+        channel_last(input, c0, l0, &mut first);
         let mut pooled = std::mem::take(&mut old.pooled);
         pooled.resize_with(nb, Vec::new);
         let mut tape = Tape::default();
@@ -627,20 +653,7 @@ impl Engine {
             };
             let a: &[f32] = if j == 0 { &first } else { &pooled[j - 1] };
             let mut col = reuse(&mut ob.col, n * ck);
-            for bi in 0..b {
-                for t in 0..l {
-                    let row = &mut col[(bi * l + t) * ck..(bi * l + t + 1) * ck];
-                    for kk in 0..k {
-                        let Some(src) = tap(t, kk, pad, l) else {
-                            continue;
-                        };
-                        let from = &a[(bi * l + src) * c_in..(bi * l + src + 1) * c_in];
-                        for (i, v) in from.iter().enumerate() {
-                            row[i * k + kk] = *v;
-                        }
-                    }
-                }
-            }
+            im2col(a, b, l, c_in, k, &mut col);
             // y = col · Wᵀ, W `[c_out, c_in·k]`.
             let mut y = reuse(&mut ob.r, n * c_out);
             mm(
@@ -756,24 +769,38 @@ impl Engine {
         for ((o, z), m) in z1.iter_mut().zip(&z0).zip(&mask) {
             *o = z * m;
         }
-        let tr = cfg.trunk;
-        let mut ua = reuse(&mut old.a, b * tr);
+        let mut ua = reuse(&mut old.a, b * cfg.trunk);
+        let heads = self.trunk_and_heads(&z1, b, &mut ua, threads);
+        tape.x = heads.x;
+        tape.speed = heads.speed;
+        tape.dir = heads.dir;
+        tape.mask = mask;
+        tape.z1 = z1;
+        tape.a = ua;
+        tape.z0 = z0;
+        tape
+    }
+
+    /// The trunk (ReLU, into `ua` `[b, trunk]`) and the three heads on the LSTM's final states
+    /// `z` `[b, 2h]` (after dropout, in training).
+    fn trunk_and_heads(&self, z: &[f32], b: usize, ua: &mut [f32], threads: usize) -> infer::Heads {
+        let (h2, tr) = (2 * self.cfg.hidden, self.cfg.trunk);
         mm(
-            Mm::new(&mut ua, b, tr),
-            M::new(&z1, b, 2 * h),
-            M::new(self.p(self.lay.tw), 2 * h, tr),
+            Mm::new(ua, b, tr),
+            M::new(z, b, h2),
+            M::new(self.p(self.lay.tw), h2, tr),
             false,
             threads,
         );
-        add_bias(&mut ua, self.p(self.lay.tb));
-        for v in &mut ua {
+        add_bias(ua, self.p(self.lay.tb));
+        for v in ua.iter_mut() {
             *v = v.max(0.0);
         }
         let head = |ws: Span, bs: Span, n: usize| {
             let mut o = vec![0.0; b * n];
             mm(
                 Mm::new(&mut o, b, n),
-                M::new(&ua, b, tr),
+                M::new(ua, b, tr),
                 M::new(self.p(ws), tr, n),
                 false,
                 1,
@@ -785,14 +812,11 @@ impl Engine {
         for v in &mut x {
             *v = tanh(*v);
         }
-        tape.speed = head(self.lay.sw, self.lay.sb, cfg.speed_classes);
-        tape.dir = head(self.lay.dw, self.lay.db, cfg.direction_classes);
-        tape.x = x;
-        tape.mask = mask;
-        tape.z1 = z1;
-        tape.a = ua;
-        tape.z0 = z0;
-        tape
+        infer::Heads {
+            x,
+            speed: head(self.lay.sw, self.lay.sb, self.cfg.speed_classes),
+            dir: head(self.lay.dw, self.lay.db, self.cfg.direction_classes),
+        }
     }
 
     /// One LSTM direction over the time-major sequence: its record and its final state `[b, h]`.
