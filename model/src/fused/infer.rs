@@ -7,7 +7,7 @@
 #![allow(unsafe_code)]
 
 use super::mm::{mm, Mm, M};
-use super::{add_bias, channel_last, im2col, pooled_at, simd, Engine};
+use super::{channel_last, im2col, pooled_at, simd, Engine};
 
 /// `slot`'s vector holding `n` values for the caller to overwrite every one of: kept as it is
 /// when it already holds `n` (zeroing a buffer the next product overwrites cost 5 % of a pass).
@@ -153,29 +153,13 @@ impl Engine {
         let mut hcur = sized(&mut bufs.h, b * h);
         let mut ccur = sized(&mut bufs.c, b * h);
         for dir in 0..2 {
-            let wi = &self.p(self.lay.wi)[dir * d * g4..(dir + 1) * d * g4];
-            let bias = &self.p(self.lay.lb)[dir * g4..(dir + 1) * g4];
-            let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
-            mm(
-                Mm::new(&mut gates, rows, g4),
-                M::new(seq, rows, d),
-                M::new(wi, d, g4),
-                false,
-                threads,
-            );
-            add_bias(&mut gates, bias);
+            self.lstm_project(seq, rows, d, dir, &mut gates, threads);
             hcur.fill(0.0);
             ccur.fill(0.0);
             for s in 0..t_steps {
                 let t = if dir == 0 { s } else { t_steps - 1 - s };
                 let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-                mm(
-                    Mm::new(g, b, g4),
-                    M::new(&hcur, b, h),
-                    M::new(wr, h, g4),
-                    true,
-                    threads,
-                );
+                self.lstm_recur(dir, &hcur, b, g, threads);
                 simd::lstm_step(g, h, &mut ccur, &mut tc, &mut hcur);
             }
             for bi in 0..b {

@@ -819,6 +819,43 @@ impl Engine {
         }
     }
 
+    /// One LSTM direction's input projection of every step in one product: `gates` `[rows, 4h]`
+    /// = `seq` `[rows, d]` · W_i + b.
+    fn lstm_project(
+        &self,
+        seq: &[f32],
+        rows: usize,
+        d: usize,
+        dir: usize,
+        gates: &mut [f32],
+        threads: usize,
+    ) {
+        let g4 = 4 * self.cfg.hidden;
+        let wi = &self.p(self.lay.wi)[dir * d * g4..(dir + 1) * d * g4];
+        mm(
+            Mm::new(gates, rows, g4),
+            M::new(seq, rows, d),
+            M::new(wi, d, g4),
+            false,
+            threads,
+        );
+        add_bias(gates, &self.p(self.lay.lb)[dir * g4..(dir + 1) * g4]);
+    }
+
+    /// One step's recurrent product: `g` `[b, 4h]` += `hcur` `[b, h]` · W_r.
+    fn lstm_recur(&self, dir: usize, hcur: &[f32], b: usize, g: &mut [f32], threads: usize) {
+        let h = self.cfg.hidden;
+        let g4 = 4 * h;
+        let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
+        mm(
+            Mm::new(g, b, g4),
+            M::new(hcur, b, h),
+            M::new(wr, h, g4),
+            true,
+            threads,
+        );
+    }
+
     /// One LSTM direction over the time-major sequence: its record and its final state `[b, h]`.
     fn lstm_forward(
         &self,
@@ -832,20 +869,9 @@ impl Engine {
     ) -> (DirTape, Vec<f32>) {
         let h = self.cfg.hidden;
         let g4 = 4 * h;
-        let wi = &self.p(self.lay.wi)[dir * d * g4..(dir + 1) * d * g4];
-        let bias = &self.p(self.lay.lb)[dir * g4..(dir + 1) * g4];
-        let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
         let rows = t_steps * b;
-        // The input projection of every step in one product.
         let mut gates = reuse(&mut old.gates, rows * g4);
-        mm(
-            Mm::new(&mut gates, rows, g4),
-            M::new(seq, rows, d),
-            M::new(wi, d, g4),
-            false,
-            threads,
-        );
-        add_bias(&mut gates, bias);
+        self.lstm_project(seq, rows, d, dir, &mut gates, threads);
         let mut tc = reuse(&mut old.tc, rows * h);
         let mut cprev = reuse(&mut old.cprev, rows * h);
         let mut hprev = reuse(&mut old.hprev, rows * h);
@@ -854,13 +880,7 @@ impl Engine {
         for s in 0..t_steps {
             let t = if dir == 0 { s } else { t_steps - 1 - s };
             let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-            mm(
-                Mm::new(g, b, g4),
-                M::new(&hcur, b, h),
-                M::new(wr, h, g4),
-                true,
-                threads,
-            );
+            self.lstm_recur(dir, &hcur, b, g, threads);
             hprev[t * b * h..(t + 1) * b * h].copy_from_slice(&hcur);
             cprev[t * b * h..(t + 1) * b * h].copy_from_slice(&ccur);
             let tct = &mut tc[t * b * h..(t + 1) * b * h];
