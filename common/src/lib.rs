@@ -323,6 +323,11 @@ impl KnownKeys {
         }
     }
 
+    /// Whether `key` is declared already.
+    pub fn knows(&self, key: &str) -> bool {
+        self.declared.contains_key(key)
+    }
+
     pub fn len(&self) -> usize {
         self.declared.len()
     }
@@ -359,6 +364,7 @@ mod tests {
         assert_eq!(a.as_str(), "wakeline/r1/all/pressure");
         assert!(k.learn(&s, "wakeline/r1/all/pressure").is_some());
         assert_eq!(k.len(), 1);
+        assert!(k.knows("wakeline/r1/all/pressure") && !k.knows("wakeline/r2/all/pressure"));
         assert!(
             k.learn(&s, "wakeline//bad").is_none(),
             "not a key expression"

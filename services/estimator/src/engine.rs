@@ -146,6 +146,11 @@ impl Engine {
         (sl / self.every).max(1)
     }
 
+    /// Whether a valid sample of `robot` has reached its window.
+    pub fn tracks(&self, robot: &str) -> bool {
+        self.robots.contains_key(robot)
+    }
+
     pub fn model(&self) -> &LoadedModel {
         &self.model
     }

@@ -314,10 +314,15 @@ fn worker(
                 Err(_) => break,
             }
         }
-        for d in &batch {
-            routes.learn(&session, &d.key);
-        }
         let estimates = engine.process(&batch);
+        // Only keys of robots the engine took a sample from: made-up keys fill no table.
+        for d in &batch {
+            if !routes.knows(&d.key)
+                && keys::parse_robot_key(&d.key).is_ok_and(|(r, _)| engine.tracks(r.as_str()))
+            {
+                routes.learn(&session, &d.key);
+            }
+        }
         if !estimates.is_empty() && out_tx.send(estimates).is_err() {
             anyhow::bail!("the publisher thread stopped");
         }
