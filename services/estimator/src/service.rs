@@ -107,8 +107,9 @@ fn status(
     )
 }
 
-/// The most pressure keys declared to the session for their cached routes (see
-/// [`wakeline_common::KnownKeys`]); robots beyond it are estimated all the same.
+/// The most keys each table declares to the session for their cached routes (see
+/// [`wakeline_common::KnownKeys`]): the worker's of the pressure keys it hears, the publisher's
+/// of the estimate keys it puts. Robots beyond it are estimated all the same.
 const MAX_KNOWN_KEYS: usize = 4096;
 
 /// Runs the estimator until `shutdown` is set.
