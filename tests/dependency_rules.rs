@@ -18,6 +18,13 @@ use std::process::Command;
 
 use serde_json::Value;
 
+/// The package's directory, as cargo names it when it runs the test (a test binary reused from
+/// a build in another clone, through a shared target directory, would otherwise read the other
+/// clone's files), or as it was at build time.
+fn manifest_dir() -> std::ffi::OsString {
+    std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}
+
 const RUNTIME: &[&str] = &[
     "wakeline-edge",
     "wakeline-estimator",
@@ -131,7 +138,7 @@ fn violations(metadata: &Value) -> Vec<String> {
 }
 
 fn metadata() -> Value {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = Path::new(&manifest_dir()).join("..");
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
         .args([

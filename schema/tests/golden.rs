@@ -8,8 +8,15 @@ use std::path::PathBuf;
 use serde::Serialize;
 use wakeline_schema::*;
 
+/// The package's directory, as cargo names it when it runs the test (a test binary reused from
+/// a build in another clone, through a shared target directory, would otherwise read the other
+/// clone's files), or as it was at build time.
+fn manifest_dir() -> std::ffi::OsString {
+    std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}
+
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("golden")
+    std::path::PathBuf::from(manifest_dir()).join("golden")
 }
 
 fn config() -> TrialConfig {

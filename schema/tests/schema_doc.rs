@@ -9,6 +9,13 @@ use std::path::PathBuf;
 
 use serde_reflection::{ContainerFormat, Format, Named, Tracer, TracerConfig, VariantFormat};
 use wakeline_schema::codec::{ENCODING_PREFIX, MAX_MESSAGE_BYTES};
+
+/// The package's directory, as cargo names it when it runs the test (a test binary reused from
+/// a build in another clone, through a shared target directory, would otherwise read the other
+/// clone's files), or as it was at build time.
+fn manifest_dir() -> std::ffi::OsString {
+    std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}
 use wakeline_schema::{
     Direction, Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, Message,
     ModelRecord, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
@@ -236,7 +243,7 @@ fn schema_md() -> String {
 }
 
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    std::path::PathBuf::from(manifest_dir())
 }
 
 #[test]

@@ -498,6 +498,13 @@ fn pretty(v: &Value) -> String {
 mod tests {
     use super::*;
 
+    /// The package's directory, as cargo names it when it runs the test (a test binary reused from
+    /// a build in another clone, through a shared target directory, would otherwise read the other
+    /// clone's files), or as it was at build time.
+    fn manifest_dir() -> std::ffi::OsString {
+        std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+    }
+
     fn spec() -> LabSpec {
         LabSpec {
             robots: vec![
@@ -521,7 +528,7 @@ mod tests {
         };
         let dir = Path::new("/etc/wakeline");
         let made = pretty(&router_config(&spec, dir, &spec.identities()));
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/zenoh/router.json5");
+        let path = Path::new(&manifest_dir()).join("../../deploy/zenoh/router.json5");
         if std::env::var_os("WAKELINE_BLESS").is_some() {
             std::fs::write(&path, &made).expect("bless");
         }
