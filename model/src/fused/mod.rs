@@ -617,13 +617,13 @@ impl Engine {
         &self.w[s.range()]
     }
 
-    /// The forward pass over `[b, channels, sl]` inputs (row-major). `train`: batch statistics
-    /// (and dropout when `dropout` is given); otherwise the running statistics.
+    /// The training forward pass over `[b, channels, sl]` inputs (row-major): BatchNorm on the
+    /// batch's statistics, dropout when `dropout` is given, and the record the backward pass
+    /// reads. Inference has its own pass (`infer`), on the running statistics.
     fn forward(
         &self,
         input: &[f32],
         b: usize,
-        train: bool,
         dropout: Option<&mut DropoutRng>,
         mut old: Tape,
         threads: usize,
@@ -664,7 +664,7 @@ impl Engine {
                 threads,
             );
             add_bias(&mut y, self.p(self.lay.conv_b[j]));
-            let (mean, var) = if train {
+            let (mean, var) = {
                 let mut mean = vec![0.0f64; c_out];
                 for row in y.chunks_exact(c_out) {
                     for (m, v) in mean.iter_mut().zip(row) {
@@ -681,8 +681,6 @@ impl Engine {
                 }
                 let var: Vec<f32> = var.iter().map(|s| (s / n as f64) as f32).collect();
                 (mean, var)
-            } else {
-                self.running[j].clone()
             };
             let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + self.bn_eps).sqrt()).collect();
             let (gamma, beta) = (self.p(self.lay.bn_g[j]), self.p(self.lay.bn_b[j]));
@@ -759,7 +757,7 @@ impl Engine {
         let p = cfg.dropout as f32;
         let mut mask = reuse(&mut old.mask, b * 2 * h);
         mask.fill(1.0);
-        if let Some(rng) = dropout.filter(|_| train && p > 0.0) {
+        if let Some(rng) = dropout.filter(|_| p > 0.0) {
             let keep = 1.0 / (1.0 - p);
             for m in &mut mask {
                 *m = if rng.uniform() < p { 0.0 } else { keep };
@@ -995,14 +993,7 @@ impl Engine {
     ) -> (StepLoss, Scratch) {
         let cfg = &self.cfg;
         let b = labels.len();
-        let tape = self.forward(
-            input,
-            b,
-            true,
-            dropout,
-            std::mem::take(&mut s.tape),
-            self.threads,
-        );
+        let tape = self.forward(input, b, dropout, std::mem::take(&mut s.tape), self.threads);
         let (ns, nd, tr, h) = (
             cfg.speed_classes,
             cfg.direction_classes,

@@ -241,7 +241,7 @@ fn dropout_drops_at_its_rate_and_rescales() {
     let e = Engine::from_net(&WakeNet::new(&c, &dev), &c);
     let (x, _) = batch(64, &c, 4);
     let mut rng = DropoutRng::new(9);
-    let tape = e.forward(&x, 64, true, Some(&mut rng), Tape::default(), 2);
+    let tape = e.forward(&x, 64, Some(&mut rng), Tape::default(), 2);
     let dropped = tape.mask.iter().filter(|m| **m == 0.0).count() as f64;
     let rate = dropped / tape.mask.len() as f64;
     assert!((rate - 0.25).abs() < 0.05, "drop rate {rate}");
@@ -249,8 +249,8 @@ fn dropout_drops_at_its_rate_and_rescales() {
         .mask
         .iter()
         .all(|m| *m == 0.0 || (*m - 1.0 / 0.75).abs() < 1e-6));
-    // Inference never drops.
-    let tape = e.forward(&x, 64, false, Some(&mut rng), tape, 2);
+    // Without a generator nothing drops.
+    let tape = e.forward(&x, 64, None, tape, 2);
     assert!(tape.mask.iter().all(|m| *m == 1.0));
 }
 

@@ -136,7 +136,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
     }
     // Each robot is estimated at its own phase among the samples (see `engine::phase_of`).
     let phases: Vec<u64> = (0..robots)
-        .map(|k| wakeline_estimator::engine::phase_of(&format!("r{k}")) % every)
+        .map(|k| wakeline_estimator::engine::phase_of(&format!("r{k}")))
         .collect();
     let t_run = Instant::now();
     let ticks = (secs * 50.0) as u64 + sl;
@@ -146,7 +146,8 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         interval.tick().await;
         for (k, p) in pubs.iter().enumerate() {
             let bytes = encode(&sample(seq, k as u64));
-            if seq + 1 >= sl && (seq + phases[k]) % every == 0 {
+            if seq + 1 >= sl && wakeline_estimator::engine::on_phase(phases[k], seq, every as usize)
+            {
                 sent_at
                     .lock()
                     .expect("lock")

@@ -86,6 +86,13 @@ pub fn phase_of(robot: &str) -> u64 {
     })
 }
 
+/// Whether a robot of this `phase` (see [`phase_of`]) is estimated at sample `seq` when every
+/// `every`-th full window is.
+pub fn on_phase(phase: u64, seq: u64, every: usize) -> bool {
+    let every = every.max(1) as u64;
+    (seq % every + phase % every) % every == 0
+}
+
 /// A robot's window ready for inference.
 struct Ready {
     robot: String,
@@ -274,8 +281,7 @@ impl Engine {
                 st.window.drain(..excess);
             }
             if st.window.len() >= sl * c {
-                let every = every as u64;
-                if (s.seq % every + st.phase % every) % every != 0 {
+                if !on_phase(st.phase, s.seq, every) {
                     continue;
                 }
                 let off = self.inputs.len();
