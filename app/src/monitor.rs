@@ -142,9 +142,12 @@ impl RobotView {
                     argmax(&st.direction_probs) == d.index(),
                 );
             }
+            // A pass without a track yet has no speed (uniform probabilities, whose argmax
+            // would be credited to the first class by chance).
+            let pass_speed = (e.pass.span_s > 0.0).then(|| argmax(&e.pass.speed_probs));
             self.per_pass.add(
-                f64::from(e.single.x_norm) - x,
-                truth_speed == Some(argmax(&e.pass.speed_probs)),
+                f64::from(e.pass.x_mm) / 120.0 - x,
+                truth_speed.is_some() && truth_speed == pass_speed,
                 argmax(&e.pass.direction_probs) == d.index(),
             );
         }
@@ -160,7 +163,11 @@ impl RobotView {
         };
         let p = &e.pass;
         let (vi, di) = (argmax(&p.speed_probs), argmax(&p.direction_probs));
-        let said = e.speed_classes_mm_min.get(vi).copied().unwrap_or(f32::NAN);
+        // No track yet, no speed.
+        let said = match p.span_s > 0.0 {
+            true => e.speed_classes_mm_min.get(vi).copied().unwrap_or(f32::NAN),
+            false => f32::NAN,
+        };
         let (v_ok, d_ok) = ((said - v).abs() < 1.0, di == d.index());
         self.pass_end.0 += u64::from(v_ok);
         self.pass_end.1 += u64::from(d_ok);

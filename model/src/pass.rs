@@ -66,6 +66,15 @@ pub struct PassConfig {
     pub established_s: f64,
     pub reverse_window_s: f64,
     pub reverse_z: f64,
+    /// Beyond ±this (mm) the established pass's line stands for x̂ (0: everywhere); see
+    /// [`PassEstimator::x_tracked`].
+    pub track_beyond_mm: f64,
+    /// A pass that begins less than this long (s) after the last one left the range is taken
+    /// to enter from the side that one left (see [`PassEstimator::x_tracked`]).
+    pub side_memory_s: f64,
+    /// Log-odds of the direction that the entry side gives (towards the centre), beside the
+    /// slope's and the network's evidence (0: none).
+    pub side_logodds: f64,
 }
 
 impl Default for PassConfig {
@@ -86,6 +95,9 @@ impl Default for PassConfig {
             established_s: 5.0,
             reverse_window_s: 4.0,
             reverse_z: 3.0,
+            track_beyond_mm: 100.0,
+            side_memory_s: 60.0,
+            side_logodds: 2.0,
         }
     }
 }
@@ -110,9 +122,12 @@ impl PassConfig {
             || !(self.min_span_s.is_finite() && self.min_span_s >= 0.0)
             || !(self.net_weight.is_finite() && self.net_weight >= 0.0)
             || !(self.net_dir_weight.is_finite() && self.net_dir_weight >= 0.0)
+            || !(self.track_beyond_mm.is_finite() && self.track_beyond_mm >= 0.0)
+            || !(self.side_memory_s.is_finite() && self.side_memory_s >= 0.0)
+            || !(self.side_logodds.is_finite() && self.side_logodds >= 0.0)
         {
             return Err(
-                "pass: every parameter must be finite and positive (min_span_s and the weights may be 0)"
+                "pass: every parameter must be finite and positive (min_span_s, the weights, track_beyond_mm, side_memory_s and side_logodds may be 0)"
                     .into(),
             );
         }
@@ -123,12 +138,22 @@ impl PassConfig {
 /// A robust line fit x = a + b·(t − t0).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LineFit {
+    /// The line's x at `t0` (its first point's time), mm.
+    pub x0: f64,
+    pub t0: f64,
     pub slope: f64,
     /// Standard error of the slope (with the correlation correction).
     pub se: f64,
     /// Time spanned by the points, s.
     pub span_s: f64,
     pub points: usize,
+}
+
+impl LineFit {
+    /// The line at time `t`, mm.
+    pub fn at(&self, t: f64) -> f64 {
+        self.x0 + self.slope * (t - self.t0)
+    }
 }
 
 /// Least squares reweighted with Tukey's biweight (c = 4.685 robust σ).
@@ -174,6 +199,8 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64) -> Option<LineFit> {
         let n_eff = (span / corr_s).clamp(2.0, n);
         let se = sigma / sxx.sqrt() * (n / n_eff).sqrt();
         fit = Some(LineFit {
+            x0: a,
+            t0,
             slope: b,
             se,
             span_s: span,
@@ -203,6 +230,17 @@ pub struct PassEstimator {
     /// Passes counted.
     pub passes: u32,
     state: PassEstimate,
+    /// The current pass's line, once it is established (see [`PassEstimator::x_tracked`]).
+    track: Option<LineFit>,
+    /// Where the last pass left the range: the sign of its line at its last wake, and when.
+    exit: Option<(f64, f64)>,
+    /// The side the current pass entered from, where known.
+    pass_side: Option<f64>,
+    /// The labels' range, mm.
+    x_clip_mm: f64,
+    /// The least time a leader entering the range needs to reach its centre (the range over the
+    /// fastest class's speed), s.
+    centre_s: f64,
 }
 
 /// One point of the track with the network's evidence at it.
@@ -236,6 +274,16 @@ impl PassEstimator {
             tentative: false,
             passes: 0,
             state: PassEstimate::unknown(k, d),
+            track: None,
+            exit: None,
+            pass_side: None,
+            x_clip_mm: f64::from(labels.x_clip_mm),
+            centre_s: f64::from(labels.x_clip_mm)
+                / labels
+                    .speed_classes_mm_min
+                    .iter()
+                    .map(|&c| f64::from(c) / 60.0)
+                    .fold(f64::MIN_POSITIVE, f64::max),
             cfg,
         }
     }
@@ -251,6 +299,9 @@ impl PassEstimator {
         self.wake_since = None;
         self.pts.clear();
         self.tentative = false;
+        self.track = None;
+        self.exit = None;
+        self.pass_side = None;
         self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
     }
 
@@ -261,6 +312,51 @@ impl PassEstimator {
     /// Whether x̂ is worth trusting now: a wake on the cylinder and x̂ inside the reliable range.
     pub fn x_reliable(&self, x_mm: f64, wake: bool) -> bool {
         wake && x_mm.abs() <= self.cfg.reliable_mm
+    }
+
+    /// x̂ with the pass's context, mm: once the pass's line is established (its points span
+    /// `established_s` with |slope / se| ≥ 4), the line wherever it or the window's x̂ is beyond
+    /// ±`track_beyond_mm` (the window's x̂ fails at the edges of the range, where the leader's
+    /// track does not), else the window's x̂. Call after [`Self::update`] for the same window.
+    ///
+    /// Before the line is established, the side the leader entered from: a leader that left the
+    /// range on one side, less than `side_memory_s` ago, comes back on that side. Until a pass
+    /// begins (no wake on the cylinder) it is beyond the range there: x̂ is the range's edge on
+    /// that side, where the window's x̂ would be noise. Until it could have reached the centre
+    /// (the range over the fastest class's speed), an x̂ on the other side (the window's x̂ is
+    /// mirrored now and then at the edge, where the wake barely reaches the cylinder) is
+    /// mirrored back.
+    pub fn x_tracked(&self, t: f64, x_mm: f64, wake: bool) -> f64 {
+        match self.track {
+            Some(f) if self.in_pass => {
+                let line = f.at(t);
+                let edge = self.cfg.track_beyond_mm;
+                if line.abs() > edge || x_mm.abs() > edge {
+                    line
+                } else {
+                    x_mm
+                }
+            }
+            _ => match self.entry_side(t) {
+                Some(side) if !wake && !self.in_pass => side * self.x_clip_mm,
+                // Until the leader could have reached the centre at the fastest class's speed.
+                Some(side)
+                    if x_mm * side < 0.0
+                        && (!self.in_pass || t - self.start_t <= self.centre_s) =>
+                {
+                    -x_mm
+                }
+                _ => x_mm,
+            },
+        }
+    }
+
+    /// The side (±1) the leader is entering the range from, where the last pass left it less
+    /// than `side_memory_s` before `t`.
+    fn entry_side(&self, t: f64) -> Option<f64> {
+        self.exit
+            .filter(|&(side, at)| side != 0.0 && t - at <= self.cfg.side_memory_s)
+            .map(|(side, _)| side)
     }
 
     /// One estimate: time (s, the board's clock), single-window x̂ (mm), whether the input stage
@@ -281,14 +377,35 @@ impl PassEstimator {
         {
             return &self.state;
         }
+        self.step(t, x_mm, wake, speed_probs, direction_probs);
+        self.state.x_mm = self.x_tracked(t, x_mm, wake) as f32;
+        &self.state
+    }
+
+    fn step(
+        &mut self,
+        t: f64,
+        x_mm: f64,
+        wake: bool,
+        speed_probs: &[f32],
+        direction_probs: &[f32],
+    ) {
         if wake {
             let since = *self.wake_since.get_or_insert(t);
             if !self.in_pass && t - since >= self.cfg.present_s {
                 self.in_pass = true;
                 self.tentative = true;
                 self.start_t = since;
+                self.track = None;
+                self.pass_side = self.entry_side(since);
                 self.pts.clear();
                 self.last_point_t = f64::NEG_INFINITY;
+                if self.pass_side.is_some() {
+                    // The leader is coming back from the side it left: that is a pass, whose
+                    // direction the side already tells (its speed waits for the track).
+                    self.count(t);
+                    let _ = self.refit(t);
+                }
             }
             self.last_wake_t = Some(t);
         } else {
@@ -299,13 +416,27 @@ impl PassEstimator {
             // next pass counts (a tentative one that never got a fit leaves no trace).
             self.in_pass = false;
             self.tentative = false;
+            // Where it left: the line at the last wake, if that was at the range's edge (a wake
+            // that fades mid-range says nothing about the side).
+            self.exit = match (self.track.take(), self.last_wake_t) {
+                (Some(f), Some(w)) if f.at(w).abs() >= self.cfg.reliable_mm => {
+                    Some((f.at(w).signum(), w))
+                }
+                _ => None,
+            };
         }
         if !self.in_pass {
-            return &self.state;
+            return;
         }
         if !self.tentative {
             self.state.since_start_s = (t - self.start_t) as f32;
         }
+        // The track's point: before the line is established, mirrored to the entry side.
+        let x_mm = if self.track.is_none() {
+            self.x_tracked(t, x_mm, wake)
+        } else {
+            x_mm
+        };
         if wake
             && x_mm.abs() < self.cfg.fit_range_mm
             && t - self.last_point_t >= self.cfg.point_dt_s
@@ -328,7 +459,6 @@ impl PassEstimator {
                 self.check_reversal(t, fit);
             }
         }
-        &self.state
     }
 
     /// A turnaround inside the range: the latest points run against the established pass.
@@ -366,29 +496,41 @@ impl PassEstimator {
         self.pts.drain(..k);
         self.start_t = self.pts.first().map_or(t, |p| p.t);
         self.tentative = true;
+        // The leader turned on the s0 side: the new pass enters from there.
+        self.exit = Some((s0, self.start_t));
+        self.pass_side = Some(s0);
+        self.count(t);
         let _ = self.refit(t);
+    }
+
+    /// The pass in progress counts: it takes the next index, and its estimate replaces the
+    /// previous pass's.
+    fn count(&mut self, t: f64) {
+        self.tentative = false;
+        self.passes = self.passes.wrapping_add(1);
+        self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
+        self.state.index = self.passes;
+        self.state.since_start_s = (t - self.start_t) as f32;
     }
 
     /// Fits the pass's track and updates the estimate; the fit, if the track has one.
     fn refit(&mut self, t: f64) -> Option<LineFit> {
-        let c = &self.cfg;
         let span = match (self.pts.first(), self.pts.last()) {
             (Some(a), Some(b)) => b.t - a.t,
             _ => 0.0,
         };
         if self.tentative {
-            if span < c.count_span_s {
+            if span < self.cfg.count_span_s {
                 return None;
             }
-            // The pass has a track: it counts, and its estimate replaces the previous one.
-            self.tentative = false;
-            self.passes = self.passes.wrapping_add(1);
-            self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
-            self.state.index = self.passes;
-            self.state.since_start_s = (t - self.start_t) as f32;
+            // The pass has a track: it counts.
+            self.count(t);
         }
+        let c = &self.cfg;
         let line: Vec<(f64, f64)> = self.pts.iter().map(|p| (p.t, p.x)).collect();
         let fit = robust_line(&line, c.corr_s).filter(|f| f.span_s >= c.min_span_s);
+        self.track =
+            fit.filter(|f| f.span_s >= c.established_s && (f.slope / f.se.max(1e-9)).abs() >= 4.0);
         let n = self.pts.len() as f64;
         if self.pn {
             // Direction: the network's evidence over the points, and the slope's sign once the
@@ -399,7 +541,9 @@ impl PassEstimator {
             });
             let net: f64 = self.pts.iter().map(|p| p.dir).sum();
             let net_dir = c.net_dir_weight * net * (c.point_dt_s / c.corr_s).min(1.0);
-            let p = 1.0 / (1.0 + (-(slope_logodds + net_dir)).exp());
+            // A leader entering from side s runs towards −s (P is towards +x).
+            let side = self.pass_side.map_or(0.0, |s| -s * c.side_logodds);
+            let p = 1.0 / (1.0 + (-(slope_logodds + net_dir + side)).exp());
             self.state.direction_probs = vec![p as f32, (1.0 - p) as f32];
         }
         let fit = fit?;
@@ -496,6 +640,60 @@ mod tests {
         }
         assert_eq!(p.passes, 2);
         assert!(p.update(t, f64::NAN, true, &[0.2; 5], &[0.5, 0.5]).index == 2);
+    }
+
+    /// The pass's context for x̂: at the edge of an established pass, the line stands for a
+    /// failing window; after the leader left, it is on the side it left (no wake: the range's
+    /// edge; a mirrored window is mirrored back), and a pass coming back from there counts at
+    /// once with the direction towards the centre, its speed waiting for the track.
+    #[test]
+    fn x_at_the_edges_comes_from_the_pass() {
+        let labels = paper_labels();
+        let mut p = PassEstimator::new(PassConfig::default(), &labels);
+        let mut rng = Rng::new(11);
+        let v = 600.0 / 60.0;
+        let mut t = 0.0;
+        // Towards +x from −120 mm to +120 mm.
+        let n = (240.0 / v / 0.02) as usize;
+        for k in 0..n {
+            let x = -120.0 + v * k as f64 * 0.02;
+            // The window fails beyond 100 mm: it says 40 mm there.
+            let said = if x.abs() > 100.0 {
+                40.0
+            } else {
+                x + 6.0 * rng.normal()
+            };
+            p.update(t, said, true, &[0.2; 5], &[0.5, 0.5]);
+            if x > 105.0 {
+                let got = f64::from(p.state().x_mm);
+                assert!((got - x).abs() < 6.0, "at x = {x:.1}: {got}");
+            }
+            t += 0.02;
+        }
+        assert_eq!(p.passes, 1);
+        // Beyond the range on the +x side: no wake, whatever the window says.
+        for _ in 0..600 {
+            p.update(t, -30.0, false, &[0.2; 5], &[0.5, 0.5]);
+            t += 0.02;
+        }
+        assert_eq!(p.state().x_mm, 120.0, "{:?}", p.state());
+        assert_eq!(p.state().index, 1);
+        // Back from +x: the wake returns with a mirrored window; once it has held for
+        // `present_s`, the pass counts, says N and no speed yet.
+        for k in 0..100 {
+            p.update(t, -112.0, true, &[0.2; 5], &[0.5, 0.5]);
+            assert_eq!(p.state().x_mm, 112.0);
+            t += 0.02;
+            if f64::from(k) * 0.02 >= 1.6 {
+                let s = p.state();
+                assert_eq!((s.index, argmax(&s.direction_probs)), (2, 1), "{s:?}");
+                assert_eq!(s.span_s, 0.0, "{s:?}");
+            }
+        }
+        // A restart forgets the side.
+        p.reset();
+        p.update(t, -112.0, false, &[0.2; 5], &[0.5, 0.5]);
+        assert_eq!(p.state().x_mm, -112.0);
     }
 
     #[test]

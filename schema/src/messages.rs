@@ -230,6 +230,10 @@ pub struct PassEstimate {
     pub speed_probs: Vec<f32>,
     /// Probability of direction P then N.
     pub direction_probs: Vec<f32>,
+    /// x̂ with the pass's context, mm: the pass's line at the edges of the range, where the
+    /// window's x̂ fails, and the range's edge on the side the leader left while no wake is on
+    /// the cylinder; elsewhere the window's x̂.
+    pub x_mm: f32,
 }
 
 impl PassEstimate {
@@ -242,6 +246,7 @@ impl PassEstimate {
             speed_mm_min: 0.0,
             speed_probs: vec![1.0 / speeds.max(1) as f32; speeds],
             direction_probs: vec![1.0 / directions.max(1) as f32; directions],
+            x_mm: 0.0,
         }
     }
 }
@@ -277,8 +282,8 @@ pub struct Estimate {
 
 impl Message for Estimate {
     const NAME: &'static str = "Estimate";
-    /// v2: `pass`, `x_reliable`; v3: `robot`, `epoch`.
-    const VERSION: u32 = 3;
+    /// v2: `pass`, `x_reliable`; v3: `robot`, `epoch`; v4: `pass.x_mm`.
+    const VERSION: u32 = 4;
 }
 
 /// A named counter of a service's status.

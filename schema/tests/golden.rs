@@ -189,6 +189,7 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                     speed_mm_min: 612.5,
                     speed_probs: vec![0.03125, 0.125, 0.75, 0.0625, 0.03125],
                     direction_probs: vec![0.875, 0.125],
+                    x_mm: -57.5,
                 },
                 x_reliable: true,
                 speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],

@@ -194,7 +194,9 @@ class Fleet:
                 s.n += 1
                 s.se_x += (e.fused.x_mm - x) ** 2
                 classes = e.speed_classes_mm_min
-                s.speed_ok += bool(classes) and abs(classes[schema.argmax(e.pass_.speed_probs)] - v) < 1.0
+                # A pass without a track yet has no speed (its probabilities are uniform).
+                s.speed_ok += (bool(classes) and e.pass_.span_s > 0
+                               and abs(classes[schema.argmax(e.pass_.speed_probs)] - v) < 1.0)
                 s.dir_ok += schema.argmax(e.pass_.direction_probs) == d.index
         if self.csv is not None:
             classes = e.speed_classes_mm_min or [float("nan")]

@@ -246,12 +246,13 @@ class PassEstimate(_Wire):
     speed_mm_min: F32
     speed_probs: list[F32]
     direction_probs: list[F32]
+    x_mm: F32
 
 
 @dataclass(frozen=True)
 class Estimate(_Wire):
     NAME: ClassVar[str] = "Estimate"
-    VERSION: ClassVar[int] = 3
+    VERSION: ClassVar[int] = 4
     robot: str
     epoch: U32
     seq: U64

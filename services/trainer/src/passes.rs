@@ -126,16 +126,68 @@ pub struct PassReport {
     pub confusion_end: Vec<Vec<u64>>,
     /// Accuracy of the pass estimate against time after entering (passes still in range).
     pub curve: Vec<(f64, f64, usize)>,
-    /// On every labelled window: single, fused, and the pass estimate with the single x̂.
+    /// On every labelled window: single, fused, and the pass estimate with the tracked x̂.
     pub windows: Vec<Metrics>,
-    /// Per 20 mm bin of true x over ±120 mm: (bin start, n, bias mm, spread mm, share flagged
-    /// reliable) of the single-window x̂.
-    pub x_bins: Vec<(f32, usize, f64, f64, f64)>,
-    /// RMSE of the normalised single x̂ inside ±100 mm and over ±120 mm.
-    pub rmse_100: f64,
-    pub rmse_120: f64,
+    /// The single window's x̂ on every labelled window.
+    pub x_single: XTable,
+    /// x̂ with the pass's context ([`PassEstimator::x_tracked`]) on the same windows.
+    pub x_tracked: XTable,
     /// Relative error of the pass speed at the end of each pass: median of v̂ / v.
     pub speed_ratio_median: f64,
+}
+
+/// One labelled window's x: the truth and what was said, mm.
+#[derive(Debug, Clone, Copy)]
+struct XPoint {
+    truth: f32,
+    single: f32,
+    tracked: f32,
+    /// The single x̂ was flagged reliable.
+    reliable: bool,
+}
+
+/// One x̂ against the truth, per 20 mm bin and overall.
+#[derive(Debug, Clone, Serialize)]
+pub struct XTable {
+    /// Per 20 mm bin of true x over ±120 mm: (bin start, n, bias mm, spread mm, share flagged
+    /// reliable).
+    pub bins: Vec<(f32, usize, f64, f64, f64)>,
+    /// RMSE of the normalised x̂ inside ±100 mm and over ±120 mm.
+    pub rmse_100: f64,
+    pub rmse_120: f64,
+}
+
+impl XTable {
+    fn of(xs: &[XPoint], said: impl Fn(&XPoint) -> f32, clip: f64) -> Self {
+        let mut bins = Vec::new();
+        for b in 0..12 {
+            let lo = -120.0 + 20.0 * b as f32;
+            let e: Vec<(f64, bool)> = xs
+                .iter()
+                .filter(|p| p.truth >= lo && (p.truth < lo + 20.0 || (b == 11 && p.truth <= 120.0)))
+                .map(|p| (f64::from(said(p) - p.truth), p.reliable))
+                .collect();
+            let errs: Vec<f64> = e.iter().map(|v| v.0).collect();
+            let (m, s) = wakeline_model::metrics::mean_std(&errs);
+            let rel = e.iter().filter(|v| v.1).count() as f64 / e.len().max(1) as f64;
+            bins.push((lo, e.len(), m, s, rel));
+        }
+        let (mut se100, mut n100, mut se120, mut n120) = (0f64, 0usize, 0f64, 0usize);
+        for p in xs {
+            let e = (f64::from(said(p) - p.truth) / clip).powi(2);
+            se120 += e;
+            n120 += 1;
+            if p.truth.abs() < 100.0 {
+                se100 += e;
+                n100 += 1;
+            }
+        }
+        Self {
+            bins,
+            rmse_100: (se100 / n100.max(1) as f64).sqrt(),
+            rmse_120: (se120 / n120.max(1) as f64).sqrt(),
+        }
+    }
 }
 
 pub const CHECKPOINTS: [f64; 3] = [5.0, 10.0, 20.0];
@@ -169,7 +221,7 @@ fn run_trial(
     pcfg: &PassConfig,
     hop: usize,
     windows: &mut [Vec<(Scored, Label)>; 3],
-    xs: &mut Vec<(f32, f32, bool)>,
+    xs: &mut Vec<XPoint>,
     counted: &mut usize,
 ) -> Vec<PassTruth> {
     let clip = ds.spec.x_clip_mm;
@@ -201,10 +253,15 @@ fn run_trial(
         current_index = ps.index;
         let stale = ps.index == entry;
         let mut s = said(&f.speed_probs, &f.direction_probs, p, &ps);
-        if stale {
+        // A counted pass without a fit has no speed yet (its probabilities are uniform, and
+        // their argmax, the first class, would be credited by chance).
+        let no_speed = stale || ps.span_s <= 0.0;
+        if no_speed {
             s.speed[2] = u8::MAX;
-            s.dir[2] = u8::MAX;
             s.pass_speed_mm_min = 0.0;
+        }
+        if stale {
+            s.dir[2] = u8::MAX;
         }
         let e = truth.entry(l.pass).or_insert(PassTruth {
             speed: l.speed,
@@ -223,16 +280,25 @@ fn run_trial(
             Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs),
             l,
         ));
-        let mut per_pass = Scored::from_probs(p.x_norm, &ps.speed_probs, &ps.direction_probs);
+        let x_tracked = f64::from(ps.x_mm);
+        let mut per_pass = Scored::from_probs(
+            (x_tracked / f64::from(clip)) as f32,
+            &ps.speed_probs,
+            &ps.direction_probs,
+        );
+        if no_speed {
+            per_pass.speed = u8::MAX;
+        }
         if stale {
-            (per_pass.speed, per_pass.dir) = (u8::MAX, u8::MAX);
+            per_pass.dir = u8::MAX;
         }
         windows[2].push((per_pass, l));
-        xs.push((
-            l.x_norm * clip,
-            p.x_norm * clip,
-            pass.x_reliable(x_mm, r.wake[i]),
-        ));
+        xs.push(XPoint {
+            truth: l.x_norm * clip,
+            single: p.x_norm * clip,
+            tracked: x_tracked as f32,
+            reliable: pass.x_reliable(x_mm, r.wake[i]),
+        });
     }
     *counted += pass.passes as usize;
     truth.into_values().collect()
@@ -326,32 +392,9 @@ pub fn score(
             }
         }
     }
-    // x̂ per 20 mm bin.
-    let mut bins = Vec::new();
-    let (mut se100, mut n100, mut se120, mut n120) = (0f64, 0usize, 0f64, 0usize);
     let clip = f64::from(ds.spec.x_clip_mm);
-    for b in 0..12 {
-        let lo = -120.0 + 20.0 * b as f32;
-        let e: Vec<(f64, bool)> = xs
-            .iter()
-            .filter(|(x, _, _)| *x >= lo && (*x < lo + 20.0 || (b == 11 && *x <= 120.0)))
-            .map(|(x, xh, ok)| (f64::from(xh - x), *ok))
-            .collect();
-        let n = e.len();
-        let errs: Vec<f64> = e.iter().map(|v| v.0).collect();
-        let (m, s) = wakeline_model::metrics::mean_std(&errs);
-        let rel = e.iter().filter(|v| v.1).count() as f64 / n.max(1) as f64;
-        bins.push((lo, n, m, s, rel));
-    }
-    for (x, xh, _) in &xs {
-        let e = (f64::from(xh - x) / clip).powi(2);
-        se120 += e;
-        n120 += 1;
-        if x.abs() < 100.0 {
-            se100 += e;
-            n100 += 1;
-        }
-    }
+    let single = XTable::of(&xs, |p| p.single, clip);
+    let tracked = XTable::of(&xs, |p| p.tracked, clip);
     ratios.sort_by(f64::total_cmp);
     PassReport {
         trials: replays.len(),
@@ -377,9 +420,8 @@ pub fn score(
             .iter()
             .map(|w| Metrics::compute(w, ns, nd))
             .collect(),
-        x_bins: bins,
-        rmse_100: (se100 / n100.max(1) as f64).sqrt(),
-        rmse_120: (se120 / n120.max(1) as f64).sqrt(),
+        x_single: single,
+        x_tracked: tracked,
         speed_ratio_median: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
     }
 }
@@ -460,7 +502,7 @@ impl PassReport {
             }
             o += &format!(" {} |\n", pm(self.direction_after_5s[k]));
         }
-        o += "\nOn every labelled window (x̂ is the single window's for the per-pass row):\n\n";
+        o += "\nOn every labelled window (x̂ with the pass's context for the per-pass row):\n\n";
         o += "| estimate | RMSE | ACC1 | ACC2 | g |\n|---|---|---|---|---|\n";
         for (k, n) in names.iter().enumerate() {
             let m = &self.windows[k];
@@ -483,17 +525,25 @@ impl PassReport {
                     .join(" | ")
             );
         }
-        o += &format!(
-            "\nx̂ (single window) per 20 mm bin of true x; RMSE (normalised) {:.4} inside ±100 mm, \
-             {:.4} over ±120 mm\n\n| bin [mm] | n | bias [mm] | spread [mm] | flagged reliable |\n|---|---|---|---|---|\n",
-            self.rmse_100, self.rmse_120
-        );
-        for (lo, n, b, s, rel) in &self.x_bins {
+        for (name, x) in [
+            ("the single window's", &self.x_single),
+            (
+                "with the pass's context (the per-pass row's)",
+                &self.x_tracked,
+            ),
+        ] {
             o += &format!(
-                "| {lo:.0}…{:.0} | {n} | {b:+.1} | {s:.1} | {:.2} |\n",
-                lo + 20.0,
-                rel
+                "\nx̂ {name} per 20 mm bin of true x; RMSE (normalised) {:.4} inside ±100 mm, \
+                 {:.4} over ±120 mm\n\n| bin [mm] | n | bias [mm] | spread [mm] | single x̂ flagged reliable |\n|---|---|---|---|---|\n",
+                x.rmse_100, x.rmse_120
             );
+            for (lo, n, b, s, rel) in &x.bins {
+                o += &format!(
+                    "| {lo:.0}…{:.0} | {n} | {b:+.1} | {s:.1} | {:.2} |\n",
+                    lo + 20.0,
+                    rel
+                );
+            }
         }
         o
     }

@@ -14,7 +14,9 @@ use wakeline_trainer::passes;
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
 // RMSE. Measured here: single RMSE 0.1148, ACC2 0.910; fused RMSE 0.1183, ACC1 0.640, ACC2 0.993;
 // per pass at the end of the pass speed 22 of 24, direction 24 of 24, direction on every window
-// from 5 s into the range 0.994, x̂ RMSE inside ±100 mm 0.0734. No floor for the single-window
+// from 5 s into the range 0.998, at 5 s 0.958 (23 of 24; 0.72–0.81 before the entry side was
+// used), x̂ RMSE inside ±100 mm 0.0734, over ±120 mm 0.1106 for the single window and 0.0967 with
+// the pass's context. No floor for the single-window
 // speed: one 1.28 s window carries little of it (0.30 on 200 fresh trials, chance 0.20).
 const SINGLE_RMSE: f64 = 0.15;
 const SINGLE_ACC2: f64 = 0.85;
@@ -25,6 +27,7 @@ const PASS_END_ACC1: f64 = 0.80;
 const PASS_END_ACC2: f64 = 0.95;
 const PASS_ACC2_AFTER_5S: f64 = 0.97;
 const RMSE_INSIDE_100: f64 = 0.09;
+const PASS_ACC2_AT_5S: f64 = 0.85;
 
 /// Both cases, three of the five speeds, seeds 991 000+, through the model's own input stage.
 fn fresh(m: &modelfile::LoadedModel, repetitions: u32) -> Dataset {
@@ -96,8 +99,20 @@ fn the_shipped_models_per_pass_estimates_meet_their_floors() {
         r.direction_after_5s
     );
     assert!(
-        r.rmse_100 < RMSE_INSIDE_100,
+        r.direction[pass][0].0 >= PASS_ACC2_AT_5S,
+        "direction 5 s into the range {:?}",
+        r.direction[pass]
+    );
+    // At the edges of the range the pass's context must do better than the window alone.
+    assert!(
+        r.x_tracked.rmse_120 < r.x_single.rmse_120,
+        "x̂ RMSE over ±120 mm: with the pass {} against the window {}",
+        r.x_tracked.rmse_120,
+        r.x_single.rmse_120
+    );
+    assert!(
+        r.x_single.rmse_100 < RMSE_INSIDE_100,
         "x̂ RMSE inside ±100 mm {}",
-        r.rmse_100
+        r.x_single.rmse_100
     );
 }
