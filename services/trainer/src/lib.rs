@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod eval;
 pub mod experiment;
 pub mod fingerprint;
+pub mod lag;
 pub mod optim;
 pub mod passes;
 pub mod remote;

@@ -31,6 +31,8 @@ pub struct Replay {
     pub restart: Vec<bool>,
     /// Laser x, mm.
     pub x_mm: Vec<f32>,
+    /// Index of each window's last sample in its series.
+    pub end: Vec<usize>,
 }
 
 /// Runs the network over every window of these series, every `hop` samples.
@@ -69,6 +71,7 @@ pub fn replay<N: Net>(
             wake: ws.iter().map(|w| s.wake[w.end as usize]).collect(),
             label: ws.iter().map(|w| s.labels[w.end as usize]).collect(),
             x_mm: ws.iter().map(|w| s.x_mm[w.end as usize]).collect(),
+            end: ws.iter().map(|w| w.end as usize).collect(),
             pred,
             restart,
         });

@@ -47,6 +47,9 @@ enum Cmd {
     /// Score a model's running estimates per pass on fresh trials (speed and direction after
     /// 5, 10, 20 s and at the end of each pass; x̂ per 20 mm bin; accuracy against time).
     Passes(paper::PassesCmd),
+    /// The side-sensor lag as per-pass evidence of speed and direction: calibrated on
+    /// calibration trials, scored on fresh trials alone and with the x̂ track's slope.
+    Lag(paper::LagCmd),
     /// Calibrate a model's per-pass stage on simulated calibration trials and write it.
     Calibrate(paper::CalibrateCmd),
     /// One fitness evaluation (used by `weights`, one process per candidate): train with these
@@ -189,6 +192,7 @@ fn main() {
             Cmd::Table1(c) => c.run(),
             Cmd::Fingerprint(c) => c.run(),
             Cmd::Passes(c) => c.run(),
+            Cmd::Lag(c) => c.run(),
             Cmd::Calibrate(c) => c.run(),
             Cmd::Fitness {
                 y,

@@ -502,6 +502,98 @@ impl PassesCmd {
     }
 }
 
+/// The side-sensor lag: K calibrated on calibration trials, then scored on fresh trials, alone
+/// and multiplied into the per-pass stage's speed probabilities.
+#[derive(Args, Debug)]
+pub struct LagCmd {
+    /// Model file (default: the shipped model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, value_delimiter = ',', default_value = "250,300")]
+    y: Vec<f64>,
+    /// Calibration trials per configuration (seed `--calib-seed`).
+    #[arg(long, default_value_t = 4)]
+    calib_per_config: u32,
+    #[arg(long, default_value_t = 8)]
+    calib_seed: u64,
+    /// Scored trials per configuration (seed `--seed`).
+    #[arg(long, default_value_t = 20)]
+    per_config: u32,
+    #[arg(long, default_value_t = 2)]
+    repetitions: u32,
+    #[arg(long, default_value_t = wakeline_trainer::experiment::FRESH_SEED)]
+    seed: u64,
+    #[arg(long, default_value_t = PASS_HOP)]
+    hop: usize,
+    /// Moving average of the side channels, s.
+    #[arg(long, default_value_t = 1.0)]
+    smooth_s: f64,
+    /// Also write the report (Markdown) and its figures (JSON beside it).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl LagCmd {
+    pub fn run(self) -> Result<()> {
+        use wakeline_trainer::lag;
+        if self.calib_seed == self.seed {
+            bail!("--calib-seed and --seed must differ");
+        }
+        if !(self.smooth_s.is_finite() && self.smooth_s > 0.0) {
+            bail!("--smooth-s must be positive");
+        }
+        let dev = cpu();
+        let m = load_model(self.model.as_deref(), &dev)?;
+        let pcfg = m.meta.pass.clone();
+        let cfg = lag::LagConfig {
+            smooth_s: self.smooth_s,
+            ..lag::LagConfig::default()
+        };
+        let (cgrid, cds, creps) = replay_grid(
+            &m,
+            &self.y,
+            self.calib_per_config,
+            self.repetitions,
+            self.calib_seed,
+            self.hop,
+        )?;
+        let k = lag::calibrate(&creps, &cds, &pcfg, &cfg);
+        let mut md = format!(
+            "model {}; lag {}; calibrated on {}\n\n",
+            m.id(),
+            serde_json::to_string(&cfg)?,
+            cgrid.describe()
+        );
+        let mut reports = Vec::new();
+        for &y in &self.y {
+            let (grid, ds, reps) = replay_grid(
+                &m,
+                &[y],
+                self.per_config,
+                self.repetitions,
+                self.seed,
+                self.hop,
+            )?;
+            let rep = lag::score(&reps, &ds, &pcfg, &cfg, k);
+            md += &format!(
+                "## y = {y:.0} mm ({})\n\n{}\n",
+                grid.describe(),
+                rep.markdown()
+            );
+            reports.push(serde_json::json!({ "y_mm": y, "report": rep }));
+        }
+        print!("{md}");
+        if let Some(out) = &self.out {
+            std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
+            let j = out.with_extension("json");
+            let body = serde_json::json!({ "model": m.id(), "cases": reports });
+            std::fs::write(&j, serde_json::to_string_pretty(&body)?)
+                .with_context(|| format!("writing {}", j.display()))?;
+        }
+        Ok(())
+    }
+}
+
 /// Calibrate a model's per-pass stage on simulated calibration trials (seeds kept apart from
 /// training and from the fresh test trials) and write the model with it.
 #[derive(Args, Debug)]
