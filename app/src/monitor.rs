@@ -342,7 +342,7 @@ impl Monitor {
                 let (vi, di) = (argmax(&f.speed_probs), argmax(&f.direction_probs));
                 let pv = argmax(&e.pass.speed_probs);
                 println!(
-                    "{:>10} | x̂ {:7.1} mm{} (single {:7.1}) vs x {:7.1} | v̂ {:4.0} ({:.2}) vs v {} | d̂ {} ({:.2}) vs d {} | pass {}: v̂ {:4.0} ({:.2}) after {:4.1} s | fused {} | single {} | per pass {} | {} µs",
+                    "{:>10} | x̂ {:7.1} mm{} (single {:7.1}) vs x {:7.1} | v̂ {:4.0} ({:.2}) vs v {} | d̂ {} ({:.2}) vs d {} | pass {}: x̂ {:7.1} v̂ {:>4} ({:.2}) after {:4.1} s | fused {} | single {} | per pass {} | {} µs",
                     "estimate",
                     f.x_mm,
                     if e.x_reliable { "" } else { " (unreliable)" },
@@ -355,7 +355,13 @@ impl Monitor {
                     f.direction_probs.get(di).copied().unwrap_or(0.0),
                     t.and_then(|t| t.direction).map_or("-".into(), |d| format!("{d:?}")),
                     e.pass.index,
-                    class(pv),
+                    e.pass.x_mm,
+                    // No track yet, no speed.
+                    if e.pass.span_s > 0.0 {
+                        format!("{:.0}", class(pv))
+                    } else {
+                        "-".into()
+                    },
                     e.pass.speed_probs.get(pv).copied().unwrap_or(0.0),
                     e.pass.since_start_s,
                     r.fused.text(),
