@@ -518,6 +518,7 @@ mod tests {
         let mut e = estimate(5, 0.0);
         e.pass.speed_probs = vec![0.05, 0.1, 0.7, 0.1, 0.05];
         e.pass.direction_probs = vec![0.1, 0.9];
+        e.pass.span_s = 12.0;
         r.estimate(e.clone());
         r.pass_ended(3);
         assert_eq!(r.pass_end, (1, 1, 1));
@@ -532,6 +533,15 @@ mod tests {
         r.pass_ended(4);
         assert_eq!(r.pass_end, (1, 1, 2));
         assert_eq!(r.pending[1].matches("WRONG").count(), 2, "{}", r.pending[1]);
+        // A pass without a track has no speed, whatever its (uniform) probabilities' argmax.
+        r.speed_mm_min = Some(400.0);
+        r.direction = Some(Direction::N);
+        let mut e = estimate(6, 0.0);
+        e.pass.direction_probs = vec![0.1, 0.9];
+        r.estimate(e);
+        r.pass_ended(5);
+        assert_eq!(r.pass_end, (1, 2, 3));
+        assert_eq!(r.pending[2].matches("WRONG").count(), 1, "{}", r.pending[2]);
         // No estimate yet: nothing to score.
         let mut fresh = RobotView::default();
         fresh.pass_ended(0);

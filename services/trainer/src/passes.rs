@@ -115,7 +115,8 @@ pub struct PassReport {
     pub passes: usize,
     /// Passes the estimator counted (its own segmentation) over the same trials.
     pub estimator_passes: usize,
-    /// True passes the estimator never counted a pass for (merged with the one before).
+    /// True passes with no pass or no speed of their own by their end (merged with the one
+    /// before, or never given a fit).
     pub uncounted: usize,
     /// Checkpoints, seconds after the leader entered the effective range (the end of the pass
     /// where it is sooner), then the end of the pass (`f64::INFINITY`).
@@ -488,8 +489,8 @@ impl PassReport {
         let mut o = String::new();
         let names = ["single window", "fused", "per pass"];
         o += &format!(
-            "{} trials, {} passes (the estimator counted {}; {} true passes got no pass of their \
-             own and score as wrong); accuracy per trial, mean ± 95 % interval over trials; times \
+            "{} trials, {} passes (the estimator counted {}; {} true passes got no pass or no \
+             speed of their own and score as wrong); accuracy per trial, mean ± 95 % interval over trials; times \
              after the leader entered the effective range (or the end of the pass, if sooner)\n\n",
             self.trials, self.passes, self.estimator_passes, self.uncounted
         );
