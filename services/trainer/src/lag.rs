@@ -17,11 +17,13 @@
 use std::collections::BTreeMap;
 
 use serde::Serialize;
+use wakeline_model::fusion::FusionConfig;
 use wakeline_model::metrics::{argmax, mean_ci95};
-use wakeline_model::pass::{PassConfig, PassEstimator};
+use wakeline_model::pass::PassConfig;
+use wakeline_schema::PassEstimate;
 
 use crate::dataset::{Dataset, Series};
-use crate::passes::{Replay, CHECKPOINTS};
+use crate::passes::{walk, Replay, CHECKPOINTS};
 
 /// How the lag is measured.
 #[derive(Debug, Clone, Serialize)]
@@ -182,58 +184,37 @@ pub const EVIDENCE: [&str; 3] = [
 ];
 
 /// Replays the per-pass stage over a trial and notes, for each true pass, the last window at
-/// each checkpoint (and at its end) with when the estimator's pass began.
+/// each checkpoint (and at its end) with when the estimator's pass began, and the per-pass
+/// estimate there.
 fn checkpoints(
     r: &Replay,
     ds: &Dataset,
     pcfg: &PassConfig,
     cps: &[f64],
-) -> Vec<(Truth, Vec<wakeline_schema::PassEstimate>)> {
-    let clip = f64::from(ds.spec.x_clip_mm);
-    let mut pass = PassEstimator::new(pcfg.clone(), &ds.spec);
-    let mut truth: BTreeMap<u32, (Truth, Vec<wakeline_schema::PassEstimate>)> = BTreeMap::new();
-    let mut index_at_entry: BTreeMap<u32, u32> = BTreeMap::new();
-    let mut current = 0u32;
-    for i in 0..r.t.len() {
-        if r.restart[i] {
-            pass.reset();
-        }
-        let p = &r.pred[i];
-        let ps = pass
-            .update(
-                r.t[i],
-                f64::from(p.x_norm) * clip,
-                r.wake[i],
-                &p.speed_probs,
-                &p.direction_probs,
-            )
-            .clone();
-        let Some(l) = r.label[i] else {
-            current = ps.index;
-            continue;
-        };
-        let entry = *index_at_entry.entry(l.pass).or_insert(current);
-        current = ps.index;
-        let begin = (ps.index != entry).then(|| r.t[i] - f64::from(ps.since_start_s));
-        let e = truth.entry(l.pass).or_insert_with(|| {
+) -> Vec<(Truth, Vec<PassEstimate>)> {
+    let mut truth: BTreeMap<u32, (Truth, Vec<PassEstimate>)> = BTreeMap::new();
+    walk(r, ds, &FusionConfig::default(), pcfg, 1, |st| {
+        let t = r.t[st.i];
+        let begin = (!st.stale).then(|| t - f64::from(st.pass.since_start_s));
+        let e = truth.entry(st.label.pass).or_insert_with(|| {
             (
                 Truth {
-                    speed: l.speed,
-                    dir: l.dir,
-                    enter: r.t[i],
+                    speed: st.label.speed,
+                    dir: st.label.dir,
+                    enter: t,
                     at: vec![None; cps.len()],
                 },
-                vec![ps.clone(); cps.len()],
+                vec![st.pass.clone(); cps.len()],
             )
         });
-        let dt = r.t[i] - e.0.enter;
+        let dt = t - e.0.enter;
         for (c, &cp) in cps.iter().enumerate() {
             if dt <= cp {
-                e.0.at[c] = Some(At { i, begin });
-                e.1[c] = ps.clone();
+                e.0.at[c] = Some(At { i: st.i, begin });
+                e.1[c] = st.pass.clone();
             }
         }
-    }
+    });
     truth.into_values().collect()
 }
 

@@ -15,6 +15,7 @@ use wakeline_model::fusion::{Fuser, FusionConfig};
 use wakeline_model::metrics::{argmax, mean_ci95, Metrics, Scored};
 use wakeline_model::model::{ModelConfig, Net, Prediction};
 use wakeline_model::pass::{PassConfig, PassEstimator};
+use wakeline_schema::{PassEstimate, StateEstimate};
 
 use crate::dataset::{Dataset, Label, Norm, WindowRef};
 use crate::train::predict_windows;
@@ -217,25 +218,39 @@ fn said(
     }
 }
 
-/// Runs the fuser and the pass stage over a replay and collects each true pass.
-fn run_trial(
+/// One labelled window of a replay, with what the live estimator would have said there.
+#[derive(Debug)]
+pub struct Step<'a> {
+    /// Window index in the replay.
+    pub i: usize,
+    pub label: Label,
+    pub pred: &'a Prediction,
+    pub fused: &'a StateEstimate,
+    pub pass: &'a PassEstimate,
+    /// The estimator has counted no pass since this true pass entered the range: what it says
+    /// is the previous pass's estimate, which is not credited to this one (every pass of a
+    /// simulated trial has the trial's speed, so that would flatter the first seconds).
+    pub stale: bool,
+    /// The window's x̂ was flagged reliable.
+    pub reliable: bool,
+}
+
+/// Runs the fuser and the per-pass stage over a replay as the live estimator runs them
+/// (restarting both where it would) and shows `visit` every labelled window; the number of
+/// passes the estimator counted.
+pub fn walk(
     r: &Replay,
     ds: &Dataset,
     fcfg: &FusionConfig,
     pcfg: &PassConfig,
     hop: usize,
-    windows: &mut [Vec<(Scored, Label)>; 3],
-    xs: &mut Vec<XPoint>,
-    counted: &mut usize,
-) -> Vec<PassTruth> {
+    mut visit: impl FnMut(Step<'_>),
+) -> u32 {
     let clip = ds.spec.x_clip_mm;
     // The fuser weighs a window as 1/sl of a look per sample step: with a hop, hop/sl.
     let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, (ds.sl / hop.max(1)).max(1));
     let mut pass = PassEstimator::new(pcfg.clone(), &ds.spec);
-    let mut truth: BTreeMap<u32, PassTruth> = BTreeMap::new();
-    // The estimator's pass count when each true pass began: until it counts a new pass, what
-    // it says is the previous pass's estimate, which is not credited to this one (every pass of
-    // a simulated trial has the trial's speed, so that would flatter the first seconds).
+    // The estimator's pass count when each true pass began.
     let mut index_at_entry: BTreeMap<u32, u32> = BTreeMap::new();
     let mut current_index = 0u32;
     for i in 0..r.t.len() {
@@ -255,27 +270,55 @@ fn run_trial(
         };
         let entry = *index_at_entry.entry(l.pass).or_insert(current_index);
         current_index = ps.index;
-        let stale = ps.index == entry;
-        let mut s = said(&f.speed_probs, &f.direction_probs, p, &ps);
+        visit(Step {
+            i,
+            label: l,
+            pred: p,
+            fused: &f,
+            pass: &ps,
+            stale: ps.index == entry,
+            reliable: pass.x_reliable(x_mm, r.wake[i]),
+        });
+    }
+    pass.passes
+}
+
+/// Runs the fuser and the pass stage over a replay and collects each true pass.
+fn run_trial(
+    r: &Replay,
+    ds: &Dataset,
+    fcfg: &FusionConfig,
+    pcfg: &PassConfig,
+    hop: usize,
+    windows: &mut [Vec<(Scored, Label)>; 3],
+    xs: &mut Vec<XPoint>,
+    counted: &mut usize,
+) -> Vec<PassTruth> {
+    let clip = ds.spec.x_clip_mm;
+    let mut truth: BTreeMap<u32, PassTruth> = BTreeMap::new();
+    let passes = walk(r, ds, fcfg, pcfg, hop, |st| {
+        let (l, p, f, ps) = (st.label, st.pred, st.fused, st.pass);
+        let t = r.t[st.i];
+        let mut s = said(&f.speed_probs, &f.direction_probs, p, ps);
         // A counted pass without a fit has no speed yet (its probabilities are uniform, and
         // their argmax, the first class, would be credited by chance).
-        let no_speed = stale || ps.span_s <= 0.0;
+        let no_speed = st.stale || ps.span_s <= 0.0;
         if no_speed {
             s.speed[2] = u8::MAX;
             s.pass_speed_mm_min = 0.0;
         }
-        if stale {
+        if st.stale {
             s.dir[2] = u8::MAX;
         }
         let e = truth.entry(l.pass).or_insert(PassTruth {
             speed: l.speed,
             dir: l.dir,
-            enter: r.t[i],
-            exit: r.t[i],
+            enter: t,
+            exit: t,
             said: Vec::new(),
         });
-        e.exit = r.t[i];
-        e.said.push((r.t[i] - e.enter, s));
+        e.exit = t;
+        e.said.push((t - e.enter, s));
         windows[0].push((
             Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs),
             l,
@@ -284,27 +327,22 @@ fn run_trial(
             Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs),
             l,
         ));
-        let x_tracked = f64::from(ps.x_mm);
-        let mut per_pass = Scored::from_probs(
-            (x_tracked / f64::from(clip)) as f32,
-            &ps.speed_probs,
-            &ps.direction_probs,
-        );
+        let mut per_pass = Scored::from_probs(ps.x_mm / clip, &ps.speed_probs, &ps.direction_probs);
         if no_speed {
             per_pass.speed = u8::MAX;
         }
-        if stale {
+        if st.stale {
             per_pass.dir = u8::MAX;
         }
         windows[2].push((per_pass, l));
         xs.push(XPoint {
             truth: l.x_norm * clip,
             single: p.x_norm * clip,
-            tracked: x_tracked as f32,
-            reliable: pass.x_reliable(x_mm, r.wake[i]),
+            tracked: ps.x_mm,
+            reliable: st.reliable,
         });
-    }
-    *counted += pass.passes as usize;
+    });
+    *counted += passes as usize;
     truth.into_values().collect()
 }
 
