@@ -69,6 +69,8 @@ pub struct PassConfig {
     /// Beyond ±this (mm) the established pass's line stands for x̂ (0: everywhere); see
     /// [`PassEstimator::x_tracked`].
     pub track_beyond_mm: f64,
+    /// The line stands for x̂ no more than this long after its last point, s.
+    pub track_extrapolate_s: f64,
     /// A pass that begins less than this long (s) after the last one left the range is taken
     /// to enter from the side that one left (see [`PassEstimator::x_tracked`]).
     pub side_memory_s: f64,
@@ -96,6 +98,7 @@ impl Default for PassConfig {
             reverse_window_s: 4.0,
             reverse_z: 3.0,
             track_beyond_mm: 100.0,
+            track_extrapolate_s: 3.0,
             side_memory_s: 60.0,
             side_logodds: 2.0,
         }
@@ -117,6 +120,7 @@ impl PassConfig {
             self.established_s,
             self.reverse_window_s,
             self.reverse_z,
+            self.track_extrapolate_s,
         ];
         if pos.iter().any(|v| !(v.is_finite() && *v > 0.0))
             || !(self.min_span_s.is_finite() && self.min_span_s >= 0.0)
@@ -326,9 +330,13 @@ impl PassEstimator {
     /// (the range over the fastest class's speed), an x̂ on the other side (the window's x̂ is
     /// mirrored now and then at the edge, where the wake barely reaches the cylinder) is
     /// mirrored back.
+    ///
+    /// The line stands no more than `track_extrapolate_s` after its last point. The result is
+    /// inside the labels' range.
     pub fn x_tracked(&self, t: f64, x_mm: f64, wake: bool) -> f64 {
-        match self.track {
-            Some(f) if self.in_pass => {
+        let last = self.pts.last().map_or(f64::NEG_INFINITY, |p| p.t);
+        let x = match self.track {
+            Some(f) if self.in_pass && t - last <= self.cfg.track_extrapolate_s => {
                 let line = f.at(t);
                 let edge = self.cfg.track_beyond_mm;
                 if line.abs() > edge || x_mm.abs() > edge {
@@ -348,7 +356,8 @@ impl PassEstimator {
                 }
                 _ => x_mm,
             },
-        }
+        };
+        x.clamp(-self.x_clip_mm, self.x_clip_mm)
     }
 
     /// The side (±1) the leader is entering the range from, where the last pass left it less
@@ -655,21 +664,26 @@ mod tests {
         let mut t = 0.0;
         // Towards +x from −120 mm to +120 mm.
         let n = (240.0 / v / 0.02) as usize;
+        // Summed |error| beyond 105 mm: with the pass, of the window.
+        let mut edge = (0.0, 0.0);
         for k in 0..n {
             let x = -120.0 + v * k as f64 * 0.02;
-            // The window fails beyond 100 mm: it says 40 mm there.
+            // The window fails beyond 100 mm: it flattens towards the centre there.
             let said = if x.abs() > 100.0 {
-                40.0
+                x.signum() * (90.0 + 0.2 * (x.abs() - 100.0)) + 6.0 * rng.normal()
             } else {
                 x + 6.0 * rng.normal()
             };
             p.update(t, said, true, &[0.2; 5], &[0.5, 0.5]);
             if x > 105.0 {
                 let got = f64::from(p.state().x_mm);
-                assert!((got - x).abs() < 6.0, "at x = {x:.1}: {got}");
+                assert!((got - x).abs() < 10.0, "at x = {x:.1}: {got}");
+                edge.0 += (got - x).abs();
+                edge.1 += (said - x).abs();
             }
             t += 0.02;
         }
+        assert!(edge.0 < 0.4 * edge.1, "{edge:?}");
         assert_eq!(p.passes, 1);
         // Beyond the range on the +x side: no wake, whatever the window says.
         for _ in 0..600 {

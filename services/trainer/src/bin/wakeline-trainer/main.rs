@@ -268,13 +268,14 @@ fn main() {
                     engine,
                     ..TrainConfig::default()
                 };
-                let t = wakeline_trainer::train::train_resumable::<wakeline_model::model::WakeNet>(
-                    &ds,
-                    &cfg,
-                    &tc,
-                    checkpoint.get().as_ref(),
-                    &mut |l| tracing::info!("{}", l.line()),
-                )?;
+                let mut t =
+                    wakeline_trainer::train::train_resumable::<wakeline_model::model::WakeNet>(
+                        &ds,
+                        &cfg,
+                        &tc,
+                        checkpoint.get().as_ref(),
+                        &mut |l| tracing::info!("{}", l.line()),
+                    )?;
                 let (_, m) =
                     wakeline_trainer::train::evaluate(&t.model, &ds, &t.norm, &t.split.test, &cfg);
                 let sweeps = |ws: &[wakeline_trainer::dataset::WindowRef]| {
@@ -307,6 +308,50 @@ fn main() {
                         println!("  {:>3}: {:?}", names[i], row);
                     }
                 }
+                // The running estimates over each held-out sweep: the recordings replayed whole
+                // through the fuser and the per-pass stage, scored on the test sweeps only. Its
+                // default parameters (no calibration trials here), without the entry side: the
+                // classes are not speeds, so the time a leader needs to reach the centre is
+                // unknown.
+                let all: Vec<usize> = (0..ds.series.len()).collect();
+                let mut reps = wakeline_trainer::passes::replay(
+                    &t.model,
+                    &ds,
+                    &t.norm,
+                    &cfg,
+                    &all,
+                    paper::PASS_HOP,
+                );
+                let test: std::collections::BTreeSet<(u32, u32)> = t
+                    .split
+                    .test
+                    .iter()
+                    .map(|w| (w.series, ds.label(*w).round_trip()))
+                    .collect();
+                for r in &mut reps {
+                    for l in &mut r.label {
+                        if l.is_some_and(|l| !test.contains(&(r.series as u32, l.round_trip()))) {
+                            *l = None;
+                        }
+                    }
+                }
+                // The model file carries the same stage, so an estimator runs it as scored here.
+                t.pass = wakeline_model::pass::PassConfig {
+                    side_memory_s: 0.0,
+                    side_logodds: 0.0,
+                    ..t.pass.clone()
+                };
+                let rep = wakeline_trainer::passes::score(
+                    &reps,
+                    &ds,
+                    &FusionConfig::default(),
+                    &t.pass,
+                    paper::PASS_HOP,
+                );
+                println!(
+                    "running estimates over the held-out sweeps (a sweep is a pass; \"speed\" is the class; the per-pass speed is the x̂ slope's, meaningless here):\n{}",
+                    rep.markdown(&ds.spec.speed_classes_mm_min)
+                );
                 if let Some(p) = &out {
                     let what = format!(
                         "{} CSV recordings ({}), classes {names:?}",
