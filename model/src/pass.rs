@@ -22,7 +22,11 @@
 //!   model error `rel_sigma`, optionally times the network's own pass-averaged class evidence
 //!   (`net_weight`); the direction combines the slope's sign, Φ(slope / se), once the track
 //!   spans `min_span_s`, with the network's direction evidence over the points
-//!   (`net_dir_weight`).
+//!   (`net_dir_weight`), and with the side the leader entered from, where it left the range on
+//!   that side shortly before (`side_memory_s`, `side_logodds`);
+//! - x̂ with the pass's context ([`PassEstimator::x_tracked`], published as `pass.x_mm`): the
+//!   established line at the edges of the range, where the window's x̂ fails, and the entry side
+//!   before the line is established.
 
 use serde::{Deserialize, Serialize};
 use wakeline_schema::{LabelSpec, PassEstimate};
