@@ -171,8 +171,8 @@ pub struct LagReport {
     /// `[evidence][checkpoint]` → speed accuracy, mean and 95 % half-width over trials.
     pub speed: Vec<Vec<(f64, f64)>>,
     pub direction: Vec<Vec<(f64, f64)>>,
-    /// Median of v·|lag| / K at the end of each pass, and the rank correlation over passes of
-    /// the lag's and the slope's relative speed errors at the end.
+    /// Median of the lag's v̂ / v (v̂ = K / |lag|) at the end of each pass, and the rank
+    /// correlation over passes of the lag's and the slope's relative speed errors there.
     pub ratio_median: f64,
     pub error_correlation: f64,
 }
