@@ -3,7 +3,8 @@
     python3 tools/table_unseen.py results/unseen/reports
 
 For each case, split and estimate (single window, fused, per pass): speed accuracy after 5, 10 and
-20 s in range and at the end of the pass, direction at the end of the pass, x̂ RMSE and g over
+20 s in range and at the end of the pass, direction 5 s in range and at the end of the pass, x̂
+RMSE and g over
 every labelled window; each the mean over training seeds, ± the 95 % interval over those seeds
 (Student's t), and in brackets the mean 95 % half-width over fresh trials within a seed.
 Standard library only.
@@ -47,8 +48,8 @@ def main(folder):
             runs.setdefault(case["y_mm"], {}).setdefault(split, []).append((seed, case["report"]))
     for y in sorted(runs):
         print(f"\n### y = {y:.0f} mm\n")
-        print("| split | estimate | seeds | speed 5 s | 10 s | 20 s | end of pass | direction, end | RMSE | g |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("| split | estimate | seeds | speed 5 s | 10 s | 20 s | end of pass | direction 5 s | direction, end | RMSE | g |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for split in ("trial", "round-trip", "random"):
             reps = runs[y].get(split)
             if not reps:
@@ -60,6 +61,7 @@ def main(folder):
                     within = [r["speed"][k][c][1] for _, r in reps]
                     cells.append(fmt(vals, within))
                 end = len(reps[0][1]["checkpoints"]) - 1
+                cells.append(fmt([r["direction"][k][0][0] for _, r in reps]))
                 cells.append(fmt([r["direction"][k][end][0] for _, r in reps]))
                 cells.append(fmt([r["windows"][k]["rmse"] for _, r in reps]))
                 cells.append(fmt([r["windows"][k]["fitness"] for _, r in reps]))
