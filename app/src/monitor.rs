@@ -172,8 +172,13 @@ impl RobotView {
         self.pass_end.0 += u64::from(v_ok);
         self.pass_end.1 += u64::from(d_ok);
         self.pass_end.2 += 1;
+        let said_text = if said.is_finite() {
+            format!("{said:.0}")
+        } else {
+            "-".into()
+        };
         self.pending.push(format!(
-            "end of pass {index} {d:?} at {v:.0} mm/min: per-pass v̂ {said:.0} ({:.2}; {:.0} mm/min from {:.0} s of track) {} | d̂ {} ({:.2}) {} | fused v̂ {:.0} | passes right so far: v {}/{} d {}/{}",
+            "end of pass {index} {d:?} at {v:.0} mm/min: per-pass v̂ {said_text} ({:.2}; {:.0} mm/min from {:.0} s of track) {} | d̂ {} ({:.2}) {} | fused v̂ {:.0} | passes right so far: v {}/{} d {}/{}",
             p.speed_probs.get(vi).copied().unwrap_or(0.0),
             p.speed_mm_min,
             p.span_s,
@@ -542,6 +547,7 @@ mod tests {
         r.pass_ended(5);
         assert_eq!(r.pass_end, (1, 2, 3));
         assert_eq!(r.pending[2].matches("WRONG").count(), 1, "{}", r.pending[2]);
+        assert!(r.pending[2].contains("per-pass v̂ - ("), "{}", r.pending[2]);
         // No estimate yet: nothing to score.
         let mut fresh = RobotView::default();
         fresh.pass_ended(0);

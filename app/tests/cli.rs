@@ -71,11 +71,20 @@ fn the_demo_runs_a_trial_end_to_end_and_scores_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trial_publishes_the_controllers_event() {
-    let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let session = ZenohArgs::loopback(vec![ep.clone()], vec![])
-        .open()
-        .await
-        .expect("session");
+    // A probed port can be taken before zenoh binds it (the demo test beside this one opens
+    // connections from ephemeral ports): try a few.
+    let mut opened = None;
+    for _ in 0..5 {
+        let ep = format!("tcp/127.0.0.1:{}", free_port());
+        match ZenohArgs::loopback(vec![ep.clone()], vec![]).open().await {
+            Ok(s) => {
+                opened = Some((ep, s));
+                break;
+            }
+            Err(e) => eprintln!("{ep}: {e:#}; another port"),
+        }
+    }
+    let (ep, session) = opened.expect("a session on one of five free ports");
     let sub = session
         .declare_subscriber("wakeline/tc/trial")
         .await
