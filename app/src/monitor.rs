@@ -142,12 +142,10 @@ impl RobotView {
                     argmax(&st.direction_probs) == d.index(),
                 );
             }
-            // A pass without a track yet has no speed (uniform probabilities, whose argmax
-            // would be credited to the first class by chance).
-            let pass_speed = (e.pass.span_s > 0.0).then(|| argmax(&e.pass.speed_probs));
+            // A pass without a track yet has no speed.
             self.per_pass.add(
                 f64::from(e.pass.x_mm) / 120.0 - x,
-                truth_speed.is_some() && truth_speed == pass_speed,
+                truth_speed.is_some() && truth_speed == e.pass.speed_class(),
                 argmax(&e.pass.direction_probs) == d.index(),
             );
         }
@@ -164,19 +162,14 @@ impl RobotView {
         let p = &e.pass;
         let (vi, di) = (argmax(&p.speed_probs), argmax(&p.direction_probs));
         // No track yet, no speed.
-        let said = match p.span_s > 0.0 {
-            true => e.speed_classes_mm_min.get(vi).copied().unwrap_or(f32::NAN),
-            false => f32::NAN,
-        };
-        let (v_ok, d_ok) = ((said - v).abs() < 1.0, di == d.index());
+        let said = p
+            .speed_class()
+            .and_then(|k| e.speed_classes_mm_min.get(k).copied());
+        let (v_ok, d_ok) = (said.is_some_and(|s| (s - v).abs() < 1.0), di == d.index());
         self.pass_end.0 += u64::from(v_ok);
         self.pass_end.1 += u64::from(d_ok);
         self.pass_end.2 += 1;
-        let said_text = if said.is_finite() {
-            format!("{said:.0}")
-        } else {
-            "-".into()
-        };
+        let said_text = said.map_or("-".into(), |s| format!("{s:.0}"));
         self.pending.push(format!(
             "end of pass {index} {d:?} at {v:.0} mm/min: per-pass v̂ {said_text} ({:.2}; {:.0} mm/min from {:.0} s of track) {} | d̂ {} ({:.2}) {} | fused v̂ {:.0} | passes right so far: v {}/{} d {}/{}",
             p.speed_probs.get(vi).copied().unwrap_or(0.0),
@@ -362,11 +355,9 @@ impl Monitor {
                     e.pass.index,
                     e.pass.x_mm,
                     // No track yet, no speed.
-                    if e.pass.span_s > 0.0 {
-                        format!("{:.0}", class(pv))
-                    } else {
-                        "-".into()
-                    },
+                    e.pass
+                        .speed_class()
+                        .map_or("-".into(), |k| format!("{:.0}", class(k))),
                     e.pass.speed_probs.get(pv).copied().unwrap_or(0.0),
                     e.pass.since_start_s,
                     r.fused.text(),

@@ -249,6 +249,25 @@ impl PassEstimate {
             x_mm: 0.0,
         }
     }
+
+    /// The speed class the pass says (the most probable; the first on a tie), or `None` before
+    /// its track has a fit: its probabilities are uniform then, and their first class would be
+    /// a guess.
+    pub fn speed_class(&self) -> Option<usize> {
+        (self.span_s > 0.0).then(|| {
+            self.speed_probs
+                .iter()
+                .enumerate()
+                .fold((0, f32::NEG_INFINITY), |best, (i, &p)| {
+                    if p > best.1 {
+                        (i, p)
+                    } else {
+                        best
+                    }
+                })
+                .0
+        })
+    }
 }
 
 /// What the estimator publishes for the robot that carries the ALL (describing its leader).

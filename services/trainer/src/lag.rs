@@ -18,12 +18,12 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 use wakeline_model::fusion::FusionConfig;
-use wakeline_model::metrics::{argmax, mean_ci95};
+use wakeline_model::metrics::argmax;
 use wakeline_model::pass::PassConfig;
 use wakeline_schema::PassEstimate;
 
 use crate::dataset::{Dataset, Series};
-use crate::passes::{walk, Replay, CHECKPOINTS};
+use crate::passes::{ci_rows, walk, Replay, CHECKPOINTS};
 
 /// How the lag is measured.
 #[derive(Debug, Clone, Serialize)]
@@ -307,13 +307,10 @@ pub fn score(
                     lag_ll.as_ref().map_or(u8::MAX, |ll| argmax_f64(ll) as u8),
                     lag.map_or(u8::MAX, |l| if l > 0.0 { 0 } else { 1 }),
                 );
-                let has_speed = !stale && ps.span_s > 0.0;
+                let said_speed = ps.speed_class().filter(|_| !stale);
+                let has_speed = said_speed.is_some();
                 let slope_said = (
-                    if has_speed {
-                        argmax(&ps.speed_probs) as u8
-                    } else {
-                        u8::MAX
-                    },
+                    said_speed.map_or(u8::MAX, |k| k as u8),
                     if stale {
                         u8::MAX
                     } else {
@@ -375,14 +372,8 @@ pub fn score(
         k_mm,
         rel_sigma,
         checkpoints: cps,
-        speed: per_trial_speed
-            .iter()
-            .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
-            .collect(),
-        direction: per_trial_dir
-            .iter()
-            .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
-            .collect(),
+        speed: ci_rows(&per_trial_speed),
+        direction: ci_rows(&per_trial_dir),
         ratio_median: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
         error_correlation: correlation(&errs),
     }

@@ -302,7 +302,7 @@ fn run_trial(
         let mut s = said(&f.speed_probs, &f.direction_probs, p, ps);
         // A counted pass without a fit has no speed yet (its probabilities are uniform, and
         // their argmax, the first class, would be credited by chance).
-        let no_speed = st.stale || ps.span_s <= 0.0;
+        let no_speed = st.stale || ps.speed_class().is_none();
         if no_speed {
             s.speed[2] = u8::MAX;
             s.pass_speed_mm_min = 0.0;
@@ -344,6 +344,14 @@ fn run_trial(
     });
     *counted += passes as usize;
     truth.into_values().collect()
+}
+
+/// `[estimate][checkpoint]` → per-trial accuracies as (mean, 95 % half-width over trials).
+pub(crate) fn ci_rows(per_trial: &[Vec<Vec<f64>>]) -> Vec<Vec<(f64, f64)>> {
+    per_trial
+        .iter()
+        .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
+        .collect()
 }
 
 /// Scores replays with these fusion and pass parameters.
@@ -444,14 +452,8 @@ pub fn score(
         estimator_passes: counted,
         uncounted,
         checkpoints: cps.clone(),
-        speed: per_trial_speed
-            .iter()
-            .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
-            .collect(),
-        direction: per_trial_dir
-            .iter()
-            .map(|v| v.iter().map(|t| mean_ci95(t)).collect())
-            .collect(),
+        speed: ci_rows(&per_trial_speed),
+        direction: ci_rows(&per_trial_dir),
         direction_after_5s: per_trial_dir5.iter().map(|t| mean_ci95(t)).collect(),
         confusion_end: confusion,
         curve: curve_ok

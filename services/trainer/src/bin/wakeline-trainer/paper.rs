@@ -413,11 +413,9 @@ impl EvalCmd {
     }
 }
 
-/// Score a model's running estimates per pass on fresh trials: speed and direction after 5, 10
-/// and 20 s in range and at the end of each pass (single window, fused, per pass), the x̂ table
-/// per 20 mm bin, and the accuracy-against-time curve.
+/// The model and the fresh trials a per-pass score replays (`passes`, `lag`).
 #[derive(Args, Debug)]
-pub struct PassesCmd {
+pub struct FreshArgs {
     /// Model file (default: the shipped model).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -434,6 +432,15 @@ pub struct PassesCmd {
     /// Windows every N samples.
     #[arg(long, default_value_t = PASS_HOP)]
     hop: usize,
+}
+
+/// Score a model's running estimates per pass on fresh trials: speed and direction after 5, 10
+/// and 20 s in range and at the end of each pass (single window, fused, per pass), the x̂ table
+/// per 20 mm bin, and the accuracy-against-time curve.
+#[derive(Args, Debug)]
+pub struct PassesCmd {
+    #[command(flatten)]
+    fresh: FreshArgs,
     /// Per-pass parameters as JSON (fields of PassConfig over the model's own).
     #[arg(long)]
     pass: Option<String>,
@@ -446,7 +453,7 @@ pub struct PassesCmd {
 impl PassesCmd {
     pub fn run(self) -> Result<()> {
         let dev = cpu();
-        let m = load_model(self.model.as_deref(), &dev)?;
+        let m = load_model(self.fresh.model.as_deref(), &dev)?;
         let mut pcfg = m.meta.pass.clone();
         if let Some(j) = &self.pass {
             let mut v = serde_json::to_value(&pcfg)?;
@@ -468,17 +475,17 @@ impl PassesCmd {
         );
         let mut csv = String::from("y_mm,seconds,accuracy,passes\n");
         let mut reports = Vec::new();
-        for &y in &self.y {
+        for &y in &self.fresh.y {
             let t0 = std::time::Instant::now();
             let (grid, ds, reps) = replay_grid(
                 &m,
                 &[y],
-                self.per_config,
-                self.repetitions,
-                self.seed,
-                self.hop,
+                self.fresh.per_config,
+                self.fresh.repetitions,
+                self.fresh.seed,
+                self.fresh.hop,
             )?;
-            let rep = passes::score(&reps, &ds, &FusionConfig::default(), &pcfg, self.hop);
+            let rep = passes::score(&reps, &ds, &FusionConfig::default(), &pcfg, self.fresh.hop);
             tracing::info!(secs = t0.elapsed().as_secs_f64(), "replayed");
             md += &format!("## y = {y:.0} mm ({})\n\n", grid.describe());
             md += &rep.markdown(&m.header.labels.speed_classes_mm_min);
@@ -506,25 +513,13 @@ impl PassesCmd {
 /// and multiplied into the per-pass stage's speed probabilities.
 #[derive(Args, Debug)]
 pub struct LagCmd {
-    /// Model file (default: the shipped model).
-    #[arg(long)]
-    model: Option<PathBuf>,
-    #[arg(long, value_delimiter = ',', default_value = "250,300")]
-    y: Vec<f64>,
+    #[command(flatten)]
+    fresh: FreshArgs,
     /// Calibration trials per configuration (seed `--calib-seed`).
     #[arg(long, default_value_t = 4)]
     calib_per_config: u32,
     #[arg(long, default_value_t = 8)]
     calib_seed: u64,
-    /// Scored trials per configuration (seed `--seed`).
-    #[arg(long, default_value_t = 20)]
-    per_config: u32,
-    #[arg(long, default_value_t = 2)]
-    repetitions: u32,
-    #[arg(long, default_value_t = wakeline_trainer::experiment::FRESH_SEED)]
-    seed: u64,
-    #[arg(long, default_value_t = PASS_HOP)]
-    hop: usize,
     /// Moving average of the side channels, s.
     #[arg(long, default_value_t = 1.0)]
     smooth_s: f64,
@@ -536,14 +531,14 @@ pub struct LagCmd {
 impl LagCmd {
     pub fn run(self) -> Result<()> {
         use wakeline_trainer::lag;
-        if self.calib_seed == self.seed {
+        if self.calib_seed == self.fresh.seed {
             bail!("--calib-seed and --seed must differ");
         }
         if !(self.smooth_s.is_finite() && self.smooth_s > 0.0) {
             bail!("--smooth-s must be positive");
         }
         let dev = cpu();
-        let m = load_model(self.model.as_deref(), &dev)?;
+        let m = load_model(self.fresh.model.as_deref(), &dev)?;
         let pcfg = m.meta.pass.clone();
         let cfg = lag::LagConfig {
             smooth_s: self.smooth_s,
@@ -551,11 +546,11 @@ impl LagCmd {
         };
         let (cgrid, cds, creps) = replay_grid(
             &m,
-            &self.y,
+            &self.fresh.y,
             self.calib_per_config,
-            self.repetitions,
+            self.fresh.repetitions,
             self.calib_seed,
-            self.hop,
+            self.fresh.hop,
         )?;
         let k = lag::calibrate(&creps, &cds, &pcfg, &cfg);
         let mut md = format!(
@@ -565,14 +560,14 @@ impl LagCmd {
             cgrid.describe()
         );
         let mut reports = Vec::new();
-        for &y in &self.y {
+        for &y in &self.fresh.y {
             let (grid, ds, reps) = replay_grid(
                 &m,
                 &[y],
-                self.per_config,
-                self.repetitions,
-                self.seed,
-                self.hop,
+                self.fresh.per_config,
+                self.fresh.repetitions,
+                self.fresh.seed,
+                self.fresh.hop,
             )?;
             let rep = lag::score(&reps, &ds, &pcfg, &cfg, k);
             md += &format!(
