@@ -16,6 +16,7 @@ pub mod norm;
 pub mod pass;
 pub mod rebase;
 pub mod recipe;
+pub mod template;
 
 pub use labels::{paper_labels, Label};
 pub use model::{ModelConfig, Net, Prediction, WakeNet};

@@ -10,20 +10,15 @@
 //! with K calibrated on validation trials (the median over their passes of v·|lag|, and the
 //! relative spread around it).
 //!
-//! This is an offline probe over replays, as `passes` scores the running estimates: it reports
-//! the lag's accuracy alone and multiplied into the slope's class probabilities, so that the
-//! combination can be chosen (or not) on validation trials before it goes into the estimator.
-
-use std::collections::BTreeMap;
+//! Scored as an offline probe by [`crate::evidence`]: alone and multiplied into the slope's
+//! class probabilities.
 
 use serde::Serialize;
-use wakeline_model::fusion::FusionConfig;
-use wakeline_model::metrics::argmax;
 use wakeline_model::pass::PassConfig;
-use wakeline_schema::PassEstimate;
 
 use crate::dataset::{Dataset, Series};
-use crate::passes::{ci_rows, walk, Replay, CHECKPOINTS};
+use crate::evidence::{self, checkpoints, At, Evidence, EvidenceReport};
+use crate::passes::Replay;
 
 /// How the lag is measured.
 #[derive(Debug, Clone, Serialize)]
@@ -141,90 +136,10 @@ pub fn side_lag(s: &Series, from: usize, to: usize, cfg: &LagConfig) -> Option<f
     (v > 0.0 && k.unsigned_abs() < max_k && span >= cfg.min_span_lags * lag.abs()).then_some(lag)
 }
 
-/// What was said about one true pass at one checkpoint.
-#[derive(Debug, Clone, Copy)]
-struct At {
-    /// Window index in the replay.
-    i: usize,
-    /// When the estimator's pass began, s (None: it has not counted this pass yet).
-    begin: Option<f64>,
-}
-
-/// One true pass: its classes and what was said at each checkpoint and at its end.
-#[derive(Debug, Clone)]
-struct Truth {
-    speed: u8,
-    dir: u8,
-    enter: f64,
-    at: Vec<Option<At>>,
-}
-
-/// The lag's accuracy, alone and with the slope, over a set of trials.
-#[derive(Debug, Clone, Serialize)]
-pub struct LagReport {
-    pub trials: usize,
-    pub passes: usize,
-    /// K = v·|lag| (mm) and the relative spread of K / |lag| around v, from validation trials.
-    pub k_mm: f64,
-    pub rel_sigma: f64,
-    pub checkpoints: Vec<f64>,
-    /// `[evidence][checkpoint]` → speed accuracy, mean and 95 % half-width over trials.
-    pub speed: Vec<Vec<(f64, f64)>>,
-    pub direction: Vec<Vec<(f64, f64)>>,
-    /// Median of the lag's v̂ / v (v̂ = K / |lag|) at the end of each pass, and the rank
-    /// correlation over passes of the lag's and the slope's relative speed errors there.
-    pub ratio_median: f64,
-    pub error_correlation: f64,
-}
-
-pub const EVIDENCE: [&str; 3] = [
-    "side-sensor lag",
-    "x̂ slope (the per-pass stage)",
-    "slope × lag",
-];
-
-/// Replays the per-pass stage over a trial and notes, for each true pass, the last window at
-/// each checkpoint (and at its end) with when the estimator's pass began, and the per-pass
-/// estimate there.
-fn checkpoints(
-    r: &Replay,
-    ds: &Dataset,
-    pcfg: &PassConfig,
-    cps: &[f64],
-) -> Vec<(Truth, Vec<PassEstimate>)> {
-    let mut truth: BTreeMap<u32, (Truth, Vec<PassEstimate>)> = BTreeMap::new();
-    walk(r, ds, &FusionConfig::default(), pcfg, 1, |st| {
-        let t = r.t[st.i];
-        let begin = (!st.stale).then(|| t - f64::from(st.pass.since_start_s));
-        let e = truth.entry(st.label.pass).or_insert_with(|| {
-            (
-                Truth {
-                    speed: st.label.speed,
-                    dir: st.label.dir,
-                    enter: t,
-                    at: vec![None; cps.len()],
-                },
-                vec![st.pass.clone(); cps.len()],
-            )
-        });
-        let dt = t - e.0.enter;
-        for (c, &cp) in cps.iter().enumerate() {
-            if dt <= cp {
-                e.0.at[c] = Some(At { i: st.i, begin });
-                e.1[c] = st.pass.clone();
-            }
-        }
-    });
-    truth.into_values().collect()
-}
-
 /// The lag at one checkpoint: from the estimator's pass start to the window's last sample.
 fn lag_at(r: &Replay, ds: &Dataset, at: At, cfg: &LagConfig) -> Option<f64> {
-    let s = &ds.series[r.series];
-    let begin = at.begin?;
-    let to = r.end[at.i];
-    let from = s.device_s[..=to].partition_point(|&t| t < begin);
-    side_lag(s, from, to, cfg)
+    let (from, to) = at.samples(r, ds)?;
+    side_lag(&ds.series[r.series], from, to, cfg)
 }
 
 /// Calibrates K and the relative spread on validation replays: the end of each pass.
@@ -253,197 +168,61 @@ pub fn calibrate(
     (km, (1.4826 * dev[dev.len() / 2]).max(0.02))
 }
 
-/// Scores the lag alone and with the slope on these replays, with K and its spread from
-/// [`calibrate`].
-pub fn score(
-    replays: &[Replay],
+/// What the lag says at one checkpoint, with K and its spread from [`calibrate`]: a Gaussian
+/// class likelihood around v̂ = K / |lag|, mixed with a uniform outlier term.
+pub fn evidence(
+    r: &Replay,
     ds: &Dataset,
-    pcfg: &PassConfig,
+    at: At,
     cfg: &LagConfig,
     (k_mm, rel_sigma): (f64, f64),
-) -> LagReport {
+) -> Option<Evidence> {
+    let l = lag_at(r, ds, at, cfg)?;
     let speeds: Vec<f64> = ds
         .spec
         .speed_classes_mm_min
         .iter()
         .map(|&v| f64::from(v) / 60.0)
         .collect();
-    let mut cps = CHECKPOINTS.to_vec();
-    cps.push(f64::INFINITY);
-    let mut per_trial_speed = vec![vec![Vec::new(); cps.len()]; 3];
-    let mut per_trial_dir = vec![vec![Vec::new(); cps.len()]; 3];
-    let (mut ratios, mut errs) = (Vec::new(), Vec::new());
-    let mut passes = 0;
-    for r in replays {
-        let truth = checkpoints(r, ds, pcfg, &cps);
-        if truth.is_empty() {
-            continue;
-        }
-        passes += truth.len();
-        let mut ok_s = vec![vec![(0usize, 0usize); cps.len()]; 3];
-        let mut ok_d = vec![vec![(0usize, 0usize); cps.len()]; 3];
-        for (t, states) in &truth {
-            for c in 0..cps.len() {
-                let Some(at) = t.at[c] else { continue };
-                let ps = &states[c];
-                let stale = at.begin.is_none();
-                let lag = lag_at(r, ds, at, cfg);
-                // The lag's class log-likelihoods (Gaussian around each class in speed).
-                let lag_ll: Option<Vec<f64>> = lag.map(|l| {
-                    let v = k_mm / l.abs();
-                    // Normal around each class, mixed with a uniform over 0–2 × the fastest.
-                    let top = 2.0 * speeds.iter().copied().fold(0.0, f64::max);
-                    speeds
-                        .iter()
-                        .map(|&vk| {
-                            let sd = rel_sigma * vk;
-                            let n = (-(v - vk).powi(2) / (2.0 * sd * sd)).exp()
-                                / (sd * (2.0 * std::f64::consts::PI).sqrt());
-                            ((1.0 - cfg.outlier) * n + cfg.outlier / top).ln()
-                        })
-                        .collect()
-                });
-                let lag_said = (
-                    lag_ll.as_ref().map_or(u8::MAX, |ll| argmax_f64(ll) as u8),
-                    lag.map_or(u8::MAX, |l| if l > 0.0 { 0 } else { 1 }),
-                );
-                let said_speed = ps.speed_class().filter(|_| !stale);
-                let has_speed = said_speed.is_some();
-                let slope_said = (
-                    said_speed.map_or(u8::MAX, |k| k as u8),
-                    if stale {
-                        u8::MAX
-                    } else {
-                        argmax(&ps.direction_probs) as u8
-                    },
-                );
-                let both = if stale {
-                    (u8::MAX, u8::MAX)
-                } else {
-                    let ll: Vec<f64> = (0..speeds.len())
-                        .map(|k| {
-                            let s = if has_speed {
-                                f64::from(ps.speed_probs[k].max(1e-9)).ln()
-                            } else {
-                                0.0
-                            };
-                            s + lag_ll.as_ref().map_or(0.0, |l| l[k])
-                        })
-                        .collect();
-                    let any = has_speed || lag_ll.is_some();
-                    (
-                        if any { argmax_f64(&ll) as u8 } else { u8::MAX },
-                        slope_said.1,
-                    )
-                };
-                for (e, said) in [lag_said, slope_said, both].iter().enumerate() {
-                    ok_s[e][c].0 += usize::from(said.0 == t.speed);
-                    ok_s[e][c].1 += 1;
-                    ok_d[e][c].0 += usize::from(said.1 == t.dir);
-                    ok_d[e][c].1 += 1;
-                }
-                if c == cps.len() - 1 {
-                    let v = speeds[t.speed as usize];
-                    if let Some(l) = lag {
-                        ratios.push(k_mm / l.abs() / v);
-                        if has_speed && ps.speed_mm_min > 0.0 {
-                            errs.push((
-                                k_mm / l.abs() / v - 1.0,
-                                f64::from(ps.speed_mm_min) / 60.0 / v - 1.0,
-                            ));
-                        }
-                    }
-                }
-            }
-        }
-        for e in 0..3 {
-            for c in 0..cps.len() {
-                if ok_s[e][c].1 > 0 {
-                    per_trial_speed[e][c].push(ok_s[e][c].0 as f64 / ok_s[e][c].1 as f64);
-                    per_trial_dir[e][c].push(ok_d[e][c].0 as f64 / ok_d[e][c].1 as f64);
-                }
-            }
-        }
-    }
-    ratios.sort_by(f64::total_cmp);
-    LagReport {
-        trials: replays.len(),
-        passes,
-        k_mm,
-        rel_sigma,
-        checkpoints: cps,
-        speed: ci_rows(&per_trial_speed),
-        direction: ci_rows(&per_trial_dir),
-        ratio_median: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
-        error_correlation: correlation(&errs),
-    }
+    let v = k_mm / l.abs();
+    // Normal around each class, mixed with a uniform over 0–2 × the fastest.
+    let top = 2.0 * speeds.iter().copied().fold(0.0, f64::max);
+    let speed_ll = speeds
+        .iter()
+        .map(|&vk| {
+            let sd = rel_sigma * vk;
+            let n = (-(v - vk).powi(2) / (2.0 * sd * sd)).exp()
+                / (sd * (2.0 * std::f64::consts::PI).sqrt());
+            ((1.0 - cfg.outlier) * n + cfg.outlier / top).ln()
+        })
+        .collect();
+    Some(Evidence {
+        speed_ll,
+        dir: if l > 0.0 { 0 } else { 1 },
+        dir_logodds: None,
+        v_mm_s: Some(v),
+    })
 }
 
-fn argmax_f64(v: &[f64]) -> usize {
-    (0..v.len())
-        .max_by(|&a, &b| v[a].total_cmp(&v[b]))
-        .unwrap_or(0)
+/// Scores the lag alone and with the slope on these replays.
+pub fn score(
+    replays: &[Replay],
+    ds: &Dataset,
+    pcfg: &PassConfig,
+    cfg: &LagConfig,
+    k: (f64, f64),
+) -> EvidenceReport {
+    evidence::score(replays, ds, pcfg, "side-sensor lag", &|r, at| {
+        evidence(r, ds, at, cfg, k)
+    })
 }
 
-/// Spearman's rank correlation (a few passes where both fail far must not decide it).
-fn correlation(pairs: &[(f64, f64)]) -> f64 {
-    if pairs.len() < 3 {
-        return f64::NAN;
-    }
-    let ranks = |f: &dyn Fn(&(f64, f64)) -> f64| -> Vec<f64> {
-        let mut idx: Vec<usize> = (0..pairs.len()).collect();
-        idx.sort_by(|&a, &b| f(&pairs[a]).total_cmp(&f(&pairs[b])));
-        let mut r = vec![0.0; pairs.len()];
-        for (rank, &i) in idx.iter().enumerate() {
-            r[i] = rank as f64;
-        }
-        r
-    };
-    let (ra, rb) = (ranks(&|p| p.0), ranks(&|p| p.1));
-    let pairs: Vec<(f64, f64)> = ra.into_iter().zip(rb).collect();
-    let n = pairs.len() as f64;
-    let (ma, mb) = (
-        pairs.iter().map(|p| p.0).sum::<f64>() / n,
-        pairs.iter().map(|p| p.1).sum::<f64>() / n,
-    );
-    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
-    for (a, b) in pairs {
-        sab += (a - ma) * (b - mb);
-        saa += (a - ma).powi(2);
-        sbb += (b - mb).powi(2);
-    }
-    sab / (saa * sbb).sqrt()
-}
-
-impl LagReport {
-    pub fn markdown(&self) -> String {
-        let pm = |(m, h): (f64, f64)| {
-            if h.is_finite() {
-                format!("{m:.3} ± {h:.3}")
-            } else {
-                format!("{m:.3}")
-            }
-        };
-        let mut o = format!(
-            "{} trials, {} passes; K = {:.1} mm (v·|lag|, median over the validation passes), \
-             relative spread {:.3}; median of the lag's v̂/v at the end of a pass {:.3}; \
-             rank correlation of the lag's and the slope's relative speed errors there {:.2}\n\n\
-             | evidence | speed 5 s | 10 s | 20 s | end of pass | direction 5 s | 10 s | 20 s | end |\n\
-             |---|---|---|---|---|---|---|---|---|\n",
-            self.trials, self.passes, self.k_mm, self.rel_sigma, self.ratio_median, self.error_correlation
-        );
-        for (e, name) in EVIDENCE.iter().enumerate() {
-            o += &format!("| {name} |");
-            for c in 0..self.checkpoints.len() {
-                o += &format!(" {} |", pm(self.speed[e][c]));
-            }
-            for c in 0..self.checkpoints.len() {
-                o += &format!(" {} |", pm(self.direction[e][c]));
-            }
-            o += "\n";
-        }
-        o
-    }
+/// The report's header: K and its spread.
+pub fn header((k_mm, rel_sigma): (f64, f64)) -> String {
+    format!(
+        "K = {k_mm:.1} mm (v·|lag|, median over the validation passes), relative spread \
+         {rel_sigma:.3}"
+    )
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@
 pub mod csvimport;
 pub mod dataset;
 pub mod eval;
+pub mod evidence;
 pub mod experiment;
 pub mod fingerprint;
 pub mod lag;
@@ -17,6 +18,7 @@ pub mod passes;
 pub mod remote;
 pub mod report;
 pub mod svg;
+pub mod templates;
 pub mod train;
 pub mod trial;
 pub mod weights;

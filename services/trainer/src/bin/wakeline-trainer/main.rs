@@ -50,6 +50,9 @@ enum Cmd {
     /// The side-sensor lag as per-pass evidence of speed and direction: calibrated on
     /// calibration trials, scored on fresh trials alone and with the x̂ track's slope.
     Lag(paper::LagCmd),
+    /// Pressure templates as per-pass evidence of speed and direction: built from calibration
+    /// trials, scaled on tuning trials, scored on fresh trials alone and with the slope.
+    Templates(paper::TemplatesCmd),
     /// Calibrate a model's per-pass stage on simulated calibration trials and write it.
     Calibrate(paper::CalibrateCmd),
     /// One fitness evaluation (used by `weights`, one process per candidate): train with these
@@ -193,6 +196,7 @@ fn main() {
             Cmd::Fingerprint(c) => c.run(),
             Cmd::Passes(c) => c.run(),
             Cmd::Lag(c) => c.run(),
+            Cmd::Templates(c) => c.run(),
             Cmd::Calibrate(c) => c.run(),
             Cmd::Fitness {
                 y,

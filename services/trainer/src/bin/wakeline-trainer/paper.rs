@@ -573,15 +573,147 @@ impl LagCmd {
             md += &format!(
                 "## y = {y:.0} mm ({})\n\n{}\n",
                 grid.describe(),
-                rep.markdown()
+                rep.markdown(&lag::header(k))
             );
-            reports.push(serde_json::json!({ "y_mm": y, "report": rep }));
+            reports.push(
+                serde_json::json!({ "y_mm": y, "k_mm": k.0, "rel_sigma": k.1, "report": rep }),
+            );
         }
         print!("{md}");
         if let Some(out) = &self.out {
             std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
             let j = out.with_extension("json");
             let body = serde_json::json!({ "model": m.id(), "cases": reports });
+            std::fs::write(&j, serde_json::to_string_pretty(&body)?)
+                .with_context(|| format!("writing {}", j.display()))?;
+        }
+        Ok(())
+    }
+}
+
+/// The pressure templates: built from calibration trials, their scale calibrated on tuning
+/// trials, then scored on fresh trials, alone and multiplied into the per-pass stage's speed
+/// probabilities.
+#[derive(Args, Debug)]
+pub struct TemplatesCmd {
+    #[command(flatten)]
+    fresh: FreshArgs,
+    /// Trials per configuration the templates are built from (seed `--calib-seed`).
+    #[arg(long, default_value_t = 4)]
+    calib_per_config: u32,
+    #[arg(long, default_value_t = 8)]
+    calib_seed: u64,
+    /// Trials per configuration their scale is calibrated on (seed `--tune-seed`).
+    #[arg(long, default_value_t = 4)]
+    tune_per_config: u32,
+    #[arg(long, default_value_t = 9)]
+    tune_seed: u64,
+    /// Block means matched, s.
+    #[arg(long, default_value_t = 0.2)]
+    block_s: f64,
+    /// A block's residual variance is noise-pa² + (rel-spread · template)² (1 and 0: the
+    /// plain sum of squares).
+    #[arg(long, default_value_t = 1.0)]
+    noise_pa: f64,
+    #[arg(long, default_value_t = 0.0)]
+    rel_spread: f64,
+    /// Fit an offset per channel for each hypothesis (the drift left).
+    #[arg(long)]
+    offsets: bool,
+    /// Also write the report (Markdown) and its figures (JSON beside it).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl TemplatesCmd {
+    pub fn run(self) -> Result<()> {
+        use wakeline_trainer::templates;
+        let seeds = [self.calib_seed, self.tune_seed, self.fresh.seed];
+        if seeds[0] == seeds[1] || seeds[0] == seeds[2] || seeds[1] == seeds[2] {
+            bail!("--calib-seed, --tune-seed and --seed must differ");
+        }
+        if !(self.block_s.is_finite() && self.block_s > 0.0) {
+            bail!("--block-s must be positive");
+        }
+        let dev = cpu();
+        let m = load_model(self.fresh.model.as_deref(), &dev)?;
+        let pcfg = m.meta.pass.clone();
+        let cfg = templates::TemplateConfig {
+            block_s: self.block_s,
+            t0_step_s: self.block_s,
+            ..templates::TemplateConfig::default()
+        };
+        let t0 = std::time::Instant::now();
+        let (cgrid, cds, _) = replay_grid(
+            &m,
+            &self.fresh.y,
+            self.calib_per_config,
+            self.fresh.repetitions,
+            self.calib_seed,
+            self.fresh.hop,
+        )?;
+        let mut tm = templates::build(&cds, &cfg).map_err(anyhow::Error::msg)?;
+        tm.noise_pa = self.noise_pa;
+        tm.rel_spread = self.rel_spread;
+        tm.offsets = self.offsets;
+        tm.check()
+            .map_err(anyhow::Error::msg)
+            .context("--noise-pa, --rel-spread")?;
+        let (tgrid, tds, treps) = replay_grid(
+            &m,
+            &self.fresh.y,
+            self.tune_per_config,
+            self.fresh.repetitions,
+            self.tune_seed,
+            self.fresh.hop,
+        )?;
+        let (scale, power, n) = templates::calibrate_scale(&treps, &tds, &pcfg, &tm);
+        tm.scale = scale;
+        tm.span_power = power;
+        tracing::info!(
+            scale,
+            power,
+            checkpoints = n,
+            secs = t0.elapsed().as_secs_f64(),
+            "calibrated"
+        );
+        let header = format!(
+            "templates of {} mm bins from {}; matched as {} s block means, residual variance \
+             {}² + ({} · template)² Pa², offsets fitted: {}; scale {scale:.3e} per Pa² \
+             / blocks^{power} (least cross-entropy over {n} checkpoints of {})",
+            cfg.bin_mm,
+            cgrid.describe(),
+            cfg.block_s,
+            self.noise_pa,
+            self.rel_spread,
+            self.offsets,
+            tgrid.describe()
+        );
+        let mut md = format!("model {}; {header}\n\n", m.id());
+        let mut reports = Vec::new();
+        for &y in &self.fresh.y {
+            let (grid, ds, reps) = replay_grid(
+                &m,
+                &[y],
+                self.fresh.per_config,
+                self.fresh.repetitions,
+                self.fresh.seed,
+                self.fresh.hop,
+            )?;
+            let rep = templates::score(&reps, &ds, &pcfg, &tm);
+            md += &format!(
+                "## y = {y:.0} mm ({})\n\n{}\n",
+                grid.describe(),
+                rep.markdown("evidence of the pass's samples so far")
+            );
+            reports.push(serde_json::json!({ "y_mm": y, "report": rep }));
+            tracing::info!(y, secs = t0.elapsed().as_secs_f64(), "scored");
+        }
+        print!("{md}");
+        if let Some(out) = &self.out {
+            std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
+            let j = out.with_extension("json");
+            let body = serde_json::json!({ "model": m.id(), "scale": scale, "cases": reports, "templates": tm });
             std::fs::write(&j, serde_json::to_string_pretty(&body)?)
                 .with_context(|| format!("writing {}", j.display()))?;
         }
