@@ -46,7 +46,10 @@ pub struct PassConfig {
     /// One point of the track every this many seconds.
     pub point_dt_s: f64,
     /// A pass counts (takes its index and replaces the previous pass's estimate) once its points
-    /// span this long, s.
+    /// span this long, s. 0.2 (two points) was chosen over 1.0 on tuning trials (seed 9): the
+    /// direction 5 s after entering the range 0.917 / 0.958 against 0.883 / 0.933 (y = 250 /
+    /// 300 mm), no more passes counted, the speed unchanged; a shorter `present_s` (0.8) counted
+    /// a quarter more passes than there were.
     pub count_span_s: f64,
     /// No speed (and no slope in the direction) before the points span this long, s.
     pub min_span_s: f64,
@@ -90,7 +93,7 @@ impl Default for PassConfig {
             present_s: 1.5,
             fit_range_mm: 110.0,
             point_dt_s: 0.2,
-            count_span_s: 1.0,
+            count_span_s: 0.2,
             min_span_s: 2.0,
             corr_s: 1.5,
             slope_factor: 1.0,

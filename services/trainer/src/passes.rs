@@ -227,8 +227,8 @@ pub struct Step<'a> {
     pub pred: &'a Prediction,
     pub fused: &'a StateEstimate,
     pub pass: &'a PassEstimate,
-    /// The estimator has counted no pass since this true pass entered the range: what it says
-    /// is the previous pass's estimate, which is not credited to this one (every pass of a
+    /// The estimator has counted no pass since the previous true pass left the range: what it
+    /// says is the previous pass's estimate, which is not credited to this one (every pass of a
     /// simulated trial has the trial's speed, so that would flatter the first seconds).
     pub stale: bool,
     /// The window's x̂ was flagged reliable.
@@ -250,9 +250,12 @@ pub fn walk(
     // The fuser weighs a window as 1/sl of a look per sample step: with a hop, hop/sl.
     let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, (ds.sl / hop.max(1)).max(1));
     let mut pass = PassEstimator::new(pcfg.clone(), &ds.spec);
-    // The estimator's pass count when each true pass began.
-    let mut index_at_entry: BTreeMap<u32, u32> = BTreeMap::new();
-    let mut current_index = 0u32;
+    // For each true pass, the estimator's pass index when the true pass before it left the range
+    // (its last labelled window; 0 for the first): a pass the estimator counted after that is
+    // this one's, even where it counted it before the leader entered the range (the wake reaches
+    // the cylinder a little beyond ±120 mm, the more so the farther behind).
+    let mut index_before: BTreeMap<u32, u32> = BTreeMap::new();
+    let mut last_labelled_index = 0u32;
     for i in 0..r.t.len() {
         if r.restart[i] {
             fuser.reset();
@@ -265,18 +268,17 @@ pub fn walk(
             .update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs)
             .clone();
         let Some(l) = r.label[i] else {
-            current_index = ps.index;
             continue;
         };
-        let entry = *index_at_entry.entry(l.pass).or_insert(current_index);
-        current_index = ps.index;
+        let before = *index_before.entry(l.pass).or_insert(last_labelled_index);
+        last_labelled_index = ps.index;
         visit(Step {
             i,
             label: l,
             pred: p,
             fused: &f,
             pass: &ps,
-            stale: ps.index == entry,
+            stale: ps.index == 0 || ps.index <= before,
             reliable: pass.x_reliable(x_mm, r.wake[i]),
         });
     }
@@ -590,5 +592,91 @@ impl PassReport {
             }
         }
         o
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::InputStage;
+
+    /// Two passes of a leader at 10 mm/s from −175 to +175 mm and back, the network's x̂ exact,
+    /// the wake on the cylinder within ±`wake_mm` on the way out and ±`wake_back_mm` on the way
+    /// back; whether the second pass's first labelled window is stale, and the index said there.
+    fn second_pass_at_entry(wake_back_mm: f64) -> (bool, u32) {
+        let ds = Dataset {
+            series: Vec::new(),
+            spec: wakeline_model::paper_labels(),
+            sl: 64,
+            channels: 3,
+            input: InputStage::recommended(),
+        };
+        let (mut t, mut x) = (Vec::new(), Vec::new());
+        for k in 0..=350 {
+            t.push(f64::from(k) * 0.1);
+            x.push(-175.0 + f64::from(k));
+        }
+        let t_out = t.len();
+        for k in 0..40 {
+            t.push(35.0 + f64::from(k) * 0.1);
+            x.push(175.0);
+        }
+        for k in 0..=350 {
+            t.push(39.0 + f64::from(k) * 0.1);
+            x.push(175.0 - f64::from(k));
+        }
+        let n = t.len();
+        let mut r = Replay {
+            series: 0,
+            t,
+            pred: Vec::new(),
+            wake: Vec::new(),
+            label: Vec::new(),
+            restart: vec![false; n],
+            x_mm: x.iter().map(|&v| v as f32).collect(),
+            end: (0..n).collect(),
+        };
+        // 1 mm per 0.1 s: 10 mm/s, 600 mm/min (class 2).
+        for (i, &xi) in x.iter().enumerate() {
+            let back = i > t_out;
+            let dir = u8::from(back);
+            r.pred.push(Prediction {
+                x_norm: (xi / 120.0).clamp(-1.0, 1.0) as f32,
+                speed_probs: vec![0.2; 5],
+                direction_probs: if back { vec![0.2, 0.8] } else { vec![0.8, 0.2] },
+            });
+            r.wake
+                .push(xi.abs() < if back { wake_back_mm } else { 140.0 });
+            r.label.push((xi.abs() <= 120.0).then_some(Label {
+                x_norm: (xi / 120.0) as f32,
+                speed: 2,
+                dir,
+                pass: u32::from(back),
+            }));
+        }
+        r.restart[0] = true;
+        let mut first: Option<(bool, u32)> = None;
+        walk(
+            &r,
+            &ds,
+            &FusionConfig::default(),
+            &PassConfig::default(),
+            1,
+            |st| {
+                if st.label.pass == 1 && first.is_none() {
+                    first = Some((st.stale, st.pass.index));
+                }
+            },
+        );
+        first.expect("the second pass is labelled")
+    }
+
+    /// A pass the estimator counted after the previous one left the range is this pass's, even
+    /// where it counted it before the leader entered the range; one it has not counted yet is
+    /// the previous pass's estimate, which is not credited.
+    #[test]
+    fn a_pass_counted_before_entering_the_range_is_its_own() {
+        assert_eq!(second_pass_at_entry(140.0), (false, 2));
+        assert_eq!(second_pass_at_entry(60.0), (true, 1));
     }
 }

@@ -12,11 +12,12 @@ use wakeline_trainer::passes;
 
 // Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
-// RMSE, rounded. Measured here with paper-grid-3e0df2239e17: single RMSE 0.1081, ACC2 0.912; fused
-// RMSE 0.1098, ACC1 0.625, ACC2 0.992; per pass at the end of the pass speed 23 of 24, direction
-// 24 of 24, direction on every window from 5 s into the range 0.998, at 5 s 0.958 (23 of 24;
-// 0.72–0.81 on 400 passes before the entry side was used), x̂ RMSE inside ±100 mm 0.0731, over
-// ±120 mm 0.1078 for the single window and 0.0888 with the pass's context. No floor for the
+// RMSE, rounded. Measured here with paper-grid-4f4651f9a5ff: single RMSE 0.1081, ACC2 0.912; fused
+// RMSE 0.1098, ACC1 0.625, ACC2 0.992; per pass at the end of the pass speed 22 of 24 (23 with
+// paper-grid-3e0df2239e17, the same weights counting a pass after 1 s of track), direction 24 of
+// 24, direction on every window from 5 s into the range 0.999, at 5 s 0.958 (23 of 24; 0.72–0.81
+// on 400 passes before the entry side was used), x̂ RMSE inside ±100 mm 0.0737, over ±120 mm
+// 0.1078 for the single window and 0.0887 with the pass's context. No floor for the
 // single-window speed: one 1.28 s window carries little of it (0.30 on 200 fresh trials, chance
 // 0.20).
 const SINGLE_RMSE: f64 = 0.14;

@@ -770,11 +770,10 @@ impl CalibrateCmd {
             m.meta.pass.clone()
         };
         meta.pass = passes::calibrate(&reps, &ds, &base, PASS_HOP);
-        meta.data = format!(
-            "{}; per-pass stage calibrated on {}",
-            m.meta.data,
-            grid.describe()
-        );
+        // A recalibrated model names only its latest calibration.
+        const CALIBRATED: &str = "; per-pass stage calibrated on ";
+        let trained = m.meta.data.split(CALIBRATED).next().unwrap_or_default();
+        meta.data = format!("{trained}{CALIBRATED}{}", grid.describe());
         let mut rec = modelfile::pack(&m.net, &m.header.name, &m.header.labels, &m.norm, &meta)?;
         seal(&mut rec, signer.as_ref())?;
         modelfile::write(&self.out, &rec)
