@@ -118,6 +118,15 @@ pub fn all_checkpoints() -> Vec<f64> {
     cps
 }
 
+/// The speed of each class, mm/s.
+pub fn class_speeds_mm_s(ds: &Dataset) -> Vec<f64> {
+    ds.spec
+        .speed_classes_mm_min
+        .iter()
+        .map(|&v| f64::from(v) / 60.0)
+        .collect()
+}
+
 /// Scores an evidence alone, the slope alone and the two combined on these replays.
 pub fn score(
     replays: &[Replay],
@@ -126,12 +135,7 @@ pub fn score(
     name: &str,
     evidence: &dyn Fn(&Replay, At) -> Option<Evidence>,
 ) -> EvidenceReport {
-    let speeds: Vec<f64> = ds
-        .spec
-        .speed_classes_mm_min
-        .iter()
-        .map(|&v| f64::from(v) / 60.0)
-        .collect();
+    let speeds = class_speeds_mm_s(ds);
     let cps = all_checkpoints();
     let mut per_trial_speed = vec![vec![Vec::new(); cps.len()]; 3];
     let mut per_trial_dir = vec![vec![Vec::new(); cps.len()]; 3];

@@ -178,12 +178,7 @@ pub fn evidence(
     (k_mm, rel_sigma): (f64, f64),
 ) -> Option<Evidence> {
     let l = lag_at(r, ds, at, cfg)?;
-    let speeds: Vec<f64> = ds
-        .spec
-        .speed_classes_mm_min
-        .iter()
-        .map(|&v| f64::from(v) / 60.0)
-        .collect();
+    let speeds = evidence::class_speeds_mm_s(ds);
     let v = k_mm / l.abs();
     // Normal around each class, mixed with a uniform over 0–2 × the fastest.
     let top = 2.0 * speeds.iter().copied().fold(0.0, f64::max);

@@ -91,15 +91,7 @@ pub fn fit_at(r: &Replay, ds: &Dataset, at: At, tm: &Templates) -> Option<Templa
         c,
         tm.block_s,
     );
-    tm.fit(&bt, &bp, &speeds_mm_s(ds))
-}
-
-fn speeds_mm_s(ds: &Dataset) -> Vec<f64> {
-    ds.spec
-        .speed_classes_mm_min
-        .iter()
-        .map(|&v| f64::from(v) / 60.0)
-        .collect()
+    tm.fit(&bt, &bp, &evidence::class_speeds_mm_s(ds))
 }
 
 /// The scale (log-likelihood per Pa² of residual at one block) and its span power that

@@ -553,42 +553,69 @@ impl LagCmd {
             self.fresh.hop,
         )?;
         let k = lag::calibrate(&creps, &cds, &pcfg, &cfg);
-        let mut md = format!(
+        let head = format!(
             "model {}; lag {}; calibrated on {}\n\n",
             m.id(),
             serde_json::to_string(&cfg)?,
             cgrid.describe()
         );
-        let mut reports = Vec::new();
-        for &y in &self.fresh.y {
-            let (grid, ds, reps) = replay_grid(
-                &m,
-                &[y],
-                self.fresh.per_config,
-                self.fresh.repetitions,
-                self.fresh.seed,
-                self.fresh.hop,
-            )?;
-            let rep = lag::score(&reps, &ds, &pcfg, &cfg, k);
-            md += &format!(
-                "## y = {y:.0} mm ({})\n\n{}\n",
-                grid.describe(),
-                rep.markdown(&lag::header(k))
-            );
-            reports.push(
-                serde_json::json!({ "y_mm": y, "k_mm": k.0, "rel_sigma": k.1, "report": rep }),
-            );
-        }
-        print!("{md}");
-        if let Some(out) = &self.out {
-            std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
-            let j = out.with_extension("json");
-            let body = serde_json::json!({ "model": m.id(), "cases": reports });
-            std::fs::write(&j, serde_json::to_string_pretty(&body)?)
-                .with_context(|| format!("writing {}", j.display()))?;
-        }
-        Ok(())
+        evidence_cases(
+            &m,
+            &self.fresh,
+            head,
+            &lag::header(k),
+            |ds, reps| lag::score(reps, ds, &pcfg, &cfg, k),
+            self.out.as_deref(),
+            serde_json::json!({ "k_mm": k.0, "rel_sigma": k.1 }),
+        )
     }
+}
+
+/// Scores one per-pass evidence on the fresh trials of each case (`score`), prints the report
+/// (`head`, then a table per case after `table_head`) and writes it to `out` with its figures as
+/// JSON beside it (the model's id, `extra` and the cases).
+fn evidence_cases(
+    m: &LoadedModel,
+    fresh: &FreshArgs,
+    head: String,
+    table_head: &str,
+    score: impl Fn(&Dataset, &[passes::Replay]) -> wakeline_trainer::evidence::EvidenceReport,
+    out: Option<&Path>,
+    extra: serde_json::Value,
+) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let mut md = head;
+    let mut reports = Vec::new();
+    for &y in &fresh.y {
+        let (grid, ds, reps) = replay_grid(
+            m,
+            &[y],
+            fresh.per_config,
+            fresh.repetitions,
+            fresh.seed,
+            fresh.hop,
+        )?;
+        let rep = score(&ds, &reps);
+        md += &format!(
+            "## y = {y:.0} mm ({})\n\n{}\n",
+            grid.describe(),
+            rep.markdown(table_head)
+        );
+        reports.push(serde_json::json!({ "y_mm": y, "report": rep }));
+        tracing::info!(y, secs = t0.elapsed().as_secs_f64(), "scored");
+    }
+    print!("{md}");
+    if let Some(out) = out {
+        std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
+        let j = out.with_extension("json");
+        let mut body = serde_json::json!({ "model": m.id(), "cases": reports });
+        if let (Some(b), Some(e)) = (body.as_object_mut(), extra.as_object()) {
+            b.extend(e.clone());
+        }
+        std::fs::write(&j, serde_json::to_string_pretty(&body)?)
+            .with_context(|| format!("writing {}", j.display()))?;
+    }
+    Ok(())
 }
 
 /// The pressure templates: built from calibration trials, their scale calibrated on tuning
@@ -689,35 +716,15 @@ impl TemplatesCmd {
             self.offsets,
             tgrid.describe()
         );
-        let mut md = format!("model {}; {header}\n\n", m.id());
-        let mut reports = Vec::new();
-        for &y in &self.fresh.y {
-            let (grid, ds, reps) = replay_grid(
-                &m,
-                &[y],
-                self.fresh.per_config,
-                self.fresh.repetitions,
-                self.fresh.seed,
-                self.fresh.hop,
-            )?;
-            let rep = templates::score(&reps, &ds, &pcfg, &tm);
-            md += &format!(
-                "## y = {y:.0} mm ({})\n\n{}\n",
-                grid.describe(),
-                rep.markdown("evidence of the pass's samples so far")
-            );
-            reports.push(serde_json::json!({ "y_mm": y, "report": rep }));
-            tracing::info!(y, secs = t0.elapsed().as_secs_f64(), "scored");
-        }
-        print!("{md}");
-        if let Some(out) = &self.out {
-            std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
-            let j = out.with_extension("json");
-            let body = serde_json::json!({ "model": m.id(), "scale": scale, "cases": reports, "templates": tm });
-            std::fs::write(&j, serde_json::to_string_pretty(&body)?)
-                .with_context(|| format!("writing {}", j.display()))?;
-        }
-        Ok(())
+        evidence_cases(
+            &m,
+            &self.fresh,
+            format!("model {}; {header}\n\n", m.id()),
+            "evidence of the pass's samples so far",
+            |ds, reps| templates::score(reps, ds, &pcfg, &tm),
+            self.out.as_deref(),
+            serde_json::json!({ "scale": scale, "templates": tm }),
+        )
     }
 }
 
