@@ -163,6 +163,7 @@ pub fn init_tracing() {
 /// The `main` of every async wakeline binary: tracing, a multi-threaded runtime (zenoh needs
 /// one), and errors as one line on stderr with exit status 1.
 pub fn run_main(name: &str, fut: impl std::future::Future<Output = Result<()>>) {
+    quiet_on_closed_stdout();
     init_tracing();
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -178,6 +179,26 @@ pub fn run_main(name: &str, fut: impl std::future::Future<Output = Result<()>>) 
         eprintln!("{name}: {}", error_chain(&e));
         std::process::exit(1);
     }
+}
+
+/// A closed stdout (`wakeline-estimator inspect | head`) ends the process quietly with status
+/// 141 (128 + SIGPIPE, what a shell reports for a program whose pipe closed), not with a panic:
+/// Rust ignores SIGPIPE, so `print!` to a closed pipe panics. Every other panic is reported as
+/// before.
+fn quiet_on_closed_stdout() {
+    let report = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let p = info.payload();
+        let msg = p
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| p.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.starts_with("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        report(info);
+    }));
 }
 
 /// An error and its causes on one line, each cause once: a cause whose text its context already

@@ -151,3 +151,26 @@ fn a_trusting_estimator_refuses_unsigned_and_changed_model_files() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `inspect | head`: a reader that goes away before the output ends the estimator quietly
+/// (status 141, as for any program whose pipe closed), not with a panic.
+#[test]
+fn a_closed_stdout_ends_inspect_quietly() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wakeline-estimator"))
+        .arg("inspect")
+        .env("RUST_LOG", "error")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn wakeline-estimator");
+    // The reader is gone before the first line (the model loads first).
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("output");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        matches!(out.status.code(), Some(141) | Some(0)),
+        "{:?}: {err}",
+        out.status
+    );
+}
