@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::Result;
 use wakeline_schema::keys::{parse_robot_key, RobotTopic};
 use wakeline_schema::{
-    decode_with_encoding, Direction, Estimate, PressureSample, RangeSample, ServiceStatus,
+    argmax, decode_with_encoding, Direction, Estimate, PressureSample, RangeSample, ServiceStatus,
     TrialEvent, TrialEventKind,
 };
 
@@ -42,16 +42,6 @@ impl Score {
             (self.se_x / n).sqrt()
         )
     }
-}
-
-fn argmax(v: &[f32]) -> usize {
-    v.iter()
-        .enumerate()
-        .fold(
-            (0, f32::NEG_INFINITY),
-            |b, (i, &p)| if p > b.1 { (i, p) } else { b },
-        )
-        .0
 }
 
 /// Range samples kept per robot to pair each estimate with the truth at its own sample.

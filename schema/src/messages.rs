@@ -254,20 +254,23 @@ impl PassEstimate {
     /// its track has a fit: its probabilities are uniform then, and their first class would be
     /// a guess.
     pub fn speed_class(&self) -> Option<usize> {
-        (self.span_s > 0.0).then(|| {
-            self.speed_probs
-                .iter()
-                .enumerate()
-                .fold((0, f32::NEG_INFINITY), |best, (i, &p)| {
-                    if p > best.1 {
-                        (i, p)
-                    } else {
-                        best
-                    }
-                })
-                .0
-        })
+        (self.span_s > 0.0).then(|| argmax(&self.speed_probs))
     }
+}
+
+/// The index of the largest value (the first on a tie; a NaN never wins; 0 for none): the class
+/// a vector of probabilities says.
+pub fn argmax(v: &[f32]) -> usize {
+    v.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (i, &p)| {
+            if p > best.1 {
+                (i, p)
+            } else {
+                best
+            }
+        })
+        .0
 }
 
 /// What the estimator publishes for the robot that carries the ALL (describing its leader).

@@ -234,6 +234,9 @@ pub fn score(
     }
 }
 
+/// The index of the largest value, the last on a tie (unlike `wakeline_schema::argmax`: a lag
+/// whose likelihood is flat, every class at the outlier term, says the fastest class, and the
+/// committed figures count it so).
 pub fn argmax_f64(v: &[f64]) -> usize {
     (0..v.len())
         .max_by(|&a, &b| v[a].total_cmp(&v[b]))

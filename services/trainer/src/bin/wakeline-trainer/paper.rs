@@ -434,6 +434,29 @@ pub struct FreshArgs {
     hop: usize,
 }
 
+impl FreshArgs {
+    /// Other trials of the same cases, round trips and hop (calibration, tuning): `per_config`
+    /// trials per configuration of seed `seed`, replayed.
+    fn replay(
+        &self,
+        m: &LoadedModel,
+        per_config: u32,
+        seed: u64,
+    ) -> Result<(Grid, Dataset, Vec<passes::Replay>)> {
+        replay_grid(m, &self.y, per_config, self.repetitions, seed, self.hop)
+    }
+}
+
+/// The calibration trials of a per-pass evidence (`lag`: its K; `templates`: the templates).
+#[derive(Args, Debug)]
+pub struct CalibArgs {
+    /// Calibration trials per configuration (seed `--calib-seed`).
+    #[arg(long, default_value_t = 4)]
+    calib_per_config: u32,
+    #[arg(long, default_value_t = 8)]
+    calib_seed: u64,
+}
+
 /// Score a model's running estimates per pass on fresh trials: speed and direction after 5, 10
 /// and 20 s in range and at the end of each pass (single window, fused, per pass), the x̂ table
 /// per 20 mm bin, and the accuracy-against-time curve.
@@ -497,13 +520,8 @@ impl PassesCmd {
         }
         print!("{md}");
         if let Some(out) = &self.out {
-            std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
-            let c = out.with_extension("csv");
-            std::fs::write(&c, &csv).with_context(|| format!("writing {}", c.display()))?;
-            let j = out.with_extension("json");
             let body = serde_json::json!({ "model": m.id(), "cases": reports });
-            std::fs::write(&j, serde_json::to_string_pretty(&body)?)
-                .with_context(|| format!("writing {}", j.display()))?;
+            write_report(out, &md, &body, &[("csv", &csv)])?;
         }
         Ok(())
     }
@@ -515,11 +533,8 @@ impl PassesCmd {
 pub struct LagCmd {
     #[command(flatten)]
     fresh: FreshArgs,
-    /// Calibration trials per configuration (seed `--calib-seed`).
-    #[arg(long, default_value_t = 4)]
-    calib_per_config: u32,
-    #[arg(long, default_value_t = 8)]
-    calib_seed: u64,
+    #[command(flatten)]
+    calib: CalibArgs,
     /// Moving average of the side channels, s.
     #[arg(long, default_value_t = 1.0)]
     smooth_s: f64,
@@ -531,7 +546,7 @@ pub struct LagCmd {
 impl LagCmd {
     pub fn run(self) -> Result<()> {
         use wakeline_trainer::lag;
-        if self.calib_seed == self.fresh.seed {
+        if self.calib.calib_seed == self.fresh.seed {
             bail!("--calib-seed and --seed must differ");
         }
         if !(self.smooth_s.is_finite() && self.smooth_s > 0.0) {
@@ -544,14 +559,9 @@ impl LagCmd {
             smooth_s: self.smooth_s,
             ..lag::LagConfig::default()
         };
-        let (cgrid, cds, creps) = replay_grid(
-            &m,
-            &self.fresh.y,
-            self.calib_per_config,
-            self.fresh.repetitions,
-            self.calib_seed,
-            self.fresh.hop,
-        )?;
+        let (cgrid, cds, creps) =
+            self.fresh
+                .replay(&m, self.calib.calib_per_config, self.calib.calib_seed)?;
         let k = lag::calibrate(&creps, &cds, &pcfg, &cfg);
         let head = format!(
             "model {}; lag {}; calibrated on {}\n\n",
@@ -606,14 +616,33 @@ fn evidence_cases(
     }
     print!("{md}");
     if let Some(out) = out {
-        std::fs::write(out, &md).with_context(|| format!("writing {}", out.display()))?;
-        let j = out.with_extension("json");
         let mut body = serde_json::json!({ "model": m.id(), "cases": reports });
         if let (Some(b), Some(e)) = (body.as_object_mut(), extra.as_object()) {
             b.extend(e.clone());
         }
-        std::fs::write(&j, serde_json::to_string_pretty(&body)?)
-            .with_context(|| format!("writing {}", j.display()))?;
+        write_report(out, &md, &body, &[])?;
+    }
+    Ok(())
+}
+
+/// Writes a report: the Markdown to `out`, then each `(extension, text)` of `beside` and the
+/// figures (`body`) as JSON beside it.
+fn write_report(
+    out: &Path,
+    md: &str,
+    body: &serde_json::Value,
+    beside: &[(&str, &str)],
+) -> Result<()> {
+    let json = serde_json::to_string_pretty(body)?;
+    let files = std::iter::once((out.to_path_buf(), md))
+        .chain(
+            beside
+                .iter()
+                .map(|(ext, text)| (out.with_extension(ext), *text)),
+        )
+        .chain(std::iter::once((out.with_extension("json"), json.as_str())));
+    for (path, text) in files {
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -625,11 +654,9 @@ fn evidence_cases(
 pub struct TemplatesCmd {
     #[command(flatten)]
     fresh: FreshArgs,
-    /// Trials per configuration the templates are built from (seed `--calib-seed`).
-    #[arg(long, default_value_t = 4)]
-    calib_per_config: u32,
-    #[arg(long, default_value_t = 8)]
-    calib_seed: u64,
+    // The templates are built from the calibration trials.
+    #[command(flatten)]
+    calib: CalibArgs,
     /// Trials per configuration their scale is calibrated on (seed `--tune-seed`).
     #[arg(long, default_value_t = 4)]
     tune_per_config: u32,
@@ -655,7 +682,7 @@ pub struct TemplatesCmd {
 impl TemplatesCmd {
     pub fn run(self) -> Result<()> {
         use wakeline_trainer::templates;
-        let seeds = [self.calib_seed, self.tune_seed, self.fresh.seed];
+        let seeds = [self.calib.calib_seed, self.tune_seed, self.fresh.seed];
         if seeds[0] == seeds[1] || seeds[0] == seeds[2] || seeds[1] == seeds[2] {
             bail!("--calib-seed, --tune-seed and --seed must differ");
         }
@@ -671,14 +698,9 @@ impl TemplatesCmd {
             ..templates::TemplateConfig::default()
         };
         let t0 = std::time::Instant::now();
-        let (cgrid, cds, _) = replay_grid(
-            &m,
-            &self.fresh.y,
-            self.calib_per_config,
-            self.fresh.repetitions,
-            self.calib_seed,
-            self.fresh.hop,
-        )?;
+        let (cgrid, cds, _) =
+            self.fresh
+                .replay(&m, self.calib.calib_per_config, self.calib.calib_seed)?;
         let mut tm = templates::build(&cds, &cfg).map_err(anyhow::Error::msg)?;
         tm.noise_pa = self.noise_pa;
         tm.rel_spread = self.rel_spread;
@@ -686,14 +708,9 @@ impl TemplatesCmd {
         tm.check()
             .map_err(anyhow::Error::msg)
             .context("--noise-pa, --rel-spread")?;
-        let (tgrid, tds, treps) = replay_grid(
-            &m,
-            &self.fresh.y,
-            self.tune_per_config,
-            self.fresh.repetitions,
-            self.tune_seed,
-            self.fresh.hop,
-        )?;
+        let (tgrid, tds, treps) = self
+            .fresh
+            .replay(&m, self.tune_per_config, self.tune_seed)?;
         let (scale, power, n) = templates::calibrate_scale(&treps, &tds, &pcfg, &tm);
         tm.scale = scale;
         tm.span_power = power;
