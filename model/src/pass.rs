@@ -39,7 +39,14 @@ pub struct PassConfig {
     /// Seconds without a wake on the cylinder that end a pass.
     pub absent_s: f64,
     /// Seconds of uninterrupted wake before a pass begins (a lone block of the detector's noise
-    /// in a turnaround must not start one).
+    /// in a turnaround must not start one). The input stage's flag holds for a whole block (1 s
+    /// at 50 Hz), so 1.0 means two blocks in a row, the least that refuses a lone block: the pass
+    /// begins as the second ends. 1.0 was chosen over 1.5 (the same two blocks, half a second
+    /// later) on tuning trials (seed 9, 16 per configuration): the direction 5 s after entering
+    /// the range 0.978 / 0.997 against 0.959 / 0.984 (y = 250 / 300 mm), the speed at 5 s 0.28 /
+    /// 0.29 against 0.10 / 0.15, at the end of the pass 0.934 / 0.916 against 0.931 / 0.906,
+    /// passes counted 324 / 324 against 325 / 325 (320 true). One block (0.5) before a return
+    /// from the side the last pass left gave 0.994 / 1.000 at 5 s but counted 422 / 395.
     pub present_s: f64,
     /// Only x̂ inside ±this enters the fit, mm.
     pub fit_range_mm: f64,
@@ -90,7 +97,7 @@ impl Default for PassConfig {
     fn default() -> Self {
         Self {
             absent_s: 2.0,
-            present_s: 1.5,
+            present_s: 1.0,
             fit_range_mm: 110.0,
             point_dt_s: 0.2,
             count_span_s: 0.2,
@@ -699,15 +706,17 @@ mod tests {
         }
         assert_eq!(p.state().x_mm, 120.0, "{:?}", p.state());
         assert_eq!(p.state().index, 1);
-        // Back from +x: the wake returns with a mirrored window; once it has held for
-        // `present_s`, the pass counts, says N and no speed yet.
+        // Back from +x: the wake returns with a mirrored window; as its second detector block
+        // ends (`present_s`, 1 s), the pass counts, says N and no speed yet.
         for k in 0..100 {
             p.update(t, -112.0, true, &[0.2; 5], &[0.5, 0.5]);
             assert_eq!(p.state().x_mm, 112.0);
             t += 0.02;
-            if f64::from(k) * 0.02 >= 1.6 {
-                let s = p.state();
-                assert_eq!((s.index, argmax(&s.direction_probs)), (2, 1), "{s:?}");
+            let s = p.state();
+            if k < 49 {
+                assert_eq!(s.index, 1, "{k}: {s:?}");
+            } else if k >= 51 {
+                assert_eq!((s.index, argmax(&s.direction_probs)), (2, 1), "{k}: {s:?}");
                 assert_eq!(s.span_s, 0.0, "{s:?}");
             }
         }
