@@ -22,10 +22,14 @@ DATA=(--y 250,300 --repetitions 3 --trials-per-config 8 --data-seed 7)
 for split in $SPLITS; do
   for seed in $SEEDS; do
     m=$OUT/models/$split-s$seed
-    if [ ! -s "$m.wlm" ]; then
+    # The training, then its per-pass stage calibrated: each reused where it exists (delete the
+    # calibrated model and the report to recalibrate and rescore a trained one).
+    if [ ! -s "$m.raw.wlm" ]; then
       "$T" train "${DATA[@]}" --seed "$seed" --split "$split" --lr 1e-3 --stride 16 \
         --eval-stride 8 --epochs 10 --patience 4 --name "t1-$split-s$seed" --out "$m.raw.wlm" \
         > "$m.train.txt"
+    fi
+    if [ ! -s "$m.wlm" ]; then
       "$T" calibrate --model "$m.raw.wlm" --out "$m.wlm" --reset --seed 8 >> "$m.train.txt"
     fi
     r=$OUT/reports/$split-s$seed.md
