@@ -330,15 +330,19 @@ fn exp(x: f32) -> f32 {
     const LN2_LO: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding and subtracting it rounds to an integer
     let x = x.clamp(-87.0, 87.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = ((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
         + 5.000_000_1e-1;
     let e = p * r * r + r + 1.0;
-    // n ∈ [−126, 126] after the clamp, so the biased exponent is a normal one.
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // n ∈ [−126, 126] after the clamp, so the biased exponent is a normal one. n is read from
+    // t's bits (t = 1.5·2²³ + n exactly, its ulp being 1), not by `n as i32`: Rust's saturating
+    // float-to-int conversion does not vectorise, and was a scalar conversion, compare and
+    // insert per lane in every gate loop. The integer is the same, so is the result.
+    e * f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23)
 }
 
 #[inline(always)]
