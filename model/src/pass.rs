@@ -45,7 +45,7 @@ pub struct PassConfig {
     /// later) on tuning trials (seed 9, 16 per configuration): the direction 5 s after entering
     /// the range 0.978 / 0.997 against 0.959 / 0.984 (y = 250 / 300 mm), the speed at 5 s 0.28 /
     /// 0.29 against 0.10 / 0.15, at the end of the pass 0.934 / 0.916 against 0.931 / 0.906,
-    /// passes counted 324 / 324 against 325 / 325 (320 true). One block (0.5) before a return
+    /// passes counted 324 / 324 against 325 / 325 (320 true). 0.5 s (one block) before a return
     /// from the side the last pass left gave 0.994 / 1.000 at 5 s but counted 422 / 395.
     pub present_s: f64,
     /// Only x̂ inside ±this enters the fit, mm.
@@ -706,8 +706,9 @@ mod tests {
         }
         assert_eq!(p.state().x_mm, 120.0, "{:?}", p.state());
         assert_eq!(p.state().index, 1);
-        // Back from +x: the wake returns with a mirrored window; as its second detector block
-        // ends (`present_s`, 1 s), the pass counts, says N and no speed yet.
+        // Back from +x: the wake returns with a mirrored window; once it has held 1 s
+        // (`present_s`: two of the input stage's blocks), the pass counts, says N and no speed
+        // yet, and not before.
         for k in 0..100 {
             p.update(t, -112.0, true, &[0.2; 5], &[0.5, 0.5]);
             assert_eq!(p.state().x_mm, 112.0);
