@@ -24,7 +24,15 @@ pub enum KeyError {
     InvalidName { what: &'static str, value: String },
     #[error("key {0:?} is not a wakeline robot key")]
     NotRobotKey(String),
+    #[error("robot id {0:?} is reserved: wakeline/{0}/… belongs to a service")]
+    ReservedRobotId(String),
 }
+
+/// Second segments of the keyspace that belong to services, never robots. A robot of one of
+/// these names would make keys ambiguous: `wakeline/models/estimate` is also model `estimate`'s
+/// record, `wakeline/formation/status/status` the status of formation `status`, and
+/// `wakeline/storage/<node>/…` a storage node's.
+pub const RESERVED_ROBOT_IDS: [&str; 3] = ["storage", "models", "formation"];
 
 /// Validates a path segment: robot id, service, node or model name (`[a-z0-9_-]{1,64}`).
 pub fn validate_name(what: &'static str, value: &str) -> Result<(), KeyError> {
@@ -50,6 +58,9 @@ pub struct RobotId(String);
 impl RobotId {
     pub fn new(id: &str) -> Result<Self, KeyError> {
         validate_name("robot id", id)?;
+        if RESERVED_ROBOT_IDS.contains(&id) {
+            return Err(KeyError::ReservedRobotId(id.to_owned()));
+        }
         Ok(Self(id.to_owned()))
     }
 
@@ -183,6 +194,25 @@ mod tests {
         assert!(RobotId::new("f_2").is_ok());
         for bad in ["", "Follower", "a/b", "a*", "a b", "é", &"x".repeat(65)] {
             assert!(RobotId::new(bad).is_err(), "{bad:?} accepted");
+        }
+        // The services' own segments: their keys are no robot's.
+        for reserved in RESERVED_ROBOT_IDS {
+            assert_eq!(
+                RobotId::new(reserved),
+                Err(KeyError::ReservedRobotId(reserved.to_owned()))
+            );
+        }
+        assert!(RobotId::new("models-1").is_ok());
+        for key in [
+            "wakeline/models/estimate",
+            "wakeline/models/trial",
+            "wakeline/formation/status/status",
+            "wakeline/storage/all/pressure",
+        ] {
+            assert_eq!(
+                parse_robot_key(key),
+                Err(KeyError::NotRobotKey(key.to_owned()))
+            );
         }
     }
 

@@ -163,6 +163,10 @@ def test_keys_match_the_rust_builders():
     for bad in ["", "Follower", "a/b", "a*", "a b", "é", "x" * 65]:
         with pytest.raises(keys.KeyError_):
             keys.pressure(bad)
-    for bad in ["wakeline/f1", "other/f1/estimate", "wakeline/F1/estimate", "wakeline/f1/status/Edge"]:
+    for bad in ["wakeline/f1", "other/f1/estimate", "wakeline/F1/estimate", "wakeline/f1/status/Edge",
+                "wakeline/models/estimate", "wakeline/formation/status/status"]:
         with pytest.raises(keys.KeyError_):
             keys.parse_robot_key(bad)
+    for reserved in keys.RESERVED_ROBOT_IDS:
+        with pytest.raises(keys.KeyError_):
+            keys.estimate(reserved)

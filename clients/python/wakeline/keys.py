@@ -7,6 +7,9 @@ import re
 
 ROOT = "wakeline"
 _NAME = re.compile(r"[a-z0-9_-]{1,64}")
+#: Second segments of the keyspace that belong to services, never robots (Rust's
+#: ``RESERVED_ROBOT_IDS``): ``wakeline/models/estimate`` is model ``estimate``'s record.
+RESERVED_ROBOT_IDS = ("storage", "models", "formation")
 #: Every robot's pressure samples / estimates.
 ALL_PRESSURE = "wakeline/*/all/pressure"
 ALL_ESTIMATES = "wakeline/*/estimate"
@@ -24,30 +27,38 @@ def validate_name(what: str, value: str) -> str:
     return value
 
 
+def validate_robot(r: str) -> str:
+    """A robot id: a name, and not one of the services' segments."""
+    validate_name("robot id", r)
+    if r in RESERVED_ROBOT_IDS:
+        raise KeyError_(f"robot id {r!r} is reserved: wakeline/{r}/... belongs to a service")
+    return r
+
+
 def robot(r: str) -> str:
     """``wakeline/<robot>/**``: everything a robot's services publish."""
-    return f"{ROOT}/{validate_name('robot id', r)}/**"
+    return f"{ROOT}/{validate_robot(r)}/**"
 
 
 def pressure(r: str) -> str:
-    return f"{ROOT}/{validate_name('robot id', r)}/all/pressure"
+    return f"{ROOT}/{validate_robot(r)}/all/pressure"
 
 
 def range_(r: str) -> str:
-    return f"{ROOT}/{validate_name('robot id', r)}/all/range"
+    return f"{ROOT}/{validate_robot(r)}/all/range"
 
 
 def trial(r: str) -> str:
-    return f"{ROOT}/{validate_name('robot id', r)}/trial"
+    return f"{ROOT}/{validate_robot(r)}/trial"
 
 
 def estimate(r: str) -> str:
-    return f"{ROOT}/{validate_name('robot id', r)}/estimate"
+    return f"{ROOT}/{validate_robot(r)}/estimate"
 
 
 def cmd_lateral(r: str) -> str:
     """Lateral commands for one robot (``LateralCommand``)."""
-    return f"{ROOT}/{validate_name('robot id', r)}/cmd/lateral"
+    return f"{ROOT}/{validate_robot(r)}/cmd/lateral"
 
 
 def formation_spec(name: str) -> str:
@@ -60,11 +71,11 @@ def formation_state(name: str) -> str:
 
 
 def status(r: str, service: str) -> str:
-    return f"{ROOT}/{validate_name('robot id', r)}/status/{validate_name('service', service)}"
+    return f"{ROOT}/{validate_robot(r)}/status/{validate_name('service', service)}"
 
 
 def alive(r: str, service: str) -> str:
-    return f"{ROOT}/{validate_name('robot id', r)}/alive/{validate_name('service', service)}"
+    return f"{ROOT}/{validate_robot(r)}/alive/{validate_name('service', service)}"
 
 
 def storage_index(node: str = "*", robot_id: str | None = None) -> str:
@@ -73,7 +84,7 @@ def storage_index(node: str = "*", robot_id: str | None = None) -> str:
         validate_name("storage node", node)
     sel = f"{ROOT}/storage/{node}/trials/index"
     if robot_id is not None:
-        sel += f"?robot={validate_name('robot id', robot_id)}"
+        sel += f"?robot={validate_robot(robot_id)}"
     return sel
 
 
@@ -81,7 +92,7 @@ def storage_trial(robot_id: str, trial_id: str, node: str = "*") -> str:
     """The key of one trial's MCAP file on a storage node (``*``: whichever node has it)."""
     if node != "*":
         validate_name("storage node", node)
-    validate_name("robot id", robot_id)
+    validate_robot(robot_id)
     if not trial_id or "/" in trial_id or "*" in trial_id or "$" in trial_id or "?" in trial_id:
         raise KeyError_(f"invalid trial id {trial_id!r}")
     return f"{ROOT}/storage/{node}/trials/{robot_id}/{trial_id}"
@@ -102,6 +113,8 @@ def parse_robot_key(key: str) -> tuple[str, str, str | None]:
     parts = key.split("/")
     bad = KeyError_(f"key {key!r} is not a wakeline robot key")
     if len(parts) < 3 or parts[0] != ROOT or not _NAME.fullmatch(parts[1]):
+        raise bad
+    if parts[1] in RESERVED_ROBOT_IDS:
         raise bad
     rest = parts[2:]
     if rest == ["all", "pressure"]:

@@ -349,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--duration must be a positive number of seconds")
     if a.plot:
         try:
-            keys.validate_name("robot id", a.plot)
+            keys.validate_robot(a.plot)
         except keys.KeyError_ as e:
             ap.error(str(e))
     endpoints = a.connect if a.connect else ([client.DEMO_ENDPOINT] if not a.listen else None)
