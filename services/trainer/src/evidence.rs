@@ -155,9 +155,9 @@ pub fn score(
                 let ps = &states[c];
                 let stale = at.begin.is_none();
                 let ev = evidence(r, at);
-                let ev_said = ev.as_ref().map_or((u8::MAX, u8::MAX), |e| {
-                    (argmax_f64(&e.speed_ll) as u8, e.dir)
-                });
+                let ev_said = ev
+                    .as_ref()
+                    .map_or((u8::MAX, u8::MAX), |e| (said_class(&e.speed_ll), e.dir));
                 let said_speed = ps.speed_class().filter(|_| !stale);
                 let has_speed = said_speed.is_some();
                 let slope_said = (
@@ -181,7 +181,6 @@ pub fn score(
                             s + ev.as_ref().map_or(0.0, |e| e.speed_ll[k])
                         })
                         .collect();
-                    let any = has_speed || ev.is_some();
                     let dir = match ev.as_ref().and_then(|e| e.dir_logodds) {
                         Some(lo) => {
                             let p = |k: usize| f64::from(ps.direction_probs[k].max(1e-9)).ln();
@@ -189,7 +188,7 @@ pub fn score(
                         }
                         None => slope_said.1,
                     };
-                    (if any { argmax_f64(&ll) as u8 } else { u8::MAX }, dir)
+                    (said_class(&ll), dir)
                 };
                 for (e, said) in [ev_said, slope_said, both].iter().enumerate() {
                     ok_s[e][c].0 += usize::from(said.0 == t.speed);
@@ -234,13 +233,18 @@ pub fn score(
     }
 }
 
-/// The index of the largest value, the last on a tie (unlike `wakeline_schema::argmax`: a lag
-/// whose likelihood is flat, every class at the outlier term, says the fastest class, and the
-/// committed figures count it so).
-pub fn argmax_f64(v: &[f64]) -> usize {
-    (0..v.len())
-        .max_by(|&a, &b| v[a].total_cmp(&v[b]))
-        .unwrap_or(0)
+/// The class a log-likelihood says: its largest (the first on a tie), or `u8::MAX`, none,
+/// where every class is equal. A lag far from every class speed has all of them at the outlier
+/// term; with no fit of the slope either, nothing says a speed, and crediting a class there (it
+/// used to be the fastest, by a last-on-tie argmax) would flatter the evidence.
+pub fn said_class(ll: &[f64]) -> u8 {
+    let Some(&first) = ll.first() else {
+        return u8::MAX;
+    };
+    if ll.iter().all(|&v| v == first) {
+        return u8::MAX;
+    }
+    (0..ll.len()).fold(0, |best, k| if ll[k] > ll[best] { k } else { best }) as u8
 }
 
 /// Spearman's rank correlation (a few passes where both fail far must not decide it).
@@ -304,5 +308,18 @@ impl EvidenceReport {
             o += "\n";
         }
         o
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::said_class;
+
+    #[test]
+    fn a_flat_likelihood_says_no_class() {
+        assert_eq!(said_class(&[(0.1f64 / 26.7).ln(); 5]), u8::MAX);
+        assert_eq!(said_class(&[]), u8::MAX);
+        assert_eq!(said_class(&[-3.0, -1.0, -1.0, -2.0]), 1);
+        assert_eq!(said_class(&[-3.0, -4.0]), 0);
     }
 }
