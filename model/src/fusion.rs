@@ -14,7 +14,7 @@
 use serde::{Deserialize, Serialize};
 use wakeline_schema::{LabelSpec, StateEstimate};
 
-use crate::metrics::argmax;
+use crate::metrics::{argmax, argmax_f64};
 use crate::model::Prediction;
 use crate::pass::normal_cdf;
 
@@ -250,16 +250,6 @@ impl Fuser {
     pub fn velocity_mm_s(&self) -> Option<f64> {
         self.tracker.as_ref().map(|t| t.v)
     }
-}
-
-fn argmax_f64(v: &[f64]) -> usize {
-    v.iter()
-        .enumerate()
-        .fold(
-            (0, f64::NEG_INFINITY),
-            |b, (i, &x)| if x > b.1 { (i, x) } else { b },
-        )
-        .0
 }
 
 /// Normalised probabilities from log-likelihoods.

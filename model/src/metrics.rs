@@ -25,6 +25,17 @@ impl Scored {
 
 pub use wakeline_schema::argmax;
 
+/// [`argmax`] of log-likelihoods or log-odds (the first on a tie; a NaN never wins; 0 for none).
+pub fn argmax_f64(v: &[f64]) -> usize {
+    v.iter()
+        .enumerate()
+        .fold(
+            (0, f64::NEG_INFINITY),
+            |b, (i, &x)| if x > b.1 { (i, x) } else { b },
+        )
+        .0
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     pub n: usize,

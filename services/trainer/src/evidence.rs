@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 use wakeline_model::fusion::FusionConfig;
-use wakeline_model::metrics::argmax;
+use wakeline_model::metrics::{argmax, argmax_f64};
 use wakeline_model::pass::PassConfig;
 use wakeline_schema::PassEstimate;
 
@@ -150,11 +150,18 @@ pub fn score(
         let mut ok_s = vec![vec![(0usize, 0usize); cps.len()]; 3];
         let mut ok_d = vec![vec![(0usize, 0usize); cps.len()]; 3];
         for (t, states) in &truth {
+            // A pass that ends before a checkpoint has the same window there as at its end:
+            // the evidence is computed once per window.
+            let mut last: Option<(usize, Option<Evidence>)> = None;
             for c in 0..cps.len() {
                 let Some(at) = t.at[c] else { continue };
                 let ps = &states[c];
                 let stale = at.begin.is_none();
-                let ev = evidence(r, at);
+                let ev = match &last {
+                    Some((i, ev)) if *i == at.i => ev.clone(),
+                    _ => evidence(r, at),
+                };
+                last = Some((at.i, ev.clone()));
                 let ev_said = ev
                     .as_ref()
                     .map_or((u8::MAX, u8::MAX), |e| (said_class(&e.speed_ll), e.dir));
@@ -244,7 +251,7 @@ pub fn said_class(ll: &[f64]) -> u8 {
     if ll.iter().all(|&v| v == first) {
         return u8::MAX;
     }
-    (0..ll.len()).fold(0, |best, k| if ll[k] > ll[best] { k } else { best }) as u8
+    argmax_f64(ll) as u8
 }
 
 /// Spearman's rank correlation (a few passes where both fail far must not decide it).

@@ -107,10 +107,17 @@ pub fn calibrate_scale(
     let mut fits: Vec<(TemplateFit, u8)> = Vec::new();
     for r in replays {
         for (t, _) in checkpoints(r, ds, pcfg, &all_checkpoints()) {
+            // Checkpoints past a pass's end share its last window: one match, counted at each.
+            let mut last: Option<(usize, Option<TemplateFit>)> = None;
             for at in t.at.iter().flatten() {
-                if let Some(f) = fit_at(r, ds, *at, tm) {
-                    fits.push((f, t.speed));
+                let f = match &last {
+                    Some((i, f)) if *i == at.i => f.clone(),
+                    _ => fit_at(r, ds, *at, tm),
+                };
+                if let Some(f) = &f {
+                    fits.push((f.clone(), t.speed));
                 }
+                last = Some((at.i, f));
             }
         }
     }
@@ -125,12 +132,14 @@ pub fn calibrate_scale(
             .sum::<f64>()
             / fits.len().max(1) as f64
     };
+    // Each candidate's cross-entropy once (the first of equal ones wins, as `min_by` keeps it).
     let best = (0..=4)
         .flat_map(|p| {
             (-60..=40).map(move |e| (10f64.powf(f64::from(e) / 10.0), f64::from(p) / 4.0))
         })
-        .min_by(|&a, &b| ce(a).total_cmp(&ce(b)))
-        .unwrap_or((1e-4, 0.0));
+        .map(|cand| (ce(cand), cand))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map_or((1e-4, 0.0), |(_, cand)| cand);
     (best.0, best.1, fits.len())
 }
 

@@ -119,9 +119,7 @@ impl TrainArgs {
         if self.batch < 2 || self.epochs == 0 || self.stride == 0 || self.eval_stride == 0 {
             bail!("--batch must be ≥ 2 and --epochs, --stride, --eval-stride ≥ 1");
         }
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            bail!("--lr must be positive");
-        }
+        positive("--lr", self.lr)?;
         Ok(TrainConfig {
             lr: self.lr,
             batch: self.batch,
@@ -435,16 +433,36 @@ pub struct FreshArgs {
 }
 
 impl FreshArgs {
-    /// Other trials of the same cases, round trips and hop (calibration, tuning): `per_config`
-    /// trials per configuration of seed `seed`, replayed.
+    /// Trials of the cases `ys` with these round trips and hop, replayed: `per_config` per
+    /// configuration of seed `seed` (the fresh ones, or calibration and tuning trials).
     fn replay(
         &self,
         m: &LoadedModel,
+        ys: &[f64],
         per_config: u32,
         seed: u64,
     ) -> Result<(Grid, Dataset, Vec<passes::Replay>)> {
-        replay_grid(m, &self.y, per_config, self.repetitions, seed, self.hop)
+        replay_grid(m, ys, per_config, self.repetitions, seed, self.hop)
     }
+}
+
+/// A flag that must be a positive, finite number.
+fn positive(flag: &str, v: f64) -> Result<()> {
+    if !(v.is_finite() && v > 0.0) {
+        bail!("{flag} must be positive");
+    }
+    Ok(())
+}
+
+/// Seed flags that must name different trials (calibration, tuning and test sets never share
+/// one).
+fn distinct_seeds(seeds: &[(&str, u64)]) -> Result<()> {
+    for (i, a) in seeds.iter().enumerate() {
+        if let Some(b) = seeds[i + 1..].iter().find(|b| b.1 == a.1) {
+            bail!("{} and {} must differ", a.0, b.0);
+        }
+    }
+    Ok(())
 }
 
 /// The calibration trials of a per-pass evidence (`lag`: its K; `templates`: the templates).
@@ -500,14 +518,9 @@ impl PassesCmd {
         let mut reports = Vec::new();
         for &y in &self.fresh.y {
             let t0 = std::time::Instant::now();
-            let (grid, ds, reps) = replay_grid(
-                &m,
-                &[y],
-                self.fresh.per_config,
-                self.fresh.repetitions,
-                self.fresh.seed,
-                self.fresh.hop,
-            )?;
+            let (grid, ds, reps) =
+                self.fresh
+                    .replay(&m, &[y], self.fresh.per_config, self.fresh.seed)?;
             let rep = passes::score(&reps, &ds, &FusionConfig::default(), &pcfg, self.fresh.hop);
             tracing::info!(secs = t0.elapsed().as_secs_f64(), "replayed");
             md += &format!("## y = {y:.0} mm ({})\n\n", grid.describe());
@@ -546,12 +559,11 @@ pub struct LagCmd {
 impl LagCmd {
     pub fn run(self) -> Result<()> {
         use wakeline_trainer::lag;
-        if self.calib.calib_seed == self.fresh.seed {
-            bail!("--calib-seed and --seed must differ");
-        }
-        if !(self.smooth_s.is_finite() && self.smooth_s > 0.0) {
-            bail!("--smooth-s must be positive");
-        }
+        distinct_seeds(&[
+            ("--calib-seed", self.calib.calib_seed),
+            ("--seed", self.fresh.seed),
+        ])?;
+        positive("--smooth-s", self.smooth_s)?;
         let dev = cpu();
         let m = load_model(self.fresh.model.as_deref(), &dev)?;
         let pcfg = m.meta.pass.clone();
@@ -559,9 +571,12 @@ impl LagCmd {
             smooth_s: self.smooth_s,
             ..lag::LagConfig::default()
         };
-        let (cgrid, cds, creps) =
-            self.fresh
-                .replay(&m, self.calib.calib_per_config, self.calib.calib_seed)?;
+        let (cgrid, cds, creps) = self.fresh.replay(
+            &m,
+            &self.fresh.y,
+            self.calib.calib_per_config,
+            self.calib.calib_seed,
+        )?;
         let k = lag::calibrate(&creps, &cds, &pcfg, &cfg);
         let head = format!(
             "model {}; lag {}; calibrated on {}\n\n",
@@ -597,14 +612,7 @@ fn evidence_cases(
     let mut md = head;
     let mut reports = Vec::new();
     for &y in &fresh.y {
-        let (grid, ds, reps) = replay_grid(
-            m,
-            &[y],
-            fresh.per_config,
-            fresh.repetitions,
-            fresh.seed,
-            fresh.hop,
-        )?;
+        let (grid, ds, reps) = fresh.replay(m, &[y], fresh.per_config, fresh.seed)?;
         let rep = score(&ds, &reps);
         md += &format!(
             "## y = {y:.0} mm ({})\n\n{}\n",
@@ -682,13 +690,12 @@ pub struct TemplatesCmd {
 impl TemplatesCmd {
     pub fn run(self) -> Result<()> {
         use wakeline_trainer::templates;
-        let seeds = [self.calib.calib_seed, self.tune_seed, self.fresh.seed];
-        if seeds[0] == seeds[1] || seeds[0] == seeds[2] || seeds[1] == seeds[2] {
-            bail!("--calib-seed, --tune-seed and --seed must differ");
-        }
-        if !(self.block_s.is_finite() && self.block_s > 0.0) {
-            bail!("--block-s must be positive");
-        }
+        distinct_seeds(&[
+            ("--calib-seed", self.calib.calib_seed),
+            ("--tune-seed", self.tune_seed),
+            ("--seed", self.fresh.seed),
+        ])?;
+        positive("--block-s", self.block_s)?;
         let dev = cpu();
         let m = load_model(self.fresh.model.as_deref(), &dev)?;
         let pcfg = m.meta.pass.clone();
@@ -698,9 +705,12 @@ impl TemplatesCmd {
             ..templates::TemplateConfig::default()
         };
         let t0 = std::time::Instant::now();
-        let (cgrid, cds, _) =
-            self.fresh
-                .replay(&m, self.calib.calib_per_config, self.calib.calib_seed)?;
+        let (cgrid, cds, _) = self.fresh.replay(
+            &m,
+            &self.fresh.y,
+            self.calib.calib_per_config,
+            self.calib.calib_seed,
+        )?;
         let mut tm = templates::build(&cds, &cfg).map_err(anyhow::Error::msg)?;
         tm.noise_pa = self.noise_pa;
         tm.rel_spread = self.rel_spread;
@@ -708,9 +718,9 @@ impl TemplatesCmd {
         tm.check()
             .map_err(anyhow::Error::msg)
             .context("--noise-pa, --rel-spread")?;
-        let (tgrid, tds, treps) = self
-            .fresh
-            .replay(&m, self.tune_per_config, self.tune_seed)?;
+        let (tgrid, tds, treps) =
+            self.fresh
+                .replay(&m, &self.fresh.y, self.tune_per_config, self.tune_seed)?;
         let (scale, power, n) = templates::calibrate_scale(&treps, &tds, &pcfg, &tm);
         tm.scale = scale;
         tm.span_power = power;
