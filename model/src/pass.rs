@@ -10,7 +10,9 @@
 //!   wake has been back for `present_s`, and counts (gets its index and replaces the previous
 //!   pass's estimate) once its points span `count_span_s`: a flicker of wake at the range's edge
 //!   that yields no track is no pass; a turnaround inside the range (the wake never leaves) is
-//!   found on the track itself, when its latest seconds run the other way;
+//!   found on the track itself, when its latest seconds run the other way; a leader coming back
+//!   from the side the last pass left begins and counts a pass at its first wake
+//!   (`return_present_s`), which waits for it if that wake was a lone flicker;
 //! - points (t, x̂) enter the fit every `point_dt_s` while the wake is on the cylinder and
 //!   |x̂| < `fit_range_mm` (x̂ saturates and fails at the edges);
 //! - the fit is least squares reweighted with Tukey's biweight (four passes) (a turnaround's
@@ -48,6 +50,22 @@ pub struct PassConfig {
     /// passes counted 324 / 324 against 325 / 325 (320 true). 0.5 s (one block) before a return
     /// from the side the last pass left gave 0.994 / 1.000 at 5 s but counted 422 / 395.
     pub present_s: f64,
+    /// The same, where the leader is coming back from the side the last pass left (less than
+    /// `side_memory_s` before): that wake can only be the next pass, so a single block of the
+    /// detector (0: the first sample it flags) begins it, and the pass counts at once with the
+    /// direction the side gives. A pass begun so whose track never gets established (a lone
+    /// block of wake in a turnaround, the leader still beyond the range) does not end when the
+    /// wake leaves again: it waits, with its index, for the leader's return, and its track and
+    /// estimate start afresh there. 0 was chosen on tuning trials (seed 9, 16 per configuration,
+    /// 320 passes per case), against the rule before it (a return, too, waited `present_s`):
+    /// the direction 5 s after entering the range 0.994 / 1.000 against 0.978 / 0.997 (y = 250 /
+    /// 300 mm), the speed at 5 s 0.38 / 0.38 against 0.28 / 0.29, at 20 s 0.90 / 0.89 against
+    /// 0.88 / 0.86, at the end of the pass 0.953 / 0.931 against 0.934 / 0.916. It counted 337 /
+    /// 328 passes against 324 / 324 (320 true); every extra one (17 / 8) is a return begun in the
+    /// dwell after the trial's last pass, which ended before the leader came back. Without
+    /// the waiting (a lone block's pass ends, and the next one starts with no side) it counted
+    /// 424 / 396.
+    pub return_present_s: f64,
     /// Only x̂ inside ±this enters the fit, mm.
     pub fit_range_mm: f64,
     /// One point of the track every this many seconds.
@@ -98,6 +116,7 @@ impl Default for PassConfig {
         Self {
             absent_s: 2.0,
             present_s: 1.0,
+            return_present_s: 0.0,
             fit_range_mm: 110.0,
             point_dt_s: 0.2,
             count_span_s: 0.2,
@@ -143,9 +162,10 @@ impl PassConfig {
             || !(self.track_beyond_mm.is_finite() && self.track_beyond_mm >= 0.0)
             || !(self.side_memory_s.is_finite() && self.side_memory_s >= 0.0)
             || !(self.side_logodds.is_finite() && self.side_logodds >= 0.0)
+            || !(self.return_present_s.is_finite() && self.return_present_s >= 0.0)
         {
             return Err(
-                "pass: every parameter must be finite and positive (min_span_s, the weights, track_beyond_mm, side_memory_s and side_logodds may be 0)"
+                "pass: every parameter must be finite and positive (return_present_s, min_span_s, the weights, track_beyond_mm, side_memory_s and side_logodds may be 0)"
                     .into(),
             );
         }
@@ -245,6 +265,9 @@ pub struct PassEstimator {
     /// The pass in progress has no fit yet: it has not counted, and the previous pass's
     /// estimate stands.
     tentative: bool,
+    /// The current pass began on the leader's return and got no established track before the
+    /// wake left again: it waits for the leader (see `PassConfig::return_present_s`).
+    waiting: bool,
     /// Passes counted.
     pub passes: u32,
     state: PassEstimate,
@@ -290,6 +313,7 @@ impl PassEstimator {
             last_point_t: f64::NEG_INFINITY,
             pts: Vec::new(),
             tentative: false,
+            waiting: false,
             passes: 0,
             state: PassEstimate::unknown(k, d),
             track: None,
@@ -317,6 +341,7 @@ impl PassEstimator {
         self.wake_since = None;
         self.pts.clear();
         self.tentative = false;
+        self.waiting = false;
         self.track = None;
         self.exit = None;
         self.pass_side = None;
@@ -415,15 +440,29 @@ impl PassEstimator {
     ) {
         if wake {
             let since = *self.wake_since.get_or_insert(t);
-            if !self.in_pass && t - since >= self.cfg.present_s {
+            let side = self.entry_side(since);
+            if side.is_none() {
+                self.waiting = false;
+            }
+            let need = if side.is_some() {
+                self.cfg.return_present_s
+            } else {
+                self.cfg.present_s
+            };
+            if !self.in_pass && t - since >= need {
                 self.in_pass = true;
                 self.tentative = true;
                 self.start_t = since;
                 self.track = None;
-                self.pass_side = self.entry_side(since);
+                self.pass_side = side;
                 self.pts.clear();
                 self.last_point_t = f64::NEG_INFINITY;
-                if self.pass_side.is_some() {
+                if self.waiting {
+                    self.waiting = false;
+                    self.tentative = false;
+                    self.fresh_state(t);
+                    let _ = self.refit(t);
+                } else if self.pass_side.is_some() {
                     // The leader is coming back from the side it left: that is a pass, whose
                     // direction the side already tells (its speed waits for the track).
                     self.count(t);
@@ -438,6 +477,12 @@ impl PassEstimator {
             // The leader left the range: the pass is over; its last estimate stands until the
             // next pass counts (a tentative one that never got a fit leaves no trace).
             self.in_pass = false;
+            if !self.tentative && self.pass_side.is_some() && self.track.is_none() {
+                // Begun on a return and never established: the leader is still beyond the range
+                // on its side (the exit stays the last pass's); the pass waits for it.
+                self.waiting = true;
+                return;
+            }
             self.tentative = false;
             // Where it left: the line at the last wake, if that was at the range's edge (a wake
             // that fades mid-range says nothing about the side).
@@ -531,6 +576,11 @@ impl PassEstimator {
     fn count(&mut self, t: f64) {
         self.tentative = false;
         self.passes = self.passes.wrapping_add(1);
+        self.fresh_state(t);
+    }
+
+    /// The current pass's estimate starts afresh (its index kept).
+    fn fresh_state(&mut self, t: f64) {
         self.state = PassEstimate::unknown(self.speeds.len(), self.state.direction_probs.len());
         self.state.index = self.passes;
         self.state.since_start_s = (t - self.start_t) as f32;
@@ -706,21 +756,51 @@ mod tests {
         }
         assert_eq!(p.state().x_mm, 120.0, "{:?}", p.state());
         assert_eq!(p.state().index, 1);
-        // Back from +x: the wake returns with a mirrored window; once it has held 1 s
-        // (`present_s`: two of the input stage's blocks), the pass counts, says N and no speed
-        // yet, and not before.
-        for k in 0..100 {
+        // Back from +x, first a lone block of wake (1 s) in the turnaround: the first wake
+        // begins the pass and counts it (`return_present_s`); it says N and no speed yet.
+        for _ in 0..50 {
             p.update(t, -112.0, true, &[0.2; 5], &[0.5, 0.5]);
-            assert_eq!(p.state().x_mm, 112.0);
             t += 0.02;
             let s = p.state();
-            if k < 49 {
-                assert_eq!(s.index, 1, "{k}: {s:?}");
-            } else if k >= 51 {
-                assert_eq!((s.index, argmax(&s.direction_probs)), (2, 1), "{k}: {s:?}");
-                assert_eq!(s.span_s, 0.0, "{s:?}");
-            }
+            assert_eq!(s.x_mm, 112.0);
+            assert_eq!((s.index, argmax(&s.direction_probs)), (2, 1), "{s:?}");
+            assert_eq!(s.span_s, 0.0, "{s:?}");
         }
+        // The wake leaves again for 6 s: the pass waits for the leader, beyond the range on +x.
+        for _ in 0..300 {
+            p.update(t, 40.0, false, &[0.2; 5], &[0.5, 0.5]);
+            t += 0.02;
+        }
+        let s = p.state();
+        assert_eq!(
+            (s.index, argmax(&s.direction_probs), s.x_mm),
+            (2, 1, 120.0),
+            "{s:?}"
+        );
+        // The leader comes back towards −x: the same pass, its track from the return on.
+        let back = t;
+        for k in 0..n {
+            let x = 120.0 - v * k as f64 * 0.02;
+            p.update(
+                t,
+                x.clamp(-100.0, 100.0) + 6.0 * rng.normal(),
+                true,
+                &[0.2; 5],
+                &[0.5, 0.5],
+            );
+            t += 0.02;
+        }
+        let s = p.state();
+        assert_eq!(
+            (p.passes, s.index, argmax(&s.direction_probs)),
+            (2, 2, 1),
+            "{s:?}"
+        );
+        assert!(
+            (f64::from(s.since_start_s) - (t - 0.02 - back)).abs() < 0.05,
+            "{s:?}"
+        );
+        assert_eq!(s.speed_class(), Some(2), "{s:?}");
         // A restart forgets the side.
         p.reset();
         p.update(t, -112.0, false, &[0.2; 5], &[0.5, 0.5]);

@@ -12,12 +12,12 @@ use wakeline_trainer::passes;
 
 // Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
-// RMSE, rounded. Measured here with paper-grid-d12748589e03: single RMSE 0.1081, ACC2 0.912; fused
-// RMSE 0.1098, ACC1 0.625, ACC2 0.992; per pass at the end of the pass speed 23 of 24 (22 with
-// paper-grid-4f4651f9a5ff, the same weights beginning a pass 0.5 s later), direction 24 of 24,
-// direction on every window from 5 s into the range 1.000, at 5 s 24 of 24 (23 of 24 before;
-// 0.72–0.81 on 400 passes before the entry side was used), x̂ RMSE inside ±100 mm 0.0731 for the
-// single window, over ±120 mm 0.1078 for the single window and 0.0887 with the pass's context.
+// RMSE, rounded. Measured here with paper-grid-bb834ee72ceb: single RMSE 0.1081, ACC2 0.912; fused
+// RMSE 0.1098, ACC1 0.625, ACC2 0.992; per pass at the end of the pass speed 23 of 24, direction
+// 24 of 24, direction on every window from 5 s into the range 1.000, at 5 s 24 of 24 (0.998 on
+// 800 fresh passes; 0.72–0.81 before the entry side was used, 0.983 / 0.990 before a return began
+// its pass at its first wake), x̂ RMSE inside ±100 mm 0.0731 for the single window, over ±120 mm
+// 0.1078 for the single window and 0.0880 with the pass's context.
 // No floor for the single-window speed: one 1.28 s window carries little of it (0.30 on 200
 // fresh trials, chance 0.20).
 const SINGLE_RMSE: f64 = 0.14;
@@ -29,7 +29,7 @@ const PASS_END_ACC1: f64 = 0.85;
 const PASS_END_ACC2: f64 = 0.95;
 const PASS_ACC2_AFTER_5S: f64 = 0.97;
 const RMSE_INSIDE_100: f64 = 0.09;
-const PASS_ACC2_AT_5S: f64 = 0.90;
+const PASS_ACC2_AT_5S: f64 = 0.95;
 
 /// Both cases, three of the five speeds, seeds 991 000+, through the model's own input stage.
 fn fresh(m: &modelfile::LoadedModel, repetitions: u32) -> Dataset {
