@@ -9,7 +9,9 @@
 //! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
 //! due estimate arrives (one per robot every N samples) and p99 stays within 20 ms of the sample;
 //! at the knee it prints where the estimator's time went (decode and windowing, inference,
-//! fusion, publishing). The samples are synthetic (the model's cost does not depend on the
+//! fusion, publishing). Each load's line also splits the p99 between each robot's first two
+//! estimates (its start-up: the estimator declares the robot's publisher and zenoh sets up its
+//! routes) and the rest; "keeps up" judges them all. The samples are synthetic (the model's cost does not depend on the
 //! values); three sessions (publisher, estimator, subscriber) run in this process, connected
 //! over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the cores too.
 
@@ -25,6 +27,9 @@ use wakeline_model::modelfile;
 use wakeline_schema::{encode, Estimate, PressureSample, RobotId, SensorReading};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
+
+/// Estimates per robot counted as its start-up (its first publisher and route declarations).
+const STARTUP: u32 = 2;
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
@@ -61,6 +66,9 @@ struct Outcome {
     received: u64,
     p50_ms: f64,
     p99_ms: f64,
+    /// p99 of each robot's first `STARTUP` estimates, and of the rest.
+    startup_p99_ms: f64,
+    steady_p99_ms: f64,
     report: Option<service::EstimatorReport>,
     /// The estimator's lifetime in this run, s.
     wall_s: f64,
@@ -89,8 +97,10 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         .await
         .expect("connect");
     let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::new(Mutex::new(HashMap::new()));
-    let lat: Arc<Mutex<Vec<f64>>> = Arc::new(Mutex::new(Vec::new()));
-    let (s2, l2) = (sent_at.clone(), lat.clone());
+    // (latency ms, whether it is among its robot's first `STARTUP` estimates).
+    let lat: Arc<Mutex<Vec<(f64, bool)>>> = Arc::new(Mutex::new(Vec::new()));
+    let seen: Arc<Mutex<HashMap<usize, u32>>> = Arc::new(Mutex::new(HashMap::new()));
+    let (s2, l2, n2) = (sent_at.clone(), lat.clone(), seen.clone());
     let _sub = sub_session
         .declare_subscriber("wakeline/*/estimate")
         .callback(move |s| {
@@ -108,7 +118,12 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
                 return;
             };
             if let Some(t) = s2.lock().expect("lock").remove(&(k, e.seq)) {
-                l2.lock().expect("lock").push((now - t).as_secs_f64() * 1e3);
+                let mut n = n2.lock().expect("lock");
+                let count = n.entry(k).or_insert(0);
+                *count += 1;
+                l2.lock()
+                    .expect("lock")
+                    .push(((now - t).as_secs_f64() * 1e3, *count <= STARTUP));
             }
         })
         .await
@@ -161,13 +176,22 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
     flag.store(true, std::sync::atomic::Ordering::Relaxed);
     let report = task.await.ok().and_then(|r| r.ok());
     let wall_s = t_run.elapsed().as_secs_f64() + 0.5;
-    let mut l = std::mem::take(&mut *lat.lock().expect("lock"));
+    let l = std::mem::take(&mut *lat.lock().expect("lock"));
     let received = l.len() as u64;
+    let of = |startup: Option<bool>| -> Vec<f64> {
+        l.iter()
+            .filter(|(_, s)| startup.is_none_or(|w| *s == w))
+            .map(|(ms, _)| *ms)
+            .collect()
+    };
+    let mut all = of(None);
     let out = Outcome {
         due: sent,
         received,
-        p50_ms: pct(&mut l, 0.5),
-        p99_ms: pct(&mut l, 0.99),
+        p50_ms: pct(&mut all, 0.5),
+        p99_ms: pct(&mut all, 0.99),
+        startup_p99_ms: pct(&mut of(Some(true)), 0.99),
+        steady_p99_ms: pct(&mut of(Some(false)), 0.99),
         report,
         wall_s,
     };
@@ -179,12 +203,14 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
 
 fn line(robots: usize, every: u64, o: &Outcome) -> String {
     format!(
-        "{robots:>5} robots, every {every}: {:>7} of {:>7} due estimates, p50 {:>8.2} ms, p99 {:>8.2} ms → {}",
+        "{robots:>5} robots, every {every}: {:>7} of {:>7} due estimates, p50 {:>8.2} ms, p99 {:>8.2} ms → {} (p99 of each robot's first {STARTUP} {:.2} ms, of the rest {:.2} ms)",
         o.received,
         o.due,
         o.p50_ms,
         o.p99_ms,
-        if o.keeps_up() { "keeps up" } else { "falls behind" }
+        if o.keeps_up() { "keeps up" } else { "falls behind" },
+        o.startup_p99_ms,
+        o.steady_p99_ms,
     )
 }
 
