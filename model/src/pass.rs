@@ -47,8 +47,8 @@ pub struct PassConfig {
     /// later) on tuning trials (seed 9, 16 per configuration): the direction 5 s after entering
     /// the range 0.978 / 0.997 against 0.959 / 0.984 (y = 250 / 300 mm), the speed at 5 s 0.28 /
     /// 0.29 against 0.10 / 0.15, at the end of the pass 0.934 / 0.916 against 0.931 / 0.906,
-    /// passes counted 324 / 324 against 325 / 325 (320 true). 0.5 s (one block) before a return
-    /// from the side the last pass left gave 0.994 / 1.000 at 5 s but counted 422 / 395.
+    /// passes counted 324 / 324 against 325 / 325 (320 true). A return from the side the last
+    /// pass left has its own rule (`return_present_s`).
     pub present_s: f64,
     /// The same, where the leader is coming back from the side the last pass left (less than
     /// `side_memory_s` before): that wake can only be the next pass, so a single block of the

@@ -11,9 +11,10 @@
 //! at the knee it prints where the estimator's time went (decode and windowing, inference,
 //! fusion, publishing). Each load's line also splits the p99 between each robot's first two
 //! estimates (its start-up: the estimator declares the robot's publisher and zenoh sets up its
-//! routes) and the rest; "keeps up" judges them all. The samples are synthetic (the model's cost does not depend on the
-//! values); three sessions (publisher, estimator, subscriber) run in this process, connected
-//! over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the cores too.
+//! routes) and the rest; "keeps up" judges them all. The samples are synthetic (the model's cost
+//! does not depend on the values); three sessions (publisher, estimator, subscriber) run in this
+//! process, connected over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the
+//! cores too.
 
 use std::collections::HashMap;
 use std::sync::atomic::AtomicBool;
