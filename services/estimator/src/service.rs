@@ -181,18 +181,39 @@ pub async fn run(
     Ok(report)
 }
 
+/// What the worker hands the publisher thread, in order.
+enum Outgoing {
+    /// Robots the worker has begun to track: the publisher declares each one's estimate key
+    /// expression while its window fills, so its first estimate does not pay for it.
+    Robots(Vec<RobotId>),
+    Estimates(Vec<(RobotId, Estimate)>),
+}
+
 /// Encodes and puts every estimate the worker hands over, declaring a publisher per robot on
-/// its first estimate; ends when the worker drops its sender (after the last batch is out).
+/// its first estimate (on the key expression declared when the robot was announced); ends when
+/// the worker drops its sender (after the last batch is out).
 fn publish_loop(
     session: &zenoh::Session,
-    rx: Receiver<Vec<(RobotId, Estimate)>>,
+    rx: Receiver<Outgoing>,
     errors: &AtomicU64,
     busy_us: &AtomicU64,
 ) {
     let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
     let mut keys = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
-    for batch in rx {
+    for out in rx {
         let t0 = Instant::now();
+        let batch = match out {
+            Outgoing::Robots(robots) => {
+                // Only the key expression: the publisher is still declared at the first
+                // estimate (declaring it here too was tried, and measured no better).
+                for robot in robots {
+                    let _ = keys.learn(session, &robot.estimate());
+                }
+                busy_us.fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
+                continue;
+            }
+            Outgoing::Estimates(batch) => batch,
+        };
         for (robot, est) in batch {
             let key = robot.estimate();
             if !publishers.contains_key(&key) {
@@ -272,7 +293,7 @@ fn worker(
     // (a bounded queue: a publisher that falls behind slows the worker rather than losing).
     let errors = Arc::new(AtomicU64::new(0));
     let publish_us = Arc::new(AtomicU64::new(0));
-    let (out_tx, out_rx) = sync_channel::<Vec<(RobotId, Estimate)>>(64);
+    let (out_tx, out_rx) = sync_channel::<Outgoing>(64);
     let publisher = {
         let (session, errors, busy) = (session.clone(), errors.clone(), publish_us.clone());
         std::thread::Builder::new()
@@ -316,15 +337,25 @@ fn worker(
             }
         }
         let estimates = engine.process(&batch);
-        // Only keys of robots the engine took a sample from: made-up keys fill no table.
+        // Only keys of robots the engine took a sample from: made-up keys fill no table. A robot
+        // whose pressure key is declared here is new: the publisher thread declares its estimate
+        // key too, before its window is full (both tables have the same bound).
+        let mut new_robots = Vec::new();
         for d in &batch {
-            if !routes.knows(&d.key)
-                && keys::parse_robot_key(&d.key).is_ok_and(|(r, _)| engine.tracks(r.as_str()))
-            {
-                routes.learn(&session, &d.key);
+            if routes.knows(&d.key) {
+                continue;
+            }
+            let Ok((robot, _)) = keys::parse_robot_key(&d.key) else {
+                continue;
+            };
+            if engine.tracks(robot.as_str()) && routes.learn(&session, &d.key).is_some() {
+                new_robots.push(robot);
             }
         }
-        if !estimates.is_empty() && out_tx.send(estimates).is_err() {
+        if !new_robots.is_empty() && out_tx.send(Outgoing::Robots(new_robots)).is_err() {
+            anyhow::bail!("the publisher thread stopped");
+        }
+        if !estimates.is_empty() && out_tx.send(Outgoing::Estimates(estimates)).is_err() {
             anyhow::bail!("the publisher thread stopped");
         }
         let publish_errors = errors.load(Ordering::Relaxed);
