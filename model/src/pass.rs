@@ -843,6 +843,51 @@ mod tests {
         assert!((since - (t - 0.02 - t0)).abs() < 0.05, "{:?}", p.state());
     }
 
+    /// A pass begun on a lone block of a return waits for the leader only as long as the side
+    /// is remembered; after that the next wake is a pass of its own.
+    #[test]
+    fn a_waiting_pass_ends_with_the_side_memory() {
+        let cfg = PassConfig {
+            side_memory_s: 10.0,
+            ..PassConfig::default()
+        };
+        let mut p = PassEstimator::new(cfg, &paper_labels());
+        let mut t = 0.0;
+        let mut run = |p: &mut PassEstimator, secs: f64, x: &dyn Fn(f64) -> f64, wake: bool| {
+            let t0 = t;
+            while t < t0 + secs {
+                p.update(t, x(t - t0), wake, &[0.2; 5], &[0.5, 0.5]);
+                t += 0.02;
+            }
+        };
+        // A pass towards +x at 600 mm/min, out of the range on +x.
+        run(
+            &mut p,
+            24.0,
+            &|s| (-120.0 + 10.0 * s).clamp(-100.0, 100.0),
+            true,
+        );
+        run(&mut p, 3.0, &|_| 0.0, false);
+        // A lone block of wake 3 s later: pass 2 begins at once and then waits.
+        run(&mut p, 1.0, &|_| -112.0, true);
+        run(&mut p, 4.0, &|_| 0.0, false);
+        assert_eq!((p.passes, p.state().index), (2, 2), "{:?}", p.state());
+        // The wake returns within the side memory (8 s after the exit): still pass 2.
+        let mut soon = p.clone();
+        run(&mut soon, 3.0, &|s| 100.0 - 10.0 * s, true);
+        assert_eq!(
+            (soon.passes, soon.state().index),
+            (2, 2),
+            "{:?}",
+            soon.state()
+        );
+        // It returns only after the side is forgotten (17 s after the exit): a pass of its own,
+        // which counts once its track has points.
+        run(&mut p, 6.0, &|_| 0.0, false);
+        run(&mut p, 3.0, &|s| 100.0 - 10.0 * s, true);
+        assert_eq!((p.passes, p.state().index), (3, 3), "{:?}", p.state());
+    }
+
     /// A turnaround inside the range (the wake never leaves the cylinder) is found on the track.
     #[test]
     fn a_turnaround_inside_the_range_begins_a_new_pass() {
