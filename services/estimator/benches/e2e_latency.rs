@@ -98,10 +98,11 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         .await
         .expect("connect");
     let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::new(Mutex::new(HashMap::new()));
-    // (latency ms, whether it is among its robot's first `STARTUP` estimates).
-    let lat: Arc<Mutex<Vec<(f64, bool)>>> = Arc::new(Mutex::new(Vec::new()));
-    let seen: Arc<Mutex<HashMap<usize, u32>>> = Arc::new(Mutex::new(HashMap::new()));
-    let (s2, l2, n2) = (sent_at.clone(), lat.clone(), seen.clone());
+    // (latency ms, whether it is among its robot's first `STARTUP` estimates), and the estimates
+    // received per robot so far.
+    type Received = (Vec<(f64, bool)>, HashMap<usize, u32>);
+    let lat: Arc<Mutex<Received>> = Arc::new(Mutex::new((Vec::new(), HashMap::new())));
+    let (s2, l2) = (sent_at.clone(), lat.clone());
     let _sub = sub_session
         .declare_subscriber("wakeline/*/estimate")
         .callback(move |s| {
@@ -119,12 +120,11 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
                 return;
             };
             if let Some(t) = s2.lock().expect("lock").remove(&(k, e.seq)) {
-                let mut n = n2.lock().expect("lock");
-                let count = n.entry(k).or_insert(0);
+                let mut guard = l2.lock().expect("lock");
+                let (l, per_robot) = &mut *guard;
+                let count = per_robot.entry(k).or_insert(0);
                 *count += 1;
-                l2.lock()
-                    .expect("lock")
-                    .push(((now - t).as_secs_f64() * 1e3, *count <= STARTUP));
+                l.push(((now - t).as_secs_f64() * 1e3, *count <= STARTUP));
             }
         })
         .await
@@ -177,7 +177,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
     flag.store(true, std::sync::atomic::Ordering::Relaxed);
     let report = task.await.ok().and_then(|r| r.ok());
     let wall_s = t_run.elapsed().as_secs_f64() + 0.5;
-    let l = std::mem::take(&mut *lat.lock().expect("lock"));
+    let l = std::mem::take(&mut lat.lock().expect("lock").0);
     let received = l.len() as u64;
     let of = |startup: Option<bool>| -> Vec<f64> {
         l.iter()

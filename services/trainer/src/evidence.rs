@@ -26,6 +26,29 @@ pub struct At {
     pub begin: Option<f64>,
 }
 
+/// The result at the last window asked for: a pass that ends before a checkpoint has the same
+/// window there as at its end, so what is computed at a window is reused at the next checkpoint
+/// on it.
+pub(crate) struct SameWindow<T>(Option<(usize, T)>);
+
+impl<T: Clone> SameWindow<T> {
+    pub(crate) fn new() -> Self {
+        Self(None)
+    }
+
+    /// The value at window `i`, computed by `f` unless the last call was for `i` too.
+    pub(crate) fn get(&mut self, i: usize, f: impl FnOnce() -> T) -> T {
+        match &self.0 {
+            Some((j, v)) if *j == i => v.clone(),
+            _ => {
+                let v = f();
+                self.0 = Some((i, v.clone()));
+                v
+            }
+        }
+    }
+}
+
 impl At {
     /// The samples of the estimator's pass so far: `from..=to` of the replay's series.
     pub fn samples(&self, r: &Replay, ds: &Dataset) -> Option<(usize, usize)> {
@@ -150,18 +173,12 @@ pub fn score(
         let mut ok_s = vec![vec![(0usize, 0usize); cps.len()]; 3];
         let mut ok_d = vec![vec![(0usize, 0usize); cps.len()]; 3];
         for (t, states) in &truth {
-            // A pass that ends before a checkpoint has the same window there as at its end:
-            // the evidence is computed once per window.
-            let mut last: Option<(usize, Option<Evidence>)> = None;
+            let mut same = SameWindow::new();
             for c in 0..cps.len() {
                 let Some(at) = t.at[c] else { continue };
                 let ps = &states[c];
                 let stale = at.begin.is_none();
-                let ev = match &last {
-                    Some((i, ev)) if *i == at.i => ev.clone(),
-                    _ => evidence(r, at),
-                };
-                last = Some((at.i, ev.clone()));
+                let ev = same.get(at.i, || evidence(r, at));
                 let ev_said = ev
                     .as_ref()
                     .map_or((u8::MAX, u8::MAX), |e| (said_class(&e.speed_ll), e.dir));

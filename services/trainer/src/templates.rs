@@ -10,7 +10,9 @@
 use wakeline_model::template::{blocks, TemplateBuilder, TemplateFit, Templates};
 
 use crate::dataset::Dataset;
-use crate::evidence::{self, all_checkpoints, checkpoints, At, Evidence, EvidenceReport};
+use crate::evidence::{
+    self, all_checkpoints, checkpoints, At, Evidence, EvidenceReport, SameWindow,
+};
 use crate::passes::Replay;
 use wakeline_model::pass::PassConfig;
 
@@ -108,16 +110,11 @@ pub fn calibrate_scale(
     for r in replays {
         for (t, _) in checkpoints(r, ds, pcfg, &all_checkpoints()) {
             // Checkpoints past a pass's end share its last window: one match, counted at each.
-            let mut last: Option<(usize, Option<TemplateFit>)> = None;
+            let mut same = SameWindow::new();
             for at in t.at.iter().flatten() {
-                let f = match &last {
-                    Some((i, f)) if *i == at.i => f.clone(),
-                    _ => fit_at(r, ds, *at, tm),
-                };
-                if let Some(f) = &f {
-                    fits.push((f.clone(), t.speed));
+                if let Some(f) = same.get(at.i, || fit_at(r, ds, *at, tm)) {
+                    fits.push((f, t.speed));
                 }
-                last = Some((at.i, f));
             }
         }
     }
