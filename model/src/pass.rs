@@ -109,6 +109,18 @@ pub struct PassConfig {
     /// Log-odds of the direction that the entry side gives (towards the centre), beside the
     /// slope's and the network's evidence (0: none).
     pub side_logodds: f64,
+    /// Time scale (s) of the x̂ track's correlated error (the jet's axis meanders, and a window
+    /// overlaps its neighbours), for which the slope is the generalised least-squares one: the
+    /// points that the biweight keeps are fitted as a line plus an Ornstein–Uhlenbeck error, so
+    /// successive points' innovations count rather than each point (0: ordinary least squares,
+    /// as every model file without the field was calibrated). 1.0 was chosen on tuning trials
+    /// (seed 9, 16 per configuration, each value calibrated afresh on seed 8) against 0, 0.5,
+    /// 1.5, 2 and 3: the speed at the end of a pass 0.975 / 0.963 (y = 250 / 300 mm) against
+    /// 0.947 / 0.928, 0.969 / 0.947, 0.969 / 0.963, 0.963 / 0.969 and 0.950 / 0.963; after 20 s
+    /// 0.891 / 0.906 against 0.903 / 0.884, 0.906 / 0.903, 0.866 / 0.912, 0.841 / 0.909 and 0.831
+    /// / 0.900. The calibrated relative spread falls from 0.050 to 0.043.
+    #[serde(default)]
+    pub ar_tau_s: f64,
 }
 
 impl Default for PassConfig {
@@ -134,6 +146,7 @@ impl Default for PassConfig {
             track_extrapolate_s: 3.0,
             side_memory_s: 60.0,
             side_logodds: 2.0,
+            ar_tau_s: 1.0,
         }
     }
 }
@@ -163,6 +176,7 @@ impl PassConfig {
             || !(self.side_memory_s.is_finite() && self.side_memory_s >= 0.0)
             || !(self.side_logodds.is_finite() && self.side_logodds >= 0.0)
             || !(self.return_present_s.is_finite() && self.return_present_s >= 0.0)
+            || !(self.ar_tau_s.is_finite() && self.ar_tau_s >= 0.0)
         {
             return Err(
                 "pass: every parameter must be finite and positive (return_present_s, min_span_s, the weights, track_beyond_mm, side_memory_s and side_logodds may be 0)"
@@ -185,6 +199,11 @@ pub struct LineFit {
     /// Time spanned by the points, s.
     pub span_s: f64,
     pub points: usize,
+    /// The slope that the speed comes from: the generalised least-squares one under an
+    /// Ornstein–Uhlenbeck error (see [`PassConfig::ar_tau_s`]), or `slope`. The line itself
+    /// (where the track stands for x̂, its direction, a turnaround) is the ordinary fit's: the GLS
+    /// line's level is set by few innovations and follows a window that fails at the edges.
+    pub speed_slope: f64,
 }
 
 impl LineFit {
@@ -195,7 +214,7 @@ impl LineFit {
 }
 
 /// Least squares reweighted with Tukey's biweight (c = 4.685 robust σ).
-pub fn robust_line(pts: &[(f64, f64)], corr_s: f64) -> Option<LineFit> {
+pub fn robust_line(pts: &[(f64, f64)], corr_s: f64, ar_tau_s: f64) -> Option<LineFit> {
     if pts.len() < 4 {
         return None;
     }
@@ -243,9 +262,58 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64) -> Option<LineFit> {
             se,
             span_s: span,
             points: pts.len(),
+            speed_slope: b,
         });
     }
+    if ar_tau_s > 0.0 {
+        if let Some(f) = fit.as_mut() {
+            let kept: Vec<(f64, f64)> = pts
+                .iter()
+                .zip(&w)
+                .filter(|(_, w)| **w > 0.0)
+                .map(|(p, _)| (p.0 - t0, p.1))
+                .collect();
+            if let Some(b) = ou_gls_slope(&kept, ar_tau_s) {
+                f.speed_slope = b;
+            }
+        }
+    }
     fit
+}
+
+/// The slope b of the generalised least-squares line x = a + b·t under errors that are an
+/// Ornstein–Uhlenbeck process of time scale `tau_s` (exact for irregular times: each point's
+/// innovation over the one before is independent), through the Prais–Winsten transform.
+fn ou_gls_slope(pts: &[(f64, f64)], tau_s: f64) -> Option<f64> {
+    if pts.len() < 3 {
+        return None;
+    }
+    // Normal equations of the transformed rows (u·a + v·b ≈ z).
+    let (mut suu, mut suv, mut svv, mut suz, mut svz) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut add = |u: f64, v: f64, z: f64| {
+        suu += u * u;
+        suv += u * v;
+        svv += v * v;
+        suz += u * z;
+        svz += v * z;
+    };
+    add(1.0, pts[0].0, pts[0].1);
+    for pair in pts.windows(2) {
+        let (p, q) = (pair[0], pair[1]);
+        let phi = (-(q.0 - p.0).max(0.0) / tau_s).exp();
+        let s = (1.0 - phi * phi).max(1e-9).sqrt();
+        add(
+            (1.0 - phi) / s,
+            (q.0 - phi * p.0) / s,
+            (q.1 - phi * p.1) / s,
+        );
+    }
+    let det = suu * svv - suv * suv;
+    if !(det.abs() > 1e-12) {
+        return None;
+    }
+    let b = (suu * svz - suv * suz) / det;
+    b.is_finite().then_some(b)
 }
 
 /// The running pass estimate of one robot's leader.
@@ -546,7 +614,7 @@ impl PassEstimator {
             }
         }
         let recent: Vec<(f64, f64)> = self.pts[from..].iter().map(|p| (p.t, p.x)).collect();
-        let Some(r) = robust_line(&recent, c.corr_s) else {
+        let Some(r) = robust_line(&recent, c.corr_s, c.ar_tau_s) else {
             return;
         };
         if recent.len() < 10
@@ -601,7 +669,7 @@ impl PassEstimator {
         }
         let c = &self.cfg;
         let line: Vec<(f64, f64)> = self.pts.iter().map(|p| (p.t, p.x)).collect();
-        let fit = robust_line(&line, c.corr_s).filter(|f| f.span_s >= c.min_span_s);
+        let fit = robust_line(&line, c.corr_s, c.ar_tau_s).filter(|f| f.span_s >= c.min_span_s);
         self.track =
             fit.filter(|f| f.span_s >= c.established_s && (f.slope / f.se.max(1e-9)).abs() >= 4.0);
         let n = self.pts.len() as f64;
@@ -620,7 +688,7 @@ impl PassEstimator {
             self.state.direction_probs = vec![p as f32, (1.0 - p) as f32];
         }
         let fit = fit?;
-        let v = fit.slope.abs() * c.slope_factor;
+        let v = fit.speed_slope.abs() * c.slope_factor;
         let se = fit.se * c.slope_factor;
         let n_eff = (fit.span_s / c.corr_s).max(1.0);
         let logl: Vec<f64> = self
@@ -673,8 +741,59 @@ mod tests {
         for p in pts.iter_mut().step_by(10) {
             p.1 += 300.0;
         }
-        let f = robust_line(&pts, 1.5).expect("fits");
+        let f = robust_line(&pts, 1.5, 0.0).expect("fits");
         assert!((f.slope - 10.0).abs() < 1e-6, "{f:?}");
+    }
+
+    /// Under an x̂ error that meanders (an Ornstein–Uhlenbeck process of τ = 3 s, 6 mm, beside
+    /// 3 mm of white noise), the generalised least-squares slope is exact on a clean line and
+    /// scatters less than the ordinary one over a pass at 800 mm/min (±110 mm in 16.5 s).
+    #[test]
+    fn the_gls_slope_scatters_less_under_a_meander() {
+        let clean: Vec<(f64, f64)> = (0..80)
+            .map(|i| (i as f64 * 0.2, 5.0 - 3.0 * i as f64 * 0.2))
+            .collect();
+        let f = robust_line(&clean, 1.5, 1.0).expect("fits");
+        assert!(
+            (f.speed_slope + 3.0).abs() < 1e-9 && (f.slope + 3.0).abs() < 1e-9,
+            "{f:?}"
+        );
+        let v = 800.0 / 60.0;
+        let mut rng = Rng::new(21);
+        let (mut ols, mut gls) = (0.0, 0.0);
+        let trials = 400;
+        for _ in 0..trials {
+            let phi: f64 = (-0.2f64 / 3.0).exp();
+            let mut m = 6.0 * rng.normal();
+            let pts: Vec<(f64, f64)> = (0..83)
+                .map(|i| {
+                    m = phi * m + 6.0 * (1.0 - phi * phi).sqrt() * rng.normal();
+                    let t = i as f64 * 0.2;
+                    (t, -110.0 + v * t + m + 3.0 * rng.normal())
+                })
+                .collect();
+            let o = robust_line(&pts, 1.5, 0.0).expect("fits");
+            let g = robust_line(&pts, 1.5, 1.0).expect("fits");
+            assert_eq!(o.speed_slope, o.slope);
+            ols += (o.slope - v).powi(2);
+            gls += (g.speed_slope - v).powi(2);
+        }
+        let (ols, gls) = ((ols / trials as f64).sqrt(), (gls / trials as f64).sqrt());
+        assert!(
+            gls < 0.95 * ols,
+            "RMS slope error: GLS {gls}, OLS {ols} mm/s"
+        );
+    }
+
+    /// A model file written before the GLS slope reads `ar_tau_s` = 0 (ordinary least squares,
+    /// as it was calibrated), while a fresh configuration has the GLS slope.
+    #[test]
+    fn an_old_config_keeps_the_ordinary_slope() {
+        let mut json = serde_json::to_value(PassConfig::default()).expect("serialises");
+        json.as_object_mut().expect("an object").remove("ar_tau_s");
+        let old: PassConfig = serde_json::from_value(json).expect("reads");
+        assert_eq!(old.ar_tau_s, 0.0);
+        assert!(PassConfig::default().ar_tau_s > 0.0);
     }
 
     /// Two passes of a leader at 700 mm/min (class 3) with noisy x̂, separated by a turnaround

@@ -12,7 +12,7 @@ use wakeline_trainer::passes;
 
 // Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
-// RMSE, rounded. Measured here with paper-grid-bb834ee72ceb: single RMSE 0.1081, ACC2 0.912; fused
+// RMSE, rounded. Measured here with paper-grid-3250a6d0586d: single RMSE 0.1081, ACC2 0.912; fused
 // RMSE 0.1098, ACC1 0.625, ACC2 0.992; per pass at the end of the pass speed 23 of 24, direction
 // 24 of 24, direction on every window from 5 s into the range 1.000, at 5 s 24 of 24 (0.998 on
 // 800 fresh passes; 0.72–0.81 before the entry side was used, 0.983 / 0.990 before a return began
