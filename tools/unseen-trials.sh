@@ -30,7 +30,7 @@ for split in $SPLITS; do
         > "$m.train.txt"
     fi
     if [ ! -s "$m.wlm" ]; then
-      "$T" calibrate --model "$m.raw.wlm" --out "$m.wlm" --reset --seed 8 >> "$m.train.txt"
+      "$T" calibrate --model "$m.raw.wlm" --out "$m.wlm" --reset --seed 8 > "$m.calibrate.txt"
     fi
     r=$OUT/reports/$split-s$seed.md
     [ -s "$r" ] || "$T" passes --model "$m.wlm" --per-config "$FRESH" --hop 4 --out "$r" > /dev/null

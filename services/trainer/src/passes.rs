@@ -107,6 +107,11 @@ struct PassTruth {
     exit: f64,
     /// (seconds after entering, what was said), in time order.
     said: Vec<(f64, Said)>,
+    /// The estimator's pass index at the pass's end (none: not counted by then).
+    end_index: Option<u32>,
+    /// The per-pass speed class that stood last under that index, after the pass (`u8::MAX`:
+    /// none).
+    after: Option<u8>,
 }
 
 /// The per-pass report over a set of trials.
@@ -127,6 +132,10 @@ pub struct PassReport {
     pub direction: Vec<Vec<(f64, f64)>>,
     /// Direction accuracy over every window from 5 s after entering the range to the end.
     pub direction_after_5s: Vec<(f64, f64)>,
+    /// Per-pass speed accuracy after the pass: the estimate that stood last under the pass's
+    /// index at its end (until the next pass counted or the trial ended; the leader is beyond
+    /// the range meanwhile), per trial (mean, 95 % half-width over trials).
+    pub speed_after_pass: (f64, f64),
     /// Speed confusion of the pass estimate at the end of the pass, `[true][said]`.
     pub confusion_end: Vec<Vec<u64>>,
     /// Accuracy of the pass estimate against time after entering (passes still in range).
@@ -235,9 +244,19 @@ pub struct Step<'a> {
     pub reliable: bool,
 }
 
+/// What a walk over a replay leaves.
+#[derive(Debug, Clone, Default)]
+pub struct Walked {
+    /// Passes the estimator counted.
+    pub passes: u32,
+    /// The last per-pass estimate said under each pass index (over every window, labelled or
+    /// not): what stood for that pass until the next one counted or the trial ended (the count
+    /// goes on across a restart of the stage, so indices are not reused).
+    pub last: BTreeMap<u32, PassEstimate>,
+}
+
 /// Runs the fuser and the per-pass stage over a replay as the live estimator runs them
-/// (restarting both where it would) and shows `visit` every labelled window; the number of
-/// passes the estimator counted.
+/// (restarting both where it would) and shows `visit` every labelled window.
 pub fn walk(
     r: &Replay,
     ds: &Dataset,
@@ -245,7 +264,8 @@ pub fn walk(
     pcfg: &PassConfig,
     hop: usize,
     mut visit: impl FnMut(Step<'_>),
-) -> u32 {
+) -> Walked {
+    let mut last = BTreeMap::new();
     let clip = ds.spec.x_clip_mm;
     // The fuser weighs a window as 1/sl of a look per sample step: with a hop, hop/sl.
     let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, (ds.sl / hop.max(1)).max(1));
@@ -267,6 +287,9 @@ pub fn walk(
         let ps = pass
             .update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs)
             .clone();
+        if ps.index > 0 {
+            last.insert(ps.index, ps.clone());
+        }
         let Some(l) = r.label[i] else {
             continue;
         };
@@ -282,7 +305,10 @@ pub fn walk(
             reliable: pass.x_reliable(x_mm, r.wake[i]),
         });
     }
-    pass.passes
+    Walked {
+        passes: pass.passes,
+        last,
+    }
 }
 
 /// Runs the fuser and the pass stage over a replay and collects each true pass.
@@ -298,7 +324,7 @@ fn run_trial(
 ) -> Vec<PassTruth> {
     let clip = ds.spec.x_clip_mm;
     let mut truth: BTreeMap<u32, PassTruth> = BTreeMap::new();
-    let passes = walk(r, ds, fcfg, pcfg, hop, |st| {
+    let walked = walk(r, ds, fcfg, pcfg, hop, |st| {
         let (l, p, f, ps) = (st.label, st.pred, st.fused, st.pass);
         let t = r.t[st.i];
         let mut s = said(&f.speed_probs, &f.direction_probs, p, ps);
@@ -318,8 +344,11 @@ fn run_trial(
             enter: t,
             exit: t,
             said: Vec::new(),
+            end_index: None,
+            after: None,
         });
         e.exit = t;
+        e.end_index = (!st.stale).then_some(ps.index);
         e.said.push((t - e.enter, s));
         windows[0].push((
             Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs),
@@ -344,8 +373,15 @@ fn run_trial(
             reliable: st.reliable,
         });
     });
-    *counted += passes as usize;
-    truth.into_values().collect()
+    *counted += walked.passes as usize;
+    let mut truth: Vec<PassTruth> = truth.into_values().collect();
+    for pt in &mut truth {
+        pt.after = pt
+            .end_index
+            .and_then(|k| walked.last.get(&k))
+            .map(|ps| ps.speed_class().map_or(u8::MAX, |c| c as u8));
+    }
+    truth
 }
 
 /// `[estimate][checkpoint]` → per-trial accuracies as (mean, 95 % half-width over trials).
@@ -371,6 +407,7 @@ pub fn score(
     let mut per_trial_speed = vec![vec![Vec::new(); cps.len()]; 3];
     let mut per_trial_dir = vec![vec![Vec::new(); cps.len()]; 3];
     let mut per_trial_dir5 = vec![Vec::new(); 3];
+    let mut per_trial_after = Vec::new();
     let mut confusion = vec![vec![0u64; ns]; ns];
     let mut curve_ok: BTreeMap<u32, (usize, usize)> = BTreeMap::new();
     let mut windows: [Vec<(Scored, Label)>; 3] = [Vec::new(), Vec::new(), Vec::new()];
@@ -391,6 +428,8 @@ pub fn score(
         let mut sp = vec![vec![(0usize, 0usize); cps.len()]; 3];
         let mut dp = vec![vec![(0usize, 0usize); cps.len()]; 3];
         let mut d5 = [(0usize, 0usize); 3];
+        let after_ok = truth.iter().filter(|pt| pt.after == Some(pt.speed)).count();
+        per_trial_after.push(after_ok as f64 / truth.len() as f64);
         for pt in &truth {
             for (c, &cp) in cps.iter().enumerate() {
                 let at = pt.said.iter().rev().find(|(dt, _)| *dt <= cp).map(|s| s.1);
@@ -457,6 +496,7 @@ pub fn score(
         speed: ci_rows(&per_trial_speed),
         direction: ci_rows(&per_trial_dir),
         direction_after_5s: per_trial_dir5.iter().map(|t| mean_ci95(t)).collect(),
+        speed_after_pass: mean_ci95(&per_trial_after),
         confusion_end: confusion,
         curve: curve_ok
             .into_iter()
@@ -548,6 +588,10 @@ impl PassReport {
             }
             o += &format!(" {} |\n", pm(self.direction_after_5s[k]));
         }
+        o += &format!(
+            "\nPer-pass speed after the pass (the estimate that stood last for it, until the next pass counted or the trial ended): {}\n",
+            pm(self.speed_after_pass)
+        );
         o += "\nOn every labelled window (x̂ with the pass's context for the per-pass row):\n\n";
         o += "| estimate | RMSE | ACC1 | ACC2 | g |\n|---|---|---|---|---|\n";
         for (k, n) in names.iter().enumerate() {
@@ -600,10 +644,10 @@ mod tests {
     use super::*;
     use crate::dataset::InputStage;
 
-    /// Two passes of a leader at 10 mm/s from −175 to +175 mm and back, the network's x̂ exact,
-    /// the wake on the cylinder within ±`wake_mm` on the way out and ±`wake_back_mm` on the way
-    /// back; whether the second pass's first labelled window is stale, and the index said there.
-    fn second_pass_at_entry(wake_back_mm: f64) -> (bool, u32) {
+    /// Two passes of a leader at 10 mm/s from −175 to +175 mm and back, the network's x̂ exact
+    /// within ±`flat_mm` and held there beyond, the wake on the cylinder within ±140 mm on the
+    /// way out and ±`wake_back_mm` on the way back.
+    fn two_passes(wake_back_mm: f64, flat_mm: f64) -> (Dataset, Replay) {
         let ds = Dataset {
             series: Vec::new(),
             spec: wakeline_model::paper_labels(),
@@ -641,7 +685,7 @@ mod tests {
             let back = i > t_out;
             let dir = u8::from(back);
             r.pred.push(Prediction {
-                x_norm: (xi / 120.0).clamp(-1.0, 1.0) as f32,
+                x_norm: (xi.clamp(-flat_mm, flat_mm) / 120.0).clamp(-1.0, 1.0) as f32,
                 speed_probs: vec![0.2; 5],
                 direction_probs: if back { vec![0.2, 0.8] } else { vec![0.8, 0.2] },
             });
@@ -655,6 +699,12 @@ mod tests {
             }));
         }
         r.restart[0] = true;
+        (ds, r)
+    }
+
+    /// Whether the second pass's first labelled window is stale, and the index said there.
+    fn second_pass_at_entry(wake_back_mm: f64) -> (bool, u32) {
+        let (ds, r) = two_passes(wake_back_mm, 175.0);
         let mut first: Option<(bool, u32)> = None;
         walk(
             &r,
@@ -678,5 +728,55 @@ mod tests {
     fn a_pass_counted_before_entering_the_range_is_its_own() {
         assert_eq!(second_pass_at_entry(140.0), (false, 2));
         assert_eq!(second_pass_at_entry(60.0), (true, 1));
+    }
+
+    /// The estimate after a pass is the last one said under its index, which the points after
+    /// the pass's end still move: here the window's x̂ holds at 105 mm while the leader runs on
+    /// from the range's edge to the guide's end, and the first pass's speed falls after its end.
+    #[test]
+    fn the_estimate_after_a_pass_is_the_last_under_its_index() {
+        let (ds, r) = two_passes(140.0, 105.0);
+        let mut at_end = None;
+        let walked = walk(
+            &r,
+            &ds,
+            &FusionConfig::default(),
+            &PassConfig::default(),
+            1,
+            |st| {
+                if st.label.pass == 0 {
+                    at_end = Some(st.pass.clone());
+                }
+            },
+        );
+        let at_end = at_end.expect("the first pass is labelled");
+        // The same stage run by hand: the last state under index 1, before index 2 counts.
+        let mut pass = PassEstimator::new(PassConfig::default(), &ds.spec);
+        let mut last_of_1 = None;
+        for (i, p) in r.pred.iter().enumerate() {
+            let x_mm = f64::from(p.x_norm * ds.spec.x_clip_mm);
+            let ps = pass.update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs);
+            if ps.index == 1 {
+                last_of_1 = Some(ps.clone());
+            }
+        }
+        assert_eq!(walked.last.get(&1), last_of_1.as_ref());
+        let after = walked.last[&1].speed_mm_min;
+        assert!(
+            after < at_end.speed_mm_min - 5.0,
+            "after {after} against {} at the end",
+            at_end.speed_mm_min
+        );
+        // The report's figure after the pass reads those estimates (one trial, two passes).
+        let rep = score(
+            &[r],
+            &ds,
+            &FusionConfig::default(),
+            &PassConfig::default(),
+            1,
+        );
+        let right = |k: u32| u8::from(walked.last[&k].speed_class() == Some(2));
+        let want = f64::from(right(1) + right(2)) / 2.0;
+        assert!((rep.speed_after_pass.0 - want).abs() < 1e-12, "{rep:?}");
     }
 }
