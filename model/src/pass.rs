@@ -213,7 +213,9 @@ impl LineFit {
     }
 }
 
-/// Least squares reweighted with Tukey's biweight (c = 4.685 robust σ).
+/// Least squares reweighted with Tukey's biweight (c = 4.685 robust σ); the slope's error counts
+/// one independent look per `corr_s`. With `ar_tau_s` > 0, `speed_slope` is the generalised
+/// least-squares slope of the points the biweight keeps (see [`PassConfig::ar_tau_s`]).
 pub fn robust_line(pts: &[(f64, f64)], corr_s: f64, ar_tau_s: f64) -> Option<LineFit> {
     if pts.len() < 4 {
         return None;
@@ -614,7 +616,8 @@ impl PassEstimator {
             }
         }
         let recent: Vec<(f64, f64)> = self.pts[from..].iter().map(|p| (p.t, p.x)).collect();
-        let Some(r) = robust_line(&recent, c.corr_s, c.ar_tau_s) else {
+        // Only the ordinary line's slope and error count here: no GLS slope.
+        let Some(r) = robust_line(&recent, c.corr_s, 0.0) else {
             return;
         };
         if recent.len() < 10
