@@ -83,6 +83,10 @@ struct RobotView {
     per_pass: Score,
     /// At the end of each pass: the per-pass estimate's speed and direction right, of passes.
     pass_end: (u64, u64, u64),
+    /// The estimator's pass index at the last estimate made inside the range in this pass, and
+    /// the latest estimate under that index: what the end of the pass is judged on (a return
+    /// the estimator begins in the turnaround, before the trial's event, is the next pass's).
+    pass_in_range: Option<(u32, Estimate)>,
     /// Lines to print once (the end of a pass).
     pending: Vec<String>,
     /// Truth by epoch and sequence number (what names a sample).
@@ -120,6 +124,7 @@ impl RobotView {
             direction: Some(d),
         }) = truth.filter(|t| t.x_mm.abs() <= 120.0)
         {
+            self.pass_in_range = Some((e.pass.index, e.clone()));
             let truth_speed = e
                 .speed_classes_mm_min
                 .iter()
@@ -139,14 +144,24 @@ impl RobotView {
                 argmax(&e.pass.direction_probs) == d.index(),
             );
         }
+        if let Some((k, last)) = &mut self.pass_in_range {
+            if e.pass.index == *k {
+                *last = e.clone();
+            }
+        }
         self.estimate = Some(e);
     }
 
-    /// A pass ended (the trial's event): what the per-pass estimate says now, against the truth
-    /// of the pass that ended.
+    /// A pass ended (the trial's event): what the per-pass estimate says for it, against the
+    /// truth of the pass that ended: the latest estimate under the index the estimator gave the
+    /// pass while the leader was in the range (else the latest estimate).
     fn pass_ended(&mut self, index: u32) {
-        let (Some(e), Some(v), Some(d)) = (&self.estimate, self.speed_mm_min, self.direction)
-        else {
+        let judged = self.pass_in_range.take().map(|(_, e)| e);
+        let (Some(e), Some(v), Some(d)) = (
+            judged.as_ref().or(self.estimate.as_ref()),
+            self.speed_mm_min,
+            self.direction,
+        ) else {
             return;
         };
         let p = &e.pass;
@@ -529,6 +544,25 @@ mod tests {
         assert_eq!(r.pass_end, (1, 2, 3));
         assert_eq!(r.pending[2].matches("WRONG").count(), 1, "{}", r.pending[2]);
         assert!(r.pending[2].contains("per-pass v̂ - ("), "{}", r.pending[2]);
+        // A return the estimator began in the turnaround (a new index, no track yet) before
+        // the trial's event: the pass is judged on the last estimate under the index it had in
+        // the range.
+        r.speed_mm_min = Some(600.0);
+        r.range(&range(7, 100.0));
+        let mut e = estimate(7, 0.0);
+        e.pass.index = 4;
+        e.pass.speed_probs = vec![0.05, 0.1, 0.7, 0.1, 0.05];
+        e.pass.direction_probs = vec![0.1, 0.9];
+        e.pass.span_s = 12.0;
+        r.estimate(e);
+        r.range(&range(8, 150.0));
+        let mut next = estimate(8, 0.0);
+        next.pass.index = 5;
+        next.pass.direction_probs = vec![0.9, 0.1];
+        r.estimate(next);
+        r.pass_ended(6);
+        assert_eq!(r.pass_end, (2, 3, 4));
+        assert!(!r.pending[3].contains("WRONG"), "{}", r.pending[3]);
         // No estimate yet: nothing to score.
         let mut fresh = RobotView::default();
         fresh.pass_ended(0);
