@@ -179,7 +179,7 @@ impl PassConfig {
             || !(self.ar_tau_s.is_finite() && self.ar_tau_s >= 0.0)
         {
             return Err(
-                "pass: every parameter must be finite and positive (return_present_s, min_span_s, the weights, track_beyond_mm, side_memory_s and side_logodds may be 0)"
+                "pass: every parameter must be finite and positive (return_present_s, min_span_s, the weights, track_beyond_mm, side_memory_s, side_logodds and ar_tau_s may be 0)"
                     .into(),
             );
         }
