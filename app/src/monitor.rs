@@ -124,7 +124,6 @@ impl RobotView {
             direction: Some(d),
         }) = truth.filter(|t| t.x_mm.abs() <= 120.0)
         {
-            self.pass_in_range = Some((e.pass.index, e.clone()));
             let truth_speed = e
                 .speed_classes_mm_min
                 .iter()
@@ -143,8 +142,10 @@ impl RobotView {
                 truth_speed.is_some() && truth_speed == e.pass.speed_class(),
                 argmax(&e.pass.direction_probs) == d.index(),
             );
-        }
-        if let Some((k, last)) = &mut self.pass_in_range {
+            self.pass_in_range = Some((e.pass.index, e.clone()));
+        } else if let Some((k, last)) = &mut self.pass_in_range {
+            // Beyond the range: the pass the leader was last in the range for keeps the latest
+            // estimate under its index.
             if e.pass.index == *k {
                 *last = e.clone();
             }
