@@ -269,13 +269,12 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64, ar_tau_s: f64) -> Option<Lin
     }
     if ar_tau_s > 0.0 {
         if let Some(f) = fit.as_mut() {
-            let kept: Vec<(f64, f64)> = pts
+            let kept = pts
                 .iter()
                 .zip(&w)
                 .filter(|(_, w)| **w > 0.0)
-                .map(|(p, _)| (p.0 - t0, p.1))
-                .collect();
-            if let Some(b) = ou_gls_slope(&kept, ar_tau_s) {
+                .map(|(p, _)| (p.0 - t0, p.1));
+            if let Some(b) = ou_gls_slope(kept, ar_tau_s) {
                 f.speed_slope = b;
             }
         }
@@ -286,10 +285,7 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64, ar_tau_s: f64) -> Option<Lin
 /// The slope b of the generalised least-squares line x = a + b·t under errors that are an
 /// Ornstein–Uhlenbeck process of time scale `tau_s` (exact for irregular times: each point's
 /// innovation over the one before is independent), through the Prais–Winsten transform.
-fn ou_gls_slope(pts: &[(f64, f64)], tau_s: f64) -> Option<f64> {
-    if pts.len() < 3 {
-        return None;
-    }
+fn ou_gls_slope(mut pts: impl Iterator<Item = (f64, f64)>, tau_s: f64) -> Option<f64> {
     // Normal equations of the transformed rows (u·a + v·b ≈ z).
     let (mut suu, mut suv, mut svv, mut suz, mut svz) = (0.0, 0.0, 0.0, 0.0, 0.0);
     let mut add = |u: f64, v: f64, z: f64| {
@@ -299,9 +295,10 @@ fn ou_gls_slope(pts: &[(f64, f64)], tau_s: f64) -> Option<f64> {
         suz += u * z;
         svz += v * z;
     };
-    add(1.0, pts[0].0, pts[0].1);
-    for pair in pts.windows(2) {
-        let (p, q) = (pair[0], pair[1]);
+    let mut p = pts.next()?;
+    add(1.0, p.0, p.1);
+    let mut n = 1;
+    for q in pts {
         let phi = (-(q.0 - p.0).max(0.0) / tau_s).exp();
         let s = (1.0 - phi * phi).max(1e-9).sqrt();
         add(
@@ -309,9 +306,11 @@ fn ou_gls_slope(pts: &[(f64, f64)], tau_s: f64) -> Option<f64> {
             (q.0 - phi * p.0) / s,
             (q.1 - phi * p.1) / s,
         );
+        p = q;
+        n += 1;
     }
     let det = suu * svv - suv * suv;
-    if !(det.abs() > 1e-12) {
+    if n < 3 || !(det.abs() > 1e-12) {
         return None;
     }
     let b = (suu * svz - suv * suz) / det;

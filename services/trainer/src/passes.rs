@@ -109,8 +109,8 @@ struct PassTruth {
     said: Vec<(f64, Said)>,
     /// The estimator's pass index at the pass's end (none: not counted by then).
     end_index: Option<u32>,
-    /// The per-pass speed class that stood last under that index, after the pass (`u8::MAX`:
-    /// none).
+    /// The per-pass speed class that stood last under that index, after the pass (none: no pass
+    /// or no speed).
     after: Option<u8>,
 }
 
@@ -266,6 +266,9 @@ pub fn walk(
     mut visit: impl FnMut(Step<'_>),
 ) -> Walked {
     let mut last = BTreeMap::new();
+    // The latest estimate, moved into `last` once its index is done (indices only grow, so
+    // each one's estimates come in one run).
+    let mut held: Option<PassEstimate> = None;
     let clip = ds.spec.x_clip_mm;
     // The fuser weighs a window as 1/sl of a look per sample step: with a hop, hop/sl.
     let mut fuser = Fuser::new(fcfg.clone(), &ds.spec, (ds.sl / hop.max(1)).max(1));
@@ -287,23 +290,28 @@ pub fn walk(
         let ps = pass
             .update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs)
             .clone();
-        if ps.index > 0 {
-            last.insert(ps.index, ps.clone());
+        if let Some(l) = r.label[i] {
+            let before = *index_before.entry(l.pass).or_insert(last_labelled_index);
+            last_labelled_index = ps.index;
+            visit(Step {
+                i,
+                label: l,
+                pred: p,
+                fused: &f,
+                pass: &ps,
+                stale: ps.index == 0 || ps.index <= before,
+                reliable: pass.x_reliable(x_mm, r.wake[i]),
+            });
         }
-        let Some(l) = r.label[i] else {
-            continue;
-        };
-        let before = *index_before.entry(l.pass).or_insert(last_labelled_index);
-        last_labelled_index = ps.index;
-        visit(Step {
-            i,
-            label: l,
-            pred: p,
-            fused: &f,
-            pass: &ps,
-            stale: ps.index == 0 || ps.index <= before,
-            reliable: pass.x_reliable(x_mm, r.wake[i]),
-        });
+        if let Some(h) = held.take_if(|h| h.index != ps.index) {
+            if h.index > 0 {
+                last.insert(h.index, h);
+            }
+        }
+        held = Some(ps);
+    }
+    if let Some(h) = held.filter(|h| h.index > 0) {
+        last.insert(h.index, h);
     }
     Walked {
         passes: pass.passes,
@@ -379,7 +387,8 @@ fn run_trial(
         pt.after = pt
             .end_index
             .and_then(|k| walked.last.get(&k))
-            .map(|ps| ps.speed_class().map_or(u8::MAX, |c| c as u8));
+            .and_then(PassEstimate::speed_class)
+            .map(|c| c as u8);
     }
     truth
 }
