@@ -10,8 +10,10 @@
 //! due estimate arrives (one per robot every N samples) and p99 stays within 20 ms of the sample;
 //! at the knee it prints where the estimator's time went (decode and windowing, inference,
 //! fusion, publishing). Each load's line also splits the p99 between each robot's first two
-//! estimates (its start-up: the estimator declares the robot's publisher and zenoh sets up its
-//! routes) and the rest; "keeps up" judges them all. The samples are synthetic (the model's cost
+//! estimates (its start-up: the first samples and estimates on new keys, whose routes zenoh
+//! sets up) and the rest, and names the part spent in the estimator (from the sample's arrival
+//! to its estimate being ready; the rest is zenoh's two hops and the queues between the
+//! threads); "keeps up" judges them all. The samples are synthetic (the model's cost
 //! does not depend on the values); three sessions (publisher, estimator, subscriber) run in this
 //! process, connected over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the
 //! cores too.
@@ -70,6 +72,10 @@ struct Outcome {
     /// p99 of each robot's first `STARTUP` estimates, and of the rest.
     startup_p99_ms: f64,
     steady_p99_ms: f64,
+    /// Of the latency, the part from the sample's arrival at the estimator to its estimate
+    /// being ready (the estimate's `latency_us`): p50 and p99.
+    inside_p50_ms: f64,
+    inside_p99_ms: f64,
     report: Option<service::EstimatorReport>,
     /// The estimator's lifetime in this run, s.
     wall_s: f64,
@@ -98,9 +104,9 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         .await
         .expect("connect");
     let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::new(Mutex::new(HashMap::new()));
-    // (latency ms, whether it is among its robot's first `STARTUP` estimates), and the estimates
-    // received per robot so far.
-    type Received = (Vec<(f64, bool)>, HashMap<usize, u32>);
+    // (latency ms, whether it is among its robot's first `STARTUP` estimates, the part of it
+    // spent in the estimator ms), and the estimates received per robot so far.
+    type Received = (Vec<(f64, bool, f64)>, HashMap<usize, u32>);
     let lat: Arc<Mutex<Received>> = Arc::new(Mutex::new((Vec::new(), HashMap::new())));
     let (s2, l2) = (sent_at.clone(), lat.clone());
     let _sub = sub_session
@@ -124,7 +130,11 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
                 let (l, per_robot) = &mut *guard;
                 let count = per_robot.entry(k).or_insert(0);
                 *count += 1;
-                l.push(((now - t).as_secs_f64() * 1e3, *count <= STARTUP));
+                l.push((
+                    (now - t).as_secs_f64() * 1e3,
+                    *count <= STARTUP,
+                    f64::from(e.latency_us) * 1e-3,
+                ));
             }
         })
         .await
@@ -181,11 +191,12 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
     let received = l.len() as u64;
     let of = |startup: Option<bool>| -> Vec<f64> {
         l.iter()
-            .filter(|(_, s)| startup.is_none_or(|w| *s == w))
-            .map(|(ms, _)| *ms)
+            .filter(|(_, s, _)| startup.is_none_or(|w| *s == w))
+            .map(|(ms, _, _)| *ms)
             .collect()
     };
     let mut all = of(None);
+    let mut inside: Vec<f64> = l.iter().map(|(_, _, ms)| *ms).collect();
     let out = Outcome {
         due: sent,
         received,
@@ -193,6 +204,8 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         p99_ms: pct(&mut all, 0.99),
         startup_p99_ms: pct(&mut of(Some(true)), 0.99),
         steady_p99_ms: pct(&mut of(Some(false)), 0.99),
+        inside_p50_ms: pct(&mut inside, 0.5),
+        inside_p99_ms: pct(&mut inside, 0.99),
         report,
         wall_s,
     };
@@ -204,7 +217,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
 
 fn line(robots: usize, every: u64, o: &Outcome) -> String {
     format!(
-        "{robots:>5} robots, every {every}: {:>7} of {:>7} due estimates, p50 {:>8.2} ms, p99 {:>8.2} ms → {} (p99 of each robot's first {STARTUP} {:.2} ms, of the rest {:.2} ms)",
+        "{robots:>5} robots, every {every}: {:>7} of {:>7} due estimates, p50 {:>8.2} ms, p99 {:>8.2} ms → {} (p99 of each robot's first {STARTUP} {:.2} ms, of the rest {:.2} ms; in the estimator p50 {:.2} ms, p99 {:.2} ms)",
         o.received,
         o.due,
         o.p50_ms,
@@ -212,6 +225,8 @@ fn line(robots: usize, every: u64, o: &Outcome) -> String {
         if o.keeps_up() { "keeps up" } else { "falls behind" },
         o.startup_p99_ms,
         o.steady_p99_ms,
+        o.inside_p50_ms,
+        o.inside_p99_ms,
     )
 }
 
@@ -222,11 +237,12 @@ fn where_time_went(o: &Outcome) -> String {
     let k = &r.counters;
     let share = |us: u64| 100.0 * us as f64 * 1e-6 / o.wall_s;
     format!(
-        "estimator's time (% of one core): decode + window {:.0} %, inference {:.0} %, fusion + pass {:.0} %, publishing (its own thread) {:.0} %; {} batches of {:.1} windows",
+        "estimator's time (% of one core): decode + window {:.0} %, inference {:.0} %, fusion + pass {:.0} %, publishing (its own thread) {:.0} %, declaring new robots' keys (its own thread) {:.1} s; {} batches of {:.1} windows",
         share(k.prepare_us),
         share(k.infer_us),
         share(k.fuse_us),
         share(r.publish_us),
+        r.declare_us as f64 * 1e-6,
         k.batches,
         k.estimates as f64 / k.batches.max(1) as f64
     )

@@ -2,7 +2,7 @@
 //! bounded queue (a full queue back-pressures zenoh rather than dropping), publishes
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
 use std::sync::Arc;
@@ -61,6 +61,8 @@ pub struct EstimatorReport {
     pub publish_errors: u64,
     /// Time the publisher thread spent encoding and putting estimates, µs.
     pub publish_us: u64,
+    /// Time the declarer thread spent declaring new robots' keys, µs.
+    pub declare_us: u64,
 }
 
 fn status(
@@ -107,9 +109,9 @@ fn status(
     )
 }
 
-/// The most keys each table declares to the session for their cached routes (see
-/// [`wakeline_common::KnownKeys`]): the worker's of the pressure keys it hears, the publisher's
-/// of the estimate keys it puts. Robots beyond it are estimated all the same.
+/// The most robots whose pressure and estimate keys are declared to the session for their
+/// cached routes (see [`wakeline_common::KnownKeys`]). Robots beyond it are estimated all the
+/// same.
 const MAX_KNOWN_KEYS: usize = 4096;
 
 /// Runs the estimator until `shutdown` is set.
@@ -181,44 +183,61 @@ pub async fn run(
     Ok(report)
 }
 
-/// What the worker hands the publisher thread, in order.
-enum Outgoing {
-    /// Robots the worker has begun to track: the publisher declares each one's estimate key
-    /// expression while its window fills, so its first estimate does not pay for it.
-    Robots(Vec<RobotId>),
-    Estimates(Vec<(RobotId, Estimate)>),
+/// The estimate key expressions the declarer thread has declared, by robot, for the publisher
+/// thread to declare each robot's publisher on.
+type Declared = Arc<std::sync::Mutex<HashMap<String, zenoh::key_expr::KeyExpr<'static>>>>;
+
+/// Declares to the session the pressure key and the estimate key of every robot the worker has
+/// begun to track, for zenoh's cached routes (see [`wakeline_common::KnownKeys`]), while the
+/// robot's window fills. Each declaration takes zenoh's routing tables for a time that grows
+/// with the keys they hold, so it runs on its own thread: with a thousand robots starting
+/// together, declaring from the worker held the worker for up to two seconds while samples
+/// queued. Ends when the worker drops its sender.
+fn declare_loop(
+    session: &zenoh::Session,
+    rx: Receiver<Vec<(RobotId, String)>>,
+    declared: &Declared,
+    busy_us: &AtomicU64,
+) {
+    let mut pressure = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
+    let mut estimate = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
+    for robots in rx {
+        let t0 = Instant::now();
+        for (robot, key) in robots {
+            let _ = pressure.learn(session, &key);
+            if let Some(ke) = estimate.learn(session, &robot.estimate()) {
+                if let Ok(mut d) = declared.lock() {
+                    d.insert(robot.as_str().to_owned(), ke);
+                }
+            }
+        }
+        busy_us.fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
+    }
 }
 
-/// Encodes and puts every estimate the worker hands over, declaring a publisher per robot on
-/// its first estimate (on the key expression declared when the robot was announced); ends when
-/// the worker drops its sender (after the last batch is out).
+/// Encodes and puts every batch of estimates the worker hands over, declaring a publisher per
+/// robot at its first estimate (on the key expression the declarer declared, when it has);
+/// ends when the worker drops its sender (after the last batch is out).
 fn publish_loop(
     session: &zenoh::Session,
-    rx: Receiver<Outgoing>,
+    rx: Receiver<Vec<(RobotId, Estimate)>>,
+    declared: &Declared,
     errors: &AtomicU64,
     busy_us: &AtomicU64,
 ) {
     let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
-    let mut keys = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
-    for out in rx {
+    for batch in rx {
         let t0 = Instant::now();
-        let batch = match out {
-            Outgoing::Robots(robots) => {
-                // Only the key expression: the publisher is still declared at the first
-                // estimate (declaring it here too was tried, and measured no better).
-                for robot in robots {
-                    let _ = keys.learn(session, &robot.estimate());
-                }
-                busy_us.fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
-                continue;
-            }
-            Outgoing::Estimates(batch) => batch,
-        };
         for (robot, est) in batch {
-            let key = robot.estimate();
-            if !publishers.contains_key(&key) {
-                // On a declared key expression, for zenoh's cached route.
-                let ke = match keys.learn(session, &key) {
+            if !publishers.contains_key(robot.as_str()) {
+                let key = robot.estimate();
+                // A key the declarer has not reached yet is put on as it is: zenoh finds the
+                // key's route by its name once the declarer has declared it.
+                let ke = match declared
+                    .lock()
+                    .ok()
+                    .and_then(|d| d.get(robot.as_str()).cloned())
+                {
                     Some(ke) => ke,
                     None => match zenoh::key_expr::KeyExpr::new(key.clone()) {
                         Ok(ke) => ke,
@@ -237,7 +256,7 @@ fn publish_loop(
                 {
                     Ok(p) => {
                         tracing::info!(robot = %robot, "estimating for a new robot");
-                        publishers.insert(key.clone(), p);
+                        publishers.insert(robot.as_str().to_owned(), p);
                     }
                     Err(e) => {
                         errors.fetch_add(1, Ordering::Relaxed);
@@ -246,7 +265,7 @@ fn publish_loop(
                     }
                 }
             }
-            if let Some(p) = publishers.get(&key) {
+            if let Some(p) = publishers.get(robot.as_str()) {
                 if let Err(e) = p.put(encode(&est)).wait() {
                     let n = errors.fetch_add(1, Ordering::Relaxed) + 1;
                     if n % 1000 == 1 {
@@ -293,19 +312,32 @@ fn worker(
     // (a bounded queue: a publisher that falls behind slows the worker rather than losing).
     let errors = Arc::new(AtomicU64::new(0));
     let publish_us = Arc::new(AtomicU64::new(0));
-    let (out_tx, out_rx) = sync_channel::<Outgoing>(64);
+    let (out_tx, out_rx) = sync_channel::<Vec<(RobotId, Estimate)>>(64);
+    let declared: Declared = Default::default();
     let publisher = {
-        let (session, errors, busy) = (session.clone(), errors.clone(), publish_us.clone());
+        let (session, declared) = (session.clone(), declared.clone());
+        let (errors, busy) = (errors.clone(), publish_us.clone());
         std::thread::Builder::new()
             .name("estimate-publisher".into())
-            .spawn(move || publish_loop(&session, out_rx, &errors, &busy))
+            .spawn(move || publish_loop(&session, out_rx, &declared, &errors, &busy))
             .context("starting the publisher thread")?
+    };
+    // New robots' keys go to the declarer unbounded: at most `MAX_KNOWN_KEYS` are ever sent, and
+    // the worker must not wait on it.
+    let declare_us = Arc::new(AtomicU64::new(0));
+    let (new_tx, new_rx) = std::sync::mpsc::channel::<Vec<(RobotId, String)>>();
+    let declarer = {
+        let (session, busy) = (session.clone(), declare_us.clone());
+        std::thread::Builder::new()
+            .name("key-declarer".into())
+            .spawn(move || declare_loop(&session, new_rx, &declared, &busy))
+            .context("starting the declarer thread")?
     };
     let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone()).with_every(cfg.every);
     let mut last_refusal: Option<String> = None;
     let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
-    let mut routes = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
+    let mut announced: HashSet<String> = HashSet::new();
     while !shutdown.load(Ordering::Relaxed) {
         while let Ok(rec) = models.try_recv() {
             let refusal = match rec {
@@ -337,25 +369,25 @@ fn worker(
             }
         }
         let estimates = engine.process(&batch);
-        // Only keys of robots the engine took a sample from: made-up keys fill no table. A robot
-        // whose pressure key is declared here is new: the publisher thread declares its estimate
-        // key too, before its window is full (both tables have the same bound).
+        // Only keys of robots the engine took a sample from: made-up keys fill no table. The
+        // declarer declares a new robot's pressure and estimate keys while its window fills.
         let mut new_robots = Vec::new();
         for d in &batch {
-            if routes.knows(&d.key) {
+            if announced.len() >= MAX_KNOWN_KEYS || announced.contains(&d.key) {
                 continue;
             }
             let Ok((robot, _)) = keys::parse_robot_key(&d.key) else {
                 continue;
             };
-            if engine.tracks(robot.as_str()) && routes.learn(&session, &d.key).is_some() {
-                new_robots.push(robot);
+            if engine.tracks(robot.as_str()) {
+                announced.insert(d.key.clone());
+                new_robots.push((robot, d.key.clone()));
             }
         }
-        if !new_robots.is_empty() && out_tx.send(Outgoing::Robots(new_robots)).is_err() {
-            anyhow::bail!("the publisher thread stopped");
+        if !new_robots.is_empty() && new_tx.send(new_robots).is_err() {
+            anyhow::bail!("the declarer thread stopped");
         }
-        if !estimates.is_empty() && out_tx.send(Outgoing::Estimates(estimates)).is_err() {
+        if !estimates.is_empty() && out_tx.send(estimates).is_err() {
             anyhow::bail!("the publisher thread stopped");
         }
         let publish_errors = errors.load(Ordering::Relaxed);
@@ -373,8 +405,12 @@ fn worker(
         }
     }
     drop(out_tx);
+    drop(new_tx);
     if publisher.join().is_err() {
         tracing::error!("the publisher thread panicked");
+    }
+    if declarer.join().is_err() {
+        tracing::error!("the declarer thread panicked");
     }
     let publish_errors = errors.load(Ordering::Relaxed);
     let st = status(
@@ -391,5 +427,6 @@ fn worker(
         robots: engine.robots(),
         publish_errors,
         publish_us: publish_us.load(Ordering::Relaxed),
+        declare_us: declare_us.load(Ordering::Relaxed),
     })
 }
