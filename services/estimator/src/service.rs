@@ -191,19 +191,23 @@ type Declared = Arc<std::sync::Mutex<HashMap<String, zenoh::key_expr::KeyExpr<'s
 /// begun to track, for zenoh's cached routes (see [`wakeline_common::KnownKeys`]), while the
 /// robot's window fills. Each declaration takes zenoh's routing tables for a time that grows
 /// with the keys they hold, so it runs on its own thread: with a thousand robots starting
-/// together, declaring from the worker held the worker for up to two seconds while samples
-/// queued. Ends when the worker drops its sender.
+/// together, declaring from the worker held the worker for 0.4–1 s while samples queued. Ends
+/// when the worker drops its sender, or at `shutdown` (what is left undeclared is only a cache).
 fn declare_loop(
     session: &zenoh::Session,
     rx: Receiver<Vec<(RobotId, String)>>,
     declared: &Declared,
     busy_us: &AtomicU64,
+    shutdown: &AtomicBool,
 ) {
     let mut pressure = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
     let mut estimate = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
     for robots in rx {
         let t0 = Instant::now();
         for (robot, key) in robots {
+            if shutdown.load(Ordering::Relaxed) {
+                return;
+            }
             let _ = pressure.learn(session, &key);
             if let Some(ke) = estimate.learn(session, &robot.estimate()) {
                 if let Ok(mut d) = declared.lock() {
@@ -327,10 +331,10 @@ fn worker(
     let declare_us = Arc::new(AtomicU64::new(0));
     let (new_tx, new_rx) = std::sync::mpsc::channel::<Vec<(RobotId, String)>>();
     let declarer = {
-        let (session, busy) = (session.clone(), declare_us.clone());
+        let (session, busy, stop) = (session.clone(), declare_us.clone(), shutdown.clone());
         std::thread::Builder::new()
             .name("key-declarer".into())
-            .spawn(move || declare_loop(&session, new_rx, &declared, &busy))
+            .spawn(move || declare_loop(&session, new_rx, &declared, &busy, &stop))
             .context("starting the declarer thread")?
     };
     let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone()).with_every(cfg.every);
