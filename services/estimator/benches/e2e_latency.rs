@@ -3,7 +3,7 @@
 //! model, CPU, the fused engine).
 //!
 //!     cargo bench -p wakeline-estimator --bench e2e_latency -- [--every N]... [--robots N]...
-//!         [--knee-step 50] [--secs 8]
+//!         [--knee-step 50] [--secs 8] [--staggered]
 //!
 //! For each `--every` (default: 1 and 5) it runs the `--robots` loads (default 1, 100, 500,
 //! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
@@ -16,7 +16,9 @@
 //! threads); "keeps up" judges them all. The samples are synthetic (the model's cost
 //! does not depend on the values); three sessions (publisher, estimator, subscriber) run in this
 //! process, connected over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the
-//! cores too.
+//! cores too. By default every robot samples at the same instant of each 20 ms tick, the worst
+//! case for the estimator's queue; `--staggered` spreads them over ten slots of the tick, as
+//! robots on their own clocks would sample.
 
 use std::collections::HashMap;
 use std::sync::atomic::AtomicBool;
@@ -88,8 +90,13 @@ impl Outcome {
     }
 }
 
-/// Publishes `robots` streams at 50 Hz for `secs`, after a warm-up of one window.
-async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
+/// Slots of a 20 ms tick over which `--staggered` spreads the robots' samples.
+const SLOTS: usize = 10;
+
+/// Publishes `robots` streams at 50 Hz for `secs`, after a warm-up of one window: every robot's
+/// sample of a tick at the same instant, or with `staggered` robot k's in slot k mod `SLOTS` of
+/// the tick (2 ms apart), as robots on their own clocks would sample.
+async fn run(robots: usize, secs: f64, port: u16, every: u64, staggered: bool) -> Outcome {
     let ep = format!("tcp/127.0.0.1:{port}");
     let est_session = ZenohArgs::loopback(vec![ep.clone()], vec![])
         .open()
@@ -166,11 +173,15 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64) -> Outcome {
         .collect();
     let t_run = Instant::now();
     let ticks = (secs * 50.0) as u64 + sl;
-    let mut interval = tokio::time::interval(Duration::from_millis(20));
+    let slots = if staggered { SLOTS } else { 1 };
+    let mut interval = tokio::time::interval(Duration::from_micros(20_000 / slots as u64));
     let mut sent = 0u64;
-    for seq in 0..ticks {
+    for (seq, slot) in (0..ticks).flat_map(|t| (0..slots).map(move |s| (t, s))) {
         interval.tick().await;
         for (k, p) in pubs.iter().enumerate() {
+            if k % slots != slot {
+                continue;
+            }
             let bytes = encode(&sample(seq, k as u64));
             if seq + 1 >= sl && wakeline_estimator::engine::on_phase(phases[k], seq, every as usize)
             {
@@ -290,6 +301,7 @@ async fn main() {
     let mut loads: Vec<usize> = Vec::new();
     let mut step = 50usize;
     let mut secs = 8.0f64;
+    let mut staggered = false;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut num = |what: &str| -> f64 {
@@ -306,6 +318,7 @@ async fn main() {
             "--robots" => loads.push(num("--robots") as usize),
             "--knee-step" => step = num("--knee-step") as usize,
             "--secs" => secs = num("--secs"),
+            "--staggered" => staggered = true,
             "--bench" => {}
             other => {
                 eprintln!("unknown argument {other:?}");
@@ -333,8 +346,13 @@ async fn main() {
     }
     for every in everies {
         println!(
-            "— estimating every {every} sample(s) ({} estimates per robot per second)",
-            50 / every.max(1)
+            "— estimating every {every} sample(s) ({} estimates per robot per second), the robots sampling {}",
+            50 / every.max(1),
+            if staggered {
+                "staggered over each tick"
+            } else {
+                "all at the same instant"
+            }
         );
         let mut known: Vec<(usize, bool)> = Vec::new();
         let trial = |robots: usize, o: &Outcome| {
@@ -343,7 +361,7 @@ async fn main() {
             o.keeps_up()
         };
         for &robots in &loads {
-            let o = run(robots, secs, next_port(), every).await;
+            let o = run(robots, secs, next_port(), every, staggered).await;
             known.push((robots, trial(robots, &o)));
         }
         // The knee: the most robots that keep up, by bisection between the largest load that
@@ -357,7 +375,7 @@ async fn main() {
             if mid <= lo || mid >= h {
                 break;
             }
-            let o = run(mid, secs, next_port(), every).await;
+            let o = run(mid, secs, next_port(), every, staggered).await;
             if trial(mid, &o) {
                 lo = mid;
             } else {
