@@ -111,10 +111,10 @@ def test_the_monitor_scores_as_an_independent_reading_of_the_trial_file(recorded
     assert len(errs) > 1000, len(errs)
     r = recorded.fleet.robots[ROBOT]
     # The monitor scored the same windows, give or take those whose sample arrived before its
-    # link to the edge was up, or whose pass state it saw a sample later.
-    # On a miss, say whether the monitor's windows went unpaired (the estimate came before its
-    # laser sample) or were paired outside the passes the file names.
-    assert abs(r.score.n - len(errs)) <= 0.02 * len(errs), (r.score.n, len(errs), r.unpaired, r.estimates)
+    # link to the edge was up, or whose pass state it saw a sample later. (An estimate that came
+    # before its laser sample waits for it: under load, 161 of 3 988 did, and were lost before.)
+    assert abs(r.score.n - len(errs)) <= 0.02 * len(errs), (r.score.n, len(errs), r.unpaired,
+                                                            len(r.awaiting), r.estimates)
     rmse_file = math.sqrt(sum(e * e for e in errs.values()) / len(errs))
     rmse_mon = math.sqrt(r.score.se_x / r.score.n)
     assert abs(rmse_mon - rmse_file) <= 0.05 * rmse_file, (rmse_mon, rmse_file)

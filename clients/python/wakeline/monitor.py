@@ -32,6 +32,9 @@ from typing import Any
 from . import __version__, client, keys, schema
 
 TRUTH_HISTORY = 8192
+#: Estimates held per robot until the laser sample they were made at arrives: an estimate can
+#: overtake its own laser sample (they come from different publishers), most often under load.
+AWAIT_TRUTH = 1024
 #: Estimates are scored where the laser's |x| is within the labels' range.
 SCORE_RANGE_MM = 120.0
 
@@ -68,7 +71,10 @@ class Robot:
     estimate: schema.Estimate | None = None
     estimate_at: float | None = None
     estimates: int = 0
+    #: Estimates whose laser sample never came while they were held (see AWAIT_TRUTH).
     unpaired: int = 0
+    #: Estimates that came before their laser sample, by (epoch, seq), scored when it comes.
+    awaiting: collections.OrderedDict = field(default_factory=collections.OrderedDict)
     score: Score = field(default_factory=Score)
     edge_status: schema.ServiceStatus | None = None
     history: collections.deque | None = None  # (t, p..., laser x, x̂) for --plot
@@ -126,6 +132,10 @@ class Fleet:
                 self.malformed += 1
                 self.last_error = f"{key}: {e}"
             return
+        self.take(key, msg, now)
+
+    def take(self, key: str, msg: Any, now: float) -> None:
+        """Updates the view with one decoded message heard on `key`."""
         with self.lock:
             self.messages += 1
             if isinstance(msg, schema.ServiceStatus) and (key.startswith("wakeline/storage/")
@@ -151,9 +161,13 @@ class Fleet:
                     r.history.append((now, *r.pressures[:3], r.x_mm, r.estimate.fused.x_mm if r.estimate else None))
             elif isinstance(msg, schema.RangeSample):
                 r.x_mm = msg.x_mm
-                r.truth[(msg.epoch, msg.seq)] = (msg.x_mm, r.speed_mm_min, r.direction)
+                truth = (msg.x_mm, r.speed_mm_min, r.direction)
+                r.truth[(msg.epoch, msg.seq)] = truth
                 while len(r.truth) > TRUTH_HISTORY:
                     r.truth.popitem(last=False)
+                early = r.awaiting.pop((msg.epoch, msg.seq), None)
+                if early is not None:
+                    self._score(r, early, truth)
             elif isinstance(msg, schema.TrialEvent):
                 self._event(r, msg)
             elif isinstance(msg, schema.Estimate):
@@ -186,18 +200,12 @@ class Fleet:
         r.estimate, r.estimate_at = e, now
         truth = r.truth.get((e.epoch, e.seq))
         if truth is None:
-            r.unpaired += 1
+            r.awaiting[(e.epoch, e.seq)] = e
+            while len(r.awaiting) > AWAIT_TRUTH:
+                r.awaiting.popitem(last=False)
+                r.unpaired += 1
         else:
-            x, v, d = truth
-            if v is not None and d is not None and abs(x) <= SCORE_RANGE_MM:
-                s = r.score
-                s.n += 1
-                s.se_x += (e.fused.x_mm - x) ** 2
-                classes = e.speed_classes_mm_min
-                # A pass without a track yet has no speed (its probabilities are uniform).
-                s.speed_ok += (bool(classes) and e.pass_.span_s > 0
-                               and abs(classes[schema.argmax(e.pass_.speed_probs)] - v) < 1.0)
-                s.dir_ok += schema.argmax(e.pass_.direction_probs) == d.index
+            self._score(r, e, truth)
         if self.csv is not None:
             classes = e.speed_classes_mm_min or [float("nan")]
             self.csv.writerow([
@@ -207,6 +215,20 @@ class Fleet:
                 f"{classes[schema.argmax(e.pass_.speed_probs)]:.0f}", f"{max(e.pass_.speed_probs, default=0):.4f}",
                 f"{e.pass_.direction_probs[0]:.4f}", int(e.x_reliable),
                 "" if truth is None else f"{truth[0]:.2f}", e.latency_us])
+
+    @staticmethod
+    def _score(r: Robot, e: schema.Estimate, truth: tuple) -> None:
+        """Scores an estimate against the laser at its own sample, during passes, |x| within range."""
+        x, v, d = truth
+        if v is not None and d is not None and abs(x) <= SCORE_RANGE_MM:
+            s = r.score
+            s.n += 1
+            s.se_x += (e.fused.x_mm - x) ** 2
+            classes = e.speed_classes_mm_min
+            # A pass without a track yet has no speed (its probabilities are uniform).
+            s.speed_ok += (bool(classes) and e.pass_.span_s > 0
+                           and abs(classes[schema.argmax(e.pass_.speed_probs)] - v) < 1.0)
+            s.dir_ok += schema.argmax(e.pass_.direction_probs) == d.index
 
     def on_alive(self, sample) -> None:
         key = str(sample.key_expr)
@@ -267,7 +289,7 @@ class Fleet:
                 "seconds": time.monotonic() - self.started, "messages": self.messages,
                 "malformed": self.malformed,
                 "robots": {n: {"samples": r.samples, "gaps": r.gaps, "estimates": r.estimates,
-                               "unpaired": r.unpaired, "scored": r.score.n,
+                               "unpaired": r.unpaired + len(r.awaiting), "scored": r.score.n,
                                "rmse_mm": math.sqrt(r.score.se_x / r.score.n) if r.score.n else None,
                                "pass_speed_acc": r.score.speed_ok / r.score.n if r.score.n else None,
                                "pass_dir_acc": r.score.dir_ok / r.score.n if r.score.n else None}
@@ -338,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
     ap.add_argument("--duration", type=float, help="exit after this many seconds")
     ap.add_argument("--plot", metavar="ROBOT", help="a live matplotlib window of one robot")
-    ap.add_argument("--csv", metavar="FILE", help="log every estimate (with the laser's x at its sample)")
+    ap.add_argument("--csv", metavar="FILE", help="log every estimate (with the laser's x at its sample, where that came first)")
     ap.add_argument("--summary-json", metavar="FILE", help="on exit, write counts and scores as JSON")
     ap.add_argument("--plain", action="store_true", help="append tables instead of refreshing in place")
     ap.add_argument("--version", action="version", version=f"wakeline {__version__}")

@@ -1,0 +1,57 @@
+"""The monitor's scoring, fed decoded messages in the orders zenoh can deliver them: an estimate
+is scored against the laser at its own sample whether that sample came before it or after."""
+
+from wakeline import monitor, schema
+
+ROBOT = "m1"
+CLASSES = [600.0, 800.0]
+
+
+def _range(seq: int, x_mm: float) -> schema.RangeSample:
+    return schema.RangeSample(seq=seq, epoch=0, device_time_us=seq * 20_000, host_time_ns=0, adc=0,
+                              range_mm=0.0, x_mm=x_mm)
+
+
+def _pass_start() -> schema.TrialEvent:
+    config = schema.TrialConfig(y_mm=250.0, speed_mm_min=600.0, repetitions=1, x_limit_mm=180.0,
+                                source=schema.Testbed(seed=1))
+    return schema.TrialEvent(trial_id="t", kind=schema.PassStart(index=0, direction=schema.Direction.P),
+                             device_time_us=0, host_time_ns=0, config=config)
+
+
+def _estimate(seq: int, x_mm: float) -> schema.Estimate:
+    state = schema.StateEstimate(x_norm=x_mm / 120.0, x_mm=x_mm, speed_probs=[0.9, 0.1],
+                                 direction_probs=[0.8, 0.2])
+    per_pass = schema.PassEstimate(index=0, since_start_s=1.0, span_s=1.0, speed_mm_min=600.0,
+                                   speed_probs=[0.9, 0.1], direction_probs=[0.8, 0.2], x_mm=x_mm)
+    return schema.Estimate(robot=ROBOT, epoch=0, seq=seq, host_time_ns=0, fused=state, single=state,
+                           pass_=per_pass, x_reliable=True, speed_classes_mm_min=CLASSES, model_id="m",
+                           latency_us=0)
+
+
+def _fleet_with(order: list) -> monitor.Robot:
+    fleet = monitor.Fleet()
+    for key, msg in order:
+        fleet.take(f"wakeline/{ROBOT}/{key}", msg, 0.0)
+    return fleet.robots[ROBOT]
+
+
+def test_an_estimate_before_its_laser_sample_is_scored_when_the_sample_comes():
+    start = ("trial", _pass_start())
+    # seq 1: laser first (10 mm off); seq 2: the estimate first (4 mm off); seq 3: no laser.
+    r = _fleet_with([start, ("all/range", _range(1, 50.0)), ("estimate", _estimate(1, 60.0)),
+                     ("estimate", _estimate(2, 34.0)), ("all/range", _range(2, 30.0)),
+                     ("estimate", _estimate(3, 0.0))])
+    assert r.score.n == 2, r.score
+    assert abs(r.score.se_x - (10.0 ** 2 + 4.0 ** 2)) < 1e-3, r.score
+    assert r.score.speed_ok == 2 and r.score.dir_ok == 2, r.score
+    # The estimate of seq 3 still waits; an estimate is not scored twice when its sample comes late.
+    assert list(r.awaiting) == [(0, 3)] and r.unpaired == 0
+    assert not r.awaiting.get((0, 2))
+
+
+def test_estimates_whose_laser_sample_never_comes_are_counted_unpaired():
+    n = monitor.AWAIT_TRUTH + 5
+    r = _fleet_with([("estimate", _estimate(s, 0.0)) for s in range(n)])
+    assert len(r.awaiting) == monitor.AWAIT_TRUTH and r.unpaired == 5 and r.score.n == 0
+    assert next(iter(r.awaiting)) == (0, 5), "the oldest are let go first"
