@@ -47,6 +47,10 @@ impl Score {
 /// Range samples kept per robot to pair each estimate with the truth at its own sample.
 const TRUTH_HISTORY: usize = 8192;
 
+/// Estimates held per robot until the range sample they were made at arrives: an estimate can
+/// overtake its own sample's range (they come from different publishers), most often under load.
+const AWAIT_TRUTH: usize = 1024;
+
 /// The truth at one sample: the laser's x and the trial's speed and pass direction in force when
 /// that sample arrived.
 #[derive(Debug, Clone, Copy)]
@@ -75,8 +79,13 @@ struct RobotView {
     direction: Option<Direction>,
     estimate: Option<Estimate>,
     estimates: u64,
-    /// Estimates whose sample's range had already left the history (or never came).
+    /// Estimates whose sample's range had already left the history, or never came while they
+    /// were held.
     unpaired: u64,
+    /// Estimates that came before their sample's range, by epoch and sequence number: each is
+    /// judged when its range comes (ranges come in order, so estimates are still judged in the
+    /// order of their samples).
+    awaiting: BTreeMap<(u32, u64), Estimate>,
     fused: Score,
     single: Score,
     /// The per-pass estimate (speed and direction over the pass, x̂ of the single window).
@@ -107,6 +116,10 @@ impl RobotView {
         while self.truth.len() > TRUTH_HISTORY {
             self.truth.pop_first();
         }
+        if let Some(e) = self.awaiting.remove(&(x.epoch, x.seq)) {
+            let truth = self.truth.get(&(x.epoch, x.seq)).copied();
+            self.judge(&e, truth);
+        }
     }
 
     /// Scores an estimate against the truth of the sample it was made at (paired by sequence
@@ -114,10 +127,28 @@ impl RobotView {
     /// the effective range (|x| ≤ 120 mm, where the estimator's labels live).
     fn estimate(&mut self, e: Estimate) {
         self.estimates += 1;
-        let truth = self.truth.get(&(e.epoch, e.seq)).copied();
-        if truth.is_none() {
-            self.unpaired += 1;
+        let key = (e.epoch, e.seq);
+        match self.truth.get(&key).copied() {
+            Some(truth) => self.judge(&e, Some(truth)),
+            // Older than the newest range: ranges come in order, so its own was lost.
+            None if self.truth.last_key_value().is_some_and(|(k, _)| key < *k) => {
+                self.unpaired += 1;
+                self.judge(&e, None);
+            }
+            None => {
+                self.awaiting.insert(key, e.clone());
+                while self.awaiting.len() > AWAIT_TRUTH {
+                    self.awaiting.pop_first();
+                    self.unpaired += 1;
+                }
+            }
         }
+        self.estimate = Some(e);
+    }
+
+    /// Scores `e` against `truth` (inside the range, during a pass) and keeps what the end of
+    /// the pass is judged on.
+    fn judge(&mut self, e: &Estimate, truth: Option<Truth>) {
         if let Some(Truth {
             x_mm,
             speed_mm_min: Some(v),
@@ -150,7 +181,6 @@ impl RobotView {
                 *last = e.clone();
             }
         }
-        self.estimate = Some(e);
     }
 
     /// A pass ended (the trial's event): what the per-pass estimate says for it, against the
@@ -398,7 +428,7 @@ impl Monitor {
                 println!(
                     "{name}: {} estimates ({} without their sample's range); scored against their own sample during passes within ±120 mm ({} of them): fused {} | single window {} | per pass {}",
                     r.estimates,
-                    r.unpaired,
+                    r.unpaired + r.awaiting.len() as u64,
                     r.fused.n,
                     r.fused.text(),
                     r.single.text(),
@@ -496,9 +526,20 @@ mod tests {
             r.fused.se_x
         );
         assert_eq!((r.fused.speed_ok, r.fused.dir_ok), (r.fused.n, r.fused.n));
-        // An estimate of a sample whose range never came is not scored.
-        r.estimate(estimate(10_000, 0.0));
-        assert_eq!(r.unpaired, 1);
+        // An estimate that comes before its sample's range waits for it, and is scored then.
+        let n = r.fused.n;
+        r.estimate(estimate(10_000, (10_000.0 - 100.0) / 120.0));
+        assert_eq!((r.unpaired, r.awaiting.len(), r.fused.n), (0, 1, n));
+        r.range(&range(10_000, 10_000.0 - 100.0));
+        assert_eq!((r.unpaired, r.awaiting.len()), (0, 0));
+        assert_eq!(r.fused.n, n, "beyond ±120 mm: paired, not scored");
+        r.estimate(estimate(10_001, 0.05));
+        r.range(&range(10_001, 6.0));
+        assert_eq!(r.fused.n, n + 1);
+        assert!(r.fused.se_x < 1e-9, "scored against its own sample");
+        // One whose range was lost (older than the newest range) is counted at once.
+        r.estimate(estimate(5_000, 0.0));
+        assert_eq!((r.unpaired, r.awaiting.len()), (1, 0));
         // The truth of a sample is the pass in force when it arrived.
         r.direction = Some(Direction::N);
         r.range(&range(200, 0.0));
