@@ -119,6 +119,9 @@ pub struct Engine {
     raw: Vec<f32>,
     /// Estimate each robot at every `every`-th sample.
     every: usize,
+    /// Robots first taken a sample from since [`Engine::take_new_robots`] was last called, with
+    /// the key of that sample.
+    new_robots: Vec<(RobotId, String)>,
 }
 
 impl Engine {
@@ -132,6 +135,7 @@ impl Engine {
             inputs: Vec::new(),
             raw: Vec::new(),
             every: 1,
+            new_robots: Vec::new(),
         }
     }
 
@@ -153,9 +157,11 @@ impl Engine {
         (sl / self.every).max(1)
     }
 
-    /// Whether a valid sample of `robot` has reached its window.
-    pub fn tracks(&self, robot: &str) -> bool {
-        self.robots.contains_key(robot)
+    /// The robots whose first valid sample (it decoded, with the model's channels) came since
+    /// the last call, each with that sample's key, in arrival order. Robots are never dropped,
+    /// so each one comes out once.
+    pub fn take_new_robots(&mut self) -> Vec<(RobotId, String)> {
+        std::mem::take(&mut self.new_robots)
     }
 
     pub fn model(&self) -> &LoadedModel {
@@ -232,17 +238,21 @@ impl Engine {
             let labels = &self.model.header.labels;
             let stage = &self.model.meta.input;
             let pass_cfg = &self.model.meta.pass;
+            let new_robots = &mut self.new_robots;
             let st = self
                 .robots
                 .entry(robot.as_str().to_owned())
-                .or_insert_with(|| RobotState {
-                    id: robot.clone(),
-                    window: Vec::with_capacity(sl.max(HISTORY) * c + c),
-                    last: None,
-                    input: stage.start(c),
-                    fuser: Fuser::new(fusion.clone(), labels, looks),
-                    pass: PassEstimator::new(pass_cfg.clone(), labels),
-                    phase: phase_of(robot.as_str()),
+                .or_insert_with(|| {
+                    new_robots.push((robot.clone(), d.key.clone()));
+                    RobotState {
+                        id: robot.clone(),
+                        window: Vec::with_capacity(sl.max(HISTORY) * c + c),
+                        last: None,
+                        input: stage.start(c),
+                        fuser: Fuser::new(fusion.clone(), labels, looks),
+                        pass: PassEstimator::new(pass_cfg.clone(), labels),
+                        phase: phase_of(robot.as_str()),
+                    }
                 });
             match st.last {
                 Some((q, e)) if e == s.epoch && s.seq <= q => {
@@ -402,6 +412,39 @@ mod tests {
             payload: encode(&s),
             received: Instant::now(),
         }
+    }
+
+    #[test]
+    fn each_new_robot_is_named_once_with_the_key_of_its_first_valid_sample() {
+        let mut e = engine(32);
+        let mut bad = sample("gamma", 0, 0);
+        bad.payload.truncate(3);
+        e.process(&[
+            sample("alpha", 0, 0),
+            bad,
+            sample("beta", 0, 0),
+            sample("alpha", 1, 0),
+        ]);
+        let named: Vec<(String, String)> = e
+            .take_new_robots()
+            .into_iter()
+            .map(|(r, k)| (r.as_str().to_owned(), k))
+            .collect();
+        assert_eq!(
+            named,
+            [
+                ("alpha".into(), "wakeline/alpha/all/pressure".into()),
+                ("beta".into(), "wakeline/beta/all/pressure".into())
+            ]
+        );
+        e.process(&[sample("alpha", 2, 0), sample("beta", 1, 0)]);
+        assert!(e.take_new_robots().is_empty(), "named once");
+        e.process(&[sample("gamma", 1, 0)]);
+        assert_eq!(
+            e.take_new_robots().len(),
+            1,
+            "a robot counts from its first valid sample"
+        );
     }
 
     #[test]

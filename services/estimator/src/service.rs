@@ -2,7 +2,7 @@
 //! bounded queue (a full queue back-pressures zenoh rather than dropping), publishes
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
 use std::sync::Arc;
@@ -326,8 +326,8 @@ fn worker(
             .spawn(move || publish_loop(&session, out_rx, &declared, &errors, &busy))
             .context("starting the publisher thread")?
     };
-    // New robots' keys go to the declarer unbounded: at most `MAX_KNOWN_KEYS` are ever sent, and
-    // the worker must not wait on it.
+    // New robots' keys go to the declarer unbounded, so the worker never waits on it: each robot
+    // is sent once, and the declarer's tables stop at `MAX_KNOWN_KEYS`.
     let declare_us = Arc::new(AtomicU64::new(0));
     let (new_tx, new_rx) = std::sync::mpsc::channel::<Vec<(RobotId, String)>>();
     let declarer = {
@@ -341,7 +341,6 @@ fn worker(
     let mut last_refusal: Option<String> = None;
     let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
-    let mut announced: HashSet<String> = HashSet::new();
     while !shutdown.load(Ordering::Relaxed) {
         while let Ok(rec) = models.try_recv() {
             let refusal = match rec {
@@ -373,21 +372,9 @@ fn worker(
             }
         }
         let estimates = engine.process(&batch);
-        // Only keys of robots the engine took a sample from: made-up keys fill no table. The
-        // declarer declares a new robot's pressure and estimate keys while its window fills.
-        let mut new_robots = Vec::new();
-        for d in &batch {
-            if announced.len() >= MAX_KNOWN_KEYS || announced.contains(&d.key) {
-                continue;
-            }
-            let Ok((robot, _)) = keys::parse_robot_key(&d.key) else {
-                continue;
-            };
-            if engine.tracks(robot.as_str()) {
-                announced.insert(d.key.clone());
-                new_robots.push((robot, d.key.clone()));
-            }
-        }
+        // Only keys of robots the engine took a valid sample from: made-up keys fill no table.
+        // The declarer declares a new robot's pressure and estimate keys while its window fills.
+        let new_robots = engine.take_new_robots();
         if !new_robots.is_empty() && new_tx.send(new_robots).is_err() {
             anyhow::bail!("the declarer thread stopped");
         }
