@@ -3,8 +3,10 @@
 //! - the runtime services (edge, estimator, storage, router) depend on no other service, on the testbed
 //!   or on the trainer, except through dev-dependencies or an optional dependency that no default
 //!   feature turns on (the edge's `sim`);
-//! - the shared crates (schema, trust, sensors, common, model) depend on no service, and the
-//!   model on nothing of ours but the schema and trust;
+//! - the shared crates (schema, rng, trust, sensors, common, estimate, model) depend on no
+//!   service, not even for their tests (dev-dependencies count here); the estimation chain
+//!   (estimate) on nothing of ours but the schema, the random generator (rng) on nothing of
+//!   ours, and the model on nothing of ours but the schema, the estimation chain and trust;
 //! - the testbed (the simulated tank) depends on shared crates only;
 //! - the training side (the trainer) may use the testbed and the edge's and storage's libraries
 //!   (its trial sources replay the edge's acquisition and read storage's files), and no service
@@ -34,17 +36,19 @@ const RUNTIME: &[&str] = &[
 ];
 const SHARED: &[&str] = &[
     "wakeline-schema",
+    "wakeline-rng",
     "wakeline-trust",
     "wakeline-sensors",
     "wakeline-common",
+    "wakeline-estimate",
     "wakeline-model",
 ];
 const TESTBED: &str = "wakeline-testbed";
 const TRAINER: &str = "wakeline-trainer";
 
 /// One package's dependencies on workspace crates that count: normal and build dependencies,
-/// optional ones only where a default feature turns them on.
-fn effective_deps(pkg: &Value, ours: &BTreeSet<String>) -> BTreeSet<String> {
+/// optional ones only where a default feature turns them on; with `dev`, dev-dependencies too.
+fn effective_deps(pkg: &Value, ours: &BTreeSet<String>, dev: bool) -> BTreeSet<String> {
     let features: BTreeMap<String, Vec<String>> = pkg["features"]
         .as_object()
         .map(|m| {
@@ -84,7 +88,7 @@ fn effective_deps(pkg: &Value, ours: &BTreeSet<String>) -> BTreeSet<String> {
         .as_array()
         .into_iter()
         .flatten()
-        .filter(|d| d["kind"].as_str() != Some("dev"))
+        .filter(|d| dev || d["kind"].as_str() != Some("dev"))
         .filter(|d| {
             let name = d["name"].as_str().unwrap_or_default();
             let renamed = d["rename"].as_str().unwrap_or(name);
@@ -109,7 +113,8 @@ fn violations(metadata: &Value) -> Vec<String> {
     let mut out = Vec::new();
     for p in &pkgs {
         let name = p["name"].as_str().unwrap_or_default();
-        let deps = effective_deps(p, &ours);
+        // A shared crate's tests may not need a service or the simulator either.
+        let deps = effective_deps(p, &ours, SHARED.contains(&name));
         for d in &deps {
             let d = d.as_str();
             let why = if RUNTIME.contains(&name)
@@ -119,9 +124,21 @@ fn violations(metadata: &Value) -> Vec<String> {
             } else if SHARED.contains(&name) && !SHARED.contains(&d) {
                 Some("a shared crate may not depend on a service, the testbed or the trainer")
             } else if name == "wakeline-model"
-                && !["wakeline-schema", "wakeline-trust"].contains(&d)
+                && ![
+                    "wakeline-schema",
+                    "wakeline-estimate",
+                    "wakeline-trust",
+                    "wakeline-rng",
+                ]
+                .contains(&d)
             {
-                Some("the model depends on the schema and trust (and burn) only")
+                Some("the model depends on the schema, the estimation chain and trust (and burn) only")
+            } else if name == "wakeline-estimate"
+                && !["wakeline-schema", "wakeline-rng"].contains(&d)
+            {
+                Some("the estimation chain depends on the schema only (the generator in its tests)")
+            } else if name == "wakeline-rng" {
+                Some("the random generator depends on nothing of ours")
             } else if name == TESTBED && !SHARED.contains(&d) {
                 Some("the testbed may depend on shared crates only")
             } else if d == TRAINER && name != "wakeline-tests" {
@@ -258,6 +275,24 @@ fn the_rule_check_catches_wrong_dependencies() {
             TRAINER,
             None,
             "wakeline depends on wakeline-trainer",
+        ),
+        (
+            "wakeline-estimate",
+            "wakeline-model",
+            None,
+            "wakeline-estimate depends on wakeline-model",
+        ),
+        (
+            "wakeline-model",
+            TESTBED,
+            Some("dev"),
+            "wakeline-model depends on wakeline-testbed",
+        ),
+        (
+            "wakeline-rng",
+            "wakeline-schema",
+            None,
+            "wakeline-rng depends on wakeline-schema",
         ),
     ];
     for (from, to, kind, expect) in cases {

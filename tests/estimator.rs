@@ -2,10 +2,9 @@
 //! model, estimates per robot; a sequence gap restarts that robot's window; a malformed payload is
 //! counted and dropped.
 
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use std::time::Duration;
 
+use wakeline_common::Shutdown;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self as edge, EdgeConfig};
 use wakeline_estimator::service::{self as estimator, EstimatorConfig};
@@ -42,7 +41,7 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
 
     let model = modelfile::shipped(&cpu()).expect("the shipped model loads");
     let (sl, model_id) = (model.cfg().sl as u64, model.id().to_owned());
-    let flag = Arc::new(AtomicBool::new(false));
+    let flag = Shutdown::new();
     let task = {
         let (s, f) = (est_session.clone(), flag.clone());
         let cfg = EstimatorConfig::new(RobotId::new("est-test").expect("id"));
@@ -78,12 +77,12 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
         edge::run(
             EdgeConfig::new(a.clone(), link(1, "")),
             &edge_a,
-            Arc::new(AtomicBool::new(false))
+            Shutdown::new()
         ),
         edge::run(
             EdgeConfig::new(b.clone(), link(2, &format!("{gap_at}:corrupt"))),
             &edge_b,
-            Arc::new(AtomicBool::new(false))
+            Shutdown::new()
         ),
     );
     let (ra, rb) = (ra.expect("edge a"), rb.expect("edge b"));
@@ -232,7 +231,7 @@ async fn poisoned_samples_and_bad_models_are_refused_and_counted() {
         Collector::<ServiceStatus>::new(&client, "wakeline/est-bad/status/estimator").await;
     let model = modelfile::shipped(&cpu()).expect("shipped");
     let (sl, name) = (model.cfg().sl as u64, model.header.name.clone());
-    let flag = Arc::new(AtomicBool::new(false));
+    let flag = Shutdown::new();
     let task = {
         let (s, f) = (est_session.clone(), flag.clone());
         let mut cfg = EstimatorConfig::new(RobotId::new("est-bad").expect("id"));
@@ -348,113 +347,432 @@ async fn poisoned_samples_and_bad_models_are_refused_and_counted() {
     assert!(last.state.contains("header channels 4"), "{}", last.state);
 }
 
-/// The live engine and the trainer prepare a model's inputs the same way: a simulated trial's
-/// samples fed to the engine one delivery at a time give, at every window, the network outputs
-/// the trainer computes offline from its dataset (same input stage, same normalisation), and the
-/// engine's per-pass stage segments the trial into the passes it has.
+/// A trial recorded by storage, fed as its stored bytes to the live engine (one delivery at a
+/// time, in batches of 25) and to the trainer's offline scorer (the MCAP file read back as a
+/// trial, its dataset, `passes::replay` and the scorer's chain), gets the same estimates at
+/// every window: the single-window network outputs (the same input stage and normalisation),
+/// the fused estimate, x̂'s reliability and the per-pass estimate (index, seconds, span, speed,
+/// class and direction probabilities, x̂ with the pass's context), which is what a user reads and
+/// what the headline figures score.
 #[test]
-fn the_live_engine_sees_the_inputs_the_trainer_trained_on() {
+fn live_and_offline_say_the_same_of_a_recorded_trial_at_every_window() {
+    use wakeline_estimate::FusionConfig;
     use wakeline_estimator::engine::{Delivery, Engine};
-    use wakeline_model::fusion::Fuser;
-    use wakeline_model::fusion::FusionConfig;
-    use wakeline_model::model::{ModelConfig, WakeNet};
-    use wakeline_model::modelfile::{pack, ModelMeta};
-    use wakeline_model::rebase::InputStage;
-    use wakeline_schema::{encode, encoding_string};
-    use wakeline_trainer::dataset::{Dataset, Norm, WindowRef};
-    use wakeline_trainer::eval::fuse_windows;
-    use wakeline_trainer::train::predict_windows;
+    use wakeline_schema::{encode, encoding_string, RangeSample, TrialEvent};
+    use wakeline_storage::record::Recorder;
+    use wakeline_trainer::data::dataset::Dataset;
+    use wakeline_trainer::score::passes::{replay, scorer_track};
 
     let dev = cpu();
-    let sl = 32;
-    let meta = ModelMeta::untrained(
-        ModelConfig::reference(3, sl, 5, 2),
-        InputStage::recommended(),
-    );
-    // Seeded: the per-pass stage's in-range turnaround detector reads the untrained net's x̂.
-    dev.seed(31);
-    let net = WakeNet::new(&meta.model, &dev);
-    let norm = Norm {
-        mean: vec![0.0; 3],
-        std: vec![40.0; 3],
-    };
-    let labels = wakeline_model::paper_labels();
-    let rec = pack(&net, "same-inputs", &labels, &norm, &meta).expect("packs");
-    let model = modelfile::load(rec.clone(), &dev).expect("loads");
+    let model = modelfile::shipped(&dev).expect("the shipped model loads");
+    let sl = model.cfg().sl;
     let mut params = short_trial();
     params.trial.still_water_s = 5.0;
-    let mut trial = wakeline_trainer::Trial::simulate(&params, 31).expect("simulates");
+    params.trial.repetitions = 2;
+    params.trial.speed_mm_min = 600.0;
+    let mut sim = wakeline_trainer::Trial::simulate(&params, 7_310_033).expect("simulates");
     // One faulty reading in the middle of the trial: the window restarts after it, the fuser and
     // the per-pass stage carry on, live and offline alike.
-    let mid = trial.pressure.len() / 2;
-    trial.pressure[mid].sensors[1].fault = wakeline_schema::fault::RAW_RANGE;
-    let ds = Dataset::new(&[trial.clone()], labels, sl).expect("dataset");
-    assert_eq!(ds.input, model.meta.input);
+    let mid = sim.pressure.len() / 2;
+    sim.pressure[mid].sensors[1].fault = wakeline_schema::fault::RAW_RANGE;
+
+    // Recorded as the storage service records what it receives.
+    let dir = std::env::temp_dir().join(format!("wakeline-same-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let robot = RobotId::new("same").expect("id");
+    let mut msgs: Vec<(u64, String, String, Vec<u8>)> = Vec::new();
+    for e in &sim.events {
+        let enc = encoding_string::<TrialEvent>();
+        msgs.push((e.host_time_ns, robot.trial(), enc, encode(e)));
+    }
+    for p in &sim.pressure {
+        let enc = encoding_string::<PressureSample>();
+        msgs.push((p.host_time_ns, robot.pressure(), enc, encode(p)));
+    }
+    for r in &sim.range {
+        let enc = encoding_string::<RangeSample>();
+        msgs.push((r.host_time_ns, robot.range(), enc, encode(r)));
+    }
+    msgs.sort_by_key(|m| m.0);
+    let mut rec = Recorder::new(&dir);
+    for (t, key, enc, payload) in &msgs {
+        rec.record(key, enc, payload, *t);
+    }
+    rec.finish_all();
+    let file = rec
+        .take_finished()
+        .into_iter()
+        .find(|e| e.is_trial)
+        .map(|e| dir.join(e.file))
+        .expect("a trial file");
+    let bytes = std::fs::read(&file).expect("reads the file");
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Offline: the trainer's scorer on the file.
+    let trial = wakeline_trainer::Trial::from_mcap("recorded", &bytes).expect("reads back");
+    let recorded = trial.pressure.len();
+    let ds = Dataset::with_input(
+        &[trial],
+        model.header.labels.clone(),
+        sl,
+        model.meta.input.clone(),
+    )
+    .expect("dataset");
+    let r = replay(&model.net, &ds, &model.norm, model.cfg(), &[0], 1)
+        .pop()
+        .expect("one replay");
+    let mut track = scorer_track(&ds, &FusionConfig::default(), &model.meta.pass, 1);
+    let steps: Vec<_> = r.steps(&mut track).collect();
     let s = &ds.series[0];
-    // Offline: every window of the series.
-    let ends: Vec<usize> = (sl - 1..s.len()).filter(|&e| s.window_ok(e, sl)).collect();
-    let windows: Vec<WindowRef> = ends
-        .iter()
-        .map(|&e| WindowRef {
-            series: 0,
-            end: e as u32,
-        })
-        .collect();
-    let offline = predict_windows(&model.net, &ds, &model.norm, &windows, model.cfg());
-    // And fused offline the way the trainer's evaluation fuses (`eval::fuse_windows`).
-    let mut fuser = Fuser::new(FusionConfig::default(), &ds.spec, sl);
-    let offline_fused = fuse_windows(s, &windows, &offline, &mut fuser);
-    let by_seq: std::collections::HashMap<u64, usize> = ends
+    let by_seq: std::collections::HashMap<u64, usize> = r
+        .end
         .iter()
         .enumerate()
         .map(|(k, &e)| (s.seq[e], k))
         .collect();
-    // Live: the same samples as zenoh deliveries, in batches of 25.
+
+    // Live: the file's pressure messages as zenoh deliveries.
+    let deliveries: Vec<Delivery> = wakeline_storage::read::messages(&bytes)
+        .expect("messages")
+        .into_iter()
+        .filter(|m| m.topic == robot.pressure())
+        .map(|m| {
+            let (payload, encoding) = m.wire().expect("the stored wire bytes");
+            Delivery {
+                key: m.topic,
+                encoding,
+                payload,
+                received: std::time::Instant::now(),
+            }
+        })
+        .collect();
+    // Both sides read the same samples: the trial file's (the simulated trial's, but for any
+    // sample storage put outside the trial's Start–Stop span).
+    assert_eq!(deliveries.len(), recorded);
+    assert!(deliveries.len() + 2 >= sim.pressure.len());
     let mut engine = Engine::new(
-        modelfile::load(rec, &dev).expect("loads"),
+        modelfile::shipped(&dev).expect("loads"),
         FusionConfig::default(),
         dev,
     );
-    let deliveries: Vec<Delivery> = trial
-        .pressure
-        .iter()
-        .map(|p| Delivery {
-            key: "wakeline/sim/all/pressure".into(),
-            encoding: encoding_string::<PressureSample>(),
-            payload: encode(p),
-            received: std::time::Instant::now(),
-        })
-        .collect();
-    let (mut compared, mut passes) = (0usize, 0u32);
+    let (mut compared, mut passes, mut reliable) = (0usize, 0u32, 0usize);
     for chunk in deliveries.chunks(25) {
         for (_, e) in engine.process(chunk) {
             let k = by_seq[&e.seq];
-            let (p, f) = (&offline[k], &offline_fused[k]);
+            let (p, st) = (&r.pred[k], &steps[k]);
             agree(
                 "single-window",
                 e.seq,
                 (p.x_norm, &p.speed_probs, &p.direction_probs),
                 &e.single,
             );
-            // The fused estimate too: the same fuser on the same clock (the board's).
-            agree(
-                "fused",
-                e.seq,
-                (f.x_norm, &f.speed_probs, &f.direction_probs),
-                &e.fused,
-            );
+            assert_eq!(e.fused, st.fused, "seq {}: the fused estimate", e.seq);
+            assert_eq!(e.pass, st.pass, "seq {}: the per-pass estimate", e.seq);
+            assert_eq!(e.x_reliable, st.x_reliable, "seq {}: x̂ reliable", e.seq);
             passes = passes.max(e.pass.index);
+            reliable += usize::from(e.x_reliable);
             compared += 1;
         }
     }
-    assert_eq!(compared, ends.len(), "one live estimate per offline window");
-    // One round trip: the wake comes and goes twice, so at least two passes (the untrained
-    // net's x̂ may add an in-range turnaround), and the status counts what was published.
-    assert!(passes >= 2, "passes seen live: {passes}");
+    assert_eq!(
+        compared,
+        r.end.len(),
+        "one live estimate per offline window"
+    );
+    // Two round trips: four passes, each with a speed.
+    assert!(passes >= 4, "passes seen live: {passes}");
+    assert!(reliable > 0);
     assert_eq!(
         engine.counters.passes,
         u64::from(passes),
         "and counted on the status"
     );
     assert_eq!(engine.counters.invalid_samples, 1, "the faulty reading");
+}
+
+/// What the estimates of one robot's trial said, against the simulator's truth (the labels the
+/// trainer derives from the laser and the trial's events, which the estimator never sees).
+#[derive(Debug, Default, Clone, Copy)]
+struct Truthful {
+    /// Labelled windows estimated, and of them: fused direction right, fused speed right.
+    windows: usize,
+    fused_dir: usize,
+    fused_speed: usize,
+    /// Sum of squared errors of the single-window x̂ (normalised).
+    x_se: f64,
+    /// True passes, and at the last labelled window of each: the per-pass speed class right,
+    /// the per-pass direction right.
+    passes: usize,
+    pass_speed: usize,
+    pass_dir: usize,
+}
+
+impl Truthful {
+    fn add(&mut self, o: Truthful) {
+        self.windows += o.windows;
+        self.fused_dir += o.fused_dir;
+        self.fused_speed += o.fused_speed;
+        self.x_se += o.x_se;
+        self.passes += o.passes;
+        self.pass_speed += o.pass_speed;
+        self.pass_dir += o.pass_dir;
+    }
+
+    /// The floors a model that carries the wake's information meets: every one is far above
+    /// what a model blind to it gets (direction 0.5, speed 0.2 by chance). `Err` names the
+    /// floors missed.
+    fn meets_floors(&self) -> Result<(), String> {
+        let frac = |k: usize, n: usize| k as f64 / n.max(1) as f64;
+        let rmse = (self.x_se / self.windows.max(1) as f64).sqrt();
+        let checks = [
+            (
+                "fused direction",
+                frac(self.fused_dir, self.windows),
+                0.8,
+                true,
+            ),
+            (
+                "fused speed",
+                frac(self.fused_speed, self.windows),
+                0.5,
+                true,
+            ),
+            (
+                "per-pass speed at the pass's end",
+                frac(self.pass_speed, self.passes),
+                0.6,
+                true,
+            ),
+            (
+                "per-pass direction at the pass's end",
+                frac(self.pass_dir, self.passes),
+                0.8,
+                true,
+            ),
+            ("single-window x̂ RMSE", rmse, 0.35, false),
+        ];
+        let missed: Vec<String> = checks
+            .iter()
+            .filter(|(_, v, floor, above)| if *above { v < floor } else { v > floor })
+            .map(|(what, v, floor, _)| format!("{what} {v:.3} (floor {floor})"))
+            .collect();
+        if missed.is_empty() {
+            Ok(())
+        } else {
+            Err(missed.join(", "))
+        }
+    }
+}
+
+/// Scores the estimates of one series' windows (by the sequence number of their last sample:
+/// single-window x̂, fused, per-pass) against its labels.
+fn score_against_truth(
+    s: &wakeline_trainer::data::dataset::Series,
+    est: &std::collections::HashMap<u64, (f32, StateEstimate, wakeline_schema::PassEstimate)>,
+) -> Truthful {
+    use wakeline_schema::argmax;
+    let mut t = Truthful::default();
+    let mut last_of_pass: std::collections::BTreeMap<u32, (u8, u8, u64)> = Default::default();
+    for (i, l) in s.labels.iter().enumerate() {
+        let Some(l) = l else { continue };
+        let Some((x, fused, _)) = est.get(&s.seq[i]) else {
+            continue;
+        };
+        t.windows += 1;
+        t.fused_dir += usize::from(argmax(&fused.direction_probs) == usize::from(l.dir));
+        t.fused_speed += usize::from(argmax(&fused.speed_probs) == usize::from(l.speed));
+        t.x_se += f64::from(x - l.x_norm).powi(2);
+        last_of_pass.insert(l.pass, (l.speed, l.dir, s.seq[i]));
+    }
+    for (speed, dir, seq) in last_of_pass.into_values() {
+        let pass = &est[&seq].2;
+        t.passes += 1;
+        t.pass_speed += usize::from(pass.speed_class() == Some(usize::from(speed)));
+        t.pass_dir += usize::from(argmax(&pass.direction_probs) == usize::from(dir));
+    }
+    t
+}
+
+/// The live estimator over zenoh, scored against the simulator's truth on two fixed-seed trials
+/// (two robots, 400 and 800 mm/min, two round trips each): it meets floors on the fused
+/// direction and speed, the per-pass speed and direction at the end of each pass and x̂. Two
+/// controls, the same estimates with the network's outputs replaced and run through the same
+/// chain, fail them: a constant model (the mean output over both trials) and a shuffled one (each
+/// robot's outputs in a seeded random order): the floors need what the wake carries.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_live_estimator_meets_floors_against_the_simulators_truth() {
+    use std::collections::HashMap;
+    use wakeline_estimate::{FusionConfig, Prediction, Track};
+    use wakeline_schema::{PassEstimate, RangeSample, TrialEvent};
+    use wakeline_trainer::data::dataset::Dataset;
+
+    let port = port(16);
+    let est_session = listener(port).await;
+    let edge_session = connector(port).await;
+    let client = connector(port).await;
+    let model = modelfile::shipped(&cpu()).expect("the shipped model loads");
+    let (sl, labels) = (model.cfg().sl, model.header.labels.clone());
+    let (input, pass_cfg) = (model.meta.input.clone(), model.meta.pass.clone());
+    let robots = [
+        (RobotId::new("slow").expect("id"), 400.0, 7_310_035u64),
+        (RobotId::new("fast").expect("id"), 800.0, 7_310_036u64),
+    ];
+    let mut collect = Vec::new();
+    for (r, _, _) in &robots {
+        collect.push((
+            Collector::<Estimate>::new(&client, &r.estimate()).await,
+            Collector::<PressureSample>::new(&client, &r.pressure()).await,
+            Collector::<RangeSample>::new(&client, &r.range()).await,
+            Collector::<TrialEvent>::new(&client, &r.trial()).await,
+        ));
+    }
+    let flag = Shutdown::new();
+    let task = {
+        let (s, f) = (est_session.clone(), flag.clone());
+        let cfg = EstimatorConfig::new(RobotId::new("est-truth").expect("id"));
+        tokio::spawn(async move { estimator::run(cfg, model, cpu(), &s, f).await })
+    };
+    for s in [&edge_session, &client] {
+        wait_alive(
+            s,
+            "wakeline/est-truth/alive/estimator",
+            Duration::from_secs(60),
+        )
+        .await;
+    }
+    let link = |speed: f64, seed: u64| {
+        let mut p = short_trial();
+        p.trial.repetitions = 2;
+        p.trial.speed_mm_min = speed;
+        LinkSpec::Simulated {
+            params: Box::new(p),
+            seed,
+            faults: FaultPlan::default(),
+            rate: 25.0,
+        }
+    };
+    let run = |i: usize| {
+        let (r, speed, seed) = &robots[i];
+        edge::run(
+            EdgeConfig::new(r.clone(), link(*speed, *seed)),
+            &edge_session,
+            Shutdown::new(),
+        )
+    };
+    let (ra, rb) = tokio::join!(run(0), run(1));
+    let reports = [ra.expect("edge slow"), rb.expect("edge fast")];
+    for ((est, pres, _, _), rep) in collect.iter().zip(&reports) {
+        assert!(
+            wait_until(Duration::from_secs(30), || {
+                let last = pres.items.lock().expect("lock").last().map(|p| p.seq);
+                pres.len() as u64 == rep.acq.samples
+                    && est.items.lock().expect("lock").last().map(|e| e.seq) >= last
+            })
+            .await,
+            "every sample and the estimate of the last"
+        );
+    }
+    stop_service(&flag, task, "estimator").await;
+
+    // The truth: each robot's trial as the trainer labels it, with the model's input stage.
+    let mut trials = Vec::new();
+    let mut live = Vec::new();
+    for (i, (est, pres, range, events)) in collect.iter().enumerate() {
+        trials.push(
+            wakeline_trainer::Trial::from_messages(
+                robots[i].0.as_str().to_owned(),
+                pres.take(),
+                range.take(),
+                events.take(),
+            )
+            .expect("a trial"),
+        );
+        live.push(est.take());
+    }
+    let ds = Dataset::with_input(&trials, labels.clone(), sl, input).expect("dataset");
+    type Said = HashMap<u64, (f32, StateEstimate, PassEstimate)>;
+    let mut total = Truthful::default();
+    for (k, es) in live.iter().enumerate() {
+        let said: Said = es
+            .iter()
+            .map(|e| (e.seq, (e.single.x_norm, e.fused.clone(), e.pass.clone())))
+            .collect();
+        let t = score_against_truth(&ds.series[k], &said);
+        eprintln!("{}: {t:?}", robots[k].0.as_str());
+        assert!(t.passes >= 4, "two round trips: {t:?}");
+        total.add(t);
+    }
+    eprintln!("live: {total:?}");
+    total
+        .meets_floors()
+        .unwrap_or_else(|e| panic!("the live estimator misses floors: {e}"));
+
+    // The controls: other outputs through the same chain (a track per robot, as the estimator).
+    let control = |preds: &dyn Fn(usize, &[Estimate]) -> Vec<Prediction>| {
+        let mut total = Truthful::default();
+        for (k, es) in live.iter().enumerate() {
+            let s = &ds.series[k];
+            let at: HashMap<u64, usize> = s.seq.iter().enumerate().map(|(i, &q)| (q, i)).collect();
+            let mut track = Track::new(
+                FusionConfig::default(),
+                pass_cfg.clone(),
+                &labels,
+                Track::looks(sl, 1),
+            );
+            let mut said = Said::new();
+            let mut prev: Option<usize> = None;
+            for (e, p) in es.iter().zip(preds(k, es)) {
+                let i = at[&e.seq];
+                if prev.is_some_and(|a| !s.continuous(a, i)) {
+                    track.reset();
+                }
+                prev = Some(i);
+                let step = track.update(s.device_s[i], &p, s.wake[i]);
+                said.insert(e.seq, (p.x_norm, step.fused, step.pass));
+            }
+            total.add(score_against_truth(s, &said));
+        }
+        total
+    };
+    let as_pred = |e: &Estimate| Prediction {
+        x_norm: e.single.x_norm,
+        speed_probs: e.single.speed_probs.clone(),
+        direction_probs: e.single.direction_probs.clone(),
+    };
+    // Replayed unchanged, the chain gives the live figures (the control's machinery is sound).
+    let same = control(&|_, es| es.iter().map(as_pred).collect());
+    assert_eq!(format!("{same:?}"), format!("{total:?}"));
+    let all: Vec<Prediction> = live.iter().flatten().map(as_pred).collect();
+    let n = all.len() as f32;
+    let mean = |f: &dyn Fn(&Prediction) -> &[f32], len: usize| -> Vec<f32> {
+        (0..len)
+            .map(|j| all.iter().map(|p| f(p)[j]).sum::<f32>() / n)
+            .collect()
+    };
+    let constant = Prediction {
+        x_norm: all.iter().map(|p| p.x_norm).sum::<f32>() / n,
+        speed_probs: mean(&|p| &p.speed_probs, labels.speed_classes_mm_min.len()),
+        direction_probs: mean(&|p| &p.direction_probs, labels.direction_classes.len()),
+    };
+    let constant_score = control(&|_, es| vec![constant.clone(); es.len()]);
+    eprintln!("constant: {constant_score:?}");
+    assert!(
+        constant_score.meets_floors().is_err(),
+        "a constant model meets the floors"
+    );
+    let shuffled_score = control(&|k, es| {
+        let mut p: Vec<Prediction> = es.iter().map(as_pred).collect();
+        let mut rng = wakeline_rng::Rng::new(7_310_037 + k as u64);
+        for i in (1..p.len()).rev() {
+            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+            p.swap(i, j);
+        }
+        p
+    });
+    eprintln!("shuffled: {shuffled_score:?}");
+    assert!(
+        shuffled_score.meets_floors().is_err(),
+        "a shuffled model meets the floors"
+    );
 }

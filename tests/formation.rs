@@ -4,10 +4,9 @@
 //! estimates stop goes stale, its commands stop and resume without a jump; bad estimates and
 //! bad commands are refused and counted.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Duration;
 
+use wakeline_common::Shutdown;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self as edge, EdgeConfig};
 use wakeline_estimator::service::{self as estimator, EstimatorConfig};
@@ -86,7 +85,7 @@ async fn a_three_robot_column_converges_in_closed_loop() {
     // The services, each on its own session, as separate processes would be.
     let est_session = connector(port).await;
     let model = modelfile::shipped(&cpu()).expect("the shipped model loads");
-    let est_stop = Arc::new(AtomicBool::new(false));
+    let est_stop = Shutdown::new();
     let est_task = {
         let (s, f) = (est_session.clone(), est_stop.clone());
         tokio::spawn(async move {
@@ -113,10 +112,10 @@ async fn a_three_robot_column_converges_in_closed_loop() {
     .await;
 
     let tb_session = connector(port).await;
-    let stop_tb = Arc::new(AtomicBool::new(false));
+    let stop_tb = Shutdown::new();
     let tb = {
         let (cfg, s, stop) = (cfg.clone(), tb_session.clone(), stop_tb.clone());
-        std::thread::spawn(move || serve_column(&cfg, &s, &|| stop.load(Ordering::Relaxed)))
+        std::thread::spawn(move || serve_column(&cfg, &s, &|| stop.is_set()))
     };
     // One edge per follower, on its pty.
     for r in &robots[1..] {
@@ -137,7 +136,7 @@ async fn a_three_robot_column_converges_in_closed_loop() {
             },
         );
         ec.exit_at_end = true;
-        let flag = Arc::new(AtomicBool::new(false));
+        let flag = Shutdown::new();
         let f2 = flag.clone();
         edges.push((
             flag,
@@ -188,12 +187,12 @@ async fn a_three_robot_column_converges_in_closed_loop() {
         .expect("testbed thread")
         .expect("column ran");
     for (flag, task) in edges {
-        flag.store(true, Ordering::Relaxed);
+        flag.set();
         let _ = tokio::time::timeout(Duration::from_secs(10), task).await;
     }
     let _ = fm_tx.send(());
     let fm = fm_task.await.expect("join").expect("formation service");
-    est_stop.store(true, Ordering::Relaxed);
+    est_stop.set();
     let _ = tokio::time::timeout(Duration::from_secs(10), est_task).await;
 
     // Judged on the simulator's truth, from 8 s after the leader starts (the estimator's

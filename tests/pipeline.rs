@@ -2,10 +2,10 @@
 //! scouting, clean and with faults.
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
+use wakeline_common::Shutdown;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self, EdgeConfig, EdgeReport};
 use wakeline_schema::{
@@ -100,7 +100,7 @@ async fn run_pipeline(
     );
     cfg.wait_for_port = true;
     cfg.status_interval = Duration::from_millis(200);
-    let shutdown = Arc::new(AtomicBool::new(false));
+    let shutdown = Shutdown::new();
     let edge = {
         let shutdown = shutdown.clone();
         let s = edge_session.clone();
@@ -364,7 +364,7 @@ async fn trial_events_from_the_controller_drive_the_baseline() {
     };
     let mut cfg = EdgeConfig::new(robot.clone(), link);
     cfg.fallback_baseline_samples = 1_000_000; // only the controller's events may complete it
-    let shutdown = Arc::new(AtomicBool::new(false));
+    let shutdown = Shutdown::new();
     let edge = {
         let (s, stop) = (edge_session.clone(), shutdown.clone());
         tokio::spawn(async move { service::run(cfg, &s, stop).await })
@@ -466,7 +466,7 @@ async fn a_trusting_edge_obeys_signed_trial_control_and_ignores_forgeries() {
     let mut cfg = EdgeConfig::new(robot.clone(), link);
     cfg.fallback_baseline_samples = 1_000_000;
     cfg.trust = Some(TrustSet::of(&[&key]));
-    let shutdown = Arc::new(AtomicBool::new(false));
+    let shutdown = Shutdown::new();
     let edge = {
         let (s, stop) = (edge_session.clone(), shutdown.clone());
         tokio::spawn(async move { service::run(cfg, &s, stop).await })

@@ -3,10 +3,9 @@
 //! wakeline/models/<name>, and a running estimator swaps to it without dropping a sample; an
 //! incompatible model is refused and the running one kept.
 
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use std::time::Duration;
 
+use wakeline_common::Shutdown;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self as edge, EdgeConfig};
 use wakeline_estimator::service::{self as estimator, EstimatorConfig};
@@ -16,9 +15,9 @@ use wakeline_schema::{Estimate, RobotId};
 use wakeline_storage::service::{self as storage, StorageConfig};
 use wakeline_testbed::{FaultPlan, TestbedParams};
 use wakeline_tests::{connector, listener, port, stop_service, wait_alive, wait_until, Collector};
-use wakeline_trainer::dataset::{paper_labels, Dataset};
+use wakeline_trainer::data::dataset::{paper_labels, Dataset};
+use wakeline_trainer::fit::train::{cpu, train, TrainConfig};
 use wakeline_trainer::remote;
-use wakeline_trainer::train::{cpu, train, TrainConfig};
 
 fn trial(speed: f64, reps: u32) -> TestbedParams {
     let mut p = TestbedParams::default();
@@ -58,7 +57,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
     let mut scfg = StorageConfig::new(dir.clone());
     scfg.node = "remote".into();
     let (s_flag, s_task) = {
-        let (s, f) = (hub.clone(), Arc::new(AtomicBool::new(false)));
+        let (s, f) = (hub.clone(), Shutdown::new());
         let f2 = f.clone();
         (
             f,
@@ -73,7 +72,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
                 link(trial(speed, 3), seed, 150.0),
             )),
             &edge_s,
-            Arc::new(AtomicBool::new(false)),
+            Shutdown::new(),
         )
         .await
         .expect("edge ran");
@@ -102,7 +101,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
     // The estimator runs the shipped model and follows wakeline/models/remote-test.
     let shipped = modelfile::shipped(&cpu()).expect("shipped");
     let shipped_id = shipped.id().to_owned();
-    let e_flag = Arc::new(AtomicBool::new(false));
+    let e_flag = Shutdown::new();
     let e_task = {
         let (s, f) = (est_s.clone(), e_flag.clone());
         let mut cfg = EstimatorConfig::new(RobotId::new("est-remote").expect("id"));
@@ -124,7 +123,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
     // While robot "live" streams, the trainer pulls the trials, trains and publishes. The live
     // trial is long (20 round trips) and is stopped once the new model has made 50 estimates,
     // so however slow the training, the swap happens mid-stream.
-    let live_stop = Arc::new(AtomicBool::new(false));
+    let live_stop = Shutdown::new();
     let live_run = edge::run(
         patient(EdgeConfig::new(
             live.clone(),
@@ -183,7 +182,7 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
             .await,
             "the published model makes estimates"
         );
-        live_stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        live_stop.set();
         id
     };
     let (live_report, new_id) = tokio::join!(live_run, training);
@@ -249,7 +248,7 @@ async fn trials_are_collected_live_from_a_robots_keys() {
                 link(trial(speed, 1), seed, 150.0),
             )),
             &edge_s,
-            Arc::new(AtomicBool::new(false)),
+            Shutdown::new(),
         )
         .await
         .expect("edge ran");

@@ -1,9 +1,9 @@
 //! testbed → edge → zenoh → storage → MCAP, read back in Rust, and served to another session.
 
-use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
+use wakeline_common::Shutdown;
 use wakeline_edge::link::LinkSpec;
 use wakeline_edge::service::{self as edge, EdgeConfig};
 use wakeline_schema::{PressureSample, RangeSample, RobotId, ServiceStatus, TrialEvent};
@@ -26,10 +26,10 @@ fn start_storage(
     dir: &std::path::Path,
     node: &str,
 ) -> (
-    Arc<AtomicBool>,
+    Shutdown,
     tokio::task::JoinHandle<anyhow::Result<storage::StorageReport>>,
 ) {
-    let stop = Arc::new(AtomicBool::new(false));
+    let stop = Shutdown::new();
     let mut cfg = StorageConfig::new(dir.to_owned());
     cfg.node = node.into();
     let (s, flag) = (session.clone(), stop.clone());
@@ -140,7 +140,7 @@ async fn a_trial_round_trips_exactly_and_is_served_to_another_session() {
     let report = edge::run(
         EdgeConfig::new(robot.clone(), link),
         &edge_session,
-        Arc::new(AtomicBool::new(false)),
+        Shutdown::new(),
     )
     .await
     .expect("edge ran");

@@ -130,11 +130,11 @@ pub async fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bo
 
 /// A service task with its shutdown flag: sets the flag and waits (10 s at most) for its result.
 pub async fn stop_service<T>(
-    flag: &std::sync::atomic::AtomicBool,
+    flag: &wakeline_common::Shutdown,
     task: tokio::task::JoinHandle<anyhow::Result<T>>,
     what: &str,
 ) -> T {
-    flag.store(true, std::sync::atomic::Ordering::Relaxed);
+    flag.set();
     match tokio::time::timeout(Duration::from_secs(10), task).await {
         Ok(Ok(Ok(v))) => v,
         Ok(Ok(Err(e))) => panic!("{what} failed: {e:#}"),

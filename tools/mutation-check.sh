@@ -11,8 +11,8 @@ mutations=(
   "x̂ constant|model/src/model.rs|            x_norm: xs[i],|            x_norm: 0.0 * xs[i],|cargo test -q -p wakeline-trainer --test shipped"
   "MS5837 second-order Ti 11 -> 12|sensors/src/ms5837.rs|                11 * dt * dt / (1i64 << 35),|                12 * dt * dt / (1i64 << 35),|cargo test -q -p wakeline-sensors"
   "storage ignores a write error|services/storage/src/record.rs|    fn fail(&mut self, e: &FileError) {|    fn fail(&mut self, e: &FileError) {\n        if true {\n            let _ = e;\n            return;\n        }|cargo test -q -p wakeline-storage --test bad_input"
-  "the live fuser fed host time|services/estimator/src/engine.rs|            let fused = st.fuser.update(r.device_s, p);|            let fused = st.fuser.update(wakeline_common::unix_ns() as f64 * 1e-9, p);|cargo test -q -p wakeline-tests --test estimator"
-  "PSO velocity update halved|services/trainer/src/optim.rs|                vel[i][j] = v.clamp(-vmax[j], vmax[j]);|                vel[i][j] = (0.5 * v).clamp(-vmax[j], vmax[j]);|cargo test -q -p wakeline-trainer --test optim"
+  "the live chain fed host time|services/estimator/src/engine.rs|            let step = st.track.update(r.device_s, p, r.wake);|            let step = st.track.update(wakeline_common::unix_ns() as f64 * 1e-9, p, r.wake);|cargo test -q -p wakeline-tests --test estimator"
+  "PSO velocity update halved|services/trainer/src/fit/optim.rs|                vel[i][j] = v.clamp(-vmax[j], vmax[j]);|                vel[i][j] = (0.5 * v).clamp(-vmax[j], vmax[j]);|cargo test -q -p wakeline-trainer --test optim"
 )
 
 status=0

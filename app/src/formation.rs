@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use wakeline_common::ZenohArgs;
-use wakeline_schema::keys::{parse_robot_key, RobotTopic};
+use wakeline_schema::keys::{self, parse_robot_key, RobotTopic};
 use wakeline_schema::{decode_with_encoding, FormationState, RangeSample, RobotId};
 use wakeline_testbed::plot::{self, Panel, Series};
 
@@ -218,7 +218,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let seen = Arc::new(Mutex::new(Seen::default()));
     let s1 = seen.clone();
     let _range = session
-        .declare_subscriber("wakeline/*/all/range")
+        .declare_subscriber(keys::ALL_RANGES)
         .callback(move |s| {
             let Ok((r, RobotTopic::Range)) = parse_robot_key(s.key_expr().as_str()) else {
                 return;
@@ -240,7 +240,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("subscribing to range: {e}"))?;
     let s2 = seen.clone();
     let _state = session
-        .declare_subscriber("wakeline/formation/column/state")
+        .declare_subscriber(keys::formation_state("column")?)
         .callback(move |s| {
             if let Ok(m) = decode_with_encoding::<FormationState>(
                 &s.encoding().to_string(),

@@ -45,7 +45,7 @@ enum Cmd {
     /// Watch live wakeline data on zenoh (pressure, range, trial events, status).
     Monitor {
         /// Key expression to watch.
-        #[arg(long, default_value = "wakeline/**")]
+        #[arg(long, default_value = wakeline_schema::keys::EVERYTHING)]
         key: String,
         /// Stop after this many seconds (default: run until Ctrl-C).
         #[arg(long)]
@@ -389,7 +389,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
     let estimator = Service::spawn("estimator", &sibling("wakeline-estimator")?, &est_args)?;
     let z = ZenohArgs::loopback(vec![], vec![endpoint]);
     let session = z.open().await?;
-    let mon = monitor::Monitor::start(&session, "wakeline/**").await?;
+    let mon = monitor::Monitor::start(&session, wakeline_schema::keys::EVERYTHING).await?;
     // Until the testbed finishes its trial (or Ctrl-C / SIGTERM).
     let stop = wakeline_common::shutdown_signal();
     tokio::pin!(stop);

@@ -235,6 +235,87 @@ struct View {
     malformed: u64,
 }
 
+impl View {
+    /// One payload heard on `key`: decoded, refused (counted malformed) or taken into its
+    /// robot's view.
+    fn take(&mut self, key: &str, enc: &str, bytes: &[u8]) {
+        let view = self;
+        let Ok((robot, topic)) = parse_robot_key(key) else {
+            return;
+        };
+        let mut bad = false;
+        let r = view.robots.entry(robot.to_string()).or_default();
+        match topic {
+            RobotTopic::Pressure => match decode_with_encoding::<PressureSample>(enc, bytes) {
+                Ok(p) => {
+                    if r.last_seq.is_some_and(|l| p.seq != l + 1) {
+                        r.seq_jumps += 1;
+                    }
+                    r.last_seq = Some(p.seq);
+                    r.samples += 1;
+                    r.pressure = p.sensors.iter().map(|x| x.debiased_pa).collect();
+                    r.baseline_ready = p.baseline_ready;
+                }
+                Err(_) => bad = true,
+            },
+            RobotTopic::Range => match decode_with_encoding::<RangeSample>(enc, bytes) {
+                Ok(x) => r.range(&x),
+                Err(_) => bad = true,
+            },
+            RobotTopic::Trial => match decode_with_encoding::<TrialEvent>(enc, bytes) {
+                Ok(e) => {
+                    r.events += 1;
+                    if let TrialEventKind::PassEnd { index } = e.kind {
+                        r.pass_ended(index);
+                    }
+                    r.trial = e.trial_id.clone();
+                    r.speed_mm_min = Some(e.config.speed_mm_min);
+                    r.direction = match e.kind {
+                        TrialEventKind::PassStart { direction, .. } => Some(direction),
+                        _ => None,
+                    };
+                    r.pass = match e.kind {
+                        TrialEventKind::Start => "still water".into(),
+                        TrialEventKind::PropellerOn => "propeller on".into(),
+                        TrialEventKind::PassStart { index, direction } => {
+                            format!("pass {index} {direction:?}")
+                        }
+                        TrialEventKind::PassEnd { index } => {
+                            format!("dwell after pass {index}")
+                        }
+                        TrialEventKind::Stop { completed, .. } => {
+                            if completed {
+                                "done".into()
+                            } else {
+                                "aborted".into()
+                            }
+                        }
+                    };
+                }
+                Err(_) => bad = true,
+            },
+            RobotTopic::Estimate => match decode_with_encoding::<Estimate>(enc, bytes) {
+                // An estimate for another robot than its key names is refused.
+                Ok(e) if e.robot == robot.as_str() => r.estimate(e),
+                Ok(_) | Err(_) => bad = true,
+            },
+            RobotTopic::Status(_) => match decode_with_encoding::<ServiceStatus>(enc, bytes) {
+                Ok(st) if st.service == "estimator" => {
+                    view.services.insert(key.to_owned(), st);
+                    view.robots
+                        .retain(|_, r| r.samples > 0 || r.estimates > 0 || r.events > 0);
+                }
+                Ok(st) => r.status = Some(st),
+                Err(_) => bad = true,
+            },
+            _ => {}
+        }
+        if bad {
+            view.malformed += 1;
+        }
+    }
+}
+
 pub struct Monitor {
     view: Arc<Mutex<View>>,
     _sub: zenoh::pubsub::Subscriber<()>,
@@ -247,86 +328,10 @@ impl Monitor {
         let sub = session
             .declare_subscriber(key.to_owned())
             .callback(move |s| {
-                let Ok((robot, topic)) = parse_robot_key(s.key_expr().as_str()) else {
-                    return;
-                };
                 let enc = s.encoding().to_string();
                 let bytes = s.payload().to_bytes();
-                let Ok(mut view) = v.lock() else { return };
-                let mut bad = false;
-                let r = view.robots.entry(robot.to_string()).or_default();
-                match topic {
-                    RobotTopic::Pressure => {
-                        match decode_with_encoding::<PressureSample>(&enc, &bytes) {
-                            Ok(p) => {
-                                if r.last_seq.is_some_and(|l| p.seq != l + 1) {
-                                    r.seq_jumps += 1;
-                                }
-                                r.last_seq = Some(p.seq);
-                                r.samples += 1;
-                                r.pressure = p.sensors.iter().map(|x| x.debiased_pa).collect();
-                                r.baseline_ready = p.baseline_ready;
-                            }
-                            Err(_) => bad = true,
-                        }
-                    }
-                    RobotTopic::Range => match decode_with_encoding::<RangeSample>(&enc, &bytes) {
-                        Ok(x) => r.range(&x),
-                        Err(_) => bad = true,
-                    },
-                    RobotTopic::Trial => match decode_with_encoding::<TrialEvent>(&enc, &bytes) {
-                        Ok(e) => {
-                            r.events += 1;
-                            if let TrialEventKind::PassEnd { index } = e.kind {
-                                r.pass_ended(index);
-                            }
-                            r.trial = e.trial_id.clone();
-                            r.speed_mm_min = Some(e.config.speed_mm_min);
-                            r.direction = match e.kind {
-                                TrialEventKind::PassStart { direction, .. } => Some(direction),
-                                _ => None,
-                            };
-                            r.pass = match e.kind {
-                                TrialEventKind::Start => "still water".into(),
-                                TrialEventKind::PropellerOn => "propeller on".into(),
-                                TrialEventKind::PassStart { index, direction } => {
-                                    format!("pass {index} {direction:?}")
-                                }
-                                TrialEventKind::PassEnd { index } => {
-                                    format!("dwell after pass {index}")
-                                }
-                                TrialEventKind::Stop { completed, .. } => {
-                                    if completed {
-                                        "done".into()
-                                    } else {
-                                        "aborted".into()
-                                    }
-                                }
-                            };
-                        }
-                        Err(_) => bad = true,
-                    },
-                    RobotTopic::Estimate => match decode_with_encoding::<Estimate>(&enc, &bytes) {
-                        // An estimate for another robot than its key names is refused.
-                        Ok(e) if e.robot == robot.as_str() => r.estimate(e),
-                        Ok(_) | Err(_) => bad = true,
-                    },
-                    RobotTopic::Status(_) => {
-                        match decode_with_encoding::<ServiceStatus>(&enc, &bytes) {
-                            Ok(st) if st.service == "estimator" => {
-                                view.services.insert(s.key_expr().as_str().to_owned(), st);
-                                view.robots.retain(|_, r| {
-                                    r.samples > 0 || r.estimates > 0 || r.events > 0
-                                });
-                            }
-                            Ok(st) => r.status = Some(st),
-                            Err(_) => bad = true,
-                        }
-                    }
-                    _ => {}
-                }
-                if bad {
-                    view.malformed += 1;
+                if let Ok(mut view) = v.lock() {
+                    view.take(s.key_expr().as_str(), &enc, &bytes);
                 }
             })
             .await
@@ -549,6 +554,168 @@ mod tests {
             r.fused.n,
             "direction N: the estimate said P"
         );
+    }
+
+    /// The pairing rule's shared cases (`tests/golden/monitor_pairing.json`, which the Python
+    /// monitor's tests read too), fed as payloads on their keys.
+    #[test]
+    fn the_monitor_follows_the_shared_pairing_cases() {
+        use serde_json::Value;
+        use wakeline_schema::{encode, encoding_string, TrialConfig, TrialSource};
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../tests/golden/monitor_pairing.json");
+        let text = std::fs::read_to_string(&path).expect("the golden cases");
+        let golden: Value = serde_json::from_str(&text).expect("JSON");
+        assert_eq!(golden["await_truth"].as_u64(), Some(AWAIT_TRUTH as u64));
+        let robot = golden["robot"].as_str().expect("robot");
+        let classes: Vec<f32> = golden["speed_classes_mm_min"]
+            .as_array()
+            .expect("classes")
+            .iter()
+            .filter_map(|v| v.as_f64().map(|v| v as f32))
+            .collect();
+        let num = |v: &Value| v.as_f64().expect("a number");
+        let estimate = |epoch: u32, seq: u64, x_mm: f64| {
+            let st = StateEstimate {
+                x_norm: (x_mm / 120.0) as f32,
+                x_mm: x_mm as f32,
+                speed_probs: vec![0.9, 0.1],
+                direction_probs: vec![0.8, 0.2],
+            };
+            let mut pass = wakeline_schema::PassEstimate::unknown(2, 2);
+            pass.speed_probs = vec![0.9, 0.1];
+            pass.direction_probs = vec![0.8, 0.2];
+            pass.span_s = 1.0;
+            pass.x_mm = x_mm as f32;
+            Estimate {
+                robot: robot.into(),
+                epoch,
+                seq,
+                host_time_ns: 0,
+                fused: st.clone(),
+                single: st,
+                pass,
+                x_reliable: true,
+                speed_classes_mm_min: classes.clone(),
+                model_id: "m".into(),
+                latency_us: 0,
+            }
+        };
+        let event = |kind: TrialEventKind, speed: f32| TrialEvent {
+            trial_id: "t".into(),
+            kind,
+            device_time_us: 0,
+            host_time_ns: 0,
+            config: TrialConfig {
+                y_mm: 250.0,
+                speed_mm_min: speed,
+                repetitions: 1,
+                x_limit_mm: 180.0,
+                source: TrialSource::Testbed { seed: 1 },
+            },
+        };
+        let cases = golden["cases"].as_array().expect("cases");
+        for case in cases {
+            let name = case["name"].as_str().expect("name");
+            let mut view = View::default();
+            let mut speed = 0.0f32;
+            for step in case["steps"].as_array().expect("steps") {
+                let s = step.as_array().expect("a step");
+                let epoch = |i: usize| s[i].as_u64().expect("epoch") as u32;
+                let seq = |i: usize| s[i].as_u64().expect("seq");
+                match s[0].as_str().expect("a step's kind") {
+                    "pass" => {
+                        speed = num(&s[1]) as f32;
+                        let direction = match s[2].as_str() {
+                            Some("P") => Direction::P,
+                            _ => Direction::N,
+                        };
+                        let e = event(
+                            TrialEventKind::PassStart {
+                                index: 0,
+                                direction,
+                            },
+                            speed,
+                        );
+                        view.take(
+                            &format!("wakeline/{robot}/trial"),
+                            &encoding_string::<TrialEvent>(),
+                            &encode(&e),
+                        );
+                    }
+                    "dwell" => {
+                        let e = event(TrialEventKind::PassEnd { index: 0 }, speed);
+                        view.take(
+                            &format!("wakeline/{robot}/trial"),
+                            &encoding_string::<TrialEvent>(),
+                            &encode(&e),
+                        );
+                    }
+                    "range" => {
+                        let mut r = range(seq(2), num(&s[3]) as f32);
+                        r.epoch = epoch(1);
+                        view.take(
+                            &format!("wakeline/{robot}/all/range"),
+                            &encoding_string::<RangeSample>(),
+                            &encode(&r),
+                        );
+                    }
+                    "estimate" | "estimates" => {
+                        let (first, count, x) = if s[0] == "estimate" {
+                            (seq(2), 1, num(&s[3]))
+                        } else {
+                            (seq(2), seq(3), num(&s[4]))
+                        };
+                        for q in first..first + count {
+                            view.take(
+                                &format!("wakeline/{robot}/estimate"),
+                                &encoding_string::<Estimate>(),
+                                &encode(&estimate(epoch(1), q, x)),
+                            );
+                        }
+                    }
+                    other => panic!("{name}: unknown step {other}"),
+                }
+            }
+            let r = &view.robots[robot];
+            let want = &case["expect"];
+            let count = |k: &str| want[k].as_u64().expect("a count");
+            assert_eq!(r.per_pass.n, count("scored"), "{name}: scored");
+            assert_eq!(r.fused.n, count("scored"), "{name}: scored (fused)");
+            let se_mm2 = r.fused.se_x * 120.0 * 120.0;
+            assert!(
+                (se_mm2 - num(&want["se_x_mm2"])).abs() < 1e-3,
+                "{name}: se_x {se_mm2}"
+            );
+            assert_eq!(r.per_pass.speed_ok, count("speed_ok"), "{name}: speed");
+            assert_eq!(r.per_pass.dir_ok, count("dir_ok"), "{name}: direction");
+            assert_eq!(r.unpaired, count("unpaired"), "{name}: unpaired");
+            let awaiting: Vec<(u32, u64)> = r.awaiting.keys().copied().collect();
+            let expected: Vec<(u32, u64)> = match want["awaiting_span"].as_array() {
+                Some(span) => {
+                    let e = span[0].as_u64().expect("epoch") as u32;
+                    let (a, b) = (
+                        span[1].as_u64().expect("first"),
+                        span[2].as_u64().expect("last"),
+                    );
+                    (a..=b).map(|q| (e, q)).collect()
+                }
+                None => want["awaiting"]
+                    .as_array()
+                    .expect("awaiting")
+                    .iter()
+                    .map(|p| {
+                        (
+                            p[0].as_u64().expect("epoch") as u32,
+                            p[1].as_u64().expect("seq"),
+                        )
+                    })
+                    .collect(),
+            };
+            assert_eq!(awaiting, expected, "{name}: awaiting");
+            assert_eq!(view.malformed, 0, "{name}");
+        }
+        assert!(cases.len() >= 7);
     }
 
     #[test]

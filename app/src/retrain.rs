@@ -174,7 +174,7 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
     let _sub = {
         let seen = seen.clone();
         session
-            .declare_subscriber("wakeline/**")
+            .declare_subscriber(wakeline_schema::keys::EVERYTHING)
             .callback(move |s| {
                 let key = s.key_expr().as_str().to_owned();
                 let enc = wakeline_common::encoding_of(&s);
@@ -256,7 +256,7 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
                 vec![
                     "run".into(),
                     "--node".into(),
-                    "retrain-est".into(),
+                    ESTIMATOR_NODE.into(),
                     "--follow".into(),
                     a.name.clone(),
                 ],
@@ -264,7 +264,7 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
             ]
             .concat(),
         )?;
-        let status_key = "wakeline/retrain-est/status/estimator".to_owned();
+        let status_key = estimator_status_key()?;
         let r = async {
             wait_for("the estimator's status", Duration::from_secs(60), || {
                 seen.lock().is_ok_and(|g| g.status.contains_key(&status_key))
@@ -390,7 +390,7 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
             _ => models.push((m.clone(), 1)),
         }
     }
-    let status = g.status.get("wakeline/retrain-est/status/estimator");
+    let status = estimator_status_key().ok().and_then(|k| g.status.get(&k));
     let counter = |n: &str| status.and_then(|s| s.counter(n)).unwrap_or(0);
     let summary = serde_json::json!({
         "pressure_samples": g.pressure.len(),
@@ -434,4 +434,11 @@ pub async fn run(a: RetrainArgs) -> Result<()> {
         bail!("{dropped} samples got no estimate");
     }
     Ok(())
+}
+
+/// The retraining estimator's node, and the key of its status.
+const ESTIMATOR_NODE: &str = "retrain-est";
+
+fn estimator_status_key() -> anyhow::Result<String> {
+    Ok(wakeline_schema::RobotId::new(ESTIMATOR_NODE)?.status("estimator")?)
 }

@@ -2,6 +2,8 @@
 //! `--connect`, `--listen`, `--no-multicast-scouting`, `--config`), turned into a session config,
 //! and tracing set-up that reads well both in a terminal and in a log file.
 
+pub mod shutdown;
+
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -234,18 +236,6 @@ pub async fn shutdown_signal() {
     }
 }
 
-/// A flag set on SIGINT or SIGTERM, for blocking loops that poll it (call inside a runtime).
-pub fn shutdown_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
-    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let f = flag.clone();
-    tokio::spawn(async move {
-        shutdown_signal().await;
-        tracing::info!("shutting down");
-        f.store(true, std::sync::atomic::Ordering::Relaxed);
-    });
-    flag
-}
-
 /// Closes a session with a readable error.
 pub async fn close(session: zenoh::Session) -> Result<()> {
     session
@@ -297,6 +287,7 @@ pub fn encoding<M: wakeline_schema::Message>() -> zenoh::bytes::Encoding {
 }
 
 pub use anyhow;
+pub use shutdown::Shutdown;
 
 /// The keys heard on a wildcard subscription (`wakeline/*/all/pressure`), each declared to the
 /// session the first time it is heard. zenoh caches a sample's route on the key's resource in

@@ -1,6 +1,6 @@
 //! Speed of the reference model (sl 64, ≈ 82k parameters) on the CPU, three ways in one
 //! interleaved run: burn 0.22's flex backend with its autodiff (the path before the fused
-//! engine), the fused engine (`wakeline_model::fused`, what the trainer and the estimator run),
+//! engine), the fused engine (`wakeline_model::kernels`, what the trainer and the estimator run),
 //! and, with `--torch PYTHON`, PyTorch running `tools/bench/torch_ref.py` (the same network,
 //! batch sizes and Adam step) on the same machine in the same run.
 //!
@@ -23,7 +23,7 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
-use wakeline_model::fused::{DropoutRng, Engine};
+use wakeline_model::kernels::{DropoutRng, FusedNet};
 use wakeline_model::labels::Label;
 use wakeline_model::model::{losses, predict_burn, targets, to_vec, ModelConfig, WakeNet};
 
@@ -167,10 +167,10 @@ fn burn_round(cfg: &ModelConfig, d: &Data) -> Figures {
 fn fused_round(cfg: &ModelConfig, d: &Data) -> Figures {
     let dev = Device::flex();
     dev.seed(1);
-    let mut e = Engine::from_net(&WakeNet::new(cfg, &dev), cfg);
+    let mut e = FusedNet::from_net(&WakeNet::new(cfg, &dev), cfg);
     let mut adam = e.adam(1e-8);
     let mut rng = DropoutRng::new(1);
-    let mut step = |i: usize, e: &mut Engine| {
+    let mut step = |i: usize, e: &mut FusedNet| {
         let l = e.train_step(
             &d.x[i % BATCHES],
             &d.labels[i % BATCHES],

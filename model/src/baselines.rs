@@ -1,4 +1,4 @@
-//! Baselines with the same heads, splits and training (DESIGN.md): a plain 1-D CNN (the conv
+//! Baselines with the same heads, splits and training (docs/design.md, "Estimation"): a plain 1-D CNN (the conv
 //! blocks of the main model, flattened into the trunk, no recurrence) and an STFT + 2-D CNN (a
 //! fixed short-time Fourier transform of each channel — frames of 8 samples, Hann window, 5
 //! frequency bins, log magnitude — then two Conv2d + BatchNorm + ReLU blocks over time ×

@@ -1,22 +1,19 @@
 //! The network and its file: the CNN-BiLSTM multi-output model in burn (and the baselines behind
-//! the same [`model::Net`] trait), the model record, input normalisation, the labels it is trained
-//! on, the temporal fusion a live estimator runs over its outputs, and the paper's metrics.
+//! the same [`model::Net`] trait), its hand-written CPU kernels (`kernels`: forward, backward and Adam of the fused engine), the model record and
+//! its admission, input normalisation, the labels it is trained on, and the paper's metrics.
 //!
 //! Shared by the live estimator (which runs a model) and the trainer (which makes one); depends
-//! on the schema and burn only.
+//! on the schema, the estimation chain (`wakeline-estimate`: what the model's file configures of
+//! it), the trust crate and burn only.
 
 pub mod baselines;
-pub mod fused;
-pub mod fusion;
+pub mod kernels;
 pub mod labels;
 pub mod metrics;
 pub mod model;
 pub mod modelfile;
 pub mod norm;
-pub mod pass;
-pub mod rebase;
 pub mod recipe;
-pub mod template;
 
 pub use labels::{paper_labels, Label};
 pub use model::{ModelConfig, Net, Prediction, WakeNet};
@@ -75,7 +72,7 @@ pub fn seeded<N: Net>(cfg: &ModelConfig, device: &burn::tensor::Device, seed: u6
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fused::Engine;
+    use crate::kernels::FusedNet;
 
     fn small() -> ModelConfig {
         let mut m = ModelConfig::reference(3, 32, 5, 2);
@@ -91,7 +88,7 @@ mod tests {
     fn a_seeded_network_is_the_same_while_another_thread_builds_networks() {
         let cfg = small();
         let dev = cpu();
-        let weights = |n: &WakeNet| Engine::from_net(n, &cfg);
+        let weights = |n: &WakeNet| FusedNet::from_net(n, &cfg);
         let alone = weights(&seeded::<WakeNet>(&cfg, &dev, 3));
         assert_ne!(alone, weights(&seeded::<WakeNet>(&cfg, &dev, 4)));
         let stop = std::sync::atomic::AtomicBool::new(false);
@@ -100,7 +97,7 @@ mod tests {
                 let mut k = 100;
                 while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                     let n = seeded::<WakeNet>(&cfg, &dev, k);
-                    Engine::from_net(&n, &cfg).to_net(&dev);
+                    FusedNet::from_net(&n, &cfg).to_net(&dev);
                     k += 1;
                 }
             });

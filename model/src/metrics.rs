@@ -1,5 +1,5 @@
 //! The paper's metrics: RMSE of normalised x̂, ACC₁ (speed), ACC₂ (direction), fitness
-//! g = (1 − ACC₁) + (1 − ACC₂) + RMSE (DESIGN.md errata: RMSE, not MSE), confusion matrices.
+//! g = (1 − ACC₁) + (1 − ACC₂) + RMSE (docs/design.md, errata: RMSE, not MSE), confusion matrices.
 
 use serde::{Deserialize, Serialize};
 
@@ -23,18 +23,7 @@ impl Scored {
     }
 }
 
-pub use wakeline_schema::argmax;
-
-/// [`argmax`] of log-likelihoods or log-odds (the first on a tie; a NaN never wins; 0 for none).
-pub fn argmax_f64(v: &[f64]) -> usize {
-    v.iter()
-        .enumerate()
-        .fold(
-            (0, f64::NEG_INFINITY),
-            |b, (i, &x)| if x > b.1 { (i, x) } else { b },
-        )
-        .0
-}
+pub use wakeline_estimate::prob::{argmax, argmax_f64};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {

@@ -17,10 +17,10 @@ use burn::tensor::activation::{log_softmax, relu, sigmoid, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use crate::fused::Engine;
+use crate::kernels::FusedNet;
 use crate::labels::Label;
 
-/// Architecture. `ModelConfig::reference` is DESIGN.md's reference size (≈ 82k parameters).
+/// Architecture. `ModelConfig::reference` is the design's reference size (docs/design.md) (≈ 82k parameters).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
     pub channels: usize,
@@ -229,11 +229,11 @@ pub trait Net: Module + std::fmt::Debug + Sized {
     fn forward(&self, x: Tensor<3>) -> Output;
     /// The hand-written engine holding this network's weights, where there is one
     /// ([`WakeNet`]; the baselines run on burn alone).
-    fn engine(&self, _cfg: &ModelConfig) -> Option<Engine> {
+    fn engine(&self, _cfg: &ModelConfig) -> Option<FusedNet> {
         None
     }
     /// This network with an engine's weights (inference mode), where there is an engine.
-    fn from_engine(_engine: &Engine, _device: &Device) -> Option<Self> {
+    fn from_engine(_engine: &FusedNet, _device: &Device) -> Option<Self> {
         None
     }
 }
@@ -245,10 +245,10 @@ impl Net for WakeNet {
     fn forward(&self, x: Tensor<3>) -> Output {
         WakeNet::forward(self, x)
     }
-    fn engine(&self, cfg: &ModelConfig) -> Option<Engine> {
-        Some(Engine::from_net(self, cfg))
+    fn engine(&self, cfg: &ModelConfig) -> Option<FusedNet> {
+        Some(FusedNet::from_net(self, cfg))
     }
-    fn from_engine(engine: &Engine, device: &Device) -> Option<Self> {
+    fn from_engine(engine: &FusedNet, device: &Device) -> Option<Self> {
         Some(engine.to_net(device))
     }
 }
@@ -374,25 +374,10 @@ pub fn losses(out: &Output, t: &Targets, lambda: [f64; 3]) -> Losses {
     }
 }
 
-/// One window's decoded prediction.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Prediction {
-    pub x_norm: f32,
-    pub speed_probs: Vec<f32>,
-    pub direction_probs: Vec<f32>,
-}
-
-impl Prediction {
-    /// Whether every output is a finite number.
-    pub fn is_finite(&self) -> bool {
-        self.x_norm.is_finite()
-            && self.speed_probs.iter().all(|p| p.is_finite())
-            && self.direction_probs.iter().all(|p| p.is_finite())
-    }
-}
+pub use wakeline_estimate::Prediction;
 
 /// Runs the network on `[b, channels, sl]` inputs (row-major) and decodes probabilities: on the
-/// CPU with the fused engine where the network has one (see [`crate::fused`]), otherwise with
+/// CPU with the fused engine where the network has one (see [`crate::kernels`]), otherwise with
 /// burn on `device`. A caller that predicts often keeps the engine (as
 /// [`crate::modelfile::LoadedModel`] does) instead of converting the weights on every call.
 pub fn predict<N: Net>(

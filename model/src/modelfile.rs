@@ -11,13 +11,13 @@ use serde::{Deserialize, Serialize};
 use wakeline_schema::{codec, AnyModelRecord, LabelSpec, ModelHeader, ModelRecord, ModelRecordV1};
 use wakeline_trust::{Refusal, Signer, TrustSet, MODEL_DOMAIN};
 
-use crate::fused::Engine;
+use crate::kernels::FusedNet;
 use crate::metrics::Metrics;
 use crate::model::{ModelConfig, Prediction, WakeNet};
 use crate::norm::Norm;
-use crate::pass::PassConfig;
-use crate::rebase::InputStage;
 use crate::recipe::TrainConfig;
+use wakeline_estimate::input::InputStage;
+use wakeline_estimate::pass::PassConfig;
 
 /// The model shipped with the repository: trained on the simulated paper grid by the command in
 /// `models/README.md` (fixed seeds), embedded so the live demo works out of the box.
@@ -79,7 +79,7 @@ impl ModelMeta {
 pub struct LoadedModel {
     pub net: WakeNet,
     /// The same weights in the fused engine (what runs on the CPU).
-    pub engine: Engine,
+    pub engine: FusedNet,
     pub header: ModelHeader,
     pub meta: ModelMeta,
     pub norm: Norm,
@@ -205,8 +205,17 @@ pub fn check_signature<'t>(
 ) -> Result<&'t str, ModelFileError> {
     let d = content_digest(rec);
     check_id(rec, &d)?;
+    signed_by(rec, &d, trust)
+}
+
+/// Which of `trust`'s keys signed the record whose content digest is `d`.
+fn signed_by<'t>(
+    rec: &ModelRecord,
+    d: &[u8; 32],
+    trust: &'t TrustSet,
+) -> Result<&'t str, ModelFileError> {
     trust
-        .verify(MODEL_DOMAIN, &d, &rec.signer_key, &rec.signature)
+        .verify(MODEL_DOMAIN, d, &rec.signer_key, &rec.signature)
         .map_err(|why| ModelFileError::Untrusted {
             model: rec.header.model_id.clone(),
             why,
@@ -288,6 +297,41 @@ pub fn pack(
 /// The id is verified first: a record changed after it was made is refused, signed or not.
 pub fn load(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileError> {
     verify_id(&rec)?;
+    build(rec, device)
+}
+
+/// A model admitted to run, and who signed it.
+#[derive(Debug)]
+pub struct Admitted {
+    pub model: LoadedModel,
+    /// The trusted signer's name, when a trust set was asked.
+    pub signer: Option<String>,
+}
+
+/// The one admission of a record to run, whatever brought it (a file at start-up, a record on
+/// zenoh): a v1 record migrated, its id verified against its content, its signature checked
+/// against `trust` when one is given, its header and weights checked and the network built.
+/// The content is hashed once, for the id and the signature both.
+pub fn admit(
+    rec: AnyModelRecord,
+    trust: Option<&TrustSet>,
+    device: &Device,
+) -> Result<Admitted, ModelFileError> {
+    let rec = from_any(rec)?;
+    let d = content_digest(&rec);
+    check_id(&rec, &d)?;
+    let signer = match trust {
+        Some(trust) => Some(signed_by(&rec, &d, trust)?.to_owned()),
+        None => None,
+    };
+    Ok(Admitted {
+        model: build(rec, device)?,
+        signer,
+    })
+}
+
+/// [`load`] once the id is verified.
+fn build(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileError> {
     let h = &rec.header;
     let meta: ModelMeta = serde_json::from_str(&h.config_json)
         .map_err(|e| ModelFileError::Header(format!("config_json: {e}")))?;
@@ -348,7 +392,7 @@ pub fn load(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileE
         mean: rec.header.norm_mean.clone(),
         std: rec.header.norm_std.clone(),
     };
-    let engine = Engine::from_net(&net, m);
+    let engine = FusedNet::from_net(&net, m);
     Ok(LoadedModel {
         net,
         engine,
@@ -476,6 +520,48 @@ mod tests {
         // A signed record survives its file.
         let back = decode(&codec::encode(&good)).expect("decodes");
         assert_eq!(check_signature(&back, &trust).expect("trusted"), "trainer");
+    }
+
+    #[test]
+    fn admission_checks_id_then_signature_then_header() {
+        let dev = Device::flex();
+        let net = WakeNet::new(&meta().model, &dev);
+        let rec = pack(&net, "admitted", &paper_labels(), &norm(), &meta()).expect("packs");
+        let trainer = Signer::generate("trainer").expect("key");
+        let trust = TrustSet::of(&[&trainer]);
+        let admit2 =
+            |r: &ModelRecord, t: Option<&TrustSet>| admit(AnyModelRecord::V2(r.clone()), t, &dev);
+        // Without a trust set: any record whose id holds, no signer named.
+        let a = admit2(&rec, None).expect("admitted");
+        assert_eq!(
+            (a.model.id(), a.signer),
+            (rec.header.model_id.as_str(), None)
+        );
+        assert!(matches!(
+            admit2(&rec, Some(&trust)),
+            Err(ModelFileError::Untrusted {
+                why: Refusal::Unsigned,
+                ..
+            })
+        ));
+        let mut good = rec.clone();
+        sign(&mut good, &trainer).expect("signs");
+        let a = admit2(&good, Some(&trust)).expect("trusted");
+        assert_eq!(a.signer.as_deref(), Some("trainer"));
+        // Changed after signing: the id no longer holds, refused before the signature is read.
+        let mut changed = good.clone();
+        changed.header.norm_mean[0] += 5000.0;
+        assert!(matches!(
+            admit2(&changed, Some(&trust)),
+            Err(ModelFileError::Id { .. })
+        ));
+        // Signed and identified, but a header that contradicts its architecture: refused.
+        let mut wrong = rec.clone();
+        wrong.header.sl += 1;
+        wrong.header.model_id = content_id(&wrong);
+        sign(&mut wrong, &trainer).expect("signs");
+        let e = admit2(&wrong, Some(&trust)).expect_err("bad header");
+        assert!(e.to_string().contains("header sl"), "{e}");
     }
 
     #[test]

@@ -29,12 +29,12 @@ impl std::str::FromStr for SplitKind {
 }
 
 /// What computes the training steps. The arithmetic is the same network's either way
-/// (`wakeline_model::fused` checks its gradients against burn's); the dropout masks come from
+/// (`wakeline_model::kernels` checks its gradients against burn's); the dropout masks come from
 /// different generators, so two trainings of one seed differ by as much as two seeds do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TrainEngine {
-    /// The hand-written forward, backward and Adam (`wakeline_model::fused`), where the network
+    /// The hand-written forward, backward and Adam (`wakeline_model::kernels`), where the network
     /// has one (the CNN-BiLSTM); burn for the baselines.
     Fused,
     /// burn's autodiff and optimiser (what every model file before the fused engine records).
@@ -56,7 +56,7 @@ fn trained_by_burn() -> TrainEngine {
     TrainEngine::Burn
 }
 
-/// Training hyper-parameters (DESIGN.md: Adam, lr 1e-4, batch 64, up to 200 epochs).
+/// Training hyper-parameters (docs/design.md: Adam, lr 1e-4, batch 64, up to 200 epochs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     pub lr: f64,

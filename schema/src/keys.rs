@@ -157,6 +157,12 @@ pub fn storage_status(node: &str) -> Result<String, KeyError> {
     Ok(format!("{ROOT}/storage/{node}/status"))
 }
 
+/// `wakeline/storage/<node>/alive`: the storage node's liveliness token.
+pub fn storage_alive(node: &str) -> Result<String, KeyError> {
+    validate_name("storage node", node)?;
+    Ok(format!("{ROOT}/storage/{node}/alive"))
+}
+
 /// `wakeline/formation/<name>/spec`: the formation's [`crate::FormationSpec`].
 pub fn formation_spec(name: &str) -> Result<String, KeyError> {
     validate_name("formation name", name)?;
@@ -174,6 +180,19 @@ pub fn formation_status(name: &str) -> Result<String, KeyError> {
     validate_name("formation name", name)?;
     Ok(format!("{ROOT}/formation/{name}/status"))
 }
+
+/// `wakeline/formation/<name>/alive`: the formation service's liveliness token.
+pub fn formation_alive(name: &str) -> Result<String, KeyError> {
+    validate_name("formation name", name)?;
+    Ok(format!("{ROOT}/formation/{name}/alive"))
+}
+
+/// Every robot's liveliness tokens, of every service.
+pub const ALL_ALIVE: &str = "wakeline/*/alive/*";
+/// Every robot's laser samples.
+pub const ALL_RANGES: &str = "wakeline/*/all/range";
+/// Every key of the keyspace.
+pub const EVERYTHING: &str = "wakeline/**";
 
 /// Every robot's lateral commands.
 pub const ALL_LATERAL_COMMANDS: &str = "wakeline/*/cmd/lateral";

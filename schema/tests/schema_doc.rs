@@ -283,3 +283,30 @@ fn the_trace_sees_every_variant_in_declaration_order() {
     };
     assert_eq!(f[0].name, "robot");
 }
+
+/// The README's keyspace table is the topology's (`wakeline_schema::topology::keyspace_table`),
+/// between its markers; regenerated with the same `WAKELINE_BLESS=1`.
+#[test]
+fn the_readme_keyspace_table_is_the_topologys() {
+    const BEGIN: &str = "<!-- keyspace: generated from schema/src/topology.rs -->\n";
+    const END: &str = "<!-- keyspace: end -->\n";
+    let path = dir().join("..").join("README.md");
+    let readme = std::fs::read_to_string(&path).expect("README.md");
+    let (Some(a), Some(b)) = (readme.find(BEGIN), readme.find(END)) else {
+        panic!("README.md has no keyspace markers ({BEGIN:?} … {END:?})");
+    };
+    let table = wakeline_schema::topology::keyspace_table();
+    let current = &readme[a + BEGIN.len()..b];
+    if std::env::var_os("WAKELINE_BLESS").is_some() {
+        let mut out = readme[..a + BEGIN.len()].to_owned();
+        out.push_str(&table);
+        out.push_str(&readme[b..]);
+        std::fs::write(&path, out).expect("writes");
+        return;
+    }
+    assert!(
+        current == table,
+        "README.md's keyspace table differs from the topology: regenerate it with \
+         `WAKELINE_BLESS=1 cargo test -p wakeline-schema --test schema_doc`"
+    );
+}

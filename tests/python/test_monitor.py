@@ -1,6 +1,11 @@
 """The monitor's scoring, fed decoded messages in the orders zenoh can deliver them: an estimate
 is scored against the laser at its own sample whether that sample came before it or after."""
 
+import json
+import pathlib
+
+import pytest
+
 from wakeline import monitor, schema
 
 ROBOT = "m1"
@@ -55,3 +60,68 @@ def test_estimates_whose_laser_sample_never_comes_are_counted_unpaired():
     r = _fleet_with([("estimate", _estimate(s, 0.0)) for s in range(n)])
     assert len(r.awaiting) == monitor.AWAIT_TRUTH and r.unpaired == 5 and r.score.n == 0
     assert next(iter(r.awaiting)) == (0, 5), "the oldest are let go first"
+
+
+# -- the pairing rule's shared cases (tests/golden/monitor_pairing.json; the Rust monitor's tests
+#    read the same file) -------------------------------------------------------------------------
+
+GOLDEN = json.loads((pathlib.Path(__file__).resolve().parents[1] / "golden" / "monitor_pairing.json").read_text())
+
+
+def _golden_estimate(epoch: int, seq: int, x_mm: float) -> schema.Estimate:
+    state = schema.StateEstimate(x_norm=x_mm / 120.0, x_mm=x_mm, speed_probs=[0.9, 0.1],
+                                 direction_probs=[0.8, 0.2])
+    per_pass = schema.PassEstimate(index=0, since_start_s=1.0, span_s=1.0, speed_mm_min=600.0,
+                                   speed_probs=[0.9, 0.1], direction_probs=[0.8, 0.2], x_mm=x_mm)
+    return schema.Estimate(robot=GOLDEN["robot"], epoch=epoch, seq=seq, host_time_ns=0, fused=state,
+                           single=state, pass_=per_pass, x_reliable=True,
+                           speed_classes_mm_min=GOLDEN["speed_classes_mm_min"], model_id="m", latency_us=0)
+
+
+def _golden_event(kind, speed: float) -> schema.TrialEvent:
+    config = schema.TrialConfig(y_mm=250.0, speed_mm_min=speed, repetitions=1, x_limit_mm=180.0,
+                                source=schema.Testbed(seed=1))
+    return schema.TrialEvent(trial_id="t", kind=kind, device_time_us=0, host_time_ns=0, config=config)
+
+
+@pytest.mark.parametrize("case", GOLDEN["cases"], ids=[c["name"] for c in GOLDEN["cases"]])
+def test_the_monitor_follows_the_shared_pairing_cases(case):
+    assert GOLDEN["await_truth"] == monitor.AWAIT_TRUTH
+    robot = GOLDEN["robot"]
+    fleet = monitor.Fleet()
+    speed = 0.0
+
+    def put(key: str, msg) -> None:
+        fleet.take(f"wakeline/{robot}/{key}", msg, 0.0)
+
+    for step in case["steps"]:
+        kind = step[0]
+        if kind == "pass":
+            speed = float(step[1])
+            put("trial", _golden_event(schema.PassStart(index=0, direction=schema.Direction(step[2])), speed))
+        elif kind == "dwell":
+            put("trial", _golden_event(schema.PassEnd(index=0), speed))
+        elif kind == "range":
+            r = _range(step[2], step[3])
+            r.epoch = step[1]
+            put("all/range", r)
+        elif kind == "estimate":
+            put("estimate", _golden_estimate(step[1], step[2], step[3]))
+        elif kind == "estimates":
+            for seq in range(step[2], step[2] + step[3]):
+                put("estimate", _golden_estimate(step[1], seq, step[4]))
+        else:
+            raise AssertionError(f"unknown step {kind}")
+    r = fleet.robots[robot]
+    want = case["expect"]
+    assert r.score.n == want["scored"]
+    assert abs(r.score.se_x - want["se_x_mm2"]) < 1e-3, r.score
+    assert (r.score.speed_ok, r.score.dir_ok) == (want["speed_ok"], want["dir_ok"])
+    assert r.unpaired == want["unpaired"]
+    if "awaiting_span" in want:
+        e, a, b = want["awaiting_span"]
+        expected = [(e, q) for q in range(a, b + 1)]
+    else:
+        expected = [tuple(p) for p in want["awaiting"]]
+    assert sorted(r.awaiting) == expected
+    assert fleet.malformed == 0

@@ -199,7 +199,10 @@ class Fleet:
         r.estimates += 1
         r.estimate, r.estimate_at = e, now
         truth = r.truth.get((e.epoch, e.seq))
-        if truth is None:
+        if truth is None and r.truth and (e.epoch, e.seq) < next(reversed(r.truth)):
+            # Older than the newest laser sample: samples come in order, so its own was lost.
+            r.unpaired += 1
+        elif truth is None:
             r.awaiting[(e.epoch, e.seq)] = e
             while len(r.awaiting) > AWAIT_TRUTH:
                 r.awaiting.popitem(last=False)

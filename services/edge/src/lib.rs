@@ -5,9 +5,9 @@
 
 pub mod acquire;
 pub mod clock;
-pub mod control;
 pub mod debias;
 pub mod frame;
 pub mod link;
 pub mod publish;
 pub mod service;
+pub mod trial_gate;

@@ -3,19 +3,18 @@
 //! and hold a liveliness token; stop cleanly when asked.
 
 use std::io::ErrorKind;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
+use wakeline_common::Shutdown;
 use wakeline_schema::{RobotId, ServiceStatus, TrialEvent};
 use zenoh::qos::CongestionControl;
 
 use crate::acquire::{AcqConfig, AcqCounters, Acquisition};
-use crate::control::TrialGate;
 use crate::frame::FrameCounters;
 use crate::link::LinkSpec;
 use crate::publish::ZenohSink;
+use crate::trial_gate::TrialGate;
 
 #[derive(Debug, Clone)]
 pub struct EdgeConfig {
@@ -136,7 +135,7 @@ fn status(
 pub async fn run(
     cfg: EdgeConfig,
     session: &zenoh::Session,
-    shutdown: Arc<AtomicBool>,
+    shutdown: Shutdown,
 ) -> Result<EdgeReport> {
     cfg.link.validate()?;
     let sink = ZenohSink::new(session, &cfg.robot, cfg.congestion).await?;
@@ -187,19 +186,10 @@ pub async fn run(
     Ok(report)
 }
 
-fn sleep_unless(shutdown: &AtomicBool, d: Duration) {
-    let until = Instant::now() + d;
-    while Instant::now() < until && !shutdown.load(Ordering::Relaxed) {
-        std::thread::sleep(
-            Duration::from_millis(20).min(until.saturating_duration_since(Instant::now())),
-        );
-    }
-}
-
 fn acquisition_loop(
     cfg: EdgeConfig,
     mut sink: ZenohSink<'static>,
-    shutdown: Arc<AtomicBool>,
+    shutdown: Shutdown,
     trials: std::sync::mpsc::Receiver<Result<TrialEvent, String>>,
 ) -> Result<EdgeReport> {
     let mut acq = Acquisition::new(AcqConfig {
@@ -212,7 +202,7 @@ fn acquisition_loop(
     let mut first = true;
     let mut backoff = Duration::from_millis(100);
     let mut buf = vec![0u8; 4096];
-    'outer: while !shutdown.load(Ordering::Relaxed) {
+    'outer: while !shutdown.is_set() {
         let mut link = match cfg.link.open() {
             Ok(l) => l,
             Err(e) if e.is_permanent() || (first && !cfg.wait_for_port) => return Err(e.into()),
@@ -220,7 +210,7 @@ fn acquisition_loop(
                 tracing::warn!(error = %e, retry_in = ?backoff, "cannot open link");
                 let st = status(&cfg, started, "reconnecting", &acq, sink.publish_errors);
                 sink.status(&st);
-                sleep_unless(&shutdown, backoff);
+                shutdown.sleep(backoff);
                 backoff = (backoff * 2).min(cfg.max_backoff);
                 continue;
             }
@@ -236,7 +226,7 @@ fn acquisition_loop(
         let mut stalled = false;
         let mut state = "streaming";
         loop {
-            if shutdown.load(Ordering::Relaxed) {
+            if shutdown.is_set() {
                 break 'outer;
             }
             while let Ok(verdict) = trials.try_recv() {
@@ -302,7 +292,7 @@ fn acquisition_loop(
         drop(link);
         let st = status(&cfg, started, "reconnecting", &acq, sink.publish_errors);
         sink.status(&st);
-        sleep_unless(&shutdown, backoff);
+        shutdown.sleep(backoff);
     }
     let st = status(&cfg, started, "stopped", &acq, sink.publish_errors);
     sink.status(&st);

@@ -21,10 +21,10 @@
 //! robots on their own clocks would sample.
 
 use std::collections::HashMap;
-use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use wakeline_common::Shutdown;
 use wakeline_common::ZenohArgs;
 use wakeline_estimator::service::{self, EstimatorConfig};
 use wakeline_model::cpu;
@@ -148,7 +148,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, staggered: bool) -
         .expect("subscribe");
     let model = modelfile::shipped(&cpu()).expect("shipped model");
     let sl = model.cfg().sl as u64;
-    let flag = Arc::new(AtomicBool::new(false));
+    let flag = Shutdown::new();
     let task = {
         let (s, f) = (est_session.clone(), flag.clone());
         let mut cfg = EstimatorConfig::new(RobotId::new("bench").expect("id"));
@@ -195,7 +195,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, staggered: bool) -
         }
     }
     tokio::time::sleep(Duration::from_secs(2)).await;
-    flag.store(true, std::sync::atomic::Ordering::Relaxed);
+    flag.set();
     let report = task.await.ok().and_then(|r| r.ok());
     let wall_s = t_run.elapsed().as_secs_f64() + 0.5;
     let l = std::mem::take(&mut lat.lock().expect("lock").0);

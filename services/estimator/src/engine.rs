@@ -8,11 +8,9 @@ use std::time::Instant;
 use burn::tensor::Device;
 use wakeline_schema::{codec, keys, DecodeError, Estimate, PressureSample, RobotId};
 
-use wakeline_model::fusion::{single_state, Fuser, FusionConfig};
+use wakeline_estimate::{single_state, FusionConfig, Rebaser, Track};
 use wakeline_model::modelfile::{LoadedModel, ModelFileError};
 use wakeline_model::norm::window_into;
-use wakeline_model::pass::PassEstimator;
-use wakeline_model::rebase::Rebaser;
 
 /// One delivery from zenoh.
 #[derive(Debug, Clone)]
@@ -70,8 +68,8 @@ struct RobotState {
     /// The model's input stage over this robot's sensors (kept across gaps: it describes the
     /// sensors, not the stream).
     input: Rebaser,
-    fuser: Fuser,
-    pass: PassEstimator,
+    /// The chain after the network (fuser, per-pass stage): the one the trainer scores.
+    track: Track,
     /// This robot's phase among the samples (`--every`): it is estimated at the full windows
     /// whose sequence number plus `phase` is a multiple of `every`.
     phase: u64,
@@ -145,16 +143,22 @@ impl Engine {
     /// seconds is unchanged; the per-pass stage is timed by the board's clock already.
     pub fn with_every(mut self, every: usize) -> Self {
         self.every = every.max(1);
-        let looks = self.looks(self.model.cfg().sl);
+        let looks = Track::looks(self.model.cfg().sl, self.every);
         for st in self.robots.values_mut() {
-            st.fuser = Fuser::new(self.fusion.clone(), &self.model.header.labels, looks);
+            st.track
+                .set_looks(self.fusion.clone(), &self.model.header.labels, looks);
         }
         self
     }
 
-    /// The window length the fuser is told: windows between two independent looks.
-    fn looks(&self, sl: usize) -> usize {
-        (sl / self.every).max(1)
+    /// A robot's chain for this model, estimated at every `every`-th window.
+    fn new_track(fusion: &FusionConfig, every: usize, model: &LoadedModel) -> Track {
+        Track::new(
+            fusion.clone(),
+            model.meta.pass.clone(),
+            &model.header.labels,
+            Track::looks(model.cfg().sl, every),
+        )
     }
 
     /// The robots whose first valid sample (it decoded, with the model's channels) came since
@@ -181,10 +185,9 @@ impl Engine {
         if model.header.labels != self.model.header.labels
             || model.meta.pass != self.model.meta.pass
         {
-            let looks = self.looks(model.cfg().sl);
+            let track = Self::new_track(&self.fusion, self.every, &model);
             for st in self.robots.values_mut() {
-                st.fuser = Fuser::new(self.fusion.clone(), &model.header.labels, looks);
-                st.pass = PassEstimator::new(model.meta.pass.clone(), &model.header.labels);
+                st.track = track.clone();
             }
         }
         if model.meta.input != self.model.meta.input {
@@ -205,7 +208,6 @@ impl Engine {
     pub fn process(&mut self, batch: &[Delivery]) -> Vec<(RobotId, Estimate)> {
         let t_start = Instant::now();
         let (c, sl) = (self.model.cfg().channels, self.model.cfg().sl);
-        let looks = self.looks(sl);
         let every = self.every;
         let mut ready = Vec::new();
         self.inputs.clear();
@@ -234,10 +236,7 @@ impl Engine {
                 self.counters.wrong_channels += 1;
                 continue;
             }
-            let fusion = &self.fusion;
-            let labels = &self.model.header.labels;
-            let stage = &self.model.meta.input;
-            let pass_cfg = &self.model.meta.pass;
+            let (fusion, model) = (&self.fusion, &self.model);
             let new_robots = &mut self.new_robots;
             let st = self
                 .robots
@@ -248,9 +247,8 @@ impl Engine {
                         id: robot.clone(),
                         window: Vec::with_capacity(sl.max(HISTORY) * c + c),
                         last: None,
-                        input: stage.start(c),
-                        fuser: Fuser::new(fusion.clone(), labels, looks),
-                        pass: PassEstimator::new(pass_cfg.clone(), labels),
+                        input: model.meta.input.start(c),
+                        track: Self::new_track(fusion, every, model),
                         phase: phase_of(robot.as_str()),
                     }
                 });
@@ -263,8 +261,7 @@ impl Engine {
                     // Never mix discontinuous data: start the window afresh.
                     self.counters.gaps += 1;
                     st.window.clear();
-                    st.fuser.reset();
-                    st.pass.reset();
+                    st.track.reset();
                 }
                 _ => {}
             }
@@ -329,17 +326,9 @@ impl Engine {
                 self.counters.invalid_predictions += 1;
                 continue;
             }
-            let before = st.fuser.restarts;
-            let fused = st.fuser.update(r.device_s, p);
-            self.counters.turnarounds += st.fuser.restarts - before;
-            let x_mm = f64::from(p.x_norm * clip);
-            let counted = st.pass.passes;
-            let pass = st
-                .pass
-                .update(r.device_s, x_mm, r.wake, &p.speed_probs, &p.direction_probs)
-                .clone();
-            self.counters.passes += u64::from(st.pass.passes.wrapping_sub(counted));
-            let x_reliable = st.pass.x_reliable(x_mm, r.wake);
+            let step = st.track.update(r.device_s, p, r.wake);
+            self.counters.turnarounds += step.turnarounds;
+            self.counters.passes += u64::from(step.passes);
             self.counters.estimates += 1;
             out.push((
                 st.id.clone(),
@@ -348,10 +337,10 @@ impl Engine {
                     epoch: r.epoch,
                     seq: r.seq,
                     host_time_ns: wakeline_common::unix_ns(),
-                    fused,
+                    fused: step.fused,
                     single: single_state(p, clip),
-                    pass,
-                    x_reliable,
+                    pass: step.pass,
+                    x_reliable: step.x_reliable,
                     speed_classes_mm_min: self.model.header.labels.speed_classes_mm_min.clone(),
                     model_id: self.model.header.model_id.clone(),
                     latency_us: r.received.elapsed().as_micros().min(u128::from(u32::MAX)) as u32,

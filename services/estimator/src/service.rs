@@ -3,20 +3,21 @@
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
+use wakeline_common::Shutdown;
 use wakeline_schema::{encode, keys, AnyModelRecord, Estimate, RobotId, ServiceStatus};
 use wakeline_trust::TrustSet;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use crate::engine::{Delivery, Engine, EngineCounters};
-use wakeline_model::fusion::FusionConfig;
+use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::modelfile::{self, LoadedModel};
 
 #[derive(Debug, Clone)]
@@ -120,7 +121,7 @@ pub async fn run(
     model: LoadedModel,
     device: Device,
     session: &zenoh::Session,
-    shutdown: Arc<AtomicBool>,
+    shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     let (tx, rx) = sync_channel::<Delivery>(cfg.queue);
     let _sub = session
@@ -198,14 +199,14 @@ fn declare_loop(
     rx: Receiver<Vec<(RobotId, String)>>,
     declared: &Declared,
     busy_us: &AtomicU64,
-    shutdown: &AtomicBool,
+    shutdown: &Shutdown,
 ) {
     let mut pressure = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
     let mut estimate = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
     for robots in rx {
         let t0 = Instant::now();
         for (robot, key) in robots {
-            if shutdown.load(Ordering::Relaxed) {
+            if shutdown.is_set() {
                 return;
             }
             let _ = pressure.learn(session, &key);
@@ -289,12 +290,11 @@ fn admit(
     trust: Option<&TrustSet>,
     device: &Device,
 ) -> Result<LoadedModel, modelfile::ModelFileError> {
-    let rec = modelfile::from_any(rec)?;
-    if let Some(trust) = trust {
-        let signer = modelfile::check_signature(&rec, trust)?;
-        tracing::info!(model = %rec.header.model_id, signer, "model signed by a trusted key");
+    let admitted = modelfile::admit(rec, trust, device)?;
+    if let Some(signer) = &admitted.signer {
+        tracing::info!(model = %admitted.model.id(), signer, "model signed by a trusted key");
     }
-    modelfile::load(rec, device)
+    Ok(admitted.model)
 }
 
 fn worker(
@@ -304,7 +304,7 @@ fn worker(
     session: zenoh::Session,
     rx: Receiver<Delivery>,
     models: Receiver<Result<AnyModelRecord, String>>,
-    shutdown: Arc<AtomicBool>,
+    shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     let started = Instant::now();
     let status_pub = session
@@ -341,7 +341,7 @@ fn worker(
     let mut last_refusal: Option<String> = None;
     let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
-    while !shutdown.load(Ordering::Relaxed) {
+    while !shutdown.is_set() {
         while let Ok(rec) = models.try_recv() {
             let refusal = match rec {
                 Ok(rec) => {

@@ -260,9 +260,9 @@ impl Inner {
                 estimate_age_ms: age,
                 estimates: link.ctl.estimates,
                 gaps: link.ctl.gaps,
-                edge_alive: self
-                    .alive
-                    .contains(&format!("wakeline/{}/alive/edge", l.follower)),
+                edge_alive: RobotId::new(&l.follower)
+                    .and_then(|r| r.alive("edge"))
+                    .is_ok_and(|k| self.alive.contains(&k)),
                 estimator_alive,
                 stale,
                 command_mm_s: link.ctl.last_command() as f32,
@@ -338,7 +338,7 @@ pub async fn run(
     let i3 = inner.clone();
     let _alive = session
         .liveliness()
-        .declare_subscriber("wakeline/*/alive/*")
+        .declare_subscriber(keys::ALL_ALIVE)
         .history(true)
         .callback(move |s| {
             let key = s.key_expr().as_str().to_owned();
@@ -397,7 +397,7 @@ pub async fn run(
         .map_err(|e| anyhow::anyhow!("publishing the spec: {e}"))?;
     let _token = session
         .liveliness()
-        .declare_token(format!("wakeline/formation/{name}/alive"))
+        .declare_token(keys::formation_alive(&name)?)
         .await
         .map_err(|e| anyhow::anyhow!("declaring liveliness: {e}"))?;
     tracing::info!(

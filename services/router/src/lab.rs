@@ -16,7 +16,8 @@
 //! Identities: `robot-<R>` (robot R's edge), `estimator-<R>` (an estimator for robot R),
 //! `estimator` (one estimator for every robot), `trainer`, `storage`, `controller` (the trial
 //! controller), `formation` (the formation service: the only identity that commands robots),
-//! and `monitor`. Roles and what each may do are in [`role_rules`].
+//! and `monitor`. What each may do is what its roles do in the schema's topology
+//! ([`role_rules`]).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -26,7 +27,7 @@ use rcgen::{
     KeyUsagePurpose,
 };
 use serde_json::{json, Value};
-use wakeline_schema::RobotId;
+use wakeline_schema::{topology, RobotId};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LabError {
@@ -156,124 +157,69 @@ fn token_rule(id: &str, keys: &[String]) -> Value {
     rule(id, "allow", IN, &["liveliness_token"], keys)
 }
 
-fn ks(v: &[&str]) -> Vec<String> {
-    v.iter().map(|s| (*s).to_owned()).collect()
+/// The topology's roles an identity plays, and the robot (an estimator's node) its robot-scoped
+/// keys are bound to (none: every robot).
+fn plays(role: &Role) -> (&'static [topology::Role], Option<String>) {
+    use topology::Role as T;
+    match role {
+        // A robot's identity is its edge and its actuator.
+        Role::Robot(r) => (&[T::Edge, T::Actuator], Some(r.to_string())),
+        Role::Estimator(r) => (&[T::Estimator], r.as_ref().map(ToString::to_string)),
+        Role::Trainer => (&[T::Trainer], None),
+        Role::Storage => (&[T::Storage], None),
+        Role::Controller => (&[T::Controller], None),
+        Role::Formation => (&[T::Formation], None),
+        Role::Monitor => (&[T::Monitor], None),
+    }
 }
 
-/// The rules of one identity. Every message not allowed here is denied (the default).
+/// The rules of one identity, derived from what its roles do in the schema's topology
+/// (`wakeline_schema::topology`): every key it publishes, subscribes to, queries, answers or
+/// holds a token on, bound to its robot. Every message not allowed here is denied (the default).
 pub fn role_rules(who: &Identity) -> Vec<Value> {
+    use topology::Access;
     let id = who.user.as_str();
+    let (roles, robot) = plays(&who.role);
     let mut rules = Vec::new();
-    match &who.role {
-        Role::Robot(r) => {
-            // Robot R publishes only under wakeline/R/, never its estimate or its own commands;
-            // it hears trial control on its trial key and lateral commands on its command key.
-            rules.extend(write_rules(id, &[format!("wakeline/{r}/**")]));
-            rules.push(rule(
-                &format!("{id}-not-estimate"),
-                "deny",
-                IN,
-                &["put", "delete"],
-                &[
-                    format!("wakeline/{r}/estimate"),
-                    format!("wakeline/{r}/cmd/**"),
-                ],
-            ));
-            rules.push(token_rule(
-                &format!("{id}-alive"),
-                &[format!("wakeline/{r}/alive/**")],
-            ));
-            rules.extend(read_rules(
-                &format!("{id}-trial"),
-                &[
-                    format!("wakeline/{r}/trial"),
-                    format!("wakeline/{r}/cmd/lateral"),
-                ],
-            ));
+    for access in [
+        Access::Publish,
+        Access::Subscribe,
+        Access::Query,
+        Access::Answer,
+        Access::Token,
+    ] {
+        let mut keys: Vec<String> = Vec::new();
+        for &role in roles {
+            for k in topology::exprs(role, access, robot.as_deref()) {
+                if !keys.contains(&k) {
+                    keys.push(k);
+                }
+            }
         }
-        Role::Estimator(robot) => {
-            let r = robot.as_ref().map_or("*".to_owned(), ToString::to_string);
-            rules.extend(read_rules(
-                id,
-                &[
-                    format!("wakeline/{r}/all/**"),
-                    format!("wakeline/{r}/trial"),
-                    "wakeline/models/**".into(),
-                ],
-            ));
-            rules.extend(write_rules(
-                &format!("{id}-out"),
-                &[
-                    format!("wakeline/{r}/estimate"),
-                    format!("wakeline/{r}/status/estimator"),
-                ],
-            ));
-            rules.push(token_rule(
-                &format!("{id}-alive"),
-                &[format!("wakeline/{r}/alive/estimator")],
-            ));
+        if keys.is_empty() {
+            continue;
         }
-        Role::Trainer => {
-            rules.extend(write_rules(id, &ks(&["wakeline/models/**"])));
-            rules.extend(read_rules(&format!("{id}-read"), &ks(&["wakeline/**"])));
-            rules.push(rule(
-                &format!("{id}-query"),
-                "allow",
-                IN,
-                &["query"],
-                &ks(&["wakeline/storage/**"]),
-            ));
-        }
-        Role::Storage => {
-            rules.extend(read_rules(id, &ks(&["wakeline/**"])));
-            rules.push(rule(
+        match access {
+            Access::Publish => rules.extend(write_rules(&format!("{id}-pub"), &keys)),
+            Access::Subscribe => rules.extend(read_rules(&format!("{id}-sub"), &keys)),
+            Access::Query => {
+                rules.push(rule(&format!("{id}-query"), "allow", IN, &["query"], &keys));
+                rules.push(rule(
+                    &format!("{id}-replies"),
+                    "allow",
+                    OUT,
+                    &["reply"],
+                    &keys,
+                ));
+            }
+            Access::Answer => rules.push(rule(
                 &format!("{id}-answer"),
                 "allow",
                 BOTH,
                 &["declare_queryable", "query", "reply"],
-                &ks(&["wakeline/storage/**"]),
-            ));
-            rules.extend(write_rules(
-                &format!("{id}-status"),
-                &ks(&["wakeline/storage/*/status"]),
-            ));
-            rules.push(token_rule(
-                &format!("{id}-alive"),
-                &ks(&["wakeline/storage/*/alive"]),
-            ));
-        }
-        Role::Controller => {
-            rules.extend(write_rules(id, &ks(&["wakeline/*/trial"])));
-            rules.extend(read_rules(&format!("{id}-read"), &ks(&["wakeline/**"])));
-        }
-        Role::Formation => {
-            // Estimates and liveliness in; lateral commands and the formation's keys out.
-            rules.extend(read_rules(
-                id,
-                &ks(&[
-                    "wakeline/*/estimate",
-                    "wakeline/*/alive/**",
-                    "wakeline/formation/**",
-                ]),
-            ));
-            rules.extend(write_rules(
-                &format!("{id}-out"),
-                &ks(&["wakeline/*/cmd/lateral", "wakeline/formation/**"]),
-            ));
-            rules.push(token_rule(
-                &format!("{id}-alive"),
-                &ks(&["wakeline/formation/*/alive"]),
-            ));
-        }
-        Role::Monitor => {
-            rules.extend(read_rules(id, &ks(&["wakeline/**"])));
-            rules.push(rule(
-                &format!("{id}-query"),
-                "allow",
-                IN,
-                &["query"],
-                &ks(&["wakeline/storage/**"]),
-            ));
+                &keys,
+            )),
+            Access::Token => rules.push(token_rule(&format!("{id}-alive"), &keys)),
         }
     }
     rules
@@ -579,9 +525,17 @@ mod tests {
             .flat_map(|r| r["key_exprs"].as_array().cloned().unwrap_or_default())
             .filter_map(|k| k.as_str().map(str::to_owned))
             .collect();
-        assert_eq!(puts, ["wakeline/r1/**"]);
-        assert!(r1.iter().any(|r| r["permission"] == "deny"
-            && r["key_exprs"] == json!(["wakeline/r1/estimate", "wakeline/r1/cmd/**"])));
+        // Its edge's and actuator's keys, and nothing else of its own (no estimate, no command).
+        assert_eq!(
+            puts,
+            [
+                "wakeline/r1/all/pressure",
+                "wakeline/r1/all/range",
+                "wakeline/r1/trial",
+                "wakeline/r1/status/edge",
+                "wakeline/r1/status/actuator",
+            ]
+        );
         // Nobody but the trainer puts models.
         for who in &ids {
             let can = role_rules(who).iter().any(|r| {

@@ -6,11 +6,11 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+use wakeline_common::Shutdown;
 use wakeline_router::lab::{self, LabFiles, LabSpec};
 use wakeline_schema::{encode, ModelRecord, RobotId, ServiceStatus};
 use zenoh::qos::CongestionControl;
@@ -221,7 +221,8 @@ async fn the_lab_router_delivers_what_roles_allow_and_refuses_the_rest() {
     let robot1 = client(&files, "robot-r1").await;
     let (_trial_sub, r1_trials) = watch(&robot1, "wakeline/r1/trial").await;
     let est1 = client(&files, "estimator-r1").await;
-    let (_models_sub, est1_models) = watch(&est1, "wakeline/models/**").await;
+    // An estimator follows one model name (its ACL names the models' key, not what lies below).
+    let (_models_sub, est1_models) = watch(&est1, "wakeline/models/lab").await;
     let controller = client(&files, "controller").await;
     let trainer = client(&files, "trainer").await;
     let monitor_s = client(&files, "monitor").await;
@@ -378,7 +379,7 @@ async fn the_lab_router_delivers_what_roles_allow_and_refuses_the_rest() {
     let node_dir = temp("matrix-storage");
     let mut scfg = wakeline_storage::service::StorageConfig::new(node_dir.clone());
     scfg.node = "lab".into();
-    let stop = Arc::new(AtomicBool::new(false));
+    let stop = Shutdown::new();
     let storage_task = {
         let (s, f) = (storage.clone(), stop.clone());
         tokio::spawn(async move { wakeline_storage::service::run(scfg, &s, f).await })
@@ -415,7 +416,7 @@ async fn the_lab_router_delivers_what_roles_allow_and_refuses_the_rest() {
         let n = replies((*s).clone()).await;
         assert_eq!(n > 0, *allowed, "{who} asking storage's index: {n} replies");
     }
-    stop.store(true, Ordering::SeqCst);
+    stop.set();
     storage_task.await.expect("joins").expect("storage ran");
     let _ = std::fs::remove_dir_all(&node_dir);
     eprintln!(
@@ -512,7 +513,7 @@ async fn a_signed_model_reaches_an_estimator_under_its_own_role() {
     cfg.follow = Some(name.clone());
     cfg.trust = Some(TrustSet::of(&[&trainer_key]));
     cfg.status_interval = Duration::from_millis(100);
-    let flag = Arc::new(AtomicBool::new(false));
+    let flag = Shutdown::new();
     let task = {
         let (s, f) = (est.clone(), flag.clone());
         tokio::spawn(async move { wakeline_estimator::service::run(cfg, model, dev, &s, f).await })
@@ -618,7 +619,7 @@ async fn a_signed_model_reaches_an_estimator_under_its_own_role() {
         Some(unsigned + 2),
         "wrong key and tampered refused"
     );
-    flag.store(true, Ordering::SeqCst);
+    flag.set();
     let report = task.await.expect("joins").expect("estimator ran");
     assert_eq!(
         report.counters.estimates, expected,

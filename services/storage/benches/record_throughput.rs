@@ -3,10 +3,10 @@
 //!
 //!     cargo bench -p wakeline-storage --bench record_throughput
 
-use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use wakeline_common::Shutdown;
 use wakeline_common::ZenohArgs;
 use wakeline_edge::acquire::{AcqConfig, Acquisition, VecSink};
 use wakeline_schema::{
@@ -61,7 +61,7 @@ async fn throughput(robots: usize, total: u64, port: u16) -> anyhow::Result<()> 
     let store_s = ZenohArgs::loopback(vec![ep.clone()], vec![]).open().await?;
     let pub_s = ZenohArgs::loopback(vec![], vec![ep]).open().await?;
     wakeline_common::wait_for_peers(&pub_s, 1, Duration::from_secs(5)).await?;
-    let stop = Arc::new(AtomicBool::new(false));
+    let stop = Shutdown::new();
     let cfg = StorageConfig::new(dir.clone());
     let st = {
         let (s, stop) = (store_s.clone(), stop.clone());
@@ -121,7 +121,7 @@ async fn throughput(robots: usize, total: u64, port: u16) -> anyhow::Result<()> 
     let publish_s = t0.elapsed().as_secs_f64();
     // Wait until everything is on disk: stop the service, which drains its queue and finishes files.
     tokio::time::sleep(Duration::from_millis(200)).await;
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    stop.set();
     let rep = st.await??;
     let all_s = t0.elapsed().as_secs_f64();
     let bytes: u64 = wakeline_storage::index::scan(&dir)

@@ -4,12 +4,12 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{sync_channel, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use wakeline_common::Shutdown;
 use wakeline_schema::{keys, ServiceStatus};
 
 use crate::index::{self, FileStatus, TrialEntry};
@@ -50,16 +50,10 @@ impl StorageConfig {
     }
 }
 
-/// The sensor, trial, estimate and status space of every robot.
+/// The sensor, trial, estimate and status space of every robot: storage's subscriptions in the
+/// schema's topology.
 pub fn default_keys() -> Vec<String> {
-    [
-        "wakeline/*/all/**",
-        "wakeline/*/trial",
-        "wakeline/*/estimate",
-        "wakeline/*/status/**",
-    ]
-    .map(String::from)
-    .to_vec()
+    wakeline_schema::topology::storage_default_keys()
 }
 
 /// The index as served: finished files and files being written.
@@ -127,7 +121,7 @@ fn status(
 pub async fn run(
     cfg: StorageConfig,
     session: &zenoh::Session,
-    shutdown: Arc<AtomicBool>,
+    shutdown: Shutdown,
 ) -> Result<StorageReport> {
     cfg.check()?;
     // Anything a crash left unfinished is recovered before new data arrives.
@@ -187,7 +181,7 @@ pub async fn run(
         .map_err(|e| anyhow::anyhow!("declaring queryable: {e}"))?;
     let token = session
         .liveliness()
-        .declare_token(format!("wakeline/storage/{}/alive", cfg.node))
+        .declare_token(keys::storage_alive(&cfg.node)?)
         .await
         .map_err(|e| anyhow::anyhow!("liveliness: {e}"))?;
 
@@ -236,7 +230,7 @@ pub async fn run(
                     i.open = rec.open_entries();
                 }
             }
-            if shutdown.load(Ordering::Relaxed) {
+            if shutdown.is_set() {
                 // Take what is already queued, then finish every file.
                 while let Ok(r) = rx.try_recv() {
                     rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns);

@@ -13,7 +13,8 @@ pub mod params;
 pub mod plot;
 pub mod pty;
 pub mod realdata;
-pub mod rng;
+/// The house's generator (the `wakeline-rng` crate), under the name the simulator uses.
+pub use wakeline_rng as rng;
 pub mod sim;
 pub mod stats;
 

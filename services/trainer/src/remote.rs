@@ -5,7 +5,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use crate::trial::Trial;
+use crate::data::trial::Trial;
 use anyhow::{bail, Context, Result};
 use wakeline_schema::{
     decode_with_encoding, encode, keys, ModelRecord, PressureSample, RangeSample, RobotId,

@@ -1,7 +1,7 @@
 //! The optimisers on standard benchmark functions: 30 dimensions, 30 agents, 500 iterations, the
 //! mean over 5 seeded runs. WOA must reach what Mirjalili & Lewis's reference code reaches.
 
-use wakeline_trainer::optim::{bench, minimize, Method, OptConfig};
+use wakeline_trainer::fit::optim::{bench, minimize, Method, OptConfig};
 
 fn mean_best(method: Method, f: fn(&[f64]) -> f64, bound: f64) -> f64 {
     let rs = bench::runs(method, f, bound, 5);

@@ -4,7 +4,7 @@
 use wakeline_schema::{encode, encoding_string, PressureSample, RangeSample, RobotId, TrialEvent};
 use wakeline_storage::record::Recorder;
 use wakeline_testbed::TestbedParams;
-use wakeline_trainer::dataset::{paper_labels, Series};
+use wakeline_trainer::data::dataset::{paper_labels, Series};
 use wakeline_trainer::Trial;
 
 #[test]

@@ -1,14 +1,14 @@
 //! The shipped model on freshly simulated trials (seeds it was not trained on), single-window,
 //! fused and per pass, against floors it reaches with a margin.
 
+use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::cpu;
-use wakeline_model::fusion::FusionConfig;
 use wakeline_model::modelfile;
 use wakeline_testbed::TestbedParams;
-use wakeline_trainer::dataset::{Dataset, SplitKind};
-use wakeline_trainer::eval::evaluate_fused;
-use wakeline_trainer::experiment::Grid;
-use wakeline_trainer::passes;
+use wakeline_trainer::data::dataset::{Dataset, SplitKind};
+use wakeline_trainer::score::experiment::Grid;
+use wakeline_trainer::score::passes;
+use wakeline_trainer::score::windows::evaluate_fused;
 
 // Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each

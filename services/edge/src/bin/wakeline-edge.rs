@@ -196,7 +196,7 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
 async fn run(cli: Cli) -> Result<()> {
     let cfg = config(&cli)?;
     let session = cli.zenoh.open_connected().await?;
-    let shutdown = wakeline_common::shutdown_flag();
+    let shutdown = wakeline_common::Shutdown::on_signal();
     let report = service::run(cfg, &session, shutdown).await?;
     tracing::info!(
         frames = report.frames.frames,

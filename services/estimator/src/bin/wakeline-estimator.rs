@@ -9,7 +9,7 @@ use wakeline_common::ZenohArgs;
 use wakeline_estimator::service::{self, EstimatorConfig};
 use wakeline_model::cpu;
 use wakeline_model::modelfile::{self, LoadedModel};
-use wakeline_schema::RobotId;
+use wakeline_schema::{AnyModelRecord, RobotId};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -135,7 +135,7 @@ fn main() {
                     wakeline_schema::keys::model(name).context("--follow")?;
                 }
                 let session = zenoh.open().await?;
-                let shutdown = wakeline_common::shutdown_flag();
+                let shutdown = wakeline_common::Shutdown::on_signal();
                 let report = service::run(cfg, model, device, &session, shutdown).await?;
                 tracing::info!(?report, "estimator stopped");
                 wakeline_common::close(session).await
@@ -160,11 +160,13 @@ fn load_model(
     device: &burn::tensor::Device,
 ) -> Result<LoadedModel> {
     let rec = modelfile::record_at(path).with_context(|| which(path))?;
-    if let (Some(trust), Some(_)) = (trust, path) {
-        let signer = modelfile::check_signature(&rec, trust).with_context(|| which(path))?;
+    let trust = trust.filter(|_| path.is_some());
+    let admitted =
+        modelfile::admit(AnyModelRecord::V2(rec), trust, device).with_context(|| which(path))?;
+    if let Some(signer) = &admitted.signer {
         tracing::info!(signer, "start-up model signed by a trusted key");
     }
-    let m = modelfile::load(rec, device).with_context(|| which(path))?;
+    let m = admitted.model;
     tracing::info!(model = %m.id(), sl = m.cfg().sl, data = %m.meta.data, "model loaded");
     Ok(m)
 }

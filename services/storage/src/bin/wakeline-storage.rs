@@ -140,7 +140,7 @@ async fn run(cli: Cli) -> Result<()> {
             // Local arguments first: a bad node name or directory is named before the network.
             cfg.check()?;
             let session = zenoh.open().await?;
-            let shutdown = wakeline_common::shutdown_flag();
+            let shutdown = wakeline_common::Shutdown::on_signal();
             let report = service::run(cfg, &session, shutdown).await?;
             println!("{}", serde_json::to_string(&report.counters)?);
             wakeline_common::close(session).await

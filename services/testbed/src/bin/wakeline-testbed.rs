@@ -523,7 +523,7 @@ fn column(a: ColumnArgs) -> Result<()> {
     let session = zenoh::open(a.zenoh.config()?)
         .wait()
         .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop = wakeline_common::Shutdown::new();
     let s2 = stop.clone();
     std::thread::spawn(move || {
         if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
@@ -531,12 +531,10 @@ fn column(a: ColumnArgs) -> Result<()> {
             .build()
         {
             rt.block_on(wakeline_common::shutdown_signal());
-            s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            s2.set();
         }
     });
-    let report = serve_column(&cfg, &session, &|| {
-        stop.load(std::sync::atomic::Ordering::Relaxed)
-    })?;
+    let report = serve_column(&cfg, &session, &|| stop.is_set())?;
     let _ = session.close().wait();
     if let Some(p) = &a.truth {
         std::fs::write(p, report.truth_csv(&robots))

@@ -1,0 +1,18 @@
+//! What the network says of one window, decoded: the input of the chain after it.
+
+/// One window's decoded prediction.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prediction {
+    pub x_norm: f32,
+    pub speed_probs: Vec<f32>,
+    pub direction_probs: Vec<f32>,
+}
+
+impl Prediction {
+    /// Whether every output is a finite number.
+    pub fn is_finite(&self) -> bool {
+        self.x_norm.is_finite()
+            && self.speed_probs.iter().all(|p| p.is_finite())
+            && self.direction_probs.iter().all(|p| p.is_finite())
+    }
+}

@@ -1,0 +1,182 @@
+//! The forward pass for inference alone: the same network as [`FusedNet::forward`] with the
+//! running statistics, without the record a backward pass needs. BatchNorm is folded into its
+//! convolution (`W' = W·γ/σ`, `b' = (b − μ)·γ/σ + β`), ReLU into the max-pool (`max(relu a,
+//! relu b) = relu max(a, b)`), and the LSTM keeps only its current state instead of every
+//! step's gates, cells and states. `tests::inference_matches_burn` holds it to burn's forward.
+
+#![allow(unsafe_code)]
+
+use super::mm::{mm, Mm, M};
+use super::{channel_last, im2col, pooled_at, simd, FusedNet};
+
+/// `slot`'s vector holding `n` values for the caller to overwrite every one of: kept as it is
+/// when it already holds `n` (zeroing a buffer the next product overwrites cost 5 % of a pass).
+fn sized(slot: &mut Vec<f32>, n: usize) -> Vec<f32> {
+    let mut v = std::mem::take(slot);
+    if v.len() != n {
+        v.clear();
+        v.resize(n, 0.0);
+    }
+    v
+}
+
+/// The buffers of one inference pass, kept between calls for their capacity.
+#[derive(Debug, Default)]
+pub(super) struct InferBufs {
+    input: Vec<f32>,
+    /// Per block: the im2col of its input (its padding taps stay zero between calls of one
+    /// batch size), its folded weights and bias.
+    cols: Vec<Vec<f32>>,
+    ws: Vec<Vec<f32>>,
+    biases: Vec<Vec<f32>>,
+    y: Vec<f32>,
+    /// Each block's pooled output (the last one time-major, the LSTM's input).
+    pooled: Vec<Vec<f32>>,
+    gates: Vec<f32>,
+    tc: Vec<f32>,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    z: Vec<f32>,
+    a: Vec<f32>,
+}
+
+/// The three heads' raw outputs of `b` windows: x̂ (after tanh), speed and direction logits.
+pub(super) struct Heads {
+    pub x: Vec<f32>,
+    pub speed: Vec<f32>,
+    pub dir: Vec<f32>,
+}
+
+impl FusedNet {
+    /// Compiled twice, like `simd::lstm_step`: for the baseline target and, picked at run time,
+    /// for AVX2 + FMA, where the element-wise loops (layout changes, the folded bias, ReLU and
+    /// pool) vectorise 8 lanes wide. No arithmetic differs between the two.
+    pub(super) fn infer(
+        &self,
+        input: &[f32],
+        b: usize,
+        bufs: &mut InferBufs,
+        threads: usize,
+    ) -> Heads {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above: the only requirement
+            // of a `target_feature` function.
+            return unsafe { self.infer_avx2(input, b, bufs, threads) };
+        }
+        self.infer_body(input, b, bufs, threads)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn infer_avx2(&self, input: &[f32], b: usize, bufs: &mut InferBufs, threads: usize) -> Heads {
+        self.infer_body(input, b, bufs, threads)
+    }
+
+    #[inline(always)]
+    fn infer_body(&self, input: &[f32], b: usize, bufs: &mut InferBufs, threads: usize) -> Heads {
+        let cfg = &self.cfg;
+        let (c0, l0, k) = (cfg.channels, cfg.sl, cfg.kernel);
+        assert_eq!(input.len(), b * c0 * l0, "input size");
+        let nb = cfg.conv.len();
+        let mut first = sized(&mut bufs.input, b * l0 * c0);
+        channel_last(input, c0, l0, &mut first);
+        let mut pooled = std::mem::take(&mut bufs.pooled);
+        pooled.resize_with(nb, Vec::new);
+        bufs.cols.resize_with(nb, Vec::new);
+        bufs.ws.resize_with(nb, Vec::new);
+        bufs.biases.resize_with(nb, Vec::new);
+        let (mut c_in, mut l) = (c0, l0);
+        for (j, &c_out) in cfg.conv.iter().enumerate() {
+            let n = b * l;
+            let ck = c_in * k;
+            let a: &[f32] = if j == 0 { &first } else { &pooled[j - 1] };
+            // Zeros where it is new, else as the last call of this size left it: the padding taps
+            // (never written, the same for the same size) are still zero.
+            let mut col = sized(&mut bufs.cols[j], n * ck);
+            im2col(a, b, l, c_in, k, &mut col);
+            // BatchNorm folded into the convolution.
+            let (mean, var) = &self.running[j];
+            let (gamma, beta) = (self.p(self.lay.bn_g[j]), self.p(self.lay.bn_b[j]));
+            let (w, cb) = (self.p(self.lay.conv_w[j]), self.p(self.lay.conv_b[j]));
+            let mut wf = sized(&mut bufs.ws[j], c_out * ck);
+            let mut bf = sized(&mut bufs.biases[j], c_out);
+            for c in 0..c_out {
+                let s = gamma[c] / (var[c] + self.bn_eps).sqrt();
+                for (o, v) in wf[c * ck..(c + 1) * ck].iter_mut().zip(&w[c * ck..]) {
+                    *o = v * s;
+                }
+                bf[c] = (cb[c] - mean[c]) * s + beta[c];
+            }
+            let mut y = sized(&mut bufs.y, n * c_out);
+            mm(
+                Mm::new(&mut y, n, c_out),
+                M::new(&col, n, ck),
+                M::new(&wf, c_out, ck).t(),
+                false,
+                threads,
+            );
+            bufs.cols[j] = col;
+            bufs.ws[j] = wf;
+            // Bias, ReLU and max-pool by pairs in one pass; the last block writes the LSTM's
+            // time-major layout.
+            let lh = l / 2;
+            let last = j + 1 == nb;
+            let mut out = sized(&mut pooled[j], b * lh * c_out);
+            for bi in 0..b {
+                for t2 in 0..lh {
+                    let r0 = &y[(bi * l + 2 * t2) * c_out..(bi * l + 2 * t2 + 1) * c_out];
+                    let r1 = &y[(bi * l + 2 * t2 + 1) * c_out..(bi * l + 2 * t2 + 2) * c_out];
+                    let o = pooled_at(last, b, lh, bi, t2) * c_out;
+                    for (((d, y0), y1), bb) in out[o..o + c_out].iter_mut().zip(r0).zip(r1).zip(&bf)
+                    {
+                        *d = ((y0 + bb).max(y1 + bb)).max(0.0);
+                    }
+                }
+            }
+            bufs.y = y;
+            bufs.biases[j] = bf;
+            pooled[j] = out;
+            c_in = c_out;
+            l = lh;
+        }
+        bufs.input = first;
+        // The BiLSTM, one direction after the other (a large batch is already split in two
+        // halves, one per core, by `predict`): final states [b, 2h], forward then backward.
+        let (t_steps, d, h) = (l, c_in, cfg.hidden);
+        let g4 = 4 * h;
+        let seq = &pooled[nb - 1];
+        let rows = t_steps * b;
+        let mut z = sized(&mut bufs.z, b * 2 * h);
+        let mut gates = sized(&mut bufs.gates, rows * g4);
+        let mut tc = sized(&mut bufs.tc, b * h);
+        let mut hcur = sized(&mut bufs.h, b * h);
+        let mut ccur = sized(&mut bufs.c, b * h);
+        for dir in 0..2 {
+            self.lstm_project(seq, rows, d, dir, &mut gates, threads);
+            hcur.fill(0.0);
+            ccur.fill(0.0);
+            for s in 0..t_steps {
+                let t = if dir == 0 { s } else { t_steps - 1 - s };
+                let g = &mut gates[t * b * g4..(t + 1) * b * g4];
+                self.lstm_recur(dir, &hcur, b, g, threads);
+                simd::lstm_step(g, h, &mut ccur, &mut tc, &mut hcur);
+            }
+            for bi in 0..b {
+                z[bi * 2 * h + dir * h..bi * 2 * h + (dir + 1) * h]
+                    .copy_from_slice(&hcur[bi * h..(bi + 1) * h]);
+            }
+        }
+        bufs.gates = gates;
+        bufs.tc = tc;
+        bufs.h = hcur;
+        bufs.c = ccur;
+        // Dropout is the identity here; the trunk, then the heads.
+        let mut ua = sized(&mut bufs.a, b * cfg.trunk);
+        let heads = self.trunk_and_heads(&z, b, &mut ua, threads);
+        bufs.z = z;
+        bufs.a = ua;
+        bufs.pooled = pooled;
+        heads
+    }
+}

@@ -1,0 +1,183 @@
+//! `table1`: the paper's Table I on simulated data, both cases, both splits, several seeds;
+//! resumable (finished runs are reused).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use wakeline_estimate::FusionConfig;
+use wakeline_model::metrics::mean_std;
+use wakeline_model::model::ModelConfig;
+use wakeline_model::modelfile;
+use wakeline_trainer::fit::train::human_s;
+use wakeline_trainer::score::experiment::FRESH_SEED;
+use wakeline_trainer::score::experiment::{
+    paper_case, score_fresh, train_and_score, Grid, RunResult,
+};
+use wakeline_trainer::{Dataset, SplitKind};
+
+use super::args::TrainArgs;
+use super::common::print_run;
+
+/// The paper's Table I on simulated data: both cases, both splits, several seeds.
+#[derive(Args, Debug)]
+pub struct Table1 {
+    #[command(flatten)]
+    train: TrainArgs,
+    /// Training seeds (the dataset is simulated once per case with --data-seed).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    #[arg(long, value_delimiter = ',', default_value = "250,300")]
+    cases: Vec<f64>,
+    #[arg(long, default_value_t = 10)]
+    repetitions: u32,
+    #[arg(long, default_value_t = 7)]
+    data_seed: u64,
+    /// Seed of the fresh trials every model is also scored on (2 round trips per speed).
+    #[arg(long, default_value_t = FRESH_SEED)]
+    fresh_seed: u64,
+    /// Directory for per-run results (finished runs are reused: resumable).
+    #[arg(long, default_value = "results/table1")]
+    out: PathBuf,
+}
+
+impl Table1 {
+    pub fn run(self) -> Result<()> {
+        table1(
+            &self.train,
+            &self.seeds,
+            &self.cases,
+            self.repetitions,
+            self.data_seed,
+            self.fresh_seed,
+            &self.out,
+        )
+    }
+}
+
+fn table1(
+    train: &TrainArgs,
+    seeds: &[u64],
+    cases: &[f64],
+    repetitions: u32,
+    data_seed: u64,
+    fresh_seed: u64,
+    out: &Path,
+) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut rows = Vec::new();
+    for &y in cases {
+        let mut ds: Option<Dataset> = None;
+        let mut fresh: Option<Dataset> = None;
+        for split in [SplitKind::RoundTrip, SplitKind::Random] {
+            let mut results = Vec::new();
+            for &seed in seeds {
+                let path = out.join(format!("y{y}-{split:?}-seed{seed}.json").to_lowercase());
+                if let Ok(text) = std::fs::read_to_string(&path) {
+                    if let Ok(r) = serde_json::from_str::<RunResult>(&text) {
+                        tracing::info!(file = %path.display(), "reusing a finished run");
+                        results.push(r);
+                        continue;
+                    }
+                }
+                if ds.is_none() {
+                    ds = Some(paper_case(y, data_seed, repetitions, 64)?);
+                    fresh = Some(paper_case(y, fresh_seed, 2, 64)?);
+                }
+                let (Some(d), Some(fd)) = (ds.as_ref(), fresh.as_ref()) else {
+                    unreachable!()
+                };
+                let mut tc = train.config()?;
+                tc.seed = seed;
+                tc.split = split;
+                let cfg = ModelConfig::reference(d.channels, 64, 5, 2);
+                let label = format!("y={y}");
+                tracing::info!(case = y, ?split, seed, "training");
+                let (trained, mut r) = train_and_score(
+                    &label,
+                    d,
+                    &cfg,
+                    &tc,
+                    &FusionConfig::default(),
+                    None,
+                    &mut |l| tracing::info!("{}", l.line()),
+                )?;
+                r.fresh = Some(score_fresh(&trained, fd, &FusionConfig::default()));
+                let mut grid = Grid::paper(y, data_seed);
+                grid.repetitions = repetitions;
+                let rec = trained.record("table1", &d.spec, &grid.describe())?;
+                modelfile::write(&path.with_extension("wlm"), &rec)?;
+                print_run(&r);
+                std::fs::write(&path, serde_json::to_string_pretty(&r)?)?;
+                results.push(r);
+            }
+            rows.push((y, split, results));
+        }
+    }
+    let mut table = String::from(
+        "| case | split | estimate | RMSE x̂ | ACC₁ (speed) | ACC₂ (direction) | g |\n|---|---|---|---|---|---|---|\n",
+    );
+    for (y, split, rs) in &rows {
+        for (name, pick) in [
+            ("single window", 0),
+            ("fused", 1),
+            ("single, fresh trials", 2),
+            ("fused, fresh trials", 3),
+        ] {
+            let m = |f: &dyn Fn(&RunResult) -> f64| {
+                let v: Vec<f64> = rs.iter().map(f).collect();
+                let (m, s) = mean_std(&v);
+                if v.len() > 1 {
+                    format!("{m:.4} ± {s:.4}")
+                } else {
+                    format!("{m:.4}")
+                }
+            };
+            let get = move |r: &RunResult| match (pick, &r.fresh) {
+                (0, _) => r.test.single.clone(),
+                (1, _) => r.test.fused.clone(),
+                (2, Some(f)) => f.single.clone(),
+                (3, Some(f)) => f.fused.clone(),
+                _ => wakeline_model::metrics::Metrics::compute(&[], 5, 2),
+            };
+            table.push_str(&format!(
+                "| y = {y} mm | {} | {name} | {} | {} | {} | {} |\n",
+                match split {
+                    SplitKind::RoundTrip => "by round trip",
+                    SplitKind::Trial => "by trial",
+                    SplitKind::Random => "random 9:1 (paper)",
+                },
+                m(&|r| get(r).rmse),
+                m(&|r| get(r).acc_speed),
+                m(&|r| get(r).acc_dir),
+                m(&|r| get(r).fitness),
+            ));
+        }
+    }
+    let total: f64 = rows
+        .iter()
+        .flat_map(|r| r.2.iter())
+        .map(|r| r.train_s)
+        .sum();
+    let epochs: Vec<String> = rows
+        .iter()
+        .flat_map(|r| r.2.iter())
+        .map(|r| r.epochs.to_string())
+        .collect();
+    table.push_str(&format!(
+        "\n{} trainings, {} of training in all; epochs run: {}; seeds {:?}; λ = {:?}; budget: lr {}, up to {} epochs (patience {}), a training window every {} samples\n",
+        rows.iter().map(|r| r.2.len()).sum::<usize>(),
+        human_s(total),
+        epochs.join(" "),
+        seeds,
+        train.lambda,
+        train.lr,
+        train.epochs,
+        train.patience,
+        train.stride
+    ));
+    let path = out.with_extension("md");
+    std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
+    println!("\n{table}\ntable: {}", path.display());
+    Ok(())
+}

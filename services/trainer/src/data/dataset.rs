@@ -1,0 +1,681 @@
+//! Labelled windows from trials (docs/design.md, "Estimation"): sliding windows of `sl` debiased
+//! pressure samples; labels at the window's last sample: x from the laser, normalised by x_clip
+//! to [−1, 1], the speed class from the trial configuration, the direction of the current pass;
+//! labels only on constant-velocity segments and inside the effective range |x| ≤ x_clip (the
+//! guide travels ±175 mm, but beyond ±120 mm the wake misses the cylinder: a window there shows
+//! no sign of x, so a label clipped to ±1 would be a coin flip). Splits: the honest one by round trip
+//! (train / validation / test) and the paper's random split of windows (leaky, for comparison).
+
+use std::collections::BTreeSet;
+
+pub use wakeline_estimate::input::InputStage;
+pub use wakeline_model::labels::{paper_labels, Label};
+pub use wakeline_model::norm::{window_into, Norm};
+pub use wakeline_model::recipe::SplitKind;
+use wakeline_rng::Rng;
+use wakeline_schema::{Direction, LabelSpec, TrialEventKind};
+
+use crate::data::trial::Trial;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{origin}: trial speed {speed} mm/min is none of the label classes {classes:?}")]
+    UnknownSpeed {
+        origin: String,
+        speed: f32,
+        classes: Vec<f32>,
+    },
+    #[error("{origin}: {found} pressure channels, the dataset has {expected}")]
+    Channels {
+        origin: String,
+        found: usize,
+        expected: usize,
+    },
+    #[error("{0}: no labelled samples (no pass events, or never at constant speed)")]
+    NoLabels(String),
+    #[error("split by round trip needs at least 3 round trips per trial; {origin} has {found}")]
+    TooFewRoundTrips { origin: String, found: usize },
+    #[error("split by trial needs at least 3 trials per configuration; y = {y} mm, {speed} mm/min has {found}")]
+    TooFewTrials { y: f32, speed: f32, found: usize },
+    #[error("the dataset has no trials")]
+    Empty,
+}
+
+/// How far the laser-fitted speed may be from the configured one for a sample to count as
+/// constant velocity (relative).
+pub const CRUISE_TOLERANCE: f64 = 0.10;
+/// Half-width of the centred line fit to the laser that measures the carriage speed, samples.
+pub const CRUISE_FIT_HALF: usize = 50;
+
+/// One trial as arrays, ready for windowing.
+#[derive(Debug, Clone)]
+pub struct Series {
+    pub origin: String,
+    pub channels: usize,
+    /// Debiased pressure, `n × channels`, Pa.
+    pub p: Vec<f32>,
+    /// Laser x, mm (NaN where no range sample arrived).
+    pub x_mm: Vec<f32>,
+    pub seq: Vec<u64>,
+    /// The edge's epoch at each sample (a board reset or reconnect starts a new one).
+    pub epoch: Vec<u32>,
+    pub host_ns: Vec<u64>,
+    /// The board's clock at each sample, s: the time base of the fuser and the per-pass stage,
+    /// live (the estimator) and offline alike.
+    pub device_s: Vec<f64>,
+    /// Index of the first sample of the contiguous run (same epoch, consecutive sequence numbers,
+    /// baseline ready) that sample i belongs to.
+    pub run_start: Vec<u32>,
+    pub labels: Vec<Option<Label>>,
+    /// Whether the input stage saw a wake on the cylinder at sample i (its last block).
+    pub wake: Vec<bool>,
+    pub speed_mm_min: f32,
+    pub y_mm: f32,
+}
+
+impl Series {
+    pub fn len(&self) -> usize {
+        self.seq.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.seq.is_empty()
+    }
+
+    /// Whether a window of `sl` samples ending at `end` is contiguous.
+    /// Whether samples `a` < `b` are one stream, with no sequence gap and no new epoch between
+    /// them: where the live estimator keeps its fuser and per-pass stage (a faulty or
+    /// not-debiased sample restarts only its window).
+    pub fn continuous(&self, a: usize, b: usize) -> bool {
+        a <= b
+            && self.epoch[a] == self.epoch[b]
+            && self.seq[b].checked_sub(self.seq[a]) == Some((b - a) as u64)
+    }
+
+    pub fn window_ok(&self, end: usize, sl: usize) -> bool {
+        end + 1 >= self.run_start[end] as usize + sl
+    }
+
+    /// A trial through the recommended input stage.
+    pub fn from_trial(t: &Trial, spec: &LabelSpec) -> Result<Self, DatasetError> {
+        Self::from_trial_with(t, spec, &InputStage::recommended())
+    }
+
+    /// A trial through `input`: the pressures are the model's inputs, prepared sample by sample
+    /// exactly as the live estimator prepares them (only samples it would window are fed).
+    pub fn from_trial_with(
+        t: &Trial,
+        spec: &LabelSpec,
+        input: &InputStage,
+    ) -> Result<Self, DatasetError> {
+        let origin = t.origin.clone();
+        let speed = t.config.speed_mm_min;
+        let speed_class = spec
+            .speed_classes_mm_min
+            .iter()
+            .position(|&c| (c - speed).abs() <= 0.02 * c.abs().max(1.0))
+            .ok_or_else(|| DatasetError::UnknownSpeed {
+                origin: origin.clone(),
+                speed,
+                classes: spec.speed_classes_mm_min.clone(),
+            })?;
+        let channels = t.channels();
+        let n = t.pressure.len();
+        let mut s = Series {
+            origin,
+            channels,
+            p: Vec::with_capacity(n * channels),
+            x_mm: Vec::with_capacity(n),
+            seq: Vec::with_capacity(n),
+            epoch: Vec::with_capacity(n),
+            host_ns: Vec::with_capacity(n),
+            device_s: Vec::with_capacity(n),
+            run_start: Vec::with_capacity(n),
+            labels: vec![None; n],
+            wake: Vec::with_capacity(n),
+            speed_mm_min: speed,
+            y_mm: t.config.y_mm,
+        };
+        let mut r = 0usize;
+        let mut prev: Option<(u64, u32)> = None;
+        for ps in &t.pressure {
+            if ps.sensors.len() != channels {
+                return Err(DatasetError::Channels {
+                    origin: s.origin.clone(),
+                    found: ps.sensors.len(),
+                    expected: channels,
+                });
+            }
+            if prev.is_some_and(|(q, _)| q == ps.seq) {
+                continue; // duplicate (a replayed or twice-recorded sample)
+            }
+            while r < t.range.len() && t.range[r].seq < ps.seq {
+                r += 1;
+            }
+            let x = match t.range.get(r) {
+                Some(rs) if rs.seq == ps.seq => rs.x_mm,
+                _ => f32::NAN,
+            };
+            let i = s.seq.len();
+            let continues = prev.is_some_and(|(q, e)| ps.seq == q + 1 && ps.epoch == e);
+            // A sample that is not debiased, or has a faulty or non-finite reading, ends the
+            // run: no window may contain it (the estimator does the same live).
+            let start = if !ps.baseline_ready || !ps.sensors.iter().all(|r| r.is_good()) {
+                i as u32 + 1
+            } else if continues {
+                s.run_start.last().copied().unwrap_or(0)
+            } else {
+                i as u32
+            };
+            s.run_start.push(start);
+            s.p.extend(
+                ps.sensors
+                    .iter()
+                    .map(|r| if r.is_good() { r.debiased_pa } else { 0.0 }),
+            );
+            s.x_mm.push(x);
+            s.seq.push(ps.seq);
+            s.epoch.push(ps.epoch);
+            s.host_ns.push(ps.host_time_ns);
+            s.device_s.push(ps.device_time_us as f64 * 1e-6);
+            prev = Some((ps.seq, ps.epoch));
+        }
+        s.labels.truncate(s.seq.len());
+        let mut stage = input.start(channels);
+        let mut out = vec![0.0; channels];
+        for i in 0..s.len() {
+            if s.run_start[i] as usize <= i {
+                let row = &mut s.p[i * channels..(i + 1) * channels];
+                stage.push(row, &mut out);
+                row.copy_from_slice(&out);
+            }
+            s.wake.push(stage.wake());
+        }
+
+        // Passes from the trial events (host time), then constant velocity from the laser.
+        let mut passes: Vec<(u64, u64, u32, Direction)> = Vec::new();
+        for e in &t.events {
+            match e.kind {
+                TrialEventKind::PassStart { index, direction } => {
+                    passes.push((e.host_time_ns, u64::MAX, index, direction))
+                }
+                TrialEventKind::PassEnd { index } => {
+                    if let Some(p) = passes.iter_mut().rev().find(|p| p.2 == index) {
+                        p.1 = p.1.min(e.host_time_ns);
+                    }
+                }
+                _ => {}
+            }
+        }
+        let v_nom = f64::from(speed) / 60.0;
+        let h = CRUISE_FIT_HALF;
+        let clip = spec.x_clip_mm;
+        let mut pi = 0usize;
+        for i in 0..s.len() {
+            let t_ns = s.host_ns[i];
+            while pi < passes.len() && passes[pi].1 <= t_ns {
+                pi += 1;
+            }
+            let Some(&(t0, t1, index, dir)) = passes.get(pi) else {
+                break;
+            };
+            if t_ns < t0 || t_ns >= t1 || i < h || i + h >= s.len() {
+                continue;
+            }
+            let (a, b) = (i - h, i + h);
+            if (s.run_start[b] as usize) > a {
+                continue; // the fit would straddle a gap
+            }
+            let Some(v) = slope(&s.device_s[a..=b], &s.x_mm[a..=b]) else {
+                continue;
+            };
+            let sign = if dir == Direction::P { 1.0 } else { -1.0 };
+            if (v - sign * v_nom).abs() > CRUISE_TOLERANCE * v_nom || !s.x_mm[i].is_finite() {
+                continue;
+            }
+            // Only inside the effective range: beyond ±x_clip the wake misses the cylinder, the
+            // pressure carries no sign of x, and a clipped ±1 label could only be guessed.
+            if s.x_mm[i].abs() > clip {
+                continue;
+            }
+            s.labels[i] = Some(Label {
+                x_norm: s.x_mm[i].clamp(-clip, clip) / clip,
+                speed: speed_class as u8,
+                dir: dir.index() as u8,
+                pass: index,
+            });
+        }
+        if s.labels.iter().all(Option::is_none) {
+            return Err(DatasetError::NoLabels(s.origin));
+        }
+        Ok(s)
+    }
+}
+
+/// Least-squares slope of x(t); None if any x is missing.
+fn slope(t: &[f64], x: &[f32]) -> Option<f64> {
+    let n = t.len() as f64;
+    let tm = t.iter().sum::<f64>() / n;
+    let mut xm = 0.0;
+    for &v in x {
+        if !v.is_finite() {
+            return None;
+        }
+        xm += f64::from(v);
+    }
+    xm /= n;
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (&ti, &xi) in t.iter().zip(x) {
+        sxy += (ti - tm) * (f64::from(xi) - xm);
+        sxx += (ti - tm) * (ti - tm);
+    }
+    (sxx > 0.0).then(|| sxy / sxx)
+}
+
+/// A window: the series and the index of its last sample.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
+pub struct WindowRef {
+    pub series: u32,
+    pub end: u32,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Split {
+    pub train: Vec<WindowRef>,
+    pub val: Vec<WindowRef>,
+    pub test: Vec<WindowRef>,
+}
+
+/// Trials as series, with the window length and label specification.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub series: Vec<Series>,
+    pub spec: LabelSpec,
+    pub sl: usize,
+    pub channels: usize,
+    /// The input stage every series went through.
+    pub input: InputStage,
+}
+
+impl Dataset {
+    /// The trials through the recommended input stage (what new models are trained on).
+    pub fn new(trials: &[Trial], spec: LabelSpec, sl: usize) -> Result<Self, DatasetError> {
+        Self::with_input(trials, spec, sl, InputStage::recommended())
+    }
+
+    /// The trials as `model` takes them: its labels, window length and input stage (to score it).
+    pub fn for_model(
+        trials: &[Trial],
+        model: &wakeline_model::modelfile::LoadedModel,
+    ) -> Result<Self, DatasetError> {
+        Self::with_input(
+            trials,
+            model.header.labels.clone(),
+            model.cfg().sl,
+            model.meta.input.clone(),
+        )
+    }
+
+    /// The trials through `input` (a model's own stage, to score it).
+    pub fn with_input(
+        trials: &[Trial],
+        spec: LabelSpec,
+        sl: usize,
+        input: InputStage,
+    ) -> Result<Self, DatasetError> {
+        let first = trials.first().ok_or(DatasetError::Empty)?;
+        let channels = first.channels();
+        let mut series = Vec::with_capacity(trials.len());
+        for t in trials {
+            let s = Series::from_trial_with(t, &spec, &input)?;
+            if s.channels != channels {
+                return Err(DatasetError::Channels {
+                    origin: s.origin,
+                    found: s.channels,
+                    expected: channels,
+                });
+            }
+            series.push(s);
+        }
+        Ok(Self {
+            series,
+            spec,
+            sl,
+            channels,
+            input,
+        })
+    }
+
+    pub fn label(&self, w: WindowRef) -> Label {
+        self.series[w.series as usize].labels[w.end as usize]
+            .expect("windows are built from labelled samples")
+    }
+
+    /// Every labelled, contiguous window whose last sample index is a multiple of `stride`.
+    pub fn windows(&self, stride: usize) -> Vec<WindowRef> {
+        let stride = stride.max(1);
+        let mut out = Vec::new();
+        for (si, s) in self.series.iter().enumerate() {
+            for end in (0..s.len()).step_by(stride) {
+                if s.labels[end].is_some() && s.window_ok(end, self.sl) {
+                    out.push(WindowRef {
+                        series: si as u32,
+                        end: end as u32,
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    /// The windows of a split (training windows at `stride`, validation and test at
+    /// `eval_stride`).
+    pub fn split(
+        &self,
+        kind: SplitKind,
+        stride: usize,
+        eval_stride: usize,
+        seed: u64,
+    ) -> Result<Split, DatasetError> {
+        let mut rng = Rng::fork(seed, 0x5711);
+        match kind {
+            SplitKind::RoundTrip => {
+                // Per trial: round trips shuffled, 20 % test, 10 % validation, the rest training.
+                let mut role = Vec::with_capacity(self.series.len());
+                for s in &self.series {
+                    let trips: BTreeSet<u32> =
+                        s.labels.iter().flatten().map(Label::round_trip).collect();
+                    let mut trips: Vec<u32> = trips.into_iter().collect();
+                    if trips.len() < 3 {
+                        return Err(DatasetError::TooFewRoundTrips {
+                            origin: s.origin.clone(),
+                            found: trips.len(),
+                        });
+                    }
+                    shuffle(&mut trips, &mut rng);
+                    let n = trips.len();
+                    let n_test = ((n as f64 * 0.2).round() as usize).max(1);
+                    let n_val = ((n as f64 * 0.1).round() as usize).max(1);
+                    let test: BTreeSet<u32> = trips[..n_test].iter().copied().collect();
+                    let val: BTreeSet<u32> =
+                        trips[n_test..n_test + n_val].iter().copied().collect();
+                    role.push((test, val));
+                }
+                Ok(self.split_by_role(stride, eval_stride, |w| {
+                    let rt = self.label(*w).round_trip();
+                    let (test, val) = &role[w.series as usize];
+                    if test.contains(&rt) {
+                        2
+                    } else if val.contains(&rt) {
+                        1
+                    } else {
+                        0
+                    }
+                }))
+            }
+            SplitKind::Trial => {
+                let mut groups: std::collections::BTreeMap<(u32, u32), Vec<u32>> =
+                    Default::default();
+                for (i, s) in self.series.iter().enumerate() {
+                    groups
+                        .entry((s.y_mm.to_bits(), s.speed_mm_min.to_bits()))
+                        .or_default()
+                        .push(i as u32);
+                }
+                let mut role = vec![0u8; self.series.len()];
+                for ((y, v), mut members) in groups {
+                    let n = members.len();
+                    if n < 3 {
+                        return Err(DatasetError::TooFewTrials {
+                            y: f32::from_bits(y),
+                            speed: f32::from_bits(v),
+                            found: n,
+                        });
+                    }
+                    shuffle(&mut members, &mut rng);
+                    let n_test = ((n as f64 * 0.25).round() as usize).max(1);
+                    let n_val = ((n as f64 * 0.25).round() as usize).max(1);
+                    for (k, m) in members.iter().enumerate() {
+                        role[*m as usize] = if k < n_test {
+                            2
+                        } else if k < n_test + n_val {
+                            1
+                        } else {
+                            0
+                        };
+                    }
+                }
+                Ok(self.split_by_role(stride, eval_stride, |w| role[w.series as usize]))
+            }
+            SplitKind::Random => {
+                // The paper's split of windows: 10 % test, 10 % validation (a ninth of the
+                // paper's training part, for early stopping), 80 % training.
+                let mut all = self.windows(stride.min(eval_stride));
+                shuffle(&mut all, &mut rng);
+                let n_test = all.len() / 10;
+                let test = all[..n_test].to_vec();
+                let val = all[n_test..2 * n_test].to_vec();
+                let keep = |w: &&WindowRef, s: usize| (w.end as usize) % s == 0;
+                Ok(Split {
+                    train: all[2 * n_test..]
+                        .iter()
+                        .filter(|w| keep(w, stride))
+                        .copied()
+                        .collect(),
+                    val: val
+                        .iter()
+                        .filter(|w| keep(w, eval_stride))
+                        .copied()
+                        .collect(),
+                    test: test
+                        .iter()
+                        .filter(|w| keep(w, eval_stride))
+                        .copied()
+                        .collect(),
+                })
+            }
+        }
+    }
+
+    /// Training windows at `stride` whose role is 0; validation (1) and test (2) at `eval_stride`.
+    fn split_by_role(
+        &self,
+        stride: usize,
+        eval_stride: usize,
+        role: impl Fn(&WindowRef) -> u8,
+    ) -> Split {
+        let mut split = Split {
+            train: self
+                .windows(stride)
+                .into_iter()
+                .filter(|w| role(w) == 0)
+                .collect(),
+            ..Split::default()
+        };
+        for w in self.windows(eval_stride) {
+            match role(&w) {
+                2 => split.test.push(w),
+                1 => split.val.push(w),
+                _ => {}
+            }
+        }
+        split
+    }
+
+    /// Per-channel mean and standard deviation over the samples the training windows cover.
+    pub fn fit_norm(&self, train: &[WindowRef]) -> Norm {
+        let c = self.channels;
+        let (mut sum, mut sq, mut n) = (vec![0f64; c], vec![0f64; c], 0f64);
+        let mut covered: Vec<Vec<bool>> =
+            self.series.iter().map(|s| vec![false; s.len()]).collect();
+        for w in train {
+            let end = w.end as usize;
+            covered[w.series as usize][end + 1 - self.sl..=end]
+                .iter_mut()
+                .for_each(|b| *b = true);
+        }
+        for (s, cov) in self.series.iter().zip(&covered) {
+            for (i, _) in cov.iter().enumerate().filter(|(_, b)| **b) {
+                for k in 0..c {
+                    let v = f64::from(s.p[i * c + k]);
+                    sum[k] += v;
+                    sq[k] += v * v;
+                }
+                n += 1.0;
+            }
+        }
+        let n = n.max(1.0);
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let std = sum
+            .iter()
+            .zip(&sq)
+            .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0).sqrt().max(1e-3)) as f32)
+            .collect();
+        Norm { mean, std }
+    }
+
+    /// Normalised inputs `[b, channels, sl]` (row-major) for these windows.
+    pub fn inputs(&self, ws: &[WindowRef], norm: &Norm, out: &mut Vec<f32>) {
+        let (c, sl) = (self.channels, self.sl);
+        out.clear();
+        out.resize(ws.len() * c * sl, 0.0);
+        for (b, w) in ws.iter().enumerate() {
+            let s = &self.series[w.series as usize];
+            let start = w.end as usize + 1 - sl;
+            window_into(
+                &s.p[start * c..(start + sl) * c],
+                c,
+                norm,
+                &mut out[b * c * sl..(b + 1) * c * sl],
+            );
+        }
+    }
+}
+
+pub fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
+    for i in (1..v.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        v.swap(i, j);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wakeline_testbed::TestbedParams;
+
+    fn short_trial(speed: f64, reps: u32, seed: u64) -> Trial {
+        let mut p = TestbedParams::default();
+        p.trial.repetitions = reps;
+        p.trial.speed_mm_min = speed;
+        Trial::simulate(&p, seed).expect("simulates")
+    }
+
+    #[test]
+    fn labels_only_at_constant_velocity_with_the_pass_direction() {
+        let t = short_trial(800.0, 1, 5);
+        let s = Series::from_trial(&t, &paper_labels()).expect("labels");
+        let labelled: Vec<_> = s.labels.iter().flatten().collect();
+        assert!(!labelled.is_empty());
+        assert!(labelled
+            .iter()
+            .all(|l| l.speed == 4 && l.x_norm.abs() <= 1.0));
+        // Pass 0 runs P (towards +x), pass 1 N.
+        assert!(labelled.iter().all(|l| l.dir as u32 == l.pass % 2));
+        // Inside ±120 mm at 800 mm/min (13.3 mm/s): 240 mm ≈ 18 s per pass; at 50 Hz both
+        // passes give ≈ 2 × 900 labelled samples.
+        assert!((1600..1900).contains(&labelled.len()), "{}", labelled.len());
+        assert!(s
+            .x_mm
+            .iter()
+            .zip(&s.labels)
+            .all(|(x, l)| l.is_none() || x.abs() <= 120.0));
+        // No labels while parked (before the first pass): the first labelled sample is late.
+        let first = s.labels.iter().position(Option::is_some).expect("some");
+        assert!(s.host_ns[first] - s.host_ns[0] > 15_000_000_000);
+    }
+
+    #[test]
+    fn an_unknown_speed_is_an_error() {
+        let t = short_trial(650.0, 1, 5);
+        let e = Series::from_trial(&t, &paper_labels()).expect_err("650 is no class");
+        assert!(e.to_string().contains("650"), "{e}");
+    }
+
+    #[test]
+    fn a_sequence_gap_breaks_windows() {
+        let mut t = short_trial(800.0, 1, 5);
+        let mid = t.pressure.len() / 2;
+        t.pressure.remove(mid);
+        let s = Series::from_trial(&t, &paper_labels()).expect("labels");
+        assert_eq!(
+            s.run_start[mid] as usize, mid,
+            "a new run starts after the gap"
+        );
+        assert!(!s.window_ok(mid + 10, 64));
+        assert!(s.window_ok(mid + 63, 64));
+    }
+
+    #[test]
+    fn round_trip_split_keeps_round_trips_apart() {
+        let trials = [short_trial(800.0, 3, 5), short_trial(400.0, 3, 6)];
+        let d = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+        let split = d.split(SplitKind::RoundTrip, 4, 2, 1).expect("split");
+        let trips = |ws: &[WindowRef]| -> BTreeSet<(u32, u32)> {
+            ws.iter()
+                .map(|w| (w.series, d.label(*w).round_trip()))
+                .collect()
+        };
+        let (tr, va, te) = (trips(&split.train), trips(&split.val), trips(&split.test));
+        assert!(tr.is_disjoint(&va) && tr.is_disjoint(&te) && va.is_disjoint(&te));
+        assert_eq!(tr.len() + va.len() + te.len(), 6);
+        assert!(split.train.iter().all(|w| w.end % 4 == 0));
+        // Normalisation over the training windows: debiased pressure has a small mean.
+        let norm = d.fit_norm(&split.train);
+        assert_eq!(norm.mean.len(), 3);
+        assert!(norm.std.iter().all(|s| *s > 1.0));
+        let mut x = Vec::new();
+        d.inputs(&split.train[..2], &norm, &mut x);
+        assert_eq!(x.len(), 2 * 3 * 64);
+    }
+
+    #[test]
+    fn trial_split_holds_out_whole_trials() {
+        let trials: Vec<Trial> = (0..4).map(|k| short_trial(800.0, 1, 30 + k)).collect();
+        let d = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+        let split = d.split(SplitKind::Trial, 4, 2, 1).expect("split");
+        let series = |ws: &[WindowRef]| -> BTreeSet<u32> { ws.iter().map(|w| w.series).collect() };
+        let (tr, va, te) = (
+            series(&split.train),
+            series(&split.val),
+            series(&split.test),
+        );
+        assert_eq!((tr.len(), va.len(), te.len()), (2, 1, 1));
+        assert!(tr.is_disjoint(&va) && tr.is_disjoint(&te) && va.is_disjoint(&te));
+        let e = Dataset::new(&trials[..2], paper_labels(), 64)
+            .expect("dataset")
+            .split(SplitKind::Trial, 4, 2, 1)
+            .expect_err("two trials per configuration are too few");
+        assert!(e.to_string().contains("has 2"), "{e}");
+    }
+
+    #[test]
+    fn random_split_is_a_partition() {
+        let trials = [short_trial(800.0, 2, 5)];
+        let d = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+        let split = d.split(SplitKind::Random, 1, 1, 1).expect("split");
+        let n = split.train.len() + split.val.len() + split.test.len();
+        assert_eq!(n, d.windows(1).len());
+        let mut all: Vec<_> = split
+            .train
+            .iter()
+            .chain(&split.val)
+            .chain(&split.test)
+            .collect();
+        all.sort();
+        all.dedup();
+        assert_eq!(all.len(), n);
+    }
+}

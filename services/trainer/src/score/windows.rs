@@ -1,0 +1,104 @@
+//! Scoring a model on held-out windows, single-window and fused side by side. The fused figures
+//! replay the held-out stretches of each trial window by window (every sample, as the live
+//! service sees them), with the fuser starting cold at the beginning of each stretch.
+
+use std::collections::{BTreeMap, HashSet};
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::dataset::{Dataset, Label, Norm, SplitKind, WindowRef};
+use crate::fit::train::predict_windows;
+use crate::score::passes::{scorer_track, Replay};
+use wakeline_estimate::{FusionConfig, PassConfig};
+use wakeline_model::metrics::{Metrics, Scored};
+use wakeline_model::model::{ModelConfig, Net};
+
+/// Samples replayed before the first scored window of a stretch (the fuser warms up on them).
+pub const LEAD_IN: usize = 150;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub single: Metrics,
+    pub fused: Metrics,
+    pub restarts: u64,
+    /// Every 10th scored window: (x, single-window x̂, fused x̂), normalised (for x̂-vs-x plots).
+    #[serde(default)]
+    pub samples: Vec<[f32; 3]>,
+}
+
+pub fn evaluate_fused<N: Net>(
+    model: &N,
+    ds: &Dataset,
+    norm: &Norm,
+    cfg: &ModelConfig,
+    kind: SplitKind,
+    scored: &[WindowRef],
+    fcfg: &FusionConfig,
+) -> Evaluation {
+    // Stretches to replay: each held-out round trip (honest split) or each trial (random split).
+    let mut stretches: BTreeMap<(u32, u32), (usize, usize)> = BTreeMap::new();
+    for w in scored {
+        let key = match kind {
+            SplitKind::RoundTrip => (w.series, ds.label(*w).round_trip()),
+            SplitKind::Random | SplitKind::Trial => (w.series, 0),
+        };
+        let e = w.end as usize;
+        let r = stretches.entry(key).or_insert((e, e));
+        r.0 = r.0.min(e);
+        r.1 = r.1.max(e);
+    }
+    let wanted: HashSet<WindowRef> = scored.iter().copied().collect();
+    let (mut single, mut fused) = (Vec::new(), Vec::new());
+    let mut restarts = 0;
+    let mut samples = Vec::new();
+    for (&(si, _), &(a, b)) in &stretches {
+        let s = &ds.series[si as usize];
+        let start = a.saturating_sub(LEAD_IN).max(ds.sl - 1);
+        let windows: Vec<WindowRef> = (start..=b)
+            .map(|end| WindowRef {
+                series: si,
+                end: end as u32,
+            })
+            .collect();
+        let ok: Vec<WindowRef> = windows
+            .iter()
+            .copied()
+            .filter(|w| s.window_ok(w.end as usize, ds.sl))
+            .collect();
+        let replay = Replay::of_windows(
+            ds,
+            si as usize,
+            &ok,
+            predict_windows(model, ds, norm, &ok, cfg),
+        );
+        // Every window of the stretch, through the live chain. Only the fused estimate is scored
+        // here (the per-pass figures are `passes`'), so the pass stage's settings do not matter.
+        let mut track = scorer_track(ds, fcfg, &PassConfig::default(), 1);
+        let steps: Vec<_> = replay.steps(&mut track).collect();
+        for ((w, p), step) in ok.iter().zip(&replay.pred).zip(&steps) {
+            let f = &step.fused;
+            if wanted.contains(w) {
+                let label: Label = ds.label(*w);
+                single.push((
+                    Scored::from_probs(p.x_norm, &p.speed_probs, &p.direction_probs),
+                    label,
+                ));
+                fused.push((
+                    Scored::from_probs(f.x_norm, &f.speed_probs, &f.direction_probs),
+                    label,
+                ));
+                if single.len() % 10 == 1 {
+                    samples.push([label.x_norm, p.x_norm, f.x_norm]);
+                }
+            }
+        }
+        restarts += track.fuser().restarts;
+    }
+    let (ns, nd) = (cfg.speed_classes, cfg.direction_classes);
+    Evaluation {
+        single: Metrics::compute(&single, ns, nd),
+        fused: Metrics::compute(&fused, ns, nd),
+        restarts,
+        samples,
+    }
+}

@@ -1,0 +1,266 @@
+//! The side-sensor lag, a second per-pass evidence of speed and direction (issue 11), scored
+//! alone and combined with the x̂ track's slope.
+//!
+//! The two side sensors sit at ±r·sin 45° = ±28.3 mm across the cylinder. A leader running at
+//! v sweeps its jet over one and then the other, so the far sensor's pressure is the near one's
+//! delayed by about their separation over v (the issue's outside analysis measured 58.4 mm / v),
+//! whatever the drift or the network does. Over the samples of a pass so far (from where the
+//! estimator's own pass began, never from the labels), the lag is the delay that maximises the
+//! correlation of the two smoothed side channels; its sign is the direction, and v = K / |lag|
+//! with K calibrated on validation trials (the median over their passes of v·|lag|, and the
+//! relative spread around it).
+//!
+//! Scored as an offline probe by [`crate::studies::evidence`]: alone and multiplied into the slope's
+//! class probabilities.
+
+use serde::Serialize;
+use wakeline_estimate::pass::PassConfig;
+
+use crate::data::dataset::{Dataset, Series};
+use crate::score::passes::Replay;
+use crate::studies::evidence::{self, checkpoints, At, Evidence, EvidenceReport};
+
+/// How the lag is measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct LagConfig {
+    /// Channels of the two side sensors, in the order of increasing lateral position.
+    pub left: usize,
+    pub right: usize,
+    /// Block mean (the series is decimated to one value per block), s.
+    pub block_s: f64,
+    /// Moving average over the blocks, s (the shedding and turbulence out, the sweep kept).
+    pub smooth_s: f64,
+    /// Lags searched, ±s (the slowest class crosses 57 mm in 8.5 s).
+    pub max_lag_s: f64,
+    /// No lag before the pass's samples span this long, s.
+    pub min_span_s: f64,
+    /// Nor before they span this many times the lag found (the jet has swept both sensors
+    /// and beyond: an early peak is often a fluke).
+    pub min_span_lags: f64,
+    /// Weight of a uniform outlier term in the lag's class likelihood (a wrong peak must not
+    /// overrule the slope).
+    pub outlier: f64,
+}
+
+impl Default for LagConfig {
+    fn default() -> Self {
+        Self {
+            left: 0,
+            right: 2,
+            block_s: 0.1,
+            smooth_s: 1.0,
+            max_lag_s: 14.0,
+            min_span_s: 4.0,
+            min_span_lags: 2.0,
+            outlier: 0.1,
+        }
+    }
+}
+
+/// The right sensor's delay behind the left one over samples `from..=to` of a series, s
+/// (positive: the jet swept towards +x), where the correlation has a clear peak.
+pub fn side_lag(s: &Series, from: usize, to: usize, cfg: &LagConfig) -> Option<f64> {
+    let c = s.channels;
+    if cfg.left >= c || cfg.right >= c || to <= from || to >= s.len() {
+        return None;
+    }
+    let span = s.device_s[to] - s.device_s[from];
+    if !(span >= cfg.min_span_s) {
+        return None;
+    }
+    let n = to - from + 1;
+    let dt = span / (n - 1) as f64;
+    let per = ((cfg.block_s / dt).round() as usize).max(1);
+    let blocks = n / per;
+    let block = |ch: usize| -> Vec<f64> {
+        (0..blocks)
+            .map(|b| {
+                let a = from + b * per;
+                (a..a + per)
+                    .map(|i| f64::from(s.p[i * c + ch]))
+                    .sum::<f64>()
+                    / per as f64
+            })
+            .collect()
+    };
+    let smooth = |v: Vec<f64>| -> Vec<f64> {
+        let h = ((cfg.smooth_s / (per as f64 * dt)) / 2.0).round() as usize;
+        (0..v.len())
+            .map(|i| {
+                let (a, b) = (i.saturating_sub(h), (i + h).min(v.len() - 1));
+                v[a..=b].iter().sum::<f64>() / (b - a + 1) as f64
+            })
+            .collect()
+    };
+    let (l, r) = (smooth(block(cfg.left)), smooth(block(cfg.right)));
+    let bdt = per as f64 * dt;
+    let max_k = ((cfg.max_lag_s / bdt).round() as usize).min(blocks / 2);
+    let corr = |k: isize| -> Option<f64> {
+        // corr(l[i], r[i + k]) over the overlap.
+        let (a0, b0) = if k >= 0 {
+            (0, k as usize)
+        } else {
+            ((-k) as usize, 0)
+        };
+        let m = blocks.checked_sub(k.unsigned_abs())?;
+        if m < 8 {
+            return None;
+        }
+        let (x, y) = (&l[a0..a0 + m], &r[b0..b0 + m]);
+        let (mx, my) = (
+            x.iter().sum::<f64>() / m as f64,
+            y.iter().sum::<f64>() / m as f64,
+        );
+        let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+        for (p, q) in x.iter().zip(y) {
+            sxy += (p - mx) * (q - my);
+            sxx += (p - mx).powi(2);
+            syy += (q - my).powi(2);
+        }
+        (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
+    };
+    let mut best: Option<(isize, f64)> = None;
+    for k in -(max_k as isize)..=(max_k as isize) {
+        if k == 0 {
+            continue;
+        }
+        if let Some(v) = corr(k) {
+            if best.is_none_or(|b| v > b.1) {
+                best = Some((k, v));
+            }
+        }
+    }
+    let (k, v) = best?;
+    let lag = k as f64 * bdt;
+    // A peak at the search's edge is no peak.
+    (v > 0.0 && k.unsigned_abs() < max_k && span >= cfg.min_span_lags * lag.abs()).then_some(lag)
+}
+
+/// The lag at one checkpoint: from the estimator's pass start to the window's last sample.
+fn lag_at(r: &Replay, ds: &Dataset, at: At, cfg: &LagConfig) -> Option<f64> {
+    let (from, to) = at.samples(r, ds)?;
+    side_lag(&ds.series[r.series], from, to, cfg)
+}
+
+/// Calibrates K and the relative spread on validation replays: the end of each pass.
+pub fn calibrate(
+    replays: &[Replay],
+    ds: &Dataset,
+    pcfg: &PassConfig,
+    cfg: &LagConfig,
+) -> (f64, f64) {
+    let mut k = Vec::new();
+    for r in replays {
+        for (t, _) in checkpoints(r, ds, pcfg, &[f64::INFINITY]) {
+            let v = f64::from(ds.spec.speed_classes_mm_min[t.speed as usize]) / 60.0;
+            if let Some(lag) = t.at[0].and_then(|a| lag_at(r, ds, a, cfg)) {
+                k.push(v * lag.abs());
+            }
+        }
+    }
+    if k.len() < 4 {
+        return (58.4, 0.2);
+    }
+    k.sort_by(f64::total_cmp);
+    let km = k[k.len() / 2];
+    let mut dev: Vec<f64> = k.iter().map(|x| (x / km - 1.0).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    (km, (1.4826 * dev[dev.len() / 2]).max(0.02))
+}
+
+/// What the lag says at one checkpoint, with K and its spread from [`calibrate`]: a Gaussian
+/// class likelihood around v̂ = K / |lag|, mixed with a uniform outlier term.
+pub fn evidence(
+    r: &Replay,
+    ds: &Dataset,
+    at: At,
+    cfg: &LagConfig,
+    (k_mm, rel_sigma): (f64, f64),
+) -> Option<Evidence> {
+    let l = lag_at(r, ds, at, cfg)?;
+    let speeds = evidence::class_speeds_mm_s(ds);
+    let v = k_mm / l.abs();
+    // Normal around each class, mixed with a uniform over 0–2 × the fastest.
+    let top = 2.0 * speeds.iter().copied().fold(0.0, f64::max);
+    let speed_ll = speeds
+        .iter()
+        .map(|&vk| {
+            let sd = rel_sigma * vk;
+            let n = (-(v - vk).powi(2) / (2.0 * sd * sd)).exp()
+                / (sd * (2.0 * std::f64::consts::PI).sqrt());
+            ((1.0 - cfg.outlier) * n + cfg.outlier / top).ln()
+        })
+        .collect();
+    Some(Evidence {
+        speed_ll,
+        dir: if l > 0.0 { 0 } else { 1 },
+        dir_logodds: None,
+        v_mm_s: Some(v),
+    })
+}
+
+/// Scores the lag alone and with the slope on these replays.
+pub fn score(
+    replays: &[Replay],
+    ds: &Dataset,
+    pcfg: &PassConfig,
+    cfg: &LagConfig,
+    k: (f64, f64),
+) -> EvidenceReport {
+    evidence::score(replays, ds, pcfg, "side-sensor lag", &|r, at| {
+        evidence(r, ds, at, cfg, k)
+    })
+}
+
+/// The report's header: K and its spread.
+pub fn header((k_mm, rel_sigma): (f64, f64)) -> String {
+    format!(
+        "K = {k_mm:.1} mm (v·|lag|, median over the validation passes), relative spread \
+         {rel_sigma:.3}"
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A Gaussian pulse swept over two sensors 56.6 mm apart at 10 mm/s, with noise: the lag is
+    /// 5.66 s, positive towards +x and negative the other way.
+    #[test]
+    fn the_lag_of_a_swept_pulse_is_the_separation_over_the_speed() {
+        let mut rng = wakeline_rng::Rng::new(3);
+        for sign in [1.0, -1.0] {
+            let n = 1500; // 30 s at 50 Hz
+            let mut p = Vec::with_capacity(n * 3);
+            let mut device_s = Vec::with_capacity(n);
+            for i in 0..n {
+                let t = i as f64 * 0.02;
+                let x = sign * (-150.0 + 10.0 * t);
+                for pos in [-28.3, 0.0, 28.3] {
+                    let u = (x - pos) / 30.0;
+                    p.push((100.0 * (-u * u).exp() + 5.0 * rng.normal()) as f32);
+                }
+                device_s.push(t);
+            }
+            let s = Series {
+                origin: "test".into(),
+                channels: 3,
+                p,
+                x_mm: vec![0.0; n],
+                seq: (0..n as u64).collect(),
+                epoch: vec![0; n],
+                host_ns: vec![0; n],
+                device_s,
+                run_start: vec![0; n],
+                labels: vec![None; n],
+                wake: vec![true; n],
+                speed_mm_min: 600.0,
+                y_mm: 250.0,
+            };
+            let lag = side_lag(&s, 0, n - 1, &LagConfig::default()).expect("a lag");
+            assert!((lag - sign * 5.66).abs() < 0.3, "{sign}: {lag}");
+            // Too short a span gives none.
+            assert!(side_lag(&s, 0, 100, &LagConfig::default()).is_none());
+        }
+    }
+}
