@@ -358,7 +358,6 @@ async fn poisoned_samples_and_bad_models_are_refused_and_counted() {
 fn live_and_offline_say_the_same_of_a_recorded_trial_at_every_window() {
     use wakeline_estimate::FusionConfig;
     use wakeline_estimator::engine::{Delivery, Engine};
-    use wakeline_schema::{encode, encoding_string, RangeSample, TrialEvent};
     use wakeline_storage::record::Recorder;
     use wakeline_trainer::data::dataset::Dataset;
     use wakeline_trainer::score::passes::{replay, scorer_track};
@@ -381,22 +380,8 @@ fn live_and_offline_say_the_same_of_a_recorded_trial_at_every_window() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
     let robot = RobotId::new("same").expect("id");
-    let mut msgs: Vec<(u64, String, String, Vec<u8>)> = Vec::new();
-    for e in &sim.events {
-        let enc = encoding_string::<TrialEvent>();
-        msgs.push((e.host_time_ns, robot.trial(), enc, encode(e)));
-    }
-    for p in &sim.pressure {
-        let enc = encoding_string::<PressureSample>();
-        msgs.push((p.host_time_ns, robot.pressure(), enc, encode(p)));
-    }
-    for r in &sim.range {
-        let enc = encoding_string::<RangeSample>();
-        msgs.push((r.host_time_ns, robot.range(), enc, encode(r)));
-    }
-    msgs.sort_by_key(|m| m.0);
     let mut rec = Recorder::new(&dir);
-    for (t, key, enc, payload) in &msgs {
+    for (t, key, enc, payload) in &sim.wire_messages(&robot) {
         rec.record(key, enc, payload, *t);
     }
     rec.finish_all();

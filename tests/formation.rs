@@ -27,17 +27,17 @@ fn ids(names: &[&str]) -> Vec<RobotId> {
 }
 
 /// The formation service for a column of `robots` on `session`, closed loop with the default
-/// control; it stops when the sender is sent to or dropped.
+/// control; it stops when the returned signal is set.
 fn spawn_formation(
     session: &zenoh::Session,
     name: &str,
     robots: &[RobotId],
 ) -> (
-    tokio::sync::oneshot::Sender<()>,
+    Shutdown,
     tokio::task::JoinHandle<anyhow::Result<wakeline_formation::FormationReport>>,
 ) {
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let s = session.clone();
+    let stop = Shutdown::new();
+    let (s, shutdown) = (session.clone(), stop.clone());
     let formation = Formation::column(name, robots, 250.0).expect("column");
     let task = tokio::spawn(async move {
         wakeline_formation::run(
@@ -48,13 +48,11 @@ fn spawn_formation(
                 follow_spec_key: false,
             },
             &s,
-            async {
-                let _ = rx.await;
-            },
+            shutdown,
         )
         .await
     });
-    (tx, task)
+    (stop, task)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -190,7 +188,7 @@ async fn a_three_robot_column_converges_in_closed_loop() {
         flag.set();
         let _ = tokio::time::timeout(Duration::from_secs(10), task).await;
     }
-    let _ = fm_tx.send(());
+    fm_tx.set();
     let fm = fm_task.await.expect("join").expect("formation service");
     est_stop.set();
     let _ = tokio::time::timeout(Duration::from_secs(10), est_task).await;
@@ -372,7 +370,7 @@ async fn a_silent_link_goes_stale_holds_and_resumes_and_bad_estimates_are_counte
             w[1]
         );
     }
-    let _ = tx.send(());
+    tx.set();
     let report = task.await.expect("join").expect("formation service");
     let c = &report.counters;
     assert_eq!(c["estimates_refused_malformed"], 1, "{c:?}");

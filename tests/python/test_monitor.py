@@ -102,9 +102,9 @@ def test_the_monitor_follows_the_shared_pairing_cases(case):
         elif kind == "dwell":
             put("trial", _golden_event(schema.PassEnd(index=0), speed))
         elif kind == "range":
-            r = _range(step[2], step[3])
-            r.epoch = step[1]
-            put("all/range", r)
+            seq = step[2]
+            put("all/range", schema.RangeSample(seq=seq, epoch=step[1], device_time_us=seq * 20_000,
+                                                host_time_ns=0, adc=0, range_mm=0.0, x_mm=step[3]))
         elif kind == "estimate":
             put("estimate", _golden_estimate(step[1], step[2], step[3]))
         elif kind == "estimates":

@@ -310,11 +310,11 @@ fn lock(m: &Mutex<Inner>) -> std::sync::MutexGuard<'_, Inner> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Runs the service until `shutdown` resolves.
+/// Runs the service until `shutdown` is set.
 pub async fn run(
     cfg: FormationConfig,
     session: &zenoh::Session,
-    shutdown: impl std::future::Future<Output = ()>,
+    shutdown: wakeline_common::Shutdown,
 ) -> Result<FormationReport> {
     cfg.control.validate().map_err(anyhow::Error::msg)?;
     let name = cfg.formation.spec.name.clone();
@@ -412,10 +412,9 @@ pub async fn run(
     let mut ticks = 0u64;
     let state_every = ((cfg.control.rate_hz / 10.0).round() as u64).max(1);
     let status_every = (cfg.control.rate_hz.round() as u64).max(1);
-    tokio::pin!(shutdown);
     loop {
         tokio::select! {
-            _ = &mut shutdown => break,
+            _ = shutdown.wait() => break,
             _ = tick.tick() => {}
         }
         ticks += 1;

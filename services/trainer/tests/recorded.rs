@@ -1,7 +1,7 @@
 //! A trial recorded by the storage service and read back from its MCAP file gives the same
 //! labelled series as the same trial straight from the simulator: one code path.
 
-use wakeline_schema::{encode, encoding_string, PressureSample, RangeSample, RobotId, TrialEvent};
+use wakeline_schema::RobotId;
 use wakeline_storage::record::Recorder;
 use wakeline_testbed::TestbedParams;
 use wakeline_trainer::data::dataset::{paper_labels, Series};
@@ -19,32 +19,7 @@ fn a_recorded_trial_gives_the_simulated_series() {
     std::fs::create_dir_all(&dir).expect("dir");
     let robot = RobotId::new("rec").expect("id");
     // Everything in publish order, as the storage service receives it.
-    let mut msgs: Vec<(u64, String, String, Vec<u8>)> = Vec::new();
-    for e in &sim.events {
-        msgs.push((
-            e.host_time_ns,
-            robot.trial(),
-            encoding_string::<TrialEvent>(),
-            encode(e),
-        ));
-    }
-    for s in &sim.pressure {
-        msgs.push((
-            s.host_time_ns,
-            robot.pressure(),
-            encoding_string::<PressureSample>(),
-            encode(s),
-        ));
-    }
-    for r in &sim.range {
-        msgs.push((
-            r.host_time_ns,
-            robot.range(),
-            encoding_string::<RangeSample>(),
-            encode(r),
-        ));
-    }
-    msgs.sort_by_key(|m| m.0);
+    let msgs = sim.wire_messages(&robot);
     let mut rec = Recorder::new(&dir);
     for (t, key, enc, payload) in &msgs {
         rec.record(key, enc, payload, *t);
@@ -79,20 +54,7 @@ fn a_trial_recorded_in_two_parts_reads_back_as_one() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
     let robot = RobotId::new("prt").expect("id");
-    let mut msgs: Vec<(u64, String, String, Vec<u8>)> = Vec::new();
-    for e in &sim.events {
-        let enc = encoding_string::<TrialEvent>();
-        msgs.push((e.host_time_ns, robot.trial(), enc, encode(e)));
-    }
-    for s in &sim.pressure {
-        let enc = encoding_string::<PressureSample>();
-        msgs.push((s.host_time_ns, robot.pressure(), enc, encode(s)));
-    }
-    for r in &sim.range {
-        let enc = encoding_string::<RangeSample>();
-        msgs.push((r.host_time_ns, robot.range(), enc, encode(r)));
-    }
-    msgs.sort_by_key(|m| m.0);
+    let msgs = sim.wire_messages(&robot);
     // Storage dies at the middle message and comes back 40 messages later.
     let (cut, back) = (msgs.len() / 2, msgs.len() / 2 + 40);
     let mut rec = Recorder::new(&dir);

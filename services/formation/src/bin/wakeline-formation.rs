@@ -121,7 +121,7 @@ async fn run(cli: Cli) -> Result<()> {
                     follow_spec_key: a.follow_spec_key,
                 },
                 &session,
-                wakeline_common::shutdown_signal(),
+                wakeline_common::Shutdown::on_signal(),
             )
             .await?;
             let counters: Vec<String> = report

@@ -137,6 +137,28 @@ impl Trial {
         Self::from_mcap(&name, &bytes)
     }
 
+    /// The trial's messages as robot `robot`'s edge puts them on zenoh, in publish order (by host
+    /// time): (host ns, key, zenoh encoding, payload). What storage would record of it.
+    pub fn wire_messages(&self, robot: &RobotId) -> Vec<(u64, String, String, Vec<u8>)> {
+        use wakeline_schema::{encode, encoding_string};
+        let mut msgs: Vec<(u64, String, String, Vec<u8>)> = Vec::new();
+        for e in &self.events {
+            let enc = encoding_string::<TrialEvent>();
+            msgs.push((e.host_time_ns, robot.trial(), enc, encode(e)));
+        }
+        for p in &self.pressure {
+            let enc = encoding_string::<PressureSample>();
+            msgs.push((p.host_time_ns, robot.pressure(), enc, encode(p)));
+        }
+        for r in &self.range {
+            let enc = encoding_string::<RangeSample>();
+            msgs.push((r.host_time_ns, robot.range(), enc, encode(r)));
+        }
+        msgs.sort_by_key(|m| m.0);
+        msgs
+    }
+
+
     /// Number of sensors (channels), from the first sample.
     pub fn channels(&self) -> usize {
         self.pressure.first().map_or(0, |p| p.sensors.len())
