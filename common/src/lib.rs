@@ -2,6 +2,7 @@
 //! `--connect`, `--listen`, `--no-multicast-scouting`, `--config`), turned into a session config,
 //! and tracing set-up that reads well both in a terminal and in a log file.
 
+pub mod presence;
 pub mod shutdown;
 
 use std::path::PathBuf;
@@ -287,6 +288,7 @@ pub fn encoding<M: wakeline_schema::Message>() -> zenoh::bytes::Encoding {
 }
 
 pub use anyhow;
+pub use presence::Presence;
 pub use shutdown::Shutdown;
 
 /// The keys heard on a wildcard subscription (`wakeline/*/all/pressure`), each declared to the

@@ -1,9 +1,7 @@
 //! Samples onto zenoh: one declared publisher per key, payloads in the frozen codec with the
 //! schema in the encoding, put synchronously from the acquisition thread.
 
-use wakeline_schema::{
-    encode, Message, PressureSample, RangeSample, RobotId, ServiceStatus, TrialEvent,
-};
+use wakeline_schema::{encode, Message, PressureSample, RangeSample, RobotId, TrialEvent};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -13,7 +11,6 @@ pub struct ZenohSink<'a> {
     pressure: zenoh::pubsub::Publisher<'a>,
     range: zenoh::pubsub::Publisher<'a>,
     trial: zenoh::pubsub::Publisher<'a>,
-    status: zenoh::pubsub::Publisher<'a>,
     /// Bytes for the device, drained by the service after each push.
     pub commands: Vec<Vec<u8>>,
     pub publish_errors: u64,
@@ -52,9 +49,6 @@ impl<'a> ZenohSink<'a> {
                 .map_err(err)?,
             trial: decl(robot.trial(), encoding::<TrialEvent>(), true)
                 .congestion_control(CongestionControl::Block)
-                .await
-                .map_err(err)?,
-            status: decl(robot.status("edge")?, encoding::<ServiceStatus>(), true)
                 .await
                 .map_err(err)?,
             commands: Vec::new(),
@@ -107,10 +101,6 @@ impl<'a> ZenohSink<'a> {
                 tracing::warn!(error = %e, errors = *errors, "publish failed");
             }
         }
-    }
-
-    pub fn status(&mut self, s: &ServiceStatus) {
-        Self::put(&self.status, s, &mut self.publish_errors);
     }
 }
 

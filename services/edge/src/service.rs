@@ -6,7 +6,7 @@ use std::io::ErrorKind;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use wakeline_common::Shutdown;
+use wakeline_common::{Presence, Shutdown};
 use wakeline_schema::{RobotId, ServiceStatus, TrialEvent};
 use zenoh::qos::CongestionControl;
 
@@ -85,19 +85,14 @@ pub struct EdgeReport {
 }
 
 fn status(
-    cfg: &EdgeConfig,
-    started: Instant,
+    presence: &Presence,
     state: &str,
     acq: &Acquisition,
     publish_errors: u64,
 ) -> ServiceStatus {
     let f = acq.frame_counters();
     let a = acq.counters;
-    let state = state.to_owned();
-    wakeline_common::service_status(
-        "edge",
-        &cfg.node,
-        started,
+    presence.status(
         state,
         &[
             ("bytes", f.bytes),
@@ -149,11 +144,15 @@ pub async fn run(
             "no subscriber of the trial events and pressure yet; publishing anyway"
         );
     }
-    let token = session
-        .liveliness()
-        .declare_token(cfg.robot.alive("edge")?)
-        .await
-        .map_err(|e| anyhow::anyhow!("declaring liveliness token: {e}"))?;
+    let presence = Presence::declare(
+        session,
+        "edge",
+        &cfg.node,
+        cfg.robot.status("edge")?,
+        cfg.robot.alive("edge")?,
+        cfg.status_interval,
+    )
+    .await?;
     // Trial events from the trial controller (not our own publications) drive the baseline too,
     // once the gate admits them; a refusal goes to the loop as its reason, to be counted.
     let (trial_tx, trial_rx) = std::sync::mpsc::channel::<Result<TrialEvent, String>>();
@@ -178,17 +177,18 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to trial events: {e}"))?;
     tracing::info!(robot = %cfg.robot, link = %cfg.link.describe(), "edge running");
-    let report =
-        tokio::task::spawn_blocking(move || acquisition_loop(cfg, sink, shutdown, trial_rx))
-            .await
-            .map_err(|e| anyhow::anyhow!("acquisition thread failed: {e}"))??;
-    drop(token);
+    let report = tokio::task::spawn_blocking(move || {
+        acquisition_loop(cfg, sink, presence, shutdown, trial_rx)
+    })
+    .await
+    .map_err(|e| anyhow::anyhow!("acquisition thread failed: {e}"))??;
     Ok(report)
 }
 
 fn acquisition_loop(
     cfg: EdgeConfig,
     mut sink: ZenohSink<'static>,
+    mut presence: Presence,
     shutdown: Shutdown,
     trials: std::sync::mpsc::Receiver<Result<TrialEvent, String>>,
 ) -> Result<EdgeReport> {
@@ -197,8 +197,6 @@ fn acquisition_loop(
         laser_centre_mm: cfg.laser_centre_mm,
         fallback_baseline_samples: cfg.fallback_baseline_samples,
     });
-    let started = Instant::now();
-    let mut last_status = Instant::now();
     let mut first = true;
     let mut backoff = Duration::from_millis(100);
     let mut buf = vec![0u8; 4096];
@@ -208,8 +206,8 @@ fn acquisition_loop(
             Err(e) if e.is_permanent() || (first && !cfg.wait_for_port) => return Err(e.into()),
             Err(e) => {
                 tracing::warn!(error = %e, retry_in = ?backoff, "cannot open link");
-                let st = status(&cfg, started, "reconnecting", &acq, sink.publish_errors);
-                sink.status(&st);
+                let st = status(&presence, "reconnecting", &acq, sink.publish_errors);
+                presence.publish(&st);
                 shutdown.sleep(backoff);
                 backoff = (backoff * 2).min(cfg.max_backoff);
                 continue;
@@ -282,20 +280,19 @@ fn acquisition_loop(
                     tracing::debug!(error = %e, "command not sent");
                 }
             }
-            if last_status.elapsed() >= cfg.status_interval {
-                last_status = Instant::now();
-                let st = status(&cfg, started, state, &acq, sink.publish_errors);
-                sink.status(&st);
+            if presence.due() {
+                let st = status(&presence, state, &acq, sink.publish_errors);
+                presence.publish(&st);
             }
         }
         sink.commands.clear();
         drop(link);
-        let st = status(&cfg, started, "reconnecting", &acq, sink.publish_errors);
-        sink.status(&st);
+        let st = status(&presence, "reconnecting", &acq, sink.publish_errors);
+        presence.publish(&st);
         shutdown.sleep(backoff);
     }
-    let st = status(&cfg, started, "stopped", &acq, sink.publish_errors);
-    sink.status(&st);
+    let st = status(&presence, "stopped", &acq, sink.publish_errors);
+    presence.publish(&st);
     Ok(EdgeReport {
         frames: acq.frame_counters(),
         acq: acq.counters,

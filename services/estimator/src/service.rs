@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
-use wakeline_common::Shutdown;
+use wakeline_common::{Presence, Shutdown};
 use wakeline_schema::{encode, keys, AnyModelRecord, Estimate, RobotId, ServiceStatus};
 use wakeline_trust::TrustSet;
 use zenoh::qos::CongestionControl;
@@ -67,8 +67,7 @@ pub struct EstimatorReport {
 }
 
 fn status(
-    cfg: &EstimatorConfig,
-    started: Instant,
+    presence: &Presence,
     state: &str,
     engine: &Engine,
     publish_errors: u64,
@@ -80,11 +79,8 @@ fn status(
         Some(why) => format!("{state} model={} last_refused={why}", engine.model().id()),
         None => format!("{state} model={}", engine.model().id()),
     };
-    wakeline_common::service_status(
-        "estimator",
-        cfg.node.as_str(),
-        started,
-        state,
+    presence.status(
+        &state,
         &[
             ("received", k.received),
             ("estimates", k.estimates),
@@ -168,19 +164,24 @@ pub async fn run(
     };
     // Alive once it listens: a peer that sees the token has seen the subscribers declared
     // before it on the same session.
-    let token = session
-        .liveliness()
-        .declare_token(cfg.node.alive("estimator")?)
-        .await
-        .map_err(|e| anyhow::anyhow!("declaring liveliness token: {e}"))?;
+    let presence = Presence::declare(
+        session,
+        "estimator",
+        cfg.node.as_str(),
+        cfg.node.status("estimator")?,
+        cfg.node.alive("estimator")?,
+        cfg.status_interval,
+    )
+    .await?;
     tracing::info!(key = %cfg.key, model = %model.id(), sl = model.cfg().sl, "estimator running");
     let session = session.clone();
     let report = tokio::task::spawn_blocking(move || {
-        worker(cfg, model, device, session, rx, model_rx, shutdown)
+        worker(
+            cfg, model, device, session, presence, rx, model_rx, shutdown,
+        )
     })
     .await
     .context("estimator thread failed")??;
-    drop(token);
     Ok(report)
 }
 
@@ -302,16 +303,11 @@ fn worker(
     model: LoadedModel,
     device: Device,
     session: zenoh::Session,
+    mut presence: Presence,
     rx: Receiver<Delivery>,
     models: Receiver<Result<AnyModelRecord, String>>,
     shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
-    let started = Instant::now();
-    let status_pub = session
-        .declare_publisher(cfg.node.status("estimator")?)
-        .encoding(wakeline_common::encoding::<ServiceStatus>())
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring status publisher: {e}"))?;
     // Estimates are encoded and put by their own thread, so inference never waits on zenoh
     // (a bounded queue: a publisher that falls behind slows the worker rather than losing).
     let errors = Arc::new(AtomicU64::new(0));
@@ -339,7 +335,6 @@ fn worker(
     };
     let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone()).with_every(cfg.every);
     let mut last_refusal: Option<String> = None;
-    let mut last_status = Instant::now();
     let mut batch = Vec::with_capacity(cfg.max_batch);
     while !shutdown.is_set() {
         while let Ok(rec) = models.try_recv() {
@@ -382,17 +377,9 @@ fn worker(
             anyhow::bail!("the publisher thread stopped");
         }
         let publish_errors = errors.load(Ordering::Relaxed);
-        if last_status.elapsed() >= cfg.status_interval {
-            last_status = Instant::now();
-            let st = status(
-                &cfg,
-                started,
-                "running",
-                &engine,
-                publish_errors,
-                &last_refusal,
-            );
-            let _ = status_pub.put(encode(&st)).wait();
+        if presence.due() {
+            let st = status(&presence, "running", &engine, publish_errors, &last_refusal);
+            presence.publish(&st);
         }
     }
     drop(out_tx);
@@ -404,15 +391,8 @@ fn worker(
         tracing::error!("the declarer thread panicked");
     }
     let publish_errors = errors.load(Ordering::Relaxed);
-    let st = status(
-        &cfg,
-        started,
-        "stopped",
-        &engine,
-        publish_errors,
-        &last_refusal,
-    );
-    let _ = status_pub.put(encode(&st)).wait();
+    let st = status(&presence, "stopped", &engine, publish_errors, &last_refusal);
+    presence.publish(&st);
     Ok(EstimatorReport {
         counters: engine.counters,
         robots: engine.robots(),

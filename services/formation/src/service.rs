@@ -3,14 +3,14 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Result;
 use wakeline_common::unix_ns;
 use wakeline_schema::keys::{self, parse_robot_key, RobotTopic};
 use wakeline_schema::{
     Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, LinkState, RobotId,
-    RobotPlace, ServiceStatus,
+    RobotPlace,
 };
 
 use crate::control::{ControlConfig, LinkController, Measurement};
@@ -321,7 +321,6 @@ pub async fn run(
     let inner = Arc::new(Mutex::new(Inner::new(cfg.formation.clone(), &cfg.control)?));
     let spec_key = keys::formation_spec(&name)?;
     let state_key = keys::formation_state(&name)?;
-    let status_key = keys::formation_status(&name)?;
 
     let i2 = inner.clone();
     let _est = session
@@ -395,18 +394,21 @@ pub async fn run(
         .encoding(wakeline_common::encoding::<FormationSpec>())
         .await
         .map_err(|e| anyhow::anyhow!("publishing the spec: {e}"))?;
-    let _token = session
-        .liveliness()
-        .declare_token(keys::formation_alive(&name)?)
-        .await
-        .map_err(|e| anyhow::anyhow!("declaring liveliness: {e}"))?;
+    let mut presence = wakeline_common::Presence::declare(
+        session,
+        "formation",
+        &name,
+        keys::formation_status(&name)?,
+        keys::formation_alive(&name)?,
+        Duration::from_secs(1),
+    )
+    .await?;
     tracing::info!(
         formation = %name,
         links = cfg.formation.links().len(),
         closed_loop = cfg.closed_loop,
         "formation service running"
     );
-    let started = Instant::now();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.control.rate_hz));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut ticks = 0u64;
@@ -452,23 +454,13 @@ pub async fn run(
                 .iter()
                 .map(|(k, v)| (*k, *v))
                 .collect();
-            let st = wakeline_common::service_status(
-                "formation",
-                &name,
-                started,
-                if cfg.closed_loop {
-                    "closed-loop"
-                } else {
-                    "open-loop"
-                }
-                .into(),
-                &counters,
-            );
-            session
-                .put(&status_key, wakeline_schema::encode(&st))
-                .encoding(wakeline_common::encoding::<ServiceStatus>())
-                .await
-                .map_err(|e| anyhow::anyhow!("publishing on {status_key}: {e}"))?;
+            let state = if cfg.closed_loop {
+                "closed-loop"
+            } else {
+                "open-loop"
+            };
+            let st = presence.status(state, &counters);
+            presence.publish_async(&st).await;
         }
     }
     let g = lock(&inner);

@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use wakeline_common::Shutdown;
+use wakeline_common::{Presence, Shutdown};
 use wakeline_schema::{keys, ServiceStatus};
 
 use crate::index::{self, FileStatus, TrialEntry};
@@ -90,18 +90,8 @@ pub struct StorageReport {
 }
 
 /// The storage node's status, as every service publishes it.
-fn status(
-    node: &str,
-    started: Instant,
-    state: &str,
-    k: &RecordCounters,
-    recovered: u64,
-) -> ServiceStatus {
-    let state = state.to_owned();
-    wakeline_common::service_status(
-        "storage",
-        node,
-        started,
+fn status(presence: &Presence, state: &str, k: &RecordCounters, recovered: u64) -> ServiceStatus {
+    presence.status(
         state,
         &[
             ("received", k.received),
@@ -179,19 +169,16 @@ pub async fn run(
         .callback(move |q| serve_query(&q, &prefix, &root, &ix))
         .await
         .map_err(|e| anyhow::anyhow!("declaring queryable: {e}"))?;
-    let token = session
-        .liveliness()
-        .declare_token(keys::storage_alive(&cfg.node)?)
-        .await
-        .map_err(|e| anyhow::anyhow!("liveliness: {e}"))?;
-
-    let status_pub = session
-        .declare_publisher(keys::storage_status(&cfg.node)?)
-        .encoding(wakeline_common::encoding::<ServiceStatus>())
-        .await
-        .map_err(|e| anyhow::anyhow!("declaring status publisher: {e}"))?;
+    let mut presence = Presence::declare(
+        session,
+        "storage",
+        &cfg.node,
+        keys::storage_status(&cfg.node)?,
+        keys::storage_alive(&cfg.node)?,
+        Duration::from_secs(1),
+    )
+    .await?;
     let dir = cfg.dir.clone();
-    let node = cfg.node.clone();
     let flush_every = cfg.flush_interval.min(Duration::from_secs(1));
     let ix = index.clone();
     let recovered = recoveries.iter().filter(|r| r.output.is_some()).count() as u64;
@@ -199,16 +186,13 @@ pub async fn run(
         .iter()
         .filter_map(|r| r.interrupted.clone())
         .collect();
-    let counters = tokio::task::spawn_blocking(move || {
-        use zenoh::Wait;
-        let started = Instant::now();
+    let (counters, presence) = tokio::task::spawn_blocking(move || {
         let mut rec = Recorder::new(&dir);
         rec.resume(interrupted);
         let mut last_flush = Instant::now();
-        let mut last_status = Instant::now();
-        let put_status = |rec: &Recorder, state: &str| {
-            let st = status(&node, started, state, &rec.counters, recovered);
-            let _ = status_pub.put(wakeline_schema::encode(&st)).wait();
+        let put_status = |presence: &mut Presence, rec: &Recorder, state: &str| {
+            let st = status(presence, state, &rec.counters, recovered);
+            presence.publish(&st);
         };
         loop {
             match rx.recv_timeout(Duration::from_millis(50)) {
@@ -216,9 +200,8 @@ pub async fn run(
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
-            if last_status.elapsed() >= Duration::from_secs(1) {
-                last_status = Instant::now();
-                put_status(&rec, "running");
+            if presence.due() {
+                put_status(&mut presence, &rec, "running");
             }
             if last_flush.elapsed() >= flush_every {
                 last_flush = Instant::now();
@@ -245,14 +228,14 @@ pub async fn run(
             }
             i.open.clear();
         }
-        put_status(&rec, "stopped");
-        rec.counters
+        put_status(&mut presence, &rec, "stopped");
+        (rec.counters, presence)
     })
     .await
     .map_err(|e| anyhow::anyhow!("recorder thread: {e}"))?;
     drop(subs);
     drop(queryable);
-    drop(token);
+    drop(presence);
     tracing::info!(?counters, "storage stopped");
     Ok(StorageReport {
         counters,

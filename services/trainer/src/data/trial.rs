@@ -158,7 +158,6 @@ impl Trial {
         msgs
     }
 
-
     /// Number of sensors (channels), from the first sample.
     pub fn channels(&self) -> usize {
         self.pressure.first().map_or(0, |p| p.sensors.len())
