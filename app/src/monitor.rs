@@ -562,8 +562,13 @@ mod tests {
     fn the_monitor_follows_the_shared_pairing_cases() {
         use serde_json::Value;
         use wakeline_schema::{encode, encoding_string, TrialConfig, TrialSource};
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../tests/golden/monitor_pairing.json");
+        // The package's directory as cargo names it when it runs the test (a binary reused from
+        // another clone's build would read that clone's file), else as it was at build time.
+        let dir = std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(
+            || env!("CARGO_MANIFEST_DIR").into(),
+            std::path::PathBuf::from,
+        );
+        let path = dir.join("../tests/golden/monitor_pairing.json");
         let text = std::fs::read_to_string(&path).expect("the golden cases");
         let golden: Value = serde_json::from_str(&text).expect("JSON");
         assert_eq!(golden["await_truth"].as_u64(), Some(AWAIT_TRUTH as u64));
