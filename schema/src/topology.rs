@@ -79,9 +79,8 @@ impl Key {
 pub const PRESSURE: Key = Key {
     pattern: "wakeline/<robot>/all/pressure",
     payload: Payload::of::<PressureSample>(),
-    about: "seq, epoch, device µs, host ns, per sensor D1, D2, TEMP, P [Pa], debiased P [Pa] and \
-            `fault` (bits: 1 no answer, 2 raw 0 or all ones, 4 out of range, 8 no baseline; \
-            never used); baseline ready",
+    about: "seq, epoch, device µs, host ns, per sensor D1, D2, TEMP, P and debiased P [Pa], `fault` bits; \
+            baseline ready",
 };
 pub const RANGE: Key = Key {
     pattern: "wakeline/<robot>/all/range",
@@ -91,30 +90,25 @@ pub const RANGE: Key = Key {
 pub const TRIAL: Key = Key {
     pattern: "wakeline/<robot>/trial",
     payload: Payload::of::<TrialEvent>(),
-    about: "trial id, Start / PropellerOn / PassStart{index, P\\|N} / PassEnd / Stop, config (y, \
-            speed, repetitions, x limit, source incl. seed); in simulation the testbed's markers \
-            relayed by the edge, in a tank `wakeline trial` or the guide's PC",
+    about: "trial id, Start / PropellerOn / PassStart{index, P\\|N} / PassEnd / Stop, config; in \
+            simulation the testbed's markers relayed by the edge",
 };
 pub const ESTIMATE: Key = Key {
     pattern: "wakeline/<robot>/estimate",
     payload: Payload::of::<Estimate>(),
-    about: "robot, epoch and seq of the window's last sample; single-window and fused x̂ \
-            (normalised, mm) with speed and direction class probabilities; the running estimate \
-            over the pass (index, seconds since it began, of track, speed mm/min, class and \
-            direction probabilities, x̂ with the pass's context); whether x̂ is reliable; the \
-            speed classes, model id, latency from receipt to publish (µs)",
+    about:
+        "the window's epoch and seq; single-window, fused and per-pass estimates of x̂, speed and \
+            direction; x̂ reliable; model id, latency µs (fields: schema/SCHEMA.md)",
 };
 pub const CMD_LATERAL: Key = Key {
     pattern: "wakeline/<robot>/cmd/lateral",
     payload: Payload::of::<LateralCommand>(),
-    about: "robot, source, seq, made at (ns), the sample it rests on (ns), horizon ms, target \
-            velocity mm/s or position mm; refusals counted on the actuator's status",
+    about: "source, seq, made at, the sample it rests on, horizon, target velocity or position",
 };
 pub const STATUS: Key = Key {
     pattern: "wakeline/<robot>/status/<service>",
     payload: Payload::of::<ServiceStatus>(),
-    about: "state and named counters (frames, crc_errors, refusals by reason, µs per stage, …), \
-            once a second; an estimator's `<robot>` is its node (default `estimator`)",
+    about: "state and named counters, once a second; an estimator's `<robot>` is its node",
 };
 pub const ALIVE: Key = Key {
     pattern: "wakeline/<robot>/alive/<service>",
@@ -142,9 +136,9 @@ pub const STORAGE_ALIVE: Key = Key {
 pub const MODEL: Key = Key {
     pattern: "wakeline/models/<name>",
     payload: Payload::of::<ModelRecord>(),
-    about: "header (name, id = SHA-256 of the content, sl, channels, normalisation, label spec, \
-            config JSON) + burn weights + the trainer's ed25519 key and signature; the same bytes \
-            as a `.wlm` file; each estimator follows one name and swaps between batches",
+    about:
+        "header (name, content id, sl, channels, normalisation, labels, config) + weights + the \
+            trainer's key and signature; the bytes of a `.wlm` file",
 };
 pub const FORMATION_SPEC: Key = Key {
     pattern: "wakeline/formation/<name>/spec",
@@ -154,8 +148,9 @@ pub const FORMATION_SPEC: Key = Key {
 pub const FORMATION_STATE: Key = Key {
     pattern: "wakeline/formation/<name>/state",
     payload: Payload::of::<FormationState>(),
-    about: "10 Hz: per link offset, σ, leader velocity, estimate age, gaps, edge and estimator \
-            alive, stale, command; per robot the offset from the head",
+    about:
+        "10 Hz: per link offset, σ, leader velocity, estimate age, liveness, stale, command; per \
+            robot the offset from the head",
 };
 pub const FORMATION_STATUS: Key = Key {
     pattern: "wakeline/formation/<name>/status",
