@@ -239,12 +239,11 @@ impl View {
     /// One payload heard on `key`: decoded, refused (counted malformed) or taken into its
     /// robot's view.
     fn take(&mut self, key: &str, enc: &str, bytes: &[u8]) {
-        let view = self;
         let Ok((robot, topic)) = parse_robot_key(key) else {
             return;
         };
         let mut bad = false;
-        let r = view.robots.entry(robot.to_string()).or_default();
+        let r = self.robots.entry(robot.to_string()).or_default();
         match topic {
             RobotTopic::Pressure => match decode_with_encoding::<PressureSample>(enc, bytes) {
                 Ok(p) => {
@@ -301,8 +300,8 @@ impl View {
             },
             RobotTopic::Status(_) => match decode_with_encoding::<ServiceStatus>(enc, bytes) {
                 Ok(st) if st.service == "estimator" => {
-                    view.services.insert(key.to_owned(), st);
-                    view.robots
+                    self.services.insert(key.to_owned(), st);
+                    self.robots
                         .retain(|_, r| r.samples > 0 || r.estimates > 0 || r.events > 0);
                 }
                 Ok(st) => r.status = Some(st),
@@ -311,7 +310,7 @@ impl View {
             _ => {}
         }
         if bad {
-            view.malformed += 1;
+            self.malformed += 1;
         }
     }
 }

@@ -5,10 +5,10 @@ use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::cpu;
 use wakeline_model::modelfile;
 use wakeline_testbed::TestbedParams;
-use wakeline_trainer::data::dataset::{Dataset, SplitKind};
+use wakeline_trainer::data::dataset::Dataset;
 use wakeline_trainer::score::experiment::Grid;
 use wakeline_trainer::score::passes;
-use wakeline_trainer::score::windows::evaluate_fused;
+use wakeline_trainer::score::windows::evaluate_model;
 
 // Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
@@ -49,16 +49,7 @@ fn the_shipped_model_meets_its_floors_on_fresh_trials() {
     let m = modelfile::shipped(&cpu()).expect("the shipped model loads");
     assert_eq!((m.cfg().sl, m.cfg().channels), (64, 3));
     let ds = fresh(&m, 1);
-    let windows = ds.windows(2);
-    let e = evaluate_fused(
-        &m.net,
-        &ds,
-        &m.norm,
-        m.cfg(),
-        SplitKind::Random,
-        &windows,
-        &FusionConfig::default(),
-    );
+    let e = evaluate_model(&m, &ds, 2, &FusionConfig::default());
     eprintln!(
         "shipped model on fresh trials: single {} | fused {}",
         e.single.line(),

@@ -102,3 +102,23 @@ pub fn evaluate_fused<N: Net>(
         samples,
     }
 }
+
+/// A model file's network scored on every `stride`-th labelled window of `ds`, single-window and
+/// fused, each trial one stretch (what `eval` and `figures` print).
+pub fn evaluate_model(
+    m: &wakeline_model::modelfile::LoadedModel,
+    ds: &Dataset,
+    stride: usize,
+    fcfg: &FusionConfig,
+) -> Evaluation {
+    let windows = ds.windows(stride);
+    evaluate_fused(
+        &m.net,
+        ds,
+        &m.norm,
+        m.cfg(),
+        SplitKind::Random,
+        &windows,
+        fcfg,
+    )
+}

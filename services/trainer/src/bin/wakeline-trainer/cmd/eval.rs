@@ -6,8 +6,8 @@ use anyhow::{Context, Result};
 use clap::Args;
 use wakeline_estimate::FusionConfig;
 use wakeline_trainer::fit::train::cpu;
-use wakeline_trainer::score::windows::evaluate_fused;
-use wakeline_trainer::{Dataset, SplitKind};
+use wakeline_trainer::score::windows::evaluate_model;
+use wakeline_trainer::Dataset;
 
 use super::args::DataArgs;
 use super::common::load_model;
@@ -35,16 +35,7 @@ impl Eval {
         let m = load_model(self.model.as_deref(), &dev)?;
         let (trials, what) = self.data.load()?;
         let ds = Dataset::for_model(&trials, &m)?;
-        let windows = ds.windows(1);
-        let e = evaluate_fused(
-            &m.net,
-            &ds,
-            &m.norm,
-            m.cfg(),
-            SplitKind::Random,
-            &windows,
-            &fcfg,
-        );
+        let e = evaluate_model(&m, &ds, 1, &fcfg);
         println!("model {} on {what}", m.id());
         println!("  single-window: {}", e.single.line());
         println!(

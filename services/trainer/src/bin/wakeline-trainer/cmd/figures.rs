@@ -7,8 +7,7 @@ use clap::Args;
 use wakeline_estimate::FusionConfig;
 use wakeline_trainer::report;
 use wakeline_trainer::score::experiment::paper_case_with;
-use wakeline_trainer::score::windows::evaluate_fused;
-use wakeline_trainer::SplitKind;
+use wakeline_trainer::score::windows::evaluate_model;
 
 use super::common::load_model;
 
@@ -35,15 +34,7 @@ impl Figures {
         let dev = wakeline_model::cpu();
         let m = load_model(self.model.as_deref(), &dev)?;
         let ds = paper_case_with(y, data_seed, repetitions, m.cfg().sl, m.meta.input.clone())?;
-        let e = evaluate_fused(
-            &m.net,
-            &ds,
-            &m.norm,
-            m.cfg(),
-            SplitKind::Random,
-            &ds.windows(1),
-            &FusionConfig::default(),
-        );
+        let e = evaluate_model(&m, &ds, 1, &FusionConfig::default());
         std::fs::create_dir_all(&self.out)?;
         let svg = report::xhat_svg(
             &format!("x̂ against x, y = {y} mm, fresh trials (model {})", m.id()),
