@@ -3,7 +3,10 @@
 //! and tracing set-up that reads well both in a terminal and in a log file.
 
 pub mod presence;
+pub mod seq;
 pub mod shutdown;
+
+pub use seq::{SeqGuard, SeqStep};
 
 use std::path::PathBuf;
 use std::time::Duration;

@@ -56,6 +56,50 @@ pub struct ModelMeta {
     /// The per-pass stage's parameters, calibrated on validation trials (absent: defaults).
     #[serde(default)]
     pub pass: PassConfig,
+    /// The release this record is, stamped when it is signed (absent: never released).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub release: Option<Release>,
+}
+
+/// What a signature binds beside the content (the name is in the header): a version that only
+/// grows, so an estimator refuses an older record put again, and an expiry. It lives in the
+/// header's configuration JSON, so the content digest, the id and the signature cover it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Release {
+    /// Grows with every release of a name: the signing time, ms since the Unix epoch.
+    pub version: u64,
+    /// Refused after this time, ms since the Unix epoch.
+    pub not_after_unix_ms: u64,
+}
+
+/// How long a release is valid by default.
+pub const DEFAULT_RELEASE_DAYS: u64 = 365;
+
+/// Stamps `release` into a record's configuration and gives it its new id (any signature is
+/// dropped: what it covered has changed).
+pub fn stamp_release(rec: &mut ModelRecord, release: Release) -> Result<(), ModelFileError> {
+    let mut v: serde_json::Value = serde_json::from_str(&rec.header.config_json)
+        .map_err(|e| ModelFileError::Header(format!("config_json: {e}")))?;
+    let obj = v
+        .as_object_mut()
+        .ok_or_else(|| ModelFileError::Header("config_json is not an object".into()))?;
+    obj.insert(
+        "release".into(),
+        serde_json::to_value(release).map_err(|e| ModelFileError::Header(e.to_string()))?,
+    );
+    rec.header.config_json =
+        serde_json::to_string(&v).map_err(|e| ModelFileError::Header(e.to_string()))?;
+    rec.signer_key.clear();
+    rec.signature.clear();
+    rec.header.model_id = content_id(rec);
+    Ok(())
+}
+
+/// The release a record carries (none when unreleased or when its configuration does not parse).
+pub fn release_of(rec: &ModelRecord) -> Option<Release> {
+    serde_json::from_str::<ModelMeta>(&rec.header.config_json)
+        .ok()
+        .and_then(|m| m.release)
 }
 
 impl ModelMeta {
@@ -70,6 +114,7 @@ impl ModelMeta {
             best_epoch: None,
             input,
             pass: PassConfig::default(),
+            release: None,
         }
     }
 }

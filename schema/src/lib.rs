@@ -12,9 +12,11 @@
 pub mod codec;
 pub mod keys;
 pub mod messages;
+pub mod plausible;
 pub mod serial;
 pub mod topology;
 
 pub use codec::{decode, decode_with_encoding, encode, encoding_string, DecodeError, Message};
 pub use keys::{KeyError, RobotId};
 pub use messages::*;
+pub use plausible::Plausible;

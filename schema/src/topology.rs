@@ -169,6 +169,67 @@ pub const EVERY: Key = Key {
     about: "every key above",
 };
 
+/// Whether a key expression names one key: no `*`, `**` or `$*` in it. Samples arrive with the
+/// key expression they were put on, and a put on a wildcard reaches every subscriber it
+/// intersects: a consumer refuses such a sample whatever its payload.
+pub fn is_concrete(key: &str) -> bool {
+    !key.is_empty() && !key.contains('*') && !key.contains('$')
+}
+
+impl Key {
+    /// Whether the concrete key `key` is one of this pattern's (each variable segment a valid
+    /// name, a trailing `**` any rest).
+    pub fn matches(&self, key: &str) -> bool {
+        if !is_concrete(key) {
+            return false;
+        }
+        let (mut p, mut k) = (self.pattern.split('/'), key.split('/'));
+        loop {
+            match (p.next(), k.next()) {
+                (None, None) => return true,
+                (Some("**"), Some(_)) => return true,
+                (Some(seg), Some(got)) if seg.starts_with('<') => {
+                    if crate::keys::validate_name("key segment", got).is_err() {
+                        return false;
+                    }
+                }
+                (Some(seg), Some(got)) if seg == got => {}
+                _ => return false,
+            }
+        }
+    }
+
+    /// The schema type travelling on this key, if it carries messages.
+    pub fn message_name(&self) -> Option<&'static str> {
+        match self.payload {
+            Payload::Message { name, .. } => Some(name),
+            _ => None,
+        }
+    }
+}
+
+/// The key of the keyspace a concrete key is (none for a wildcard or a key outside it). Robot
+/// keys are tried before the service keys, and a robot id is never a service's segment
+/// ([`crate::keys::RESERVED_ROBOT_IDS`]), so at most one key matches.
+pub fn key_of(key: &str) -> Option<&'static Key> {
+    let found = KEYS.iter().copied().find(|k| k.matches(key))?;
+    // `wakeline/<robot>/…` patterns must not claim a service's keys.
+    let second = key.split('/').nth(1).unwrap_or("");
+    let robot_pattern = found.pattern.starts_with("wakeline/<robot>/");
+    if robot_pattern && crate::keys::RESERVED_ROBOT_IDS.contains(&second) {
+        return KEYS
+            .iter()
+            .copied()
+            .find(|k| !k.pattern.starts_with("wakeline/<robot>/") && k.matches(key));
+    }
+    Some(found)
+}
+
+/// The schema type a concrete key carries: the one payload type a consumer accepts there.
+pub fn type_of_key(key: &str) -> Option<&'static str> {
+    key_of(key).and_then(Key::message_name)
+}
+
 /// Every key of the keyspace, in the table's order ([`EVERY`] aside).
 pub const KEYS: [&Key; 15] = [
     &PRESSURE,
@@ -516,6 +577,47 @@ mod tests {
             assert!(!rows[0].contains("|  →"), "no writer: {}", rows[0]);
         }
         assert!(table.contains("every key (`wakeline/**`): storage, trainer"));
+    }
+
+    #[test]
+    fn a_concrete_key_has_one_type_and_a_wildcard_none() {
+        assert_eq!(
+            type_of_key("wakeline/r1/all/pressure"),
+            Some("PressureSample")
+        );
+        assert_eq!(type_of_key("wakeline/r1/all/range"), Some("RangeSample"));
+        assert_eq!(type_of_key("wakeline/r1/trial"), Some("TrialEvent"));
+        assert_eq!(type_of_key("wakeline/r1/estimate"), Some("Estimate"));
+        assert_eq!(
+            type_of_key("wakeline/r1/status/edge"),
+            Some("ServiceStatus")
+        );
+        assert_eq!(
+            type_of_key("wakeline/models/paper-grid"),
+            Some("ModelRecord")
+        );
+        assert_eq!(
+            type_of_key("wakeline/storage/lab/status"),
+            Some("ServiceStatus")
+        );
+        assert_eq!(
+            type_of_key("wakeline/formation/col/state"),
+            Some("FormationState")
+        );
+        assert_eq!(key_of("wakeline/r1/alive/edge"), Some(&ALIVE));
+        for wild in [
+            "wakeline/r1/*",
+            "wakeline/r1/**",
+            "wakeline/r1/est$*",
+            "wakeline/r1/*/lateral",
+            "wakeline/*/estimate",
+        ] {
+            assert!(!is_concrete(wild), "{wild}");
+            assert_eq!(key_of(wild), None, "{wild}");
+        }
+        assert_eq!(key_of("wakeline/R1/estimate"), None);
+        assert_eq!(key_of("wakeline/r1/estimate/more"), None);
+        assert_eq!(key_of("other/r1/estimate"), None);
     }
 
     #[test]

@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::time::Instant;
+use wakeline_common::{SeqGuard, SeqStep};
 
 use burn::tensor::Device;
 use wakeline_schema::{codec, keys, DecodeError, Estimate, PressureSample, RobotId};
@@ -38,6 +39,9 @@ pub struct EngineCounters {
     /// Predictions with a non-finite output: neither fused nor published.
     pub invalid_predictions: u64,
     pub duplicates: u64,
+    /// Samples whose sequence number jumped by more than [`MAX_SEQ_JUMP`] and that the next
+    /// sample did not confirm: refused (one forged number never wedges a robot's stream).
+    pub seq_outliers: u64,
     /// Sequence gaps or epoch changes (each restarts a robot's window and fuser).
     pub gaps: u64,
     pub estimates: u64,
@@ -55,6 +59,10 @@ pub struct EngineCounters {
     pub fuse_us: u64,
 }
 
+/// The largest jump of a robot's sequence number taken at once (a minute at 50 Hz); a larger
+/// one waits for the next sample to confirm it.
+pub const MAX_SEQ_JUMP: u64 = 3_000;
+
 /// Samples kept per robot beyond the window, so a model with a longer window can be swapped in
 /// without waiting.
 pub const HISTORY: usize = 256;
@@ -64,7 +72,7 @@ struct RobotState {
     id: RobotId,
     /// The last `max(sl, HISTORY)` samples, interleaved `n × channels`; the window is the last sl.
     window: Vec<f32>,
-    last: Option<(u64, u32)>,
+    seq: SeqGuard,
     /// The model's input stage over this robot's sensors (kept across gaps: it describes the
     /// sensors, not the stream).
     input: Rebaser,
@@ -246,26 +254,29 @@ impl Engine {
                     RobotState {
                         id: robot.clone(),
                         window: Vec::with_capacity(sl.max(HISTORY) * c + c),
-                        last: None,
+                        seq: SeqGuard::new(MAX_SEQ_JUMP),
                         input: model.meta.input.start(c),
                         track: Self::new_track(fusion, every, model),
                         phase: phase_of(robot.as_str()),
                     }
                 });
-            match st.last {
-                Some((q, e)) if e == s.epoch && s.seq <= q => {
+            match st.seq.check(s.epoch, s.seq) {
+                SeqStep::Next => {}
+                SeqStep::Duplicate => {
                     self.counters.duplicates += 1;
                     continue;
                 }
-                Some((q, e)) if e != s.epoch || s.seq != q + 1 => {
+                SeqStep::Outlier => {
+                    self.counters.seq_outliers += 1;
+                    continue;
+                }
+                SeqStep::Gap => {
                     // Never mix discontinuous data: start the window afresh.
                     self.counters.gaps += 1;
                     st.window.clear();
                     st.track.reset();
                 }
-                _ => {}
             }
-            st.last = Some((s.seq, s.epoch));
             if !s.baseline_ready {
                 self.counters.not_debiased += 1;
                 st.window.clear();

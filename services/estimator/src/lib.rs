@@ -3,4 +3,5 @@
 //! `wakeline-model`; training is the trainer's.
 
 pub mod engine;
+pub mod gate;
 pub mod service;

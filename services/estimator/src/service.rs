@@ -17,8 +17,9 @@ use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use crate::engine::{Delivery, Engine, EngineCounters};
+use crate::gate::ModelGate;
 use wakeline_estimate::fusion::FusionConfig;
-use wakeline_model::modelfile::{self, LoadedModel};
+use wakeline_model::modelfile::LoadedModel;
 
 #[derive(Debug, Clone)]
 pub struct EstimatorConfig {
@@ -37,6 +38,10 @@ pub struct EstimatorConfig {
     pub follow: Option<String>,
     /// Swap in only models signed by one of these keys (None: any model whose id holds).
     pub trust: Option<TrustSet>,
+    /// Where the highest release version run per model name is kept (None: in memory only).
+    pub model_state: Option<std::path::PathBuf>,
+    /// Published records larger than this are refused before they are decoded.
+    pub max_model_bytes: usize,
 }
 
 impl EstimatorConfig {
@@ -51,6 +56,8 @@ impl EstimatorConfig {
             status_interval: Duration::from_secs(1),
             follow: None,
             trust: None,
+            model_state: None,
+            max_model_bytes: crate::gate::DEFAULT_MAX_MODEL_BYTES,
         }
     }
 }
@@ -72,6 +79,7 @@ fn status(
     engine: &Engine,
     publish_errors: u64,
     last_refusal: &Option<String>,
+    trusted: bool,
 ) -> ServiceStatus {
     let k = engine.counters;
     // The last refused model and why, so an operator sees it without the log.
@@ -93,11 +101,15 @@ fn status(
             ("invalid_samples", k.invalid_samples),
             ("invalid_predictions", k.invalid_predictions),
             ("duplicates", k.duplicates),
+            ("seq_outliers", k.seq_outliers),
             ("gaps", k.gaps),
             ("turnarounds", k.turnarounds),
             ("passes", k.passes),
             ("models_loaded", k.models_loaded),
             ("models_refused", k.models_refused),
+            // 1: published models are swapped in unsigned (no --trust): anyone allowed on the
+            // model key chooses what this estimator runs.
+            ("trust_off", u64::from(!trusted)),
             ("publish_errors", publish_errors),
             ("prepare_us", k.prepare_us),
             ("infer_us", k.infer_us),
@@ -135,29 +147,50 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", cfg.key))?;
     // New models arrive as records on wakeline/models/<name>; the worker swaps between batches.
-    // A record that does not decode is passed on as its error, so the worker counts the refusal.
-    let (model_tx, model_rx) = std::sync::mpsc::channel::<Result<AnyModelRecord, String>>();
+    // A record that is too large or does not decode is passed on as its error, so the worker
+    // counts the refusal; the queue is short, and what does not fit in it is counted as refused.
+    let gate = match &cfg.follow {
+        Some(name) => {
+            let mut g = ModelGate::open(name, cfg.trust.clone(), cfg.model_state.clone())?;
+            g.max_bytes = cfg.max_model_bytes;
+            g.running(&model)?;
+            Some(g)
+        }
+        None => None,
+    };
+    let dropped_models = Arc::new(AtomicU64::new(0));
+    let (model_tx, model_rx) = sync_channel::<Result<AnyModelRecord, String>>(4);
     let _model_sub = match &cfg.follow {
         Some(name) => {
             let key = keys::model(name)?;
+            let (max, dropped) = (cfg.max_model_bytes, dropped_models.clone());
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |s| {
-                    match AnyModelRecord::decode(
-                        Some(&s.encoding().to_string()),
-                        &s.payload().to_bytes(),
-                    ) {
-                        Ok(r) => {
-                            let _ = model_tx.send(Ok(r));
-                        }
-                        Err(e) => {
-                            let _ = model_tx.send(Err(format!("does not decode: {e}")));
-                        }
+                    let len = s.payload().len();
+                    let item = if len > max {
+                        Err(format!("{len} bytes, over the limit of {max} bytes"))
+                    } else {
+                        AnyModelRecord::decode(
+                            Some(&s.encoding().to_string()),
+                            &s.payload().to_bytes(),
+                        )
+                        .map_err(|e| format!("does not decode: {e}"))
+                    };
+                    if model_tx.try_send(item).is_err() {
+                        dropped.fetch_add(1, Ordering::Relaxed);
                     }
                 })
                 .await
                 .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
-            tracing::info!(key, "following published models");
+            tracing::info!(
+                key,
+                trusted = cfg.trust.is_some(),
+                "following published models"
+            );
+            if cfg.trust.is_none() {
+                tracing::warn!("no --trust: any record whose id holds is swapped in (the status says trust_off=1)");
+            }
             Some(sub)
         }
         None => None,
@@ -176,9 +209,12 @@ pub async fn run(
     tracing::info!(key = %cfg.key, model = %model.id(), sl = model.cfg().sl, "estimator running");
     let session = session.clone();
     let report = tokio::task::spawn_blocking(move || {
-        worker(
-            cfg, model, device, session, presence, rx, model_rx, shutdown,
-        )
+        let models = Models {
+            rx: model_rx,
+            gate,
+            dropped: dropped_models,
+        };
+        worker(cfg, model, device, session, presence, rx, models, shutdown)
     })
     .await
     .context("estimator thread failed")??;
@@ -284,18 +320,12 @@ fn publish_loop(
     }
 }
 
-/// A published record as a model ready to swap in: migrated if it is v1, its id verified, its
-/// signature checked against `trust` when there is one, its header and weights checked.
-fn admit(
-    rec: AnyModelRecord,
-    trust: Option<&TrustSet>,
-    device: &Device,
-) -> Result<LoadedModel, modelfile::ModelFileError> {
-    let admitted = modelfile::admit(rec, trust, device)?;
-    if let Some(signer) = &admitted.signer {
-        tracing::info!(model = %admitted.model.id(), signer, "model signed by a trusted key");
-    }
-    Ok(admitted.model)
+/// Published records on their way to the worker, and the gate that admits them.
+struct Models {
+    rx: Receiver<Result<AnyModelRecord, String>>,
+    gate: Option<ModelGate>,
+    /// Records the subscriber could not queue.
+    dropped: Arc<AtomicU64>,
 }
 
 fn worker(
@@ -305,7 +335,7 @@ fn worker(
     session: zenoh::Session,
     mut presence: Presence,
     rx: Receiver<Delivery>,
-    models: Receiver<Result<AnyModelRecord, String>>,
+    mut models: Models,
     shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     // Estimates are encoded and put by their own thread, so inference never waits on zenoh
@@ -337,16 +367,25 @@ fn worker(
     let mut last_refusal: Option<String> = None;
     let mut batch = Vec::with_capacity(cfg.max_batch);
     while !shutdown.is_set() {
-        while let Ok(rec) = models.try_recv() {
-            let refusal = match rec {
-                Ok(rec) => {
-                    let name = rec.header().model_id.clone();
-                    admit(rec, cfg.trust.as_ref(), &device)
-                        .and_then(|m| engine.swap(m))
+        let dropped = models.dropped.swap(0, Ordering::Relaxed);
+        if dropped > 0 {
+            engine.counters.models_refused += dropped;
+            last_refusal = Some(format!(
+                "{dropped} records arrived faster than they are checked"
+            ));
+        }
+        while let Ok(rec) = models.rx.try_recv() {
+            let now_ms = wakeline_common::unix_ns() / 1_000_000;
+            let refusal = match (rec, models.gate.as_mut()) {
+                (Ok(rec), Some(gate)) => {
+                    let id = rec.header().model_id.escape_debug().to_string();
+                    gate.admit(rec, &device, now_ms)
+                        .and_then(|m| engine.swap(m).map_err(|e| e.to_string()))
                         .err()
-                        .map(|e| format!("{name}: {e}"))
+                        .map(|e| format!("{id}: {e}"))
                 }
-                Err(e) => Some(e),
+                (Ok(_), None) => None,
+                (Err(e), _) => Some(e),
             };
             if let Some(why) = refusal {
                 engine.counters.models_refused += 1;
@@ -378,7 +417,14 @@ fn worker(
         }
         let publish_errors = errors.load(Ordering::Relaxed);
         if presence.due() {
-            let st = status(&presence, "running", &engine, publish_errors, &last_refusal);
+            let st = status(
+                &presence,
+                "running",
+                &engine,
+                publish_errors,
+                &last_refusal,
+                cfg.trust.is_some(),
+            );
             presence.publish(&st);
         }
     }
@@ -391,7 +437,14 @@ fn worker(
         tracing::error!("the declarer thread panicked");
     }
     let publish_errors = errors.load(Ordering::Relaxed);
-    let st = status(&presence, "stopped", &engine, publish_errors, &last_refusal);
+    let st = status(
+        &presence,
+        "stopped",
+        &engine,
+        publish_errors,
+        &last_refusal,
+        cfg.trust.is_some(),
+    );
     presence.publish(&st);
     Ok(EstimatorReport {
         counters: engine.counters,

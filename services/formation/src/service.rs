@@ -17,6 +17,10 @@ use crate::control::{ControlConfig, LinkController, Measurement};
 use crate::spec::Formation;
 
 /// How the service runs.
+/// The largest jump of an estimate's sequence number a link takes at once (a minute of samples
+/// at 50 Hz); a larger one waits for the next estimate to confirm it.
+pub const MAX_SEQ_JUMP: u64 = 3_000;
+
 #[derive(Debug, Clone)]
 pub struct FormationConfig {
     pub formation: Formation,
@@ -42,7 +46,7 @@ struct Link {
     ctl: LinkController,
     /// Host time of the newest estimate's sample, ns.
     last_sample_ns: u64,
-    last_seq: Option<(u32, u64)>,
+    last_seq: wakeline_common::SeqGuard,
     seq: u64,
 }
 
@@ -99,7 +103,7 @@ impl Inner {
                     robot: RobotId::new(&l.follower)?,
                     ctl: LinkController::new(control.clone(), now),
                     last_sample_ns: 0,
-                    last_seq: None,
+                    last_seq: wakeline_common::SeqGuard::new(MAX_SEQ_JUMP),
                     seq: 0,
                 },
             };
@@ -152,14 +156,19 @@ impl Inner {
             self.bump("estimates_other_robot");
             return;
         };
-        if let Some((ep, sq)) = link.last_seq {
-            // Never go back in time; an older estimate (reordered, replayed) is refused.
-            if e.epoch == ep && e.seq <= sq {
+        // Never go back in time; an older estimate (reordered, replayed) is refused, and so is one
+        // whose number jumps far until the next confirms it (a forged number never wedges a link).
+        match link.last_seq.check(e.epoch, e.seq) {
+            wakeline_common::SeqStep::Duplicate => {
                 self.bump("estimates_refused_invalid");
                 return;
             }
+            wakeline_common::SeqStep::Outlier => {
+                self.bump("estimates_refused_seq_outlier");
+                return;
+            }
+            _ => {}
         }
-        link.last_seq = Some((e.epoch, e.seq));
         link.last_sample_ns = e.host_time_ns;
         self.est_lat
             .entry(e.robot.clone())

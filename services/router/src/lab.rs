@@ -234,7 +234,13 @@ pub fn access_control(ids: &[Identity]) -> Value {
         let rs = role_rules(who);
         let names: Vec<Value> = rs.iter().map(|r| r["id"].clone()).collect();
         rules.extend(rs);
-        subjects.push(json!({ "id": who.user, "usernames": [who.user] }));
+        // An identity is its certificate and its user together: a leaked password with another
+        // lab certificate matches no subject, and is denied everything.
+        subjects.push(json!({
+            "id": who.user,
+            "cert_common_names": [who.user],
+            "usernames": [who.user],
+        }));
         policies.push(json!({ "id": who.user, "rules": names, "subjects": [who.user] }));
     }
     json!({

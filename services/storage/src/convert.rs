@@ -5,7 +5,8 @@
 use serde::{de::DeserializeOwned, Serialize};
 use wakeline_schema::codec::{check_encoding, parse_encoding};
 use wakeline_schema::{
-    decode, encode, Estimate, Message, PressureSample, RangeSample, ServiceStatus, TrialEvent,
+    decode, encode, Estimate, Message, Plausible, PressureSample, RangeSample, ServiceStatus,
+    TrialEvent,
 };
 
 /// Types storage records as JSON (model records are weights, not trial data).
@@ -46,17 +47,19 @@ host_time!(
     ServiceStatus
 );
 
-fn to_json_as<M: Message + Serialize + HostTime>(
+type Json = (Vec<u8>, u64, Option<String>);
+
+fn to_json_as<M: Message + Serialize + HostTime + Plausible>(
     encoding: &str,
     payload: &[u8],
-) -> Result<(Vec<u8>, u64), ConvertError> {
+) -> Result<Json, ConvertError> {
     check_encoding::<M>(encoding)?;
     let m: M = decode(payload)?;
     let json = serde_json::to_vec(&m).map_err(|source| ConvertError::Json {
         name: M::NAME.into(),
         source,
     })?;
-    Ok((json, m.host_time_ns()))
+    Ok((json, m.host_time_ns(), m.implausible()))
 }
 
 fn from_json_as<M: Message + DeserializeOwned>(json: &[u8]) -> Result<Vec<u8>, ConvertError> {
@@ -79,12 +82,14 @@ pub struct Converted {
     pub ty: &'static str,
     pub json: Vec<u8>,
     pub host_time_ns: u64,
+    /// Why the message cannot be true, when it cannot ([`Plausible`]).
+    pub implausible: Option<String>,
 }
 
 /// Payload → JSON, checking the encoding.
 pub fn to_json(encoding: &str, payload: &[u8]) -> Result<Converted, ConvertError> {
     let ty = type_of(encoding).ok_or_else(|| ConvertError::Unknown(encoding.to_owned()))?;
-    let (json, host_time_ns) = match ty {
+    let (json, host_time_ns, implausible) = match ty {
         "PressureSample" => to_json_as::<PressureSample>(encoding, payload)?,
         "RangeSample" => to_json_as::<RangeSample>(encoding, payload)?,
         "TrialEvent" => to_json_as::<TrialEvent>(encoding, payload)?,
@@ -95,6 +100,7 @@ pub fn to_json(encoding: &str, payload: &[u8]) -> Result<Converted, ConvertError
         ty,
         json,
         host_time_ns,
+        implausible,
     })
 }
 

@@ -26,6 +26,15 @@ pub struct RecordCounters {
     /// Payloads that claimed a wakeline type but did not decode: refused as data, kept raw on
     /// the key's rejected channel.
     pub malformed: u64,
+    /// Payloads of another type than their key's (a key has one type): refused as data, kept raw
+    /// on the key's rejected channel.
+    pub wrong_type: u64,
+    /// Payloads that decode but cannot be true (a NaN reading, an impossible configuration, a
+    /// control character in an id): refused as data, kept raw on the rejected channel.
+    pub implausible: u64,
+    /// Samples put on a wildcard key expression, or larger than the size limit: dropped.
+    pub wildcard: u64,
+    pub oversize: u64,
     pub write_errors: u64,
     pub files_finished: u64,
     /// Trials interrupted by a restart of storage and continued in a second part.
@@ -34,6 +43,17 @@ pub struct RecordCounters {
     /// lose (the restart recovers it).
     pub flushed: u64,
 }
+
+/// What storage makes of one payload.
+enum Conversion {
+    Json(convert::Converted),
+    Raw,
+    Refused(String),
+}
+
+/// The largest message storage records by default: a sample or an event is a few hundred bytes,
+/// a status a few kilobytes.
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 1 << 20;
 
 #[derive(Debug, Default)]
 struct RobotFiles {
@@ -50,6 +70,8 @@ pub struct Recorder {
     finished: Vec<TrialEntry>,
     /// Trials the previous run of storage left unfinished, by robot.
     resumable: HashMap<String, Interrupted>,
+    /// Larger payloads are dropped and counted.
+    pub max_message_bytes: usize,
 }
 
 fn trial_metadata(robot: &str, e: &TrialEvent) -> Vec<(String, BTreeMap<String, String>)> {
@@ -87,6 +109,7 @@ impl Recorder {
             counters: RecordCounters::default(),
             finished: Vec::new(),
             resumable: HashMap::new(),
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
         }
     }
 
@@ -211,27 +234,105 @@ impl Recorder {
         }
     }
 
+    /// Converts a payload as its key says: the key's type only, decoded, plausible.
+    fn convert(&mut self, key: &str, encoding: &str, payload: &[u8]) -> Conversion {
+        use wakeline_schema::topology::type_of_key;
+        let expected = type_of_key(key);
+        let claimed = convert::type_of(encoding).or_else(|| {
+            wakeline_schema::codec::parse_encoding(encoding).map(|(name, _)| {
+                if expected == Some(name) {
+                    // A type of the keyspace storage keeps raw (a model, a command).
+                    "raw"
+                } else {
+                    "other"
+                }
+            })
+        });
+        if let Some(want) = expected {
+            let got = wakeline_schema::codec::parse_encoding(encoding).map(|(n, _)| n);
+            if got != Some(want) {
+                self.counters.wrong_type += 1;
+                return Conversion::Refused(format!(
+                    "a {} on a {want} key",
+                    got.unwrap_or("non-wakeline payload")
+                ));
+            }
+        }
+        match claimed {
+            Some("raw") | Some("other") | None => {
+                self.counters.raw += 1;
+                return Conversion::Raw;
+            }
+            _ => {}
+        }
+        match convert::to_json(encoding, payload) {
+            Ok(c) => match c.implausible {
+                Some(why) => {
+                    self.counters.implausible += 1;
+                    Conversion::Refused(why)
+                }
+                None => Conversion::Json(c),
+            },
+            Err(convert::ConvertError::Unknown(_)) => {
+                self.counters.raw += 1;
+                Conversion::Raw
+            }
+            Err(e) => {
+                self.counters.malformed += 1;
+                Conversion::Refused(e.to_string())
+            }
+        }
+    }
+
     /// Records one sample received at `recv_ns`.
     pub fn record(&mut self, key: &str, encoding: &str, payload: &[u8], recv_ns: u64) {
         self.counters.received += 1;
+        if !wakeline_schema::topology::is_concrete(key) {
+            // A put on a wildcard reaches every subscriber it intersects: it is no key's sample.
+            self.counters.wildcard += 1;
+            if self.counters.wildcard % 1000 == 1 {
+                tracing::warn!(
+                    key,
+                    wildcard = self.counters.wildcard,
+                    "a sample on a wildcard key expression dropped"
+                );
+            }
+            return;
+        }
+        if payload.len() > self.max_message_bytes {
+            self.counters.oversize += 1;
+            if self.counters.oversize % 1000 == 1 {
+                tracing::warn!(
+                    key,
+                    bytes = payload.len(),
+                    limit = self.max_message_bytes,
+                    "a sample over the size limit dropped"
+                );
+            }
+            return;
+        }
         let (robot, topic) = match parse_robot_key(key) {
             Ok((r, t)) => (r.to_string(), Some(t)),
             Err(_) => ("_other".to_owned(), None),
         };
-        // Convert to JSON; keep other types raw so that nothing is lost. A payload that claims a
-        // wakeline type and does not decode as it is refused as data: counted, and kept raw on
-        // the key's rejected channel, never in a data channel.
+        // Convert to JSON; keep other types raw so that nothing is lost. A payload that is not its
+        // key's type, does not decode, or cannot be true is refused as data: counted, and kept
+        // raw on the key's rejected channel, never in a data channel.
         let (ty, data, publish_ns, rejected): (Option<&'static str>, Vec<u8>, u64, bool) =
-            match convert::to_json(encoding, payload) {
-                Ok(c) => (Some(c.ty), c.json, c.host_time_ns, false),
-                Err(convert::ConvertError::Unknown(_)) => {
-                    self.counters.raw += 1;
-                    (None, payload.to_vec(), recv_ns, false)
-                }
-                Err(e) => {
-                    self.counters.malformed += 1;
-                    if self.counters.malformed % 1000 == 1 {
-                        tracing::warn!(key, error = %e, malformed = self.counters.malformed, "payload refused (kept on the rejected channel)");
+            match self.convert(key, encoding, payload) {
+                Conversion::Json(c) => (Some(c.ty), c.json, c.host_time_ns, false),
+                Conversion::Raw => (None, payload.to_vec(), recv_ns, false),
+                Conversion::Refused(why) => {
+                    let refused = self.counters.malformed
+                        + self.counters.wrong_type
+                        + self.counters.implausible;
+                    if refused % 1000 == 1 {
+                        tracing::warn!(
+                            key,
+                            why,
+                            refused,
+                            "payload refused (kept on the rejected channel)"
+                        );
                     }
                     (None, payload.to_vec(), recv_ns, true)
                 }

@@ -23,6 +23,8 @@ pub struct StorageConfig {
     pub keys: Vec<String>,
     pub flush_interval: Duration,
     pub queue: usize,
+    /// Payloads larger than this are dropped and counted (`oversize`), before they are queued.
+    pub max_message_bytes: usize,
 }
 
 impl StorageConfig {
@@ -33,6 +35,7 @@ impl StorageConfig {
             keys: default_keys(),
             flush_interval: Duration::from_millis(500),
             queue: 65_536,
+            max_message_bytes: crate::record::DEFAULT_MAX_MESSAGE_BYTES,
         }
     }
 }
@@ -98,6 +101,10 @@ fn status(presence: &Presence, state: &str, k: &RecordCounters, recovered: u64) 
             ("recorded", k.recorded),
             ("raw", k.raw),
             ("malformed", k.malformed),
+            ("wrong_type", k.wrong_type),
+            ("implausible", k.implausible),
+            ("wildcard", k.wildcard),
+            ("oversize", k.oversize),
             ("write_errors", k.write_errors),
             ("files_finished", k.files_finished),
             ("recovered_files", recovered),
@@ -140,12 +147,19 @@ pub async fn run(
     }
 
     let (tx, rx) = sync_channel::<Received>(cfg.queue);
+    let oversize = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let mut subs = Vec::new();
     for k in &cfg.keys {
         let tx = tx.clone();
+        let (max, over) = (cfg.max_message_bytes, oversize.clone());
         let sub = session
             .declare_subscriber(k.clone())
             .callback(move |s| {
+                // Too large to queue: counted here, never copied.
+                if s.payload().len() > max {
+                    over.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    return;
+                }
                 let r = Received {
                     key: s.key_expr().as_str().to_owned(),
                     encoding: s.encoding().to_string(),
@@ -186,12 +200,20 @@ pub async fn run(
         .iter()
         .filter_map(|r| r.interrupted.clone())
         .collect();
+    let (max_message_bytes, oversize_seen) = (cfg.max_message_bytes, oversize.clone());
     let (counters, presence) = tokio::task::spawn_blocking(move || {
         let mut rec = Recorder::new(&dir);
+        rec.max_message_bytes = max_message_bytes;
         rec.resume(interrupted);
         let mut last_flush = Instant::now();
+        // What the subscribers dropped for size, beside what the recorder counted.
+        let counted = |rec: &Recorder| {
+            let mut k = rec.counters;
+            k.oversize += oversize_seen.load(std::sync::atomic::Ordering::Relaxed);
+            k
+        };
         let put_status = |presence: &mut Presence, rec: &Recorder, state: &str| {
-            let st = status(presence, state, &rec.counters, recovered);
+            let st = status(presence, state, &counted(rec), recovered);
             presence.publish(&st);
         };
         loop {
@@ -229,7 +251,7 @@ pub async fn run(
             i.open.clear();
         }
         put_status(&mut presence, &rec, "stopped");
-        (rec.counters, presence)
+        (counted(&rec), presence)
     })
     .await
     .map_err(|e| anyhow::anyhow!("recorder thread: {e}"))?;

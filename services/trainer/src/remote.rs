@@ -5,6 +5,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use crate::data::dataset::Unused;
 use crate::data::trial::Trial;
 use anyhow::{bail, Context, Result};
 use wakeline_schema::{
@@ -77,45 +78,80 @@ async fn fetch_bytes(session: &zenoh::Session, node: &str, entry: &TrialEntry) -
     Ok(sample.payload().to_bytes().into_owned())
 }
 
-/// Every finished (complete or recovered) trial the node holds, optionally of one robot. A trial
-/// that storage restarted in is one trial: its continuation is joined to the part before it.
+/// Every finished (complete or recovered) trial the node holds, optionally of one robot, and the
+/// files that could not be used with their reason. A trial that storage restarted in is one
+/// trial: its continuation is joined to the part before it. One bad file never stops the others;
+/// only a node with no usable trial at all is an error.
 pub async fn fetch_trials(
     session: &zenoh::Session,
     node: &str,
     robot: Option<&str>,
-) -> Result<Vec<Trial>> {
+) -> Result<(Vec<Trial>, Vec<Unused>)> {
     let entries = list_trials(session, node, robot).await?;
     let finished = |e: &&TrialEntry| {
         e.is_trial && matches!(e.status, FileStatus::Complete | FileStatus::Recovered)
     };
-    let mut out = Vec::new();
+    let (mut out, mut unused) = (Vec::new(), Vec::new());
+    for e in entries.iter().filter(|e| e.is_trial && !finished(e)) {
+        unused.push(Unused {
+            origin: format!("{node}:{}", e.file),
+            reason: format!("file {:?}", e.status).to_lowercase(),
+        });
+    }
     for e in entries
         .iter()
         .filter(finished)
         .filter(|e| e.continues.is_none())
     {
-        let mut parts = vec![fetch_bytes(session, node, e).await?];
+        let origin = format!("{node}:{}", e.file);
+        let mut parts = Vec::new();
+        let mut chain = vec![e];
         let mut last = e.file.clone();
         while let Some(next) = entries
             .iter()
             .filter(finished)
             .find(|n| n.continues.as_deref() == Some(last.as_str()))
         {
-            parts.push(fetch_bytes(session, node, next).await?);
+            chain.push(next);
             last = next.file.clone();
         }
+        let mut failed = None;
+        for part in &chain {
+            match fetch_bytes(session, node, part).await {
+                Ok(b) => parts.push(b),
+                Err(err) => {
+                    failed = Some(format!("{err:#}"));
+                    break;
+                }
+            }
+        }
+        if let Some(reason) = failed {
+            unused.push(Unused { origin, reason });
+            continue;
+        }
         let refs: Vec<&[u8]> = parts.iter().map(Vec::as_slice).collect();
-        let t = Trial::from_mcap_parts(&format!("{node}:{}", e.file), &refs)?;
-        tracing::info!(robot = %e.robot, trial = %e.name, parts = parts.len(), samples = t.pressure.len(), "trial pulled from storage");
-        out.push(t);
+        match Trial::from_mcap_parts(&origin, &refs) {
+            Ok(t) => {
+                tracing::info!(robot = %e.robot, trial = %e.name, parts = parts.len(), samples = t.pressure.len(), "trial pulled from storage");
+                out.push(t);
+            }
+            Err(err) => unused.push(Unused {
+                origin,
+                reason: err.reason(),
+            }),
+        }
     }
     if out.is_empty() {
         bail!(
-            "storage node {node:?} holds no finished trial{}",
-            robot.map(|r| format!(" of robot {r}")).unwrap_or_default()
+            "storage node {node:?} holds no usable finished trial{}{}",
+            robot.map(|r| format!(" of robot {r}")).unwrap_or_default(),
+            unused
+                .iter()
+                .map(|u| format!("\n  {}: {}", u.origin, u.reason))
+                .collect::<String>()
         );
     }
-    Ok(out)
+    Ok((out, unused))
 }
 
 /// Publishes a model record to `wakeline/models/<name>` (reliable, blocking on congestion).

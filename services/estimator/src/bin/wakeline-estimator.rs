@@ -52,6 +52,14 @@ enum Cmd {
         /// by one of them, at start-up (--model) and when published. Repeatable.
         #[arg(long = "trust")]
         trust: Vec<PathBuf>,
+        /// File keeping the highest release version run per model name, so that an older
+        /// record put again is refused after a restart too (default: `$STATE_DIRECTORY`, else
+        /// ~/.local/state/wakeline/estimator-<node>-models.json).
+        #[arg(long)]
+        model_state: Option<PathBuf>,
+        /// Published model records larger than this are refused before they are decoded, bytes.
+        #[arg(long, default_value_t = wakeline_estimator::gate::DEFAULT_MAX_MODEL_BYTES)]
+        max_model_bytes: usize,
         #[command(flatten)]
         device: DeviceArgs,
         #[command(flatten)]
@@ -101,6 +109,8 @@ fn main() {
                 follow,
                 no_follow,
                 trust,
+                model_state,
+                max_model_bytes,
                 device,
                 zenoh,
             } => {
@@ -123,6 +133,12 @@ fn main() {
                 };
                 let model = load_model(model.as_deref(), trust.as_ref(), &device)?;
                 cfg.trust = trust;
+                cfg.model_state =
+                    model_state.or_else(|| wakeline_estimator::gate::default_state_path(&node));
+                if let Some(p) = &cfg.model_state {
+                    tracing::info!(state = %p.display(), "model releases run are kept here");
+                }
+                cfg.max_model_bytes = max_model_bytes;
                 cfg.key = key;
                 cfg.max_batch = max_batch;
                 cfg.every = every;

@@ -42,6 +42,9 @@ enum Cmd {
         /// Flush interval, s (at most 1).
         #[arg(long, default_value_t = 0.5)]
         flush: f64,
+        /// Largest payload recorded, bytes; larger ones are dropped and counted (`oversize`).
+        #[arg(long, default_value_t = wakeline_storage::record::DEFAULT_MAX_MESSAGE_BYTES)]
+        max_message_bytes: usize,
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
@@ -126,6 +129,7 @@ async fn run(cli: Cli) -> Result<()> {
             node,
             keys,
             flush,
+            max_message_bytes,
             zenoh,
         } => {
             if !(flush > 0.0 && flush.is_finite()) {
@@ -137,6 +141,10 @@ async fn run(cli: Cli) -> Result<()> {
                 cfg.keys = keys;
             }
             cfg.flush_interval = Duration::from_secs_f64(flush.min(1.0));
+            if max_message_bytes == 0 {
+                bail!("--max-message-bytes must be positive");
+            }
+            cfg.max_message_bytes = max_message_bytes;
             // Local arguments first: a bad node name or directory is named before the network.
             cfg.check()?;
             let session = zenoh.open().await?;

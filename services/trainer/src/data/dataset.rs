@@ -252,6 +252,43 @@ impl Series {
     }
 }
 
+/// A trial left out of training, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Unused {
+    pub origin: String,
+    pub reason: String,
+}
+
+/// The trials a dataset can be built from with `spec`, and the others with their reason (no
+/// labels, an unknown speed, another sensor count than the first usable trial's). A trial's
+/// fault never stops the others.
+pub fn screen(trials: Vec<Trial>, spec: &LabelSpec) -> (Vec<Trial>, Vec<Unused>) {
+    let (mut used, mut unused) = (Vec::new(), Vec::new());
+    let mut channels = None;
+    for t in trials {
+        let why = match Series::from_trial(&t, spec) {
+            Err(e) => Some(e.to_string()),
+            Ok(s) if channels.is_some_and(|c| c != s.channels) => Some(format!(
+                "{} pressure channels, the first usable trial has {}",
+                s.channels,
+                channels.unwrap_or(0)
+            )),
+            Ok(s) => {
+                channels = Some(s.channels);
+                None
+            }
+        };
+        match why {
+            Some(reason) => unused.push(Unused {
+                origin: t.origin.clone(),
+                reason,
+            }),
+            None => used.push(t),
+        }
+    }
+    (used, unused)
+}
+
 /// Least-squares slope of x(t); None if any x is missing.
 fn slope(t: &[f64], x: &[f32]) -> Option<f64> {
     let n = t.len() as f64;

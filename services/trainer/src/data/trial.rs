@@ -3,11 +3,13 @@
 //! a live one, and a recorded trial is read back from its MCAP file, so both reach the dataset
 //! builder by one code path.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use wakeline_edge::acquire::{AcqConfig, Acquisition, VecSink};
+use wakeline_schema::keys::{parse_robot_key, RobotTopic};
 use wakeline_schema::{
-    PressureSample, RangeSample, RobotId, TrialConfig, TrialEvent, TrialEventKind,
+    Plausible, PressureSample, RangeSample, RobotId, TrialConfig, TrialEvent, TrialEventKind,
 };
 use wakeline_testbed::{FaultPlan, TestbedParams};
 
@@ -25,6 +27,19 @@ pub enum TrialError {
     Empty(String),
 }
 
+impl TrialError {
+    /// The reason alone, without the file it is about (for a table of trials).
+    pub fn reason(&self) -> String {
+        match self {
+            TrialError::Params(r) => r.clone(),
+            TrialError::Mcap(_, r) => format!("not a readable trial file: {r}"),
+            TrialError::Io(_, e) => e.to_string(),
+            TrialError::NoStart(_) => "no trial Start event".into(),
+            TrialError::Empty(_) => "no pressure samples".into(),
+        }
+    }
+}
+
 /// One robot's messages over one trial.
 #[derive(Debug, Clone)]
 pub struct Trial {
@@ -35,6 +50,9 @@ pub struct Trial {
     pub pressure: Vec<PressureSample>,
     pub range: Vec<RangeSample>,
     pub events: Vec<TrialEvent>,
+    /// Messages left out, by reason (another type than the key's, unparseable, impossible, of
+    /// another robot or trial): none of them reaches a dataset.
+    pub skipped: BTreeMap<String, u64>,
 }
 
 impl Trial {
@@ -51,6 +69,16 @@ impl Trial {
             .find(|e| e.kind == TrialEventKind::Start)
             .ok_or_else(|| TrialError::NoStart(origin.clone()))?;
         let (trial_id, config) = (start.trial_id.clone(), start.config.clone());
+        // One trial: the events of another trial id (a lone event, a second Start) are left out.
+        let mut skipped = BTreeMap::new();
+        let before = events.len();
+        events.retain(|e| e.trial_id == trial_id);
+        if events.len() < before {
+            skipped.insert(
+                "an event of another trial".to_owned(),
+                (before - events.len()) as u64,
+            );
+        }
         if pressure.is_empty() {
             return Err(TrialError::Empty(origin));
         }
@@ -63,6 +91,7 @@ impl Trial {
             pressure,
             range,
             events,
+            skipped,
         })
     }
 
@@ -101,34 +130,65 @@ impl Trial {
     }
 
     /// A trial recorded in several parts (storage restarted during it), in order.
+    ///
+    /// Each message is taken only from its key's channel and as its key's type (pressure from
+    /// `wakeline/<robot>/all/pressure`, the laser from `…/all/range`, events from `…/trial`), of
+    /// one robot, and only if it parses and can be true; everything else is counted in
+    /// [`Trial::skipped`] by reason. Only a file that is not MCAP at all, or a trial with no
+    /// Start or no pressure left, is an error.
     pub fn from_mcap_parts(origin: &str, parts: &[&[u8]]) -> Result<Self, TrialError> {
         let (mut pressure, mut range, mut events) = (Vec::new(), Vec::new(), Vec::new());
+        let mut skipped: BTreeMap<String, u64> = BTreeMap::new();
+        let mut skip = |why: &str| *skipped.entry(why.to_owned()).or_default() += 1;
+        let mut robot: Option<RobotId> = None;
         for bytes in parts {
             let msgs = wakeline_storage::read::messages(bytes)
                 .map_err(|e| TrialError::Mcap(origin.to_owned(), e))?;
             for m in &msgs {
-                // A data message that does not parse means a damaged file: an error, never a
-                // silently shorter trial.
-                let damaged = || {
-                    TrialError::Mcap(
-                        origin.to_owned(),
-                        format!(
-                            "a {} message on {} (log time {} ns) does not parse",
-                            m.ty.as_deref().unwrap_or("?"),
-                            m.topic,
-                            m.log_time
-                        ),
-                    )
+                if m.is_rejected() {
+                    skip("refused by storage");
+                    continue;
+                }
+                let Ok((r, topic)) = parse_robot_key(&m.topic) else {
+                    continue;
                 };
-                match m.ty.as_deref() {
-                    Some("PressureSample") => pressure.push(m.typed().ok_or_else(damaged)?),
-                    Some("RangeSample") => range.push(m.typed().ok_or_else(damaged)?),
-                    Some("TrialEvent") => events.push(m.typed().ok_or_else(damaged)?),
-                    _ => {}
+                let want = match topic {
+                    RobotTopic::Pressure => "PressureSample",
+                    RobotTopic::Range => "RangeSample",
+                    RobotTopic::Trial => "TrialEvent",
+                    // Estimates, statuses, commands: not training data.
+                    _ => continue,
+                };
+                if m.ty.as_deref() != Some(want) {
+                    skip("another type than its key's");
+                    continue;
+                }
+                match &robot {
+                    None => robot = Some(r),
+                    Some(first) if *first != r => {
+                        skip("another robot's message");
+                        continue;
+                    }
+                    Some(_) => {}
+                }
+                let taken = match topic {
+                    RobotTopic::Pressure => typed_plausible(m, &mut pressure),
+                    RobotTopic::Range => typed_plausible(m, &mut range),
+                    _ => typed_plausible(m, &mut events),
+                };
+                if let Err(why) = taken {
+                    skip(why);
                 }
             }
         }
-        Self::from_messages(origin.to_owned(), pressure, range, events)
+        let mut t = Self::from_messages(origin.to_owned(), pressure, range, events)?;
+        for (why, n) in skipped {
+            *t.skipped.entry(why).or_default() += n;
+        }
+        if !t.skipped.is_empty() {
+            tracing::warn!(origin, skipped = ?t.skipped, "messages left out of a recorded trial");
+        }
+        Ok(t)
     }
 
     pub fn from_mcap_file(path: &Path) -> Result<Self, TrialError> {
@@ -162,6 +222,19 @@ impl Trial {
     pub fn channels(&self) -> usize {
         self.pressure.first().map_or(0, |p| p.sensors.len())
     }
+}
+
+/// Decodes a stored message as `M` and keeps it if it can be true.
+fn typed_plausible<M: serde::de::DeserializeOwned + Plausible>(
+    m: &wakeline_storage::read::StoredMessage,
+    out: &mut Vec<M>,
+) -> Result<(), &'static str> {
+    let v: M = m.typed().ok_or("does not parse")?;
+    if v.implausible().is_some() {
+        return Err("cannot be true");
+    }
+    out.push(v);
+    Ok(())
 }
 
 /// The testbed parameters of one configuration of the paper's grid.

@@ -119,6 +119,7 @@ impl Trained {
             best_epoch: Some(self.best_epoch),
             input: self.input.clone(),
             pass: self.pass.clone(),
+            release: None,
         };
         modelfile::pack(&self.model, name, labels, &self.norm, &meta)
     }

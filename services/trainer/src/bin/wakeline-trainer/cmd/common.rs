@@ -29,12 +29,23 @@ pub fn seal(
     signer: Option<&wakeline_trust::Signer>,
 ) -> Result<()> {
     if let Some(k) = signer {
+        // A signature binds a release: the name (in the header), a version that grows (the
+        // signing time) and an expiry.
+        modelfile::verify_id(rec)?;
+        let now_ms = wakeline_common::unix_ns() / 1_000_000;
+        let release = modelfile::Release {
+            version: now_ms,
+            not_after_unix_ms: now_ms + modelfile::DEFAULT_RELEASE_DAYS * 86_400_000,
+        };
+        modelfile::stamp_release(rec, release)?;
         modelfile::sign(rec, k)?;
         println!(
-            "signed {} with key {} ({})",
+            "signed {} with key {} ({}): release version {}, valid until {} ms",
             rec.header.model_id,
             k.name(),
-            wakeline_trust::fingerprint(&k.public_key())
+            wakeline_trust::fingerprint(&k.public_key()),
+            release.version,
+            release.not_after_unix_ms
         );
     }
     Ok(())

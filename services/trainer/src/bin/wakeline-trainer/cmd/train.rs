@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use wakeline_estimate::FusionConfig;
 use wakeline_model::model::ModelConfig;
@@ -95,12 +95,15 @@ impl Train {
             .transpose()
             .context("--live")?;
         let session = self.zenoh.open_connected().await?;
+        let mut unused = Vec::new();
         let (trials, source) = match (&self.storage, live) {
-            (Some(node), _) => (
-                wakeline_trainer::remote::fetch_trials(&session, node, self.robot.as_deref())
-                    .await?,
-                format!("storage node {node}"),
-            ),
+            (Some(node), _) => {
+                let (trials, skipped) =
+                    wakeline_trainer::remote::fetch_trials(&session, node, self.robot.as_deref())
+                        .await?;
+                unused = skipped;
+                (trials, format!("storage node {node}"))
+            }
             (None, Some(id)) => {
                 let d = std::time::Duration::from_secs_f64(self.timeout.max(1.0));
                 (
@@ -116,6 +119,14 @@ impl Train {
             }
             (None, None) => unreachable!("handled above"),
         };
+        // A trial that cannot be labelled is left out with its reason; the others train.
+        let (trials, unlabelled) =
+            wakeline_trainer::data::dataset::screen(trials, &wakeline_model::paper_labels());
+        unused.extend(unlabelled);
+        print_trials(&trials, &unused);
+        if trials.is_empty() {
+            bail!("no usable trial from {source}");
+        }
         let what = format!("{} trials from {source}", trials.len());
         let (mut rec, r) = self.fit(&trials, &tc, &what)?;
         seal(&mut rec, signer.as_ref())?;
@@ -132,7 +143,32 @@ impl Train {
         println!("published on wakeline/models/{}", self.name);
         wakeline_common::close(session).await
     }
+}
 
+/// The trials training uses and those it leaves out, with why.
+fn print_trials(used: &[Trial], unused: &[wakeline_trainer::data::dataset::Unused]) {
+    println!("| trial | used | samples | messages left out / reason |");
+    println!("|---|---|---|---|");
+    for t in used {
+        let left: Vec<String> = t.skipped.iter().map(|(w, n)| format!("{n} {w}")).collect();
+        println!(
+            "| {} | yes | {} | {} |",
+            t.origin,
+            t.pressure.len(),
+            if left.is_empty() {
+                "-".to_owned()
+            } else {
+                left.join(", ")
+            }
+        );
+    }
+    for u in unused {
+        println!("| {} | no | - | {} |", u.origin, u.reason);
+    }
+    println!("{} used, {} left out", used.len(), unused.len());
+}
+
+impl Train {
     fn fit(
         &self,
         trials: &[Trial],

@@ -1,0 +1,171 @@
+//! Which published model an estimator runs: a record on `wakeline/models/<name>` is swapped in
+//! only if it is named as the key it follows, fits under the size limit, holds its id (and, with a
+//! trust set, a trusted signature), and is a release newer than every one this estimator has run
+//! and not expired. The highest version seen per name is kept in a state file, so a restart does
+//! not reopen a rollback.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use wakeline_model::modelfile::{self, LoadedModel, Release};
+use wakeline_schema::AnyModelRecord;
+use wakeline_trust::TrustSet;
+
+/// Larger records are refused before they are decoded (the shipped model is 332 kB).
+pub const DEFAULT_MAX_MODEL_BYTES: usize = 16 << 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum GateError {
+    #[error("model state {0}: {1}")]
+    State(String, String),
+}
+
+/// The highest release version run, per model name, as the state file holds it.
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
+struct State {
+    highest: BTreeMap<String, u64>,
+}
+
+#[derive(Debug)]
+pub struct ModelGate {
+    follow: String,
+    trust: Option<TrustSet>,
+    pub max_bytes: usize,
+    state_path: Option<PathBuf>,
+    state: State,
+}
+
+impl ModelGate {
+    /// A gate for records named `follow`. The state file is read if it exists (one that does not
+    /// parse is an error: starting afresh would forget every version it holds).
+    pub fn open(
+        follow: &str,
+        trust: Option<TrustSet>,
+        state_path: Option<PathBuf>,
+    ) -> Result<Self, GateError> {
+        let state = match &state_path {
+            Some(p) if p.exists() => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| GateError::State(p.display().to_string(), e.to_string()))?;
+                serde_json::from_str(&text)
+                    .map_err(|e| GateError::State(p.display().to_string(), e.to_string()))?
+            }
+            _ => State::default(),
+        };
+        Ok(Self {
+            follow: follow.to_owned(),
+            trust,
+            max_bytes: DEFAULT_MAX_MODEL_BYTES,
+            state_path,
+            state,
+        })
+    }
+
+    /// The highest release version of `name` this estimator has run.
+    pub fn highest(&self, name: &str) -> Option<u64> {
+        self.state.highest.get(name).copied()
+    }
+
+    /// The model it starts with: its release counts as run.
+    pub fn running(&mut self, model: &LoadedModel) -> Result<(), GateError> {
+        if let Some(r) = model.meta.release {
+            let name = model.header.name.clone();
+            if self.highest(&name).is_none_or(|h| r.version > h) {
+                self.state.highest.insert(name, r.version);
+                self.save()?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the record's size first (before it is decoded).
+    pub fn fits(&self, bytes: usize) -> Result<(), String> {
+        if bytes > self.max_bytes {
+            return Err(format!(
+                "{bytes} bytes, over the limit of {} bytes",
+                self.max_bytes
+            ));
+        }
+        Ok(())
+    }
+
+    /// Admits a record to run at `now_ms`, or says why not. The version it carries is recorded
+    /// before it is handed over.
+    pub fn admit(
+        &mut self,
+        rec: AnyModelRecord,
+        device: &Device,
+        now_ms: u64,
+    ) -> Result<LoadedModel, String> {
+        let name = rec.header().name.clone();
+        if name != self.follow {
+            return Err(format!(
+                "a record named {name:?} on the key of {:?}",
+                self.follow
+            ));
+        }
+        let admitted =
+            modelfile::admit(rec, self.trust.as_ref(), device).map_err(|e| e.to_string())?;
+        let model = admitted.model;
+        let release = match (model.meta.release, &self.trust) {
+            (Some(r), _) => Some(r),
+            (None, Some(_)) => {
+                return Err(format!(
+                    "{} is signed without a release (version, expiry): re-sign it",
+                    model.id()
+                ))
+            }
+            (None, None) => None,
+        };
+        if let Some(Release {
+            version,
+            not_after_unix_ms,
+        }) = release
+        {
+            if now_ms > not_after_unix_ms {
+                return Err(format!(
+                    "{} expired at {not_after_unix_ms} ms (now {now_ms} ms)",
+                    model.id()
+                ));
+            }
+            if let Some(h) = self.highest(&name) {
+                if version <= h {
+                    return Err(format!(
+                        "{} is release {version}, not newer than {h} already run (a rollback)",
+                        model.id()
+                    ));
+                }
+            }
+            self.state.highest.insert(name, version);
+            self.save().map_err(|e| e.to_string())?;
+        }
+        Ok(model)
+    }
+
+    fn save(&self) -> Result<(), GateError> {
+        let Some(p) = &self.state_path else {
+            return Ok(());
+        };
+        let err = |e: std::io::Error| GateError::State(p.display().to_string(), e.to_string());
+        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(err)?;
+        }
+        let text = serde_json::to_string_pretty(&self.state)
+            .map_err(|e| GateError::State(p.display().to_string(), e.to_string()))?;
+        // Written aside and renamed: a crash leaves the old state or the new, never half.
+        let tmp = p.with_extension("tmp");
+        std::fs::write(&tmp, text).map_err(err)?;
+        std::fs::rename(&tmp, p).map_err(err)
+    }
+}
+
+/// Where the state is kept when `--model-state` names no file: systemd's `$STATE_DIRECTORY`, or
+/// `~/.local/state/wakeline/`, per node.
+pub fn default_state_path(node: &str) -> Option<PathBuf> {
+    let file = format!("estimator-{node}-models.json");
+    if let Some(d) = std::env::var_os("STATE_DIRECTORY") {
+        return Some(Path::new(&d).join(file));
+    }
+    std::env::var_os("HOME").map(|h| Path::new(&h).join(".local/state/wakeline").join(file))
+}
