@@ -261,12 +261,16 @@ fn put_msg(s: &zenoh::Session, key: &str, encoding: String, payload: Vec<u8>) {
 
 /// A short simulated trial of robot r1, as its edge puts it.
 fn simulated(seed: u64) -> Trial {
+    simulated_at(250.0, 800.0, seed)
+}
+
+fn simulated_at(y_mm: f64, speed_mm_min: f64, seed: u64) -> Trial {
     let mut p = wakeline_testbed::TestbedParams::default();
     p.trial.repetitions = 1;
     p.trial.still_water_s = 2.0;
     p.trial.spinup_s = 1.0;
-    p.trial.speed_mm_min = 800.0;
-    p.trial.y_mm = 250.0;
+    p.trial.speed_mm_min = speed_mm_min;
+    p.trial.y_mm = y_mm;
     Trial::simulate(&p, seed).expect("simulates")
 }
 
@@ -447,7 +451,7 @@ async fn row03_one_bad_message_never_stops_training_on_the_others() {
     assert!(
         unused
             .iter()
-            .any(|u| u.origin.contains("t-lone") && u.reason.contains("Start")),
+            .any(|u| u.origin.contains("t-lone") && u.reason.contains("no pressure")),
         "{unused:?}"
     );
     // Each is a training set: the screen keeps all three.
@@ -583,7 +587,7 @@ async fn row04_a_signed_model_cannot_be_rolled_back_renamed_or_expired() {
     let est = start_estimator(
         &est_session,
         &client,
-        "est-row4",
+        "est-row4-again",
         "paper-grid",
         Some(trust),
         Some(state),
@@ -616,6 +620,111 @@ async fn row04_without_trust_the_status_says_so_and_huge_records_are_refused() {
     );
     assert!(est.until("models_refused", 1).await);
     let _ = stop_service(&est.stop, est.task, "estimator").await;
+}
+
+// ---- row 5: replay guards persist ----
+
+/// A signed trial event obeyed, the edge restarted, the captured event put again: refused.
+#[test]
+fn row05_a_captured_trial_event_is_refused_after_the_edge_restarts() {
+    use wakeline_edge::trial_gate::TrialGate;
+    let controller = wakeline_trust::Signer::generate("controller").expect("key");
+    let trust = wakeline_trust::TrustSet::of(&[&controller]);
+    let state = tmpdir("row5").join("edge-r1-trial-gate.json");
+    let key = RobotId::new("r1").expect("id").trial();
+    let now = wakeline_common::unix_ns();
+    let mut ev = simulated(5).events[0].clone();
+    ev.host_time_ns = now;
+    let payload = encode(&ev);
+    let sig = controller.attachment(
+        wakeline_trust::TRIAL_DOMAIN,
+        &wakeline_trust::trial_message(&key, &payload),
+    );
+    let enc = encoding_string::<TrialEvent>();
+    let gate = |state: &Path| {
+        TrialGate::new(Some(trust.clone()), Duration::from_secs(30))
+            .with_state(state.to_owned())
+            .expect("state")
+    };
+    let mut running = gate(&state);
+    assert!(running.admit(&key, &enc, &payload, Some(&sig), now).is_ok());
+    assert!(running
+        .admit(&key, &enc, &payload, Some(&sig), now)
+        .is_err());
+    // The restart, 7.3 s after signing.
+    let mut restarted = gate(&state);
+    let why = restarted
+        .admit(&key, &enc, &payload, Some(&sig), now + 7_300_000_000)
+        .expect_err("replayed after a restart");
+    assert!(why.contains("replayed"), "{why}");
+}
+
+// ---- row 6: trials continue by identity ----
+
+/// Storage is killed during trial t1; t1's Stop and t2's Start are lost; t2 runs while storage
+/// comes back. The result is two trials, each with its own configuration, and no continuation
+/// of t1 holding t2's samples.
+#[test]
+fn row06_a_trial_that_began_while_storage_was_down_is_not_the_old_trials_continuation() {
+    use wakeline_storage::index::{self, FileStatus};
+    use wakeline_storage::record::Recorder;
+    let dir = tmpdir("row6");
+    let r1 = RobotId::new("r1").expect("id");
+    let rename = |mut t: Trial, id: &str| {
+        for e in &mut t.events {
+            e.trial_id = id.to_owned();
+        }
+        t
+    };
+    let t1 = rename(simulated_at(250.0, 800.0, 61), "t1");
+    let t2 = rename(simulated_at(300.0, 600.0, 62), "t2");
+    let m1 = t1.wire_messages(&r1);
+    let mut rec = Recorder::new(&dir);
+    for (t, key, enc, payload) in &m1[..m1.len() / 2] {
+        rec.record(key, enc, payload, *t);
+    }
+    rec.flush();
+    // SIGKILL: nothing is finished.
+    std::mem::forget(rec);
+    let interrupted: Vec<_> = wakeline_storage::recover::recover_all(&dir)
+        .into_iter()
+        .filter_map(|r| r.interrupted)
+        .collect();
+    assert_eq!(interrupted.len(), 1);
+    let mut rec = Recorder::new(&dir);
+    rec.resume(interrupted);
+    // t2's Start is lost; its samples come first, within a minute of t1's last message.
+    let last = m1[m1.len() / 2 - 1].0;
+    let m2 = t2.wire_messages(&r1);
+    let first = m2[0].0;
+    for (t, key, enc, payload) in m2
+        .iter()
+        .filter(|m| !(m.1 == r1.trial() && m.3 == encode(&t2.events[0])))
+    {
+        rec.record(key, enc, payload, last + (t - first) + 1_000_000);
+    }
+    rec.finish_all();
+    let entries = index::scan(&dir);
+    let trials: Vec<_> = entries.iter().filter(|e| e.is_trial).collect();
+    let names: Vec<&str> = trials.iter().map(|e| e.name.as_str()).collect();
+    assert!(
+        entries.iter().all(|e| e.continues.is_none()),
+        "a continuation of t1: {names:?}"
+    );
+    assert_eq!(names.len(), 2, "{names:?}");
+    let t1e = trials.iter().find(|e| e.name == "t1").expect("t1");
+    assert_eq!(t1e.status, FileStatus::Recovered);
+    let t2e = trials.iter().find(|e| e.name == "t2").expect("t2");
+    let read = |e: &index::TrialEntry| {
+        Trial::from_mcap(&e.file, &std::fs::read(dir.join(&e.file)).expect("file")).expect("trial")
+    };
+    let (a, b) = (read(t1e), read(t2e));
+    assert_eq!((a.config.y_mm, a.config.speed_mm_min), (250.0, 800.0));
+    assert_eq!((b.config.y_mm, b.config.speed_mm_min), (300.0, 600.0));
+    assert!(
+        b.pressure.len() > t2.pressure.len() / 2,
+        "t2 holds its samples from its first event on"
+    );
 }
 
 // ---- row 7: limits ----

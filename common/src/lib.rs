@@ -5,6 +5,7 @@
 pub mod presence;
 pub mod seq;
 pub mod shutdown;
+pub mod state;
 
 pub use seq::{SeqGuard, SeqStep};
 

@@ -130,3 +130,28 @@ def parse_robot_key(key: str) -> tuple[str, str, str | None]:
     if len(rest) == 2 and rest[0] in ("status", "alive") and _NAME.fullmatch(rest[1]):
         return parts[1], rest[0], rest[1]
     raise bad
+
+
+#: The one payload type of each robot topic (the keyspace's: a consumer refuses any other).
+TOPIC_TYPES = {"pressure": "PressureSample", "range": "RangeSample", "trial": "TrialEvent",
+               "estimate": "Estimate", "cmd_lateral": "LateralCommand", "status": "ServiceStatus"}
+
+
+def type_of_key(key: str) -> str | None:
+    """The schema type a concrete key carries (``None``: a key of no message type, or outside the
+    keyspace). A wildcard key expression is no key: ``None``."""
+    if "*" in key or "$" in key:
+        return None
+    parts = key.split("/")
+    if len(parts) == 4 and parts[:2] == [ROOT, "storage"] and parts[3] == "status":
+        return "ServiceStatus"
+    if len(parts) == 4 and parts[:2] == [ROOT, "formation"]:
+        return {"spec": "FormationSpec", "state": "FormationState",
+                "status": "ServiceStatus"}.get(parts[3])
+    if len(parts) == 3 and parts[:2] == [ROOT, "models"]:
+        return "ModelRecord"
+    try:
+        _, topic, _ = parse_robot_key(key)
+    except KeyError_:
+        return None
+    return TOPIC_TYPES.get(topic)

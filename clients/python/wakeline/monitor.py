@@ -90,6 +90,11 @@ def _counters(st: schema.ServiceStatus) -> str:
     return " ".join(f"{c.name} {c.value}" for c in st.counters if c.value) or "all counters 0"
 
 
+def _printable(text: str) -> str:
+    """``text`` with every control character (terminal escape sequences) shown escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def _wrap(text: str, indent: int) -> list[str]:
     width = max(60, shutil.get_terminal_size((160, 40)).columns)
     return textwrap.wrap(text, width=width, initial_indent=" " * indent, subsequent_indent=" " * (indent + 2))
@@ -105,6 +110,8 @@ class Fleet:
         self.alive: set[str] = set()
         self.messages = 0
         self.malformed = 0
+        #: Messages refused for their key: another type than the key's, or a wildcard key.
+        self.refused: dict[str, int] = {}
         self.last_error = ""
         self.started = time.monotonic()
         self.csv = csv_writer
@@ -135,9 +142,17 @@ class Fleet:
         self.take(key, msg, now)
 
     def take(self, key: str, msg: Any, now: float) -> None:
-        """Updates the view with one decoded message heard on `key`."""
+        """Updates the view with one decoded message heard on `key` (refused unless it is the
+        key's own type: the payload's type never decides what a message is)."""
         with self.lock:
             self.messages += 1
+            want = keys.type_of_key(key)
+            if want is None or type(msg).NAME != want:
+                why = ("a wildcard key" if ("*" in key or "$" in key)
+                       else f"a {type(msg).NAME} on a {want or 'untyped'} key")
+                self.refused[why] = self.refused.get(why, 0) + 1
+                self.last_error = f"{key}: {why}"
+                return
             if isinstance(msg, schema.ServiceStatus) and (key.startswith("wakeline/storage/")
                                                           or msg.service != "edge"):
                 self.services[key] = msg
@@ -247,7 +262,9 @@ class Fleet:
         now = time.monotonic()
         with self.lock:
             up = now - self.started
-            lines = [f"{header}   up {up:5.0f} s   messages {self.messages}   malformed {self.malformed}"]
+            refused = sum(self.refused.values())
+            lines = [f"{header}   up {up:5.0f} s   messages {self.messages}   malformed {self.malformed}"
+                     f"   refused {refused}"]
             if self.last_error:
                 lines.append(f"  last refused: {self.last_error[:110]}")
             lines.append("")
@@ -262,10 +279,14 @@ class Fleet:
                     cl = e.speed_classes_mm_min or [float("nan")]
                     i, j = schema.argmax(e.fused.speed_probs), schema.argmax(e.fused.direction_probs)
                     pi = schema.argmax(e.pass_.speed_probs)
+                    # Probabilities and classes of other lengths than each other's (a model
+                    # with other labels, a damaged estimate) show as "?", never raise.
+                    cls = lambda k: f"{cl[k]:.0f}" if k < len(cl) else "?"  # noqa: E731
                     xh = f"{e.fused.x_mm:+7.1f}" + ("" if e.x_reliable else "?")
-                    v = f"{cl[i]:.0f} ({e.fused.speed_probs[i]:.2f})"
-                    d = f"{'PN'[j]} ({e.fused.direction_probs[j]:.2f})"
-                    pv = (f"{cl[pi]:.0f} ({e.pass_.span_s:4.1f} s)" if e.pass_.span_s > 0 else "-")
+                    v = (f"{cls(i)} ({e.fused.speed_probs[i]:.2f})" if e.fused.speed_probs else "-")
+                    d = (f"{'PN'[j] if j < 2 else '?'} ({e.fused.direction_probs[j]:.2f})"
+                         if e.fused.direction_probs else "-")
+                    pv = (f"{cls(pi)} ({e.pass_.span_s:4.1f} s)" if e.pass_.span_s > 0 else "-")
                     age = f"{now - r.estimate_at:5.1f}"
                 else:
                     xh, v, d, pv, age = "-", "-", "-", "-", "-"
@@ -284,13 +305,14 @@ class Fleet:
                     else key.replace("/status/", "/alive/", 1)
                 live = "up" if alive_key in self.alive else "-"
                 lines.extend(_wrap(f"{st.service}@{st.node} [{live}] {st.state}: {_counters(st)}", 0))
-        return "\n".join(lines)
+        # Strings from the network (trial ids, states, reasons) never reach the terminal raw.
+        return "\n".join(_printable(line) for line in lines)
 
     def summary(self) -> dict[str, Any]:
         with self.lock:
             return {
                 "seconds": time.monotonic() - self.started, "messages": self.messages,
-                "malformed": self.malformed,
+                "malformed": self.malformed, "refused": dict(self.refused),
                 "robots": {n: {"samples": r.samples, "gaps": r.gaps, "estimates": r.estimates,
                                "unpaired": r.unpaired + len(r.awaiting), "scored": r.score.n,
                                "rmse_mm": math.sqrt(r.score.se_x / r.score.n) if r.score.n else None,

@@ -17,7 +17,7 @@ from typing import Any
 
 from mcap.reader import make_reader
 
-from . import schema
+from . import keys, schema
 
 # Columns of each channel. ``t_s`` is the board's clock in seconds since the trial's first sample
 # (an estimate's is its sample's); ``publish_t_s`` is when the estimator published it, on the host
@@ -55,6 +55,10 @@ class Trial:
     #: JSON channels of a message version this package does not read (topic -> zenoh encoding);
     #: their messages are counted in :attr:`other`.
     skipped_channels: dict[str, str] = field(default_factory=dict)
+    #: Messages left out, by reason: another type than their key's, a message that does not
+    #: parse as its type, or one that cannot be true (an unflagged non-finite pressure). One bad
+    #: message never fails the file.
+    skipped_messages: dict[str, int] = field(default_factory=dict)
 
     @property
     def config(self) -> schema.TrialConfig | None:
@@ -122,6 +126,54 @@ def _readable(encoding: str) -> bool:
     return version == str(cls.VERSION) or (name == "Estimate" and version == "2")
 
 
+def _take(topic, enc, v, msg, robot, t0, p_rows, r_rows, e_rows, events, status, other):
+    """One JSON message into its rows; raises on a message that does not fit its type (nothing
+    is appended then). Returns the robot and the file's first host time."""
+    robot = robot or topic.split("/")[1]
+    if t0 is None:
+        t0 = v.get("host_time_ns", msg.log_time)
+    host_s = (v.get("host_time_ns", msg.log_time) - t0) * 1e-9
+    if topic.endswith("/all/pressure"):
+        row = {"host_s": host_s, "device_us": v["device_time_us"], "device_time_s": v["device_time_us"] * 1e-6,
+               "seq": v["seq"], "epoch": v["epoch"], "baseline_ready": v["baseline_ready"]}
+        for i, s in enumerate(v["sensors"]):
+            row[f"p{i}"] = s["debiased_pa"] if s["fault"] == 0 else float("nan")
+            row[f"raw{i}"] = s["pressure_pa"]
+            row[f"temp{i}"] = s["temp_centi_c"] * 0.01
+            row[f"fault{i}"] = s["fault"]
+        p_rows.append(row)
+    elif topic.endswith("/all/range"):
+        r_rows.append({"device_us": v["device_time_us"], "device_time_s": v["device_time_us"] * 1e-6,
+                       "seq": v["seq"], "epoch": v["epoch"], "adc": v["adc"], "range_mm": v["range_mm"],
+                       "x_mm": v["x_mm"]})
+    elif topic.endswith("/estimate"):
+        if enc.endswith(".Estimate.v2"):
+            # Recorded before v3 named the robot and epoch: the topic's robot, and the epoch
+            # of the last pressure sample before it in the file.
+            v.setdefault("robot", topic.split("/")[1])
+            v.setdefault("epoch", p_rows[-1]["epoch"] if p_rows else 0)
+        e = schema.from_json(schema.Estimate, v)
+        classes = e.speed_classes_mm_min
+        e_rows.append({
+            "publish_t_s": host_s, "seq": e.seq, "epoch": e.epoch, "fused_x_mm": e.fused.x_mm,
+            "single_x_mm": e.single.x_mm,
+            "fused_speed_mm_min": _speed_class(e.fused.speed_probs, classes),
+            "single_speed_mm_min": _speed_class(e.single.speed_probs, classes),
+            "fused_p_dir_p": e.fused.direction_probs[0], "single_p_dir_p": e.single.direction_probs[0],
+            "pass_index": e.pass_.index, "pass_speed_mm_min": e.pass_.speed_mm_min,
+            "pass_class_mm_min": _speed_class(e.pass_.speed_probs, classes),
+            "pass_p_dir_p": e.pass_.direction_probs[0], "x_reliable": e.x_reliable,
+            "latency_us": e.latency_us})
+    elif topic.endswith("/trial"):
+        events.append((v["device_time_us"], p_rows[-1]["epoch"] if p_rows else None, host_s,
+                       schema.from_json(schema.TrialEvent, v)))
+    elif "/status/" in topic:
+        status.append((host_s, topic, schema.from_json(schema.ServiceStatus, v)))
+    else:
+        other[topic] = other.get(topic, 0) + 1
+    return robot, t0
+
+
 def _read(f, name: str, numpy: bool) -> Trial:
     reader = make_reader(f)
     summary = reader.get_summary()
@@ -135,9 +187,10 @@ def _read(f, name: str, numpy: bool) -> Trial:
     robot = ""
     upgraded = 0
     skipped: dict[str, str] = {}
+    bad: dict[str, int] = {}
     n_sensors = 0
     t0 = None
-    for _, channel, msg in reader.iter_messages(log_time_order=True):
+    for mschema, channel, msg in reader.iter_messages(log_time_order=True):
         topic = channel.topic
         enc = channel.metadata.get("zenoh_encoding", "")
         if channel.message_encoding != "json" or not _readable(enc):
@@ -145,51 +198,31 @@ def _read(f, name: str, numpy: bool) -> Trial:
             if channel.message_encoding == "json":
                 skipped[topic] = enc
             continue
-        robot = robot or topic.split("/")[1]
-        v = json.loads(msg.data)
-        if t0 is None:
-            t0 = v.get("host_time_ns", msg.log_time)
-        host_s = (v.get("host_time_ns", msg.log_time) - t0) * 1e-9
-        if topic.endswith("/all/pressure"):
-            row = {"host_s": host_s, "device_us": v["device_time_us"], "device_time_s": v["device_time_us"] * 1e-6,
-                   "seq": v["seq"], "epoch": v["epoch"], "baseline_ready": v["baseline_ready"]}
-            n_sensors = max(n_sensors, len(v["sensors"]))
-            for i, s in enumerate(v["sensors"]):
-                row[f"p{i}"] = s["debiased_pa"] if s["fault"] == 0 else float("nan")
-                row[f"raw{i}"] = s["pressure_pa"]
-                row[f"temp{i}"] = s["temp_centi_c"] * 0.01
-                row[f"fault{i}"] = s["fault"]
-            p_rows.append(row)
-        elif topic.endswith("/all/range"):
-            r_rows.append({"device_us": v["device_time_us"], "device_time_s": v["device_time_us"] * 1e-6,
-                           "seq": v["seq"], "epoch": v["epoch"], "adc": v["adc"], "range_mm": v["range_mm"],
-                           "x_mm": v["x_mm"]})
-        elif topic.endswith("/estimate"):
-            if enc.endswith(".Estimate.v2"):
-                # Recorded before v3 named the robot and epoch: the topic's robot, and the epoch
-                # of the last pressure sample before it in the file.
-                v.setdefault("robot", topic.split("/")[1])
-                v.setdefault("epoch", p_rows[-1]["epoch"] if p_rows else 0)
-                upgraded += 1
-            e = schema.from_json(schema.Estimate, v)
-            classes = e.speed_classes_mm_min
-            e_rows.append({
-                "publish_t_s": host_s, "seq": e.seq, "epoch": e.epoch, "fused_x_mm": e.fused.x_mm,
-                "single_x_mm": e.single.x_mm,
-                "fused_speed_mm_min": _speed_class(e.fused.speed_probs, classes),
-                "single_speed_mm_min": _speed_class(e.single.speed_probs, classes),
-                "fused_p_dir_p": e.fused.direction_probs[0], "single_p_dir_p": e.single.direction_probs[0],
-                "pass_index": e.pass_.index, "pass_speed_mm_min": e.pass_.speed_mm_min,
-                "pass_class_mm_min": _speed_class(e.pass_.speed_probs, classes),
-                "pass_p_dir_p": e.pass_.direction_probs[0], "x_reliable": e.x_reliable,
-                "latency_us": e.latency_us})
-        elif topic.endswith("/trial"):
-            events.append((v["device_time_us"], p_rows[-1]["epoch"] if p_rows else None, host_s,
-                           schema.from_json(schema.TrialEvent, v)))
-        elif "/status/" in topic:
-            status.append((host_s, topic, schema.from_json(schema.ServiceStatus, v)))
-        else:
-            other[topic] = other.get(topic, 0) + 1
+        ty = mschema.name.removeprefix("wakeline.") if mschema is not None else ""
+        want = keys.type_of_key(topic)
+        if want is not None and ty and ty != want:
+            bad["another type than its key's"] = bad.get("another type than its key's", 0) + 1
+            continue
+        try:
+            v = json.loads(msg.data)
+            if not isinstance(v, dict):
+                raise ValueError("not an object")
+            if topic.endswith("/all/pressure") and any(
+                    s.get("fault") == 0 and not isinstance(s.get("debiased_pa"), (int, float))
+                    for s in v["sensors"]):
+                bad["cannot be true"] = bad.get("cannot be true", 0) + 1
+                continue
+        except (ValueError, KeyError, TypeError, AttributeError):
+            bad["does not parse"] = bad.get("does not parse", 0) + 1
+            continue
+        try:
+            robot, t0 = _take(topic, enc, v, msg, robot, t0, p_rows, r_rows, e_rows, events, status, other)
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError, schema.DecodeError):
+            bad["does not parse"] = bad.get("does not parse", 0) + 1
+            continue
+        n_sensors = max(n_sensors, len(v["sensors"])) if topic.endswith("/all/pressure") else n_sensors
+        upgraded += int(topic.endswith("/estimate") and enc.endswith(".Estimate.v2"))
+
 
     # Times: the board's clock since the trial's first sample. A new epoch (a board reset) restarts
     # that clock; it is joined on where the previous epoch ended plus the host clock's gap.
@@ -231,4 +264,4 @@ def _read(f, name: str, numpy: bool) -> Trial:
                  range=_columns(r_rows, list(RANGE_COLUMNS), numpy),
                  estimates=_columns(e_rows, list(ESTIMATE_COLUMNS), numpy),
                  events=timed_events, status=status, other=other, upgraded_estimates=upgraded,
-                 skipped_channels=skipped)
+                 skipped_channels=skipped, skipped_messages=bad)

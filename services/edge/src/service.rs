@@ -45,6 +45,8 @@ pub struct EdgeConfig {
     pub trust: Option<wakeline_trust::TrustSet>,
     /// How far a signed event's host time may be from this host's clock.
     pub trial_max_skew: Duration,
+    /// Where the replay guard of signed trial events is kept across restarts (None: memory).
+    pub trial_state: Option<std::path::PathBuf>,
 }
 
 impl EdgeConfig {
@@ -66,6 +68,7 @@ impl EdgeConfig {
             subscriber_wait: Duration::from_secs(2),
             trust: None,
             trial_max_skew: Duration::from_secs(30),
+            trial_state: None,
         }
     }
 }
@@ -156,7 +159,13 @@ pub async fn run(
     // Trial events from the trial controller (not our own publications) drive the baseline too,
     // once the gate admits them; a refusal goes to the loop as its reason, to be counted.
     let (trial_tx, trial_rx) = std::sync::mpsc::channel::<Result<TrialEvent, String>>();
-    let gate = std::sync::Mutex::new(TrialGate::new(cfg.trust.clone(), cfg.trial_max_skew));
+    let mut gate = TrialGate::new(cfg.trust.clone(), cfg.trial_max_skew);
+    if let Some(p) = &cfg.trial_state {
+        gate = gate
+            .with_state(p.clone())
+            .map_err(|e| anyhow::anyhow!("--trial-state: {e}"))?;
+    }
+    let gate = std::sync::Mutex::new(gate);
     let _trial_sub = session
         .declare_subscriber(cfg.robot.trial())
         .allowed_origin(zenoh::sample::Locality::Remote)

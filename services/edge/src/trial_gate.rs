@@ -5,6 +5,7 @@
 //! (within `max_skew` of this host's clock) and newer than the last one obeyed (a captured event
 //! replayed later is refused). The edge's own board markers never pass through here.
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use wakeline_schema::{decode_with_encoding, TrialEvent};
@@ -16,6 +17,14 @@ pub struct TrialGate {
     trust: Option<TrustSet>,
     max_skew: Duration,
     last_signed_ns: u64,
+    /// Where the newest obeyed event's time is kept across restarts (None: in memory only).
+    state: Option<PathBuf>,
+}
+
+/// What the gate keeps across restarts.
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
+struct GateState {
+    last_signed_ns: u64,
 }
 
 impl TrialGate {
@@ -25,7 +34,18 @@ impl TrialGate {
             trust,
             max_skew,
             last_signed_ns: 0,
+            state: None,
         }
+    }
+
+    /// Keeps the newest obeyed event's time in `path`, and starts from what it holds: a signed
+    /// event captured and replayed after a restart is refused as it was before.
+    pub fn with_state(mut self, path: PathBuf) -> Result<Self, String> {
+        let st: Option<GateState> =
+            wakeline_common::state::read(&path).map_err(|e| e.to_string())?;
+        self.last_signed_ns = st.map_or(0, |s| s.last_signed_ns);
+        self.state = Some(path);
+        Ok(self)
     }
 
     /// The event, or why it is refused.
@@ -57,6 +77,16 @@ impl TrialGate {
             return Err(format!(
                 "signed by {signer} but not newer than the last event obeyed: replayed"
             ));
+        }
+        if let Some(p) = &self.state {
+            // Kept before it is obeyed: an event whose guard cannot be kept is not obeyed.
+            wakeline_common::state::write(
+                p,
+                &GateState {
+                    last_signed_ns: e.host_time_ns,
+                },
+            )
+            .map_err(|e| format!("signed by {signer} but the replay guard cannot be kept: {e}"))?;
         }
         self.last_signed_ns = e.host_time_ns;
         Ok(e)
@@ -118,6 +148,20 @@ mod tests {
         assert!(refuse(&mut gate, KEY, b"junk", None, NOW).starts_with("malformed"));
         // Without a trust set, what decodes passes.
         let mut open = TrialGate::new(None, Duration::from_secs(30));
+        let dir = std::env::temp_dir().join(format!("wakeline-gate-{}", std::process::id()));
+        let path = dir.join("trial-gate.json");
+        let _ = std::fs::remove_dir_all(&dir);
+        let trust = TrustSet::of(&[&controller]);
+        let mut a = TrialGate::new(Some(trust.clone()), Duration::from_secs(30))
+            .with_state(path.clone())
+            .expect("state");
+        assert!(a.admit(KEY, &enc, &p, Some(&sig), NOW).is_ok());
+        // A restart reads the guard back.
+        let mut b = TrialGate::new(Some(trust), Duration::from_secs(30))
+            .with_state(path)
+            .expect("state");
+        assert!(refuse(&mut b, KEY, &p, Some(&sig), NOW + 5).contains("replayed"));
+        let _ = std::fs::remove_dir_all(&dir);
         assert!(open.admit(KEY, &enc, &p, None, NOW).is_ok());
     }
 }

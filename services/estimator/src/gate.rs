@@ -5,7 +5,7 @@
 //! not reopen a rollback.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use burn::tensor::Device;
 use wakeline_model::modelfile::{self, LoadedModel, Release};
@@ -45,13 +45,10 @@ impl ModelGate {
         state_path: Option<PathBuf>,
     ) -> Result<Self, GateError> {
         let state = match &state_path {
-            Some(p) if p.exists() => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| GateError::State(p.display().to_string(), e.to_string()))?;
-                serde_json::from_str(&text)
-                    .map_err(|e| GateError::State(p.display().to_string(), e.to_string()))?
-            }
-            _ => State::default(),
+            Some(p) => wakeline_common::state::read(p)
+                .map_err(|e| GateError::State(e.path, e.why))?
+                .unwrap_or_default(),
+            None => State::default(),
         };
         Ok(Self {
             follow: follow.to_owned(),
@@ -144,28 +141,16 @@ impl ModelGate {
     }
 
     fn save(&self) -> Result<(), GateError> {
-        let Some(p) = &self.state_path else {
-            return Ok(());
-        };
-        let err = |e: std::io::Error| GateError::State(p.display().to_string(), e.to_string());
-        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(err)?;
+        match &self.state_path {
+            Some(p) => wakeline_common::state::write(p, &self.state)
+                .map_err(|e| GateError::State(e.path, e.why)),
+            None => Ok(()),
         }
-        let text = serde_json::to_string_pretty(&self.state)
-            .map_err(|e| GateError::State(p.display().to_string(), e.to_string()))?;
-        // Written aside and renamed: a crash leaves the old state or the new, never half.
-        let tmp = p.with_extension("tmp");
-        std::fs::write(&tmp, text).map_err(err)?;
-        std::fs::rename(&tmp, p).map_err(err)
     }
 }
 
-/// Where the state is kept when `--model-state` names no file: systemd's `$STATE_DIRECTORY`, or
-/// `~/.local/state/wakeline/`, per node.
+/// Where the state is kept when `--model-state` names no file (see
+/// [`wakeline_common::state::default_path`]), per node.
 pub fn default_state_path(node: &str) -> Option<PathBuf> {
-    let file = format!("estimator-{node}-models.json");
-    if let Some(d) = std::env::var_os("STATE_DIRECTORY") {
-        return Some(Path::new(&d).join(file));
-    }
-    std::env::var_os("HOME").map(|h| Path::new(&h).join(".local/state/wakeline").join(file))
+    wakeline_common::state::default_path(&format!("estimator-{node}-models.json"))
 }

@@ -17,6 +17,9 @@ pub const META_RECOVERY: &str = "wakeline.recovery";
 /// On a trial's continuation file (storage restarted mid-trial): `file` (the part it continues,
 /// relative to the storage directory) and `gap_ns` (the time between the two parts).
 pub const META_CONTINUES: &str = "wakeline.continues";
+/// On a file storage began as an interrupted trial's continuation that the robot's next trial
+/// event refuted (another trial had begun while storage was down): `reason`. Not a trial.
+pub const META_UNATTRIBUTED: &str = "wakeline.unattributed";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -112,6 +115,9 @@ fn fill(e: &mut TrialEntry, path: &Path) -> Result<(), String> {
     }
     if e.metadata.contains_key(META_RECOVERY) {
         e.status = FileStatus::Recovered;
+    }
+    if e.metadata.contains_key(META_UNATTRIBUTED) {
+        e.is_trial = false;
     }
     e.continues = e
         .metadata

@@ -9,11 +9,13 @@ use wakeline_schema::{decode_with_encoding, TrialEvent, TrialEventKind, TrialSou
 
 use crate::convert;
 use crate::file::{FileError, TrialFile};
-use crate::index::{self, TrialEntry, META_CONTINUES, META_END, META_TRIAL};
+use crate::index::{self, TrialEntry, META_CONTINUES, META_END, META_TRIAL, META_UNATTRIBUTED};
 use crate::recover::Interrupted;
 
-/// A robot that sends within this long of an interrupted trial's last message is taken to be
-/// still in that trial: its messages are recorded as the trial's continuation.
+/// A robot that sends within this long of an interrupted trial's last message may still be in
+/// that trial: its messages are recorded in a continuation file, which the robot's next trial
+/// event confirms (an event of that trial) or refutes (an event of another: a trial began while
+/// storage was down, and the file is kept as unattributed, never as the old trial's).
 pub const RESUME_WINDOW_NS: u64 = 60_000_000_000;
 
 /// What the recorder counts.
@@ -37,8 +39,11 @@ pub struct RecordCounters {
     pub oversize: u64,
     pub write_errors: u64,
     pub files_finished: u64,
-    /// Trials interrupted by a restart of storage and continued in a second part.
+    /// Trials interrupted by a restart of storage and continued in a second part (confirmed by
+    /// an event of the trial).
     pub trials_resumed: u64,
+    /// Continuation files a trial event of another trial refuted (kept, not as a trial).
+    pub parts_unattributed: u64,
     /// Messages recorded up to the last flush that wrote every open file: what a SIGKILL cannot
     /// lose (the restart recovers it).
     pub flushed: u64,
@@ -59,6 +64,9 @@ pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 1 << 20;
 struct RobotFiles {
     trial: Option<(String, TrialFile)>,
     session: Option<TrialFile>,
+    /// The open trial file is a continuation no event of the trial has confirmed yet: the
+    /// metadata to write once one does.
+    unconfirmed: Option<Vec<(String, BTreeMap<String, String>)>>,
 }
 
 #[derive(Debug)]
@@ -122,7 +130,9 @@ impl Recorder {
     }
 
     /// The first message from a robot whose trial was interrupted: continue that trial unless
-    /// this message starts another one or comes too late.
+    /// this message is an event of another trial or comes too late. An event of the trial
+    /// confirms the continuation at once; a data message opens it unconfirmed (see
+    /// [`RESUME_WINDOW_NS`]).
     fn maybe_resume(&mut self, robot: &str, event: Option<&TrialEvent>, recv_ns: u64) {
         let Some(int) = self.resumable.remove(robot) else {
             return;
@@ -148,16 +158,64 @@ impl Recorder {
             (META_TRIAL.to_owned(), int.metadata.clone()),
             (META_CONTINUES.to_owned(), link),
         ];
+        let confirmed = event.is_some();
         let name = format!("{}-part2", sanitize(&int.trial_id));
-        match TrialFile::create(&self.root.join(robot), &name, &meta) {
+        let at_start: &[(String, BTreeMap<String, String>)] = if confirmed { &meta } else { &[] };
+        match TrialFile::create(&self.root.join(robot), &name, at_start) {
             Ok(tf) => {
-                self.counters.trials_resumed += 1;
-                tracing::warn!(robot, trial = %int.trial_id, continues = %first, "resuming a trial interrupted by a restart of storage");
-                self.robots.entry(robot.to_owned()).or_default().trial =
-                    Some((int.trial_id.clone(), tf));
+                if confirmed {
+                    self.counters.trials_resumed += 1;
+                }
+                tracing::warn!(robot, trial = %int.trial_id, continues = %first, confirmed, "resuming a trial interrupted by a restart of storage");
+                let files = self.robots.entry(robot.to_owned()).or_default();
+                files.trial = Some((int.trial_id.clone(), tf));
+                files.unconfirmed = (!confirmed).then_some(meta);
             }
             Err(e) => self.fail(&e),
         }
+    }
+
+    /// A trial event for a robot whose open file is an unconfirmed continuation: an event of
+    /// that trial confirms it, one of another trial closes it as unattributed.
+    fn settle(&mut self, robot: &str, ev: &TrialEvent) {
+        let Some(files) = self.robots.get_mut(robot) else {
+            return;
+        };
+        let Some(meta) = files.unconfirmed.take() else {
+            return;
+        };
+        let Some((id, mut tf)) = files.trial.take() else {
+            return;
+        };
+        if id == ev.trial_id {
+            let mut result = Ok(());
+            for (name, m) in meta {
+                result = result.and(tf.metadata(&name, m));
+            }
+            if let Some(files) = self.robots.get_mut(robot) {
+                files.trial = Some((id, tf));
+            }
+            match result {
+                Ok(()) => self.counters.trials_resumed += 1,
+                Err(e) => self.fail(&e),
+            }
+            return;
+        }
+        let mut m = BTreeMap::new();
+        m.insert(
+            "reason".to_owned(),
+            format!(
+                "begun as {id}'s continuation, but the robot's next event was of trial {}: a \
+                 trial that began while storage was down",
+                ev.trial_id
+            ),
+        );
+        tracing::warn!(robot, continued = %id, trial = %ev.trial_id, "a continuation refuted by another trial's event: kept as unattributed");
+        self.counters.parts_unattributed += 1;
+        if let Err(e) = tf.metadata(META_UNATTRIBUTED, m) {
+            self.fail(&e);
+        }
+        self.finish_file(tf);
     }
 
     pub fn take_finished(&mut self) -> Vec<TrialEntry> {
@@ -347,6 +405,7 @@ impl Recorder {
             self.maybe_resume(&robot, event.as_ref(), recv_ns);
         }
         if let Some(ev) = &event {
+            self.settle(&robot, ev);
             self.trial_event(&robot, ev);
         }
         let root = self.root.join(&robot);
@@ -382,6 +441,7 @@ impl Recorder {
                 let files = self.robots.entry(robot.clone()).or_default();
                 if files.trial.is_some() {
                     files.trial = None;
+                    files.unconfirmed = None;
                 } else {
                     files.session = None;
                 }
@@ -468,6 +528,15 @@ impl Recorder {
                     let mut m = BTreeMap::new();
                     m.insert("end".into(), "storage shut down during the trial".into());
                     let _ = tf.metadata(META_END, m);
+                    if f.unconfirmed.is_some() {
+                        let mut u = BTreeMap::new();
+                        u.insert(
+                            "reason".into(),
+                            "a continuation no event of the trial confirmed".into(),
+                        );
+                        let _ = tf.metadata(META_UNATTRIBUTED, u);
+                        self.counters.parts_unattributed += 1;
+                    }
                     self.finish_file(tf);
                 }
                 if let Some(tf) = f.session {

@@ -109,6 +109,7 @@ fn status(presence: &Presence, state: &str, k: &RecordCounters, recovered: u64) 
             ("files_finished", k.files_finished),
             ("recovered_files", recovered),
             ("trials_resumed", k.trials_resumed),
+            ("parts_unattributed", k.parts_unattributed),
             ("flushed", k.flushed),
         ],
     )

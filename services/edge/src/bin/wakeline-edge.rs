@@ -75,6 +75,11 @@ struct Cli {
     /// With --trust: how far a signed event's time may be from this host's clock, s.
     #[arg(long, default_value_t = 30.0)]
     trial_max_skew: f64,
+    /// With --trust: the file keeping the newest signed trial event obeyed, so a captured event
+    /// replayed after a restart is refused (default: `$STATE_DIRECTORY`, else
+    /// ~/.local/state/wakeline/edge-<robot>-trial-gate.json).
+    #[arg(long)]
+    trial_state: Option<PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -188,6 +193,9 @@ fn config(cli: &Cli) -> Result<EdgeConfig> {
         let t = wakeline_trust::TrustSet::read(&cli.trust).context("--trust")?;
         tracing::info!(keys = ?t.names(), "obeying only remote trial events signed by these keys");
         cfg.trust = Some(t);
+        cfg.trial_state = cli.trial_state.clone().or_else(|| {
+            wakeline_common::state::default_path(&format!("edge-{}-trial-gate.json", cfg.robot))
+        });
     }
     cfg.trial_max_skew = secs("trial-max-skew", cli.trial_max_skew)?;
     Ok(cfg)

@@ -21,7 +21,7 @@ pub enum TrialError {
     Mcap(String, String),
     #[error("{0}: {1}")]
     Io(String, std::io::Error),
-    #[error("{0}: no trial Start event (is this a session file rather than a trial?)")]
+    #[error("{0}: no trial event (is this a session file rather than a trial?)")]
     NoStart(String),
     #[error("{0}: no pressure samples")]
     Empty(String),
@@ -34,7 +34,7 @@ impl TrialError {
             TrialError::Params(r) => r.clone(),
             TrialError::Mcap(_, r) => format!("not a readable trial file: {r}"),
             TrialError::Io(_, e) => e.to_string(),
-            TrialError::NoStart(_) => "no trial Start event".into(),
+            TrialError::NoStart(_) => "no trial event".into(),
             TrialError::Empty(_) => "no pressure samples".into(),
         }
     }
@@ -56,7 +56,10 @@ pub struct Trial {
 }
 
 impl Trial {
-    /// Builds a trial from its messages (any order); needs a Start event for the configuration.
+    /// Builds a trial from its messages (any order). Its id and configuration are its Start
+    /// event's; a trial whose Start was not recorded (storage was down when it began) takes them
+    /// from its first event (every event carries the trial's configuration), and says so in
+    /// [`Trial::skipped`]. With no event at all it is an error.
     pub fn from_messages(
         origin: String,
         mut pressure: Vec<PressureSample>,
@@ -64,13 +67,22 @@ impl Trial {
         mut events: Vec<TrialEvent>,
     ) -> Result<Self, TrialError> {
         events.sort_by_key(|e| e.host_time_ns);
-        let start = events
-            .iter()
-            .find(|e| e.kind == TrialEventKind::Start)
-            .ok_or_else(|| TrialError::NoStart(origin.clone()))?;
+        let mut skipped = BTreeMap::new();
+        let start = match events.iter().find(|e| e.kind == TrialEventKind::Start) {
+            Some(s) => s,
+            None => {
+                let first = events
+                    .first()
+                    .ok_or_else(|| TrialError::NoStart(origin.clone()))?;
+                skipped.insert(
+                    "Start not recorded: configuration from the first event".into(),
+                    1,
+                );
+                first
+            }
+        };
         let (trial_id, config) = (start.trial_id.clone(), start.config.clone());
         // One trial: the events of another trial id (a lone event, a second Start) are left out.
-        let mut skipped = BTreeMap::new();
         let before = events.len();
         events.retain(|e| e.trial_id == trial_id);
         if events.len() < before {
