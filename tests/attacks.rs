@@ -64,6 +64,7 @@ fn make_lab(name: &str, port: u16) -> LabFiles {
         hosts: vec!["localhost".into()],
         port,
         install_dir: None,
+        days: lab::DEFAULT_DAYS,
     };
     lab::generate(&spec, &tmpdir(&format!("lab-{name}"))).expect("generates the lab")
 }
@@ -200,6 +201,49 @@ async fn row01_a_certificate_with_another_identitys_password_is_not_that_identit
                 "robot-r1's certificate with the trainer's password put a model"
             );
             let _ = s.close().await;
+        }
+    }
+}
+
+// ---- row 12: what the router host holds, and revocation ----
+
+/// Nothing the router host gets (everything but `offline/`) holds the CA's key or a signing
+/// key; a revoked identity's own certificate and password open nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn row12_the_router_host_gets_no_ca_or_signing_key_and_a_revoked_identity_is_refused() {
+    let files = make_lab("row12", port(11));
+    for p in walk(&files.dir) {
+        if p.starts_with(files.dir.join("offline")) {
+            continue;
+        }
+        let text = std::fs::read_to_string(&p).unwrap_or_default();
+        let name = p.display().to_string();
+        assert!(!name.contains("ca-key"), "{name}");
+        assert!(
+            !text.contains("wakeline-ed25519-secret"),
+            "a signing key in {name}"
+        );
+    }
+    assert!(files.dir.join("offline/ca-key.pem").exists());
+    assert!(files.dir.join("offline/trainer.key").exists());
+    lab::revoke(&files.dir, "robot-r1").expect("revokes");
+    let _router = start_router(&files).await;
+    let monitor = client(&files, "monitor").await;
+    let (_sub, seen) = watch(&monitor, "wakeline/**").await;
+    let r2 = client(&files, "robot-r2").await;
+    assert!(
+        until_tagged(&r2, "wakeline/r2/status/edge", b"r2", &seen).await,
+        "an identity not revoked still works"
+    );
+    let cfg = config_json(&files.client_config("robot-r1"));
+    match open(&cfg).await {
+        Err(e) => eprintln!("refused at connection: {e}"),
+        Ok(s) => {
+            for _ in 0..20 {
+                put_tagged(&s, "wakeline/r1/status/edge", b"revoked");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            assert!(!seen.tagged(b"revoked"), "a revoked identity's put arrived");
         }
     }
 }
@@ -728,6 +772,34 @@ fn row06_a_trial_that_began_while_storage_was_down_is_not_the_old_trials_continu
 }
 
 // ---- row 7: limits ----
+
+/// A 100 MiB put through the lab router does not reach a subscriber; a small one does.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn row07_the_router_drops_a_message_over_its_limit() {
+    let files = make_lab("row7", port(12));
+    let _router = start_router(&files).await;
+    let monitor = client(&files, "monitor").await;
+    let (_sub, seen) = watch(&monitor, "wakeline/**").await;
+    let robot = client(&files, "robot-r1").await;
+    assert!(
+        until_tagged(&robot, "wakeline/r1/status/edge", b"small", &seen).await,
+        "a small put arrives"
+    );
+    let huge = vec![0x5au8; 100 << 20];
+    put_tagged(&robot, "wakeline/r1/all/pressure", &huge);
+    // Something after it, so the huge one has had its chance to arrive first.
+    assert!(until_tagged(&robot, "wakeline/r1/status/edge", b"after", &seen).await);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let big = seen
+        .0
+        .lock()
+        .expect("lock")
+        .iter()
+        .map(|(_, p)| p.len())
+        .max()
+        .unwrap_or(0);
+    assert!(big < 1 << 20, "a {big}-byte message passed the router");
+}
 
 /// Payloads far larger than any sample on a robot's pressure key are dropped and counted by
 /// storage, never written into a file.

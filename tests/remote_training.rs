@@ -133,9 +133,10 @@ async fn a_model_trained_from_storage_is_swapped_into_a_running_estimator() {
         live_stop.clone(),
     );
     let training = async {
-        let trials = remote::fetch_trials(&trainer_s, "remote", Some("tr"))
+        let (trials, unused) = remote::fetch_trials(&trainer_s, "remote", Some("tr"))
             .await
             .expect("trials from storage");
+        assert!(unused.is_empty(), "{unused:?}");
         let files: Vec<String> = std::fs::read_dir(dir.join("tr"))
             .map(|d| {
                 d.filter_map(Result::ok)

@@ -284,8 +284,24 @@ async fn corrupt_and_truncated_files_are_reported_not_fatal() {
     assert!(err.contains("corrupt"), "{err}");
     // And the service still records.
     let status = Collector::<ServiceStatus>::new(&client, "wakeline/storage/cx/status").await;
+    let sample = PressureSample {
+        seq: 1,
+        epoch: 0,
+        device_time_us: 0,
+        host_time_ns: 1,
+        sensors: vec![wakeline_schema::SensorReading {
+            d1: 1,
+            d2: 1,
+            temp_centi_c: 2000,
+            pressure_pa: 101_000,
+            debiased_pa: 0.5,
+            fault: 0,
+        }],
+        baseline_ready: true,
+    };
     client
-        .put("wakeline/r1/all/pressure", vec![1u8, 2, 3])
+        .put("wakeline/r1/all/pressure", wakeline_schema::encode(&sample))
+        .encoding(wakeline_common::encoding::<PressureSample>())
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .await
         .expect("put");
@@ -299,9 +315,6 @@ async fn corrupt_and_truncated_files_are_reported_not_fatal() {
     );
     let rep = stop_service(&stop, st, "storage").await;
     assert_eq!(rep.counters.recorded, 1);
-    assert_eq!(
-        rep.counters.raw, 1,
-        "a payload without a wakeline encoding is kept raw"
-    );
+    assert_eq!(rep.counters.raw, 0);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -39,6 +39,9 @@ pub struct EngineCounters {
     /// Predictions with a non-finite output: neither fused nor published.
     pub invalid_predictions: u64,
     pub duplicates: u64,
+    /// Robots dropped from the table, least recently heard first, to keep it at
+    /// [`Engine::max_robots`] (a flood of made-up robot ids cannot grow it without bound).
+    pub robots_evicted: u64,
     /// Samples whose sequence number jumped by more than [`MAX_SEQ_JUMP`] and that the next
     /// sample did not confirm: refused (one forged number never wedges a robot's stream).
     pub seq_outliers: u64,
@@ -58,6 +61,9 @@ pub struct EngineCounters {
     pub infer_us: u64,
     pub fuse_us: u64,
 }
+
+/// Robots tracked at once by default: several times what one estimator keeps up with.
+pub const DEFAULT_MAX_ROBOTS: usize = 16_384;
 
 /// The largest jump of a robot's sequence number taken at once (a minute at 50 Hz); a larger
 /// one waits for the next sample to confirm it.
@@ -81,6 +87,8 @@ struct RobotState {
     /// This robot's phase among the samples (`--every`): it is estimated at the full windows
     /// whose sequence number plus `phase` is a multiple of `every`.
     phase: u64,
+    /// When it was last heard ([`Engine::process`] calls).
+    heard: u64,
 }
 
 /// A robot's phase for `--every`: its id's FNV-1a hash. Robots that start together (every robot
@@ -119,6 +127,10 @@ pub struct Engine {
     device: Device,
     fusion: FusionConfig,
     robots: BTreeMap<String, RobotState>,
+    /// The most robots tracked at once; a new one beyond evicts the least recently heard.
+    pub max_robots: usize,
+    /// Calls of [`Engine::process`] so far (the clock of `heard`).
+    calls: u64,
     pub counters: EngineCounters,
     inputs: Vec<f32>,
     /// One sample's debiased pressures (scratch).
@@ -137,6 +149,8 @@ impl Engine {
             device,
             fusion,
             robots: BTreeMap::new(),
+            max_robots: DEFAULT_MAX_ROBOTS,
+            calls: 0,
             counters: EngineCounters::default(),
             inputs: Vec::new(),
             raw: Vec::new(),
@@ -211,10 +225,24 @@ impl Engine {
         Ok(())
     }
 
+    /// Drops the robot heard least recently.
+    fn evict_one(&mut self) {
+        let oldest = self
+            .robots
+            .iter()
+            .min_by_key(|(_, st)| st.heard)
+            .map(|(k, _)| k.clone());
+        if let Some(k) = oldest {
+            self.robots.remove(&k);
+            self.counters.robots_evicted += 1;
+        }
+    }
+
     /// Decodes and windows a batch of deliveries, runs one inference over every ready window
     /// and returns the estimates (robot, estimate) in arrival order.
     pub fn process(&mut self, batch: &[Delivery]) -> Vec<(RobotId, Estimate)> {
         let t_start = Instant::now();
+        self.calls += 1;
         let (c, sl) = (self.model.cfg().channels, self.model.cfg().sl);
         let every = self.every;
         let mut ready = Vec::new();
@@ -244,8 +272,12 @@ impl Engine {
                 self.counters.wrong_channels += 1;
                 continue;
             }
+            if !self.robots.contains_key(robot.as_str()) && self.robots.len() >= self.max_robots {
+                self.evict_one();
+            }
             let (fusion, model) = (&self.fusion, &self.model);
             let new_robots = &mut self.new_robots;
+            let heard = self.calls;
             let st = self
                 .robots
                 .entry(robot.as_str().to_owned())
@@ -258,8 +290,10 @@ impl Engine {
                         input: model.meta.input.start(c),
                         track: Self::new_track(fusion, every, model),
                         phase: phase_of(robot.as_str()),
+                        heard,
                     }
                 });
+            st.heard = heard;
             match st.seq.check(s.epoch, s.seq) {
                 SeqStep::Next => {}
                 SeqStep::Duplicate => {
@@ -567,6 +601,25 @@ mod tests {
     }
 
     /// `sample` with one reading replaced.
+    #[test]
+    fn the_robot_table_is_bounded_and_evicts_the_least_recently_heard() {
+        let mut e = engine(32);
+        e.max_robots = 3;
+        for (k, r) in ["a", "b", "c"].iter().enumerate() {
+            e.process(&[sample(r, k as u64, 0)]);
+        }
+        e.process(&[sample("a", 10, 0)]);
+        // d evicts b (c was heard after b; a again last).
+        e.process(&[sample("d", 0, 0)]);
+        assert_eq!(e.robots(), 3);
+        assert_eq!(e.counters.robots_evicted, 1);
+        for r in 0..100 {
+            e.process(&[sample(&format!("flood{r}"), 0, 0)]);
+        }
+        assert_eq!(e.robots(), 3);
+        assert_eq!(e.counters.robots_evicted, 101);
+    }
+
     fn bad_sample(robot: &str, seq: u64, debiased: f32, fault: u8) -> Delivery {
         let mut d = sample(robot, seq, 0);
         let mut s: PressureSample = wakeline_schema::decode(&d.payload).expect("decodes");

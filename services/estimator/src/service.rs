@@ -101,6 +101,7 @@ fn status(
             ("invalid_samples", k.invalid_samples),
             ("invalid_predictions", k.invalid_predictions),
             ("duplicates", k.duplicates),
+            ("robots_evicted", k.robots_evicted),
             ("seq_outliers", k.seq_outliers),
             ("gaps", k.gaps),
             ("turnarounds", k.turnarounds),

@@ -3,15 +3,21 @@
 //! service, the router's config with an ACL per role, and one client config per identity.
 //!
 //! ```text
-//! <out>/tls/ca.pem ca-key.pem                  the lab CA (keep ca-key.pem offline)
+//! <out>/tls/ca.pem                            the lab CA's certificate
 //! <out>/tls/router.pem router-key.pem          the router's certificate (SANs: --host)
 //! <out>/tls/<identity>.pem <identity>-key.pem  each client's certificate (CN = identity)
 //! <out>/users.txt                              user:password per line (mode 0600)
 //! <out>/router.json5                           the router's config: TLS only, mTLS, ACLs
 //! <out>/clients/<identity>.json5               a client config per identity (mode 0600)
-//! <out>/keys/trainer.key .pub                  the trainer's model-signing key
-//! <out>/keys/controller.key .pub               the trial controller's signing key
+//! <out>/keys/trainer.pub controller.pub       the signing keys' public halves (--trust)
+//! <out>/offline/ca-key.pem                     the CA's key: never on a networked host
+//! <out>/offline/trainer.key controller.key     the signing keys: the trainer's and the
+//!                                              controller's host only
 //! ```
+//!
+//! Everything but `offline/` may be copied to the router host. Certificates are valid for
+//! `days` (a year by default); the CA for ten years. [`revoke`] takes an identity out of the
+//! router's users and ACL, so its certificate and password open nothing.
 //!
 //! Identities: `robot-<R>` (robot R's edge), `estimator-<R>` (an estimator for robot R),
 //! `estimator` (one estimator for every robot), `trainer`, `storage`, `controller` (the trial
@@ -50,6 +56,39 @@ pub struct LabSpec {
     pub port: u16,
     /// Where the files will be on the hosts (paths inside the configs); default: `out` itself.
     pub install_dir: Option<PathBuf>,
+    /// How long the router's and the clients' certificates are valid, days.
+    pub days: u32,
+}
+
+/// The largest message the router takes from a client, bytes.
+pub const MAX_MESSAGE_BYTES: usize = 32 << 20;
+
+/// Certificates' validity when none is given, days.
+pub const DEFAULT_DAYS: u32 = 365;
+/// The lab CA's validity, days.
+pub const CA_DAYS: u32 = 3_650;
+
+/// The civil date (year, month, day) `days` after 1970-01-01 (Howard Hinnant's algorithm).
+fn civil(days: i64) -> (i32, u8, u8) {
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1_460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u8;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u8;
+    let y = (yoe + era * 400 + i64::from(m <= 2)) as i32;
+    (y, m, d)
+}
+
+/// Valid from yesterday (clocks differ) for `days` days.
+fn validity(p: &mut CertificateParams, days: u32) {
+    let today = (wakeline_common::unix_ns() / 86_400_000_000_000) as i64;
+    let (y, m, d) = civil(today - 1);
+    p.not_before = rcgen::date_time_ymd(y, m, d);
+    let (y, m, d) = civil(today + i64::from(days));
+    p.not_after = rcgen::date_time_ymd(y, m, d);
 }
 
 /// One identity: its user name and role.
@@ -271,6 +310,9 @@ pub fn router_config(spec: &LabSpec, dir: &Path, ids: &[Identity]) -> Value {
                     "listen_certificate": path_str(&tls.join("router.pem")),
                     "enable_mtls": true,
                 },
+                // Larger messages are dropped at the router: a model record may be 16 MiB
+                // (what an estimator takes), everything else is far smaller.
+                "rx": { "max_message_size": MAX_MESSAGE_BYTES },
             },
             "auth": { "usrpwd": { "dictionary_file": path_str(&dir.join("users.txt")) } },
         },
@@ -324,6 +366,7 @@ fn write(path: &Path, text: &str, secret: bool) -> Result<(), LabError> {
 fn ca() -> Result<(KeyPair, CertificateParams, String), LabError> {
     let key = KeyPair::generate()?;
     let mut p = CertificateParams::new(Vec::<String>::new())?;
+    validity(&mut p, CA_DAYS);
     p.distinguished_name
         .push(DnType::CommonName, "wakeline lab CA");
     p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
@@ -337,9 +380,11 @@ fn leaf(
     cn: &str,
     sans: Vec<String>,
     usage: ExtendedKeyUsagePurpose,
+    days: u32,
 ) -> Result<(String, String), LabError> {
     let key = KeyPair::generate()?;
     let mut p = CertificateParams::new(sans)?;
+    validity(&mut p, days);
     p.distinguished_name.push(DnType::CommonName, cn);
     p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
     p.extended_key_usages = vec![usage];
@@ -386,13 +431,16 @@ pub fn generate(spec: &LabSpec, out: &Path) -> Result<LabFiles, LabError> {
         .unwrap_or_else(|| out.to_path_buf());
     let (ca_key, ca_params, ca_pem) = ca()?;
     write(&tls.join("ca.pem"), &ca_pem, false)?;
-    write(&tls.join("ca-key.pem"), &ca_key.serialize_pem(), true)?;
+    let offline = out.join("offline");
+    mkdir(&offline)?;
+    write(&offline.join("ca-key.pem"), &ca_key.serialize_pem(), true)?;
     let issuer = Issuer::from_params(&ca_params, &ca_key);
     let (cert, key) = leaf(
         &issuer,
         "wakeline router",
         spec.hosts.clone(),
         ExtendedKeyUsagePurpose::ServerAuth,
+        spec.days,
     )?;
     write(&tls.join("router.pem"), &cert, false)?;
     write(&tls.join("router-key.pem"), &key, true)?;
@@ -404,6 +452,7 @@ pub fn generate(spec: &LabSpec, out: &Path) -> Result<LabFiles, LabError> {
             &who.user,
             vec![who.user.clone()],
             ExtendedKeyUsagePurpose::ClientAuth,
+            spec.days,
         )?;
         write(&tls.join(format!("{}.pem", who.user)), &cert, false)?;
         write(&tls.join(format!("{}-key.pem", who.user)), &key, true)?;
@@ -420,9 +469,12 @@ pub fn generate(spec: &LabSpec, out: &Path) -> Result<LabFiles, LabError> {
     let keys = out.join("keys");
     mkdir(&keys)?;
     for who in ["trainer", "controller"] {
-        wakeline_trust::Signer::generate(who)
-            .and_then(|k| k.write(&keys.join(format!("{who}.key"))))
+        // The secret half offline, the public half (what `--trust` takes) with the rest.
+        let public = wakeline_trust::Signer::generate(who)
+            .and_then(|k| k.write(&offline.join(format!("{who}.key"))))
             .map_err(|e| LabError::Invalid(e.to_string()))?;
+        let to = keys.join(format!("{who}.pub"));
+        std::fs::copy(&public, &to).map_err(|e| LabError::Io(to.display().to_string(), e))?;
     }
     let router = out.join("router.json5");
     write(
@@ -435,6 +487,60 @@ pub fn generate(spec: &LabSpec, out: &Path) -> Result<LabFiles, LabError> {
         identities: ids,
         router_config: router,
     })
+}
+
+/// Takes identity `user` out of the lab under `dir`: its line of `users.txt` and its subject,
+/// policy and rules of `router.json5` go, and it is listed in `revoked.txt`. Its certificate and
+/// password then open nothing once the router restarts with the new files (the ACL requires
+/// both, and the user is gone). Reissuing it needs the CA key (`offline/`).
+pub fn revoke(dir: &Path, user: &str) -> Result<(), LabError> {
+    let io = |p: &Path, e| LabError::Io(p.display().to_string(), e);
+    let users_path = dir.join("users.txt");
+    let users = std::fs::read_to_string(&users_path).map_err(|e| io(&users_path, e))?;
+    let prefix = format!("{user}:");
+    if !users.lines().any(|l| l.starts_with(&prefix)) {
+        return Err(LabError::Invalid(format!(
+            "{} has no user {user:?}",
+            users_path.display()
+        )));
+    }
+    let kept: String = users
+        .lines()
+        .filter(|l| !l.starts_with(&prefix))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let router_path = dir.join("router.json5");
+    let text = std::fs::read_to_string(&router_path).map_err(|e| io(&router_path, e))?;
+    let body: String = text
+        .lines()
+        .filter(|l| !l.trim_start().starts_with("//"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let mut cfg: Value = serde_json::from_str(&body)
+        .map_err(|e| LabError::Invalid(format!("{}: {e}", router_path.display())))?;
+    let acl = &mut cfg["access_control"];
+    let mut rule_ids: Vec<Value> = Vec::new();
+    if let Some(policies) = acl["policies"].as_array_mut() {
+        for p in policies.iter().filter(|p| p["id"] == user) {
+            rule_ids.extend(p["rules"].as_array().cloned().unwrap_or_default());
+        }
+        policies.retain(|p| p["id"] != user);
+    }
+    if let Some(subjects) = acl["subjects"].as_array_mut() {
+        subjects.retain(|s| s["id"] != user);
+    }
+    if let Some(rules) = acl["rules"].as_array_mut() {
+        rules.retain(|r| !rule_ids.contains(&r["id"]));
+    }
+    write(&users_path, &kept, true)?;
+    write(&router_path, &pretty(&cfg), false)?;
+    let revoked = dir.join("revoked.txt");
+    let mut list = std::fs::read_to_string(&revoked).unwrap_or_default();
+    list.push_str(&format!(
+        "{user} {}\n",
+        wakeline_common::unix_ns() / 1_000_000_000
+    ));
+    write(&revoked, &list, false)
 }
 
 fn pretty(v: &Value) -> String {
@@ -466,7 +572,16 @@ mod tests {
             hosts: vec!["localhost".into()],
             port: 7448,
             install_dir: None,
+            days: DEFAULT_DAYS,
         }
+    }
+
+    #[test]
+    fn civil_dates_are_right() {
+        assert_eq!(civil(0), (1970, 1, 1));
+        assert_eq!(civil(19_723), (2024, 1, 1));
+        assert_eq!(civil(19_782), (2024, 2, 29));
+        assert_eq!(civil(20_443), (2025, 12, 21));
     }
 
     /// deploy/zenoh/router.json5 is what the generator makes for the example lab (robots r1 and

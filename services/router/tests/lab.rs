@@ -46,6 +46,7 @@ fn make_lab(name: &str, port: u16) -> LabFiles {
         hosts: vec!["localhost".into(), "127.0.0.1".into()],
         port,
         install_dir: None,
+        days: lab::DEFAULT_DAYS,
     };
     lab::generate(&spec, &temp(name)).expect("generates the lab")
 }
@@ -550,10 +551,17 @@ async fn a_signed_model_reaches_an_estimator_under_its_own_role() {
     }
     let trainer = client(&files, "trainer").await;
     let base = modelfile::decode(modelfile::SHIPPED).expect("record");
-    // The retrained model: another record (its id differs), signed by the trainer.
+    // The retrained model: another record (its id differs), a release signed by the trainer.
     let mut good = base.clone();
-    good.header.created_unix_ms += 1;
-    good.header.model_id = modelfile::content_id(&good);
+    let now_ms = wakeline_common::unix_ns() / 1_000_000;
+    modelfile::stamp_release(
+        &mut good,
+        modelfile::Release {
+            version: now_ms,
+            not_after_unix_ms: now_ms + 86_400_000,
+        },
+    )
+    .expect("release");
     let mut wrong = good.clone();
     modelfile::sign(&mut wrong, &intruder).expect("signs");
     let mut tampered = good.clone();

@@ -44,6 +44,20 @@ enum Cmd {
         /// --out.
         #[arg(long)]
         install_dir: Option<PathBuf>,
+        /// How long the router's and clients' certificates are valid, days (the CA: ten years).
+        #[arg(long, default_value_t = lab::DEFAULT_DAYS)]
+        days: u32,
+    },
+    /// Take an identity out of a lab made by `lab`: its user and ACL subject go, so its
+    /// certificate and password open nothing once the router restarts. Run where the lab's
+    /// files are made, then copy users.txt and router.json5 to the router host.
+    Revoke {
+        /// The lab's directory (`lab --out`).
+        #[arg(long)]
+        dir: PathBuf,
+        /// The identity, e.g. robot-r1.
+        #[arg(long)]
+        identity: String,
     },
 }
 
@@ -63,7 +77,11 @@ fn main() {
                 hosts,
                 port,
                 install_dir,
+                days,
             } => {
+                if days == 0 {
+                    anyhow::bail!("--days must be at least 1");
+                }
                 let robots = robots
                     .iter()
                     .map(|r| RobotId::new(r))
@@ -74,6 +92,7 @@ fn main() {
                     hosts,
                     port,
                     install_dir,
+                    days,
                 };
                 let files = lab::generate(&spec, &out)?;
                 println!(
@@ -92,8 +111,17 @@ fn main() {
                         files.client_config(&who.user).display()
                     );
                 }
-                println!("  signing keys: keys/trainer.key (wakeline-trainer --sign), keys/controller.key (wakeline trial --sign); their .pub files are what --trust takes");
-                println!("keep tls/ca-key.pem offline; users.txt, clients/*.json5, tls/*-key.pem and keys/*.key are secrets (mode 0600)");
+                println!("  signing keys: offline/trainer.key (wakeline-trainer --sign), offline/controller.key (wakeline trial --sign); keys/*.pub are what --trust takes");
+                println!(
+                    "  certificates valid for {days} days, the CA for {} days",
+                    lab::CA_DAYS
+                );
+                println!("keep offline/ (the CA key, the signing keys) off every networked host; users.txt, clients/*.json5 and tls/*-key.pem are secrets (mode 0600)");
+                Ok(())
+            }
+            Cmd::Revoke { dir, identity } => {
+                lab::revoke(&dir, &identity)?;
+                println!("{identity} revoked in {}: copy users.txt and router.json5 to the router host and restart it", dir.display());
                 Ok(())
             }
         }
