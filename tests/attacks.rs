@@ -654,7 +654,13 @@ async fn row04_without_trust_the_status_says_so_and_huge_records_are_refused() {
     let est_session = listener(port).await;
     let client = connector(port).await;
     let est = start_estimator(&est_session, &client, "est-row4b", "paper-grid", None, None).await;
-    assert!(est.until("trust_off", 1).await);
+    let last = |est: &Est| est.status.items.lock().expect("lock").last().cloned();
+    assert!(
+        wait_until(Duration::from_secs(30), || last(&est)
+            .is_some_and(|s| s.counter("trust_off") == Some(1)))
+        .await,
+        "the status says the estimator runs without --trust"
+    );
     let key = wakeline_schema::keys::model("paper-grid").expect("key");
     put_msg(
         &client,
@@ -663,6 +669,9 @@ async fn row04_without_trust_the_status_says_so_and_huge_records_are_refused() {
         vec![0u8; wakeline_estimator::gate::DEFAULT_MAX_MODEL_BYTES + 1],
     );
     assert!(est.until("models_refused", 1).await);
+    // Refused for its size, before anything decoded it.
+    let state = last(&est).map(|s| s.state).unwrap_or_default();
+    assert!(state.contains("over the limit"), "{state}");
     let _ = stop_service(&est.stop, est.task, "estimator").await;
 }
 
@@ -818,10 +827,18 @@ async fn row07_storage_refuses_oversized_payloads() {
             vec![7u8; 4 << 20],
         );
     }
-    assert!(
-        wait_until(Duration::from_secs(20), || st.counter("oversize") >= 4).await,
-        "oversize counted"
+    // A sample after them: once it is recorded, the large ones have been dealt with.
+    put_msg(
+        &edge,
+        &r1.pressure(),
+        encoding_string::<PressureSample>(),
+        sample(1),
     );
+    assert!(
+        wait_until(Duration::from_secs(30), || st.counter("recorded") >= 1).await,
+        "the sample after them is recorded"
+    );
+    assert_eq!(st.counter("oversize"), 4);
     let (dir, _) = st.stop().await;
     let total: u64 = walk(&dir)
         .iter()
@@ -1006,12 +1023,25 @@ async fn row10_storage_refuses_a_mistyped_status_and_escape_sequences() {
 async fn row11_a_robot_cannot_declare_an_estimators_liveliness() {
     let files = make_lab("row11", port(10));
     let _router = start_router(&files).await;
+    let robot = client(&files, "robot-r1").await;
+    // The tokens exist before the formation service starts, as when it is restarted.
+    let _own = robot
+        .liveliness()
+        .declare_token("wakeline/r1/alive/edge")
+        .await
+        .expect("token");
+    let _forged = robot
+        .liveliness()
+        .declare_token("wakeline/r1/alive/estimator")
+        .await;
     let formation = client(&files, "formation").await;
     let seen = Seen::default();
     let inner = seen.clone();
+    // As the formation service subscribes: with the tokens already alive (history).
     let _sub = formation
         .liveliness()
         .declare_subscriber("wakeline/*/alive/*")
+        .history(true)
         .callback(move |s| {
             inner
                 .0
@@ -1021,27 +1051,38 @@ async fn row11_a_robot_cannot_declare_an_estimators_liveliness() {
         })
         .await
         .expect("liveliness subscriber");
-    let robot = client(&files, "robot-r1").await;
-    // The control: its own edge token is seen.
-    let _own = robot
-        .liveliness()
-        .declare_token("wakeline/r1/alive/edge")
-        .await
-        .expect("token");
     assert!(
         wait_until(Duration::from_secs(20), || seen
             .has("wakeline/r1/alive/edge"))
         .await,
         "the robot's own token is seen"
     );
-    let _forged = robot
+    let later = robot
         .liveliness()
         .declare_token("wakeline/r1/alive/estimator")
         .await;
     tokio::time::sleep(Duration::from_secs(2)).await;
+    // And a query, as a monitor asks who is alive.
+    let replies = formation
+        .liveliness()
+        .get("wakeline/*/alive/*")
+        .timeout(Duration::from_secs(3))
+        .await
+        .expect("liveliness query");
+    let mut answered = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            answered.push(s.key_expr().as_str().to_owned());
+        }
+    }
+    drop(later);
     assert!(
         !seen.has("wakeline/r1/alive/estimator"),
         "{:?}",
         seen.keys()
+    );
+    assert!(
+        !answered.iter().any(|k| k == "wakeline/r1/alive/estimator"),
+        "{answered:?}"
     );
 }
