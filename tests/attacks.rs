@@ -643,6 +643,19 @@ async fn row04_a_signed_model_cannot_be_rolled_back_renamed_or_expired() {
         est.until("models_refused", 2).await,
         "both refused after the restart"
     );
+    // It runs the newest release it ran before, not its older start-up model.
+    let running = est
+        .status
+        .items
+        .lock()
+        .expect("lock")
+        .last()
+        .map(|s| s.state.clone())
+        .unwrap_or_default();
+    assert!(
+        running.contains(&format!("model={}", today.header.model_id)),
+        "{running}"
+    );
     assert_eq!(est.counter("models_loaded"), 0);
     let _ = stop_service(&est.stop, est.task, "estimator").await;
 }

@@ -2,7 +2,8 @@
 //! only if it is named as the key it follows, fits under the size limit, holds its id (and, with a
 //! trust set, a trusted signature), and is a release newer than every one this estimator has run
 //! and not expired. The highest version seen per name is kept in a state file, so a restart does
-//! not reopen a rollback.
+//! not reopen a rollback; beside it, the record of that release, which a restarted estimator
+//! runs again rather than its older start-up model.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -64,6 +65,44 @@ impl ModelGate {
         self.state.highest.get(name).copied()
     }
 
+    /// Where the record of the newest release run is kept (beside the state file).
+    fn record_path(&self) -> Option<PathBuf> {
+        self.state_path.as_ref().map(|p| p.with_extension("wlm"))
+    }
+
+    /// The model to start with: the newest release this estimator ran, when its record is kept
+    /// and still passes every check (name, id, signature, expiry, the version the state holds)
+    /// and is newer than `startup`; else `startup`. Either way its release counts as run.
+    pub fn resume(
+        &mut self,
+        startup: LoadedModel,
+        device: &Device,
+        now_ms: u64,
+    ) -> Result<LoadedModel, GateError> {
+        let kept = self.record_path().filter(|p| p.exists()).and_then(|p| {
+            let rec = modelfile::record_at(Some(&p)).ok()?;
+            let admitted = modelfile::admit(AnyModelRecord::V2(rec), self.trust.as_ref(), device)
+                .map_err(|e| tracing::warn!(file = %p.display(), error = %e, "the kept release does not load"))
+                .ok()?;
+            let m = admitted.model;
+            let r = m.meta.release?;
+            let fits = m.header.name == self.follow
+                && self.highest(&self.follow) == Some(r.version)
+                && now_ms <= r.not_after_unix_ms
+                && startup.meta.release.is_none_or(|s| s.version < r.version);
+            fits.then_some(m)
+        });
+        let model = match kept {
+            Some(m) => {
+                tracing::info!(model = %m.id(), "running the newest release this estimator ran before its restart");
+                m
+            }
+            None => startup,
+        };
+        self.running(&model)?;
+        Ok(model)
+    }
+
     /// The model it starts with: its release counts as run.
     pub fn running(&mut self, model: &LoadedModel) -> Result<(), GateError> {
         if let Some(r) = model.meta.release {
@@ -102,6 +141,7 @@ impl ModelGate {
                 self.follow
             ));
         }
+        let record = modelfile::from_any(rec.clone()).map_err(|e| e.to_string())?;
         let admitted =
             modelfile::admit(rec, self.trust.as_ref(), device).map_err(|e| e.to_string())?;
         let model = admitted.model;
@@ -129,10 +169,15 @@ impl ModelGate {
             if let Some(h) = self.highest(&name) {
                 if version <= h {
                     return Err(format!(
-                        "{} is release {version}, not newer than {h} already run (a rollback)",
+                        "{} is release {version}, not newer than {h} already run (a rollback or a replay)",
                         model.id()
                     ));
                 }
+            }
+            // The record first, then the version: a crash between the two leaves the old
+            // version with a record it does not match, which a restart ignores.
+            if let Some(p) = self.record_path() {
+                modelfile::write(&p, &record).map_err(|e| format!("keeping the release: {e}"))?;
             }
             self.state.highest.insert(name, version);
             self.save().map_err(|e| e.to_string())?;

@@ -150,14 +150,15 @@ pub async fn run(
     // New models arrive as records on wakeline/models/<name>; the worker swaps between batches.
     // A record that is too large or does not decode is passed on as its error, so the worker
     // counts the refusal; the queue is short, and what does not fit in it is counted as refused.
-    let gate = match &cfg.follow {
+    let (gate, model) = match &cfg.follow {
         Some(name) => {
             let mut g = ModelGate::open(name, cfg.trust.clone(), cfg.model_state.clone())?;
             g.max_bytes = cfg.max_model_bytes;
-            g.running(&model)?;
-            Some(g)
+            let now_ms = wakeline_common::unix_ns() / 1_000_000;
+            let model = g.resume(model, &device, now_ms)?;
+            (Some(g), model)
         }
-        None => None,
+        None => (None, model),
     };
     let dropped_models = Arc::new(AtomicU64::new(0));
     let (model_tx, model_rx) = sync_channel::<Result<AnyModelRecord, String>>(4);

@@ -114,6 +114,13 @@ fn print_entries(entries: &[TrialEntry]) {
         if let Some(first) = &e.continues {
             println!("           continues {first} (storage restarted during the trial)");
         }
+        if let Some(why) = e
+            .metadata
+            .get(wakeline_storage::index::META_UNATTRIBUTED)
+            .and_then(|m| m.get("reason"))
+        {
+            println!("           not a trial: {why}");
+        }
     }
 }
 
