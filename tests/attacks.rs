@@ -170,16 +170,35 @@ async fn until_tagged(s: &zenoh::Session, key: &str, tag: &[u8], seen: &Seen) ->
     false
 }
 
+/// A lab router in this process with the monitor watching `key` through it.
+struct Watched {
+    files: LabFiles,
+    seen: Seen,
+    _router: zenoh::Session,
+    _monitor: (zenoh::Session, zenoh::pubsub::Subscriber<()>),
+}
+
+async fn lab_watching(name: &str, port: u16, key: &str) -> Watched {
+    let files = make_lab(name, port);
+    let router = start_router(&files).await;
+    let monitor = client(&files, "monitor").await;
+    let (sub, seen) = watch(&monitor, key).await;
+    Watched {
+        files,
+        seen,
+        _router: router,
+        _monitor: (monitor, sub),
+    }
+}
+
 // ---- row 1: identity is the certificate ----
 
 /// Robot r1's client certificate with the trainer's username and password: the router must
 /// not take it for the trainer (its put on the models' key never arrives).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn row01_a_certificate_with_another_identitys_password_is_not_that_identity() {
-    let files = make_lab("row1", port(0));
-    let _router = start_router(&files).await;
-    let monitor = client(&files, "monitor").await;
-    let (_sub, seen) = watch(&monitor, "wakeline/models/**").await;
+    let lab = lab_watching("row1", port(0), "wakeline/models/**").await;
+    let (files, seen) = (&lab.files, &lab.seen);
     // The control: the trainer itself reaches the monitor.
     let trainer = client(&files, "trainer").await;
     assert!(
@@ -798,10 +817,8 @@ fn row06_a_trial_that_began_while_storage_was_down_is_not_the_old_trials_continu
 /// A 100 MiB put through the lab router does not reach a subscriber; a small one does.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn row07_the_router_drops_a_message_over_its_limit() {
-    let files = make_lab("row7", port(12));
-    let _router = start_router(&files).await;
-    let monitor = client(&files, "monitor").await;
-    let (_sub, seen) = watch(&monitor, "wakeline/**").await;
+    let lab = lab_watching("row7", port(12), "wakeline/**").await;
+    let (files, seen) = (&lab.files, &lab.seen);
     let robot = client(&files, "robot-r1").await;
     assert!(
         until_tagged(&robot, "wakeline/r1/status/edge", b"small", &seen).await,
@@ -882,10 +899,8 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
 /// and storage records none of it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn row08_puts_on_wildcard_key_expressions_reach_nobody() {
-    let files = make_lab("row8", port(6));
-    let _router = start_router(&files).await;
-    let monitor = client(&files, "monitor").await;
-    let (_sub, seen) = watch(&monitor, "wakeline/**").await;
+    let lab = lab_watching("row8", port(6), "wakeline/**").await;
+    let (files, seen) = (&lab.files, &lab.seen);
     let robot = client(&files, "robot-r1").await;
     assert!(
         until_tagged(&robot, "wakeline/r1/status/edge", b"control", &seen).await,
@@ -938,25 +953,7 @@ async fn row08_storage_records_nothing_put_on_a_wildcard() {
 // ---- row 9: sequence numbers ----
 
 fn sample(seq: u64) -> Vec<u8> {
-    use wakeline_schema::SensorReading;
-    let sensors = (0..3)
-        .map(|k| SensorReading {
-            d1: 6_000_000,
-            d2: 8_000_000,
-            temp_centi_c: 1900,
-            pressure_pa: 104_000,
-            debiased_pa: ((seq as f32) * 0.05 + k as f32).sin() * 40.0,
-            fault: 0,
-        })
-        .collect();
-    encode(&PressureSample {
-        seq,
-        epoch: 0,
-        device_time_us: seq.wrapping_mul(20_000),
-        host_time_ns: seq.wrapping_mul(20_000_000),
-        sensors,
-        baseline_ready: true,
-    })
+    wakeline_tests::synthetic_pressure(seq, None)
 }
 
 /// One sample with seq 2^64−1 in a robot's stream: the estimator goes on estimating.

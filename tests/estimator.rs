@@ -177,29 +177,7 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
 
 /// One synthetic sample of robot `er` (a smooth pressure pattern), `bad` replacing sensor 1.
 fn synthetic(seq: u64, bad: Option<(f32, u8)>) -> Vec<u8> {
-    use wakeline_schema::SensorReading;
-    let mut sensors: Vec<SensorReading> = (0..3)
-        .map(|k| SensorReading {
-            d1: 6_000_000,
-            d2: 8_000_000,
-            temp_centi_c: 1900,
-            pressure_pa: 104_000,
-            debiased_pa: ((seq as f32) * 0.05 + k as f32).sin() * 40.0,
-            fault: 0,
-        })
-        .collect();
-    if let Some((v, f)) = bad {
-        sensors[1].debiased_pa = v;
-        sensors[1].fault = f;
-    }
-    wakeline_schema::encode(&PressureSample {
-        seq,
-        epoch: 0,
-        device_time_us: seq * 20_000,
-        host_time_ns: seq * 20_000_000,
-        sensors,
-        baseline_ready: true,
-    })
+    wakeline_tests::synthetic_pressure(seq, bad)
 }
 
 /// An offline output (x̂, speed and direction probabilities) and the live one agree within 1e-4.

@@ -142,3 +142,31 @@ pub async fn stop_service<T>(
         Err(_) => panic!("{what} did not stop within 10 s"),
     }
 }
+
+/// A pressure sample of three sensors (a slow sine, baseline ready) encoded for the wire; `bad`
+/// puts a value and fault flags on the second sensor.
+pub fn synthetic_pressure(seq: u64, bad: Option<(f32, u8)>) -> Vec<u8> {
+    use wakeline_schema::SensorReading;
+    let mut sensors: Vec<SensorReading> = (0..3)
+        .map(|k| SensorReading {
+            d1: 6_000_000,
+            d2: 8_000_000,
+            temp_centi_c: 1900,
+            pressure_pa: 104_000,
+            debiased_pa: ((seq as f32) * 0.05 + k as f32).sin() * 40.0,
+            fault: 0,
+        })
+        .collect();
+    if let Some((v, f)) = bad {
+        sensors[1].debiased_pa = v;
+        sensors[1].fault = f;
+    }
+    wakeline_schema::encode(&wakeline_schema::PressureSample {
+        seq,
+        epoch: 0,
+        device_time_us: seq.wrapping_mul(20_000),
+        host_time_ns: seq.wrapping_mul(20_000_000),
+        sensors,
+        baseline_ready: true,
+    })
+}

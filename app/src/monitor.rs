@@ -235,9 +235,22 @@ struct View {
     malformed: u64,
 }
 
+/// A payload as its key's type `M`, if it decodes as that and can be true (no NaN, no control
+/// character in a string this view prints).
+fn typed<M: wakeline_schema::Message + wakeline_schema::Plausible>(
+    enc: &str,
+    bytes: &[u8],
+) -> Result<M, ()> {
+    let m: M = decode_with_encoding(enc, bytes).map_err(|_| ())?;
+    match m.implausible() {
+        Some(_) => Err(()),
+        None => Ok(m),
+    }
+}
+
 impl View {
-    /// One payload heard on `key`: decoded, refused (counted malformed) or taken into its
-    /// robot's view.
+    /// One payload heard on `key`: decoded as the key's type, refused (counted malformed) or
+    /// taken into its robot's view.
     fn take(&mut self, key: &str, enc: &str, bytes: &[u8]) {
         let Ok((robot, topic)) = parse_robot_key(key) else {
             return;
@@ -245,7 +258,7 @@ impl View {
         let mut bad = false;
         let r = self.robots.entry(robot.to_string()).or_default();
         match topic {
-            RobotTopic::Pressure => match decode_with_encoding::<PressureSample>(enc, bytes) {
+            RobotTopic::Pressure => match typed::<PressureSample>(enc, bytes) {
                 Ok(p) => {
                     if r.last_seq.is_some_and(|l| p.seq != l + 1) {
                         r.seq_jumps += 1;
@@ -257,11 +270,11 @@ impl View {
                 }
                 Err(_) => bad = true,
             },
-            RobotTopic::Range => match decode_with_encoding::<RangeSample>(enc, bytes) {
+            RobotTopic::Range => match typed::<RangeSample>(enc, bytes) {
                 Ok(x) => r.range(&x),
                 Err(_) => bad = true,
             },
-            RobotTopic::Trial => match decode_with_encoding::<TrialEvent>(enc, bytes) {
+            RobotTopic::Trial => match typed::<TrialEvent>(enc, bytes) {
                 Ok(e) => {
                     r.events += 1;
                     if let TrialEventKind::PassEnd { index } = e.kind {
@@ -293,12 +306,12 @@ impl View {
                 }
                 Err(_) => bad = true,
             },
-            RobotTopic::Estimate => match decode_with_encoding::<Estimate>(enc, bytes) {
+            RobotTopic::Estimate => match typed::<Estimate>(enc, bytes) {
                 // An estimate for another robot than its key names is refused.
                 Ok(e) if e.robot == robot.as_str() => r.estimate(e),
                 Ok(_) | Err(_) => bad = true,
             },
-            RobotTopic::Status(_) => match decode_with_encoding::<ServiceStatus>(enc, bytes) {
+            RobotTopic::Status(_) => match typed::<ServiceStatus>(enc, bytes) {
                 Ok(st) if st.service == "estimator" => {
                     self.services.insert(key.to_owned(), st);
                     self.robots
@@ -470,6 +483,41 @@ impl Monitor {
 mod tests {
     use super::*;
     use wakeline_schema::StateEstimate;
+
+    #[test]
+    fn escape_sequences_and_a_payload_of_another_type_are_refused() {
+        use wakeline_schema::{encode, encoding_string, TrialConfig, TrialSource};
+        let mut view = View::default();
+        let ev = TrialEvent {
+            trial_id: "t\u{1b}[2J".into(),
+            kind: TrialEventKind::Start,
+            device_time_us: 0,
+            host_time_ns: 0,
+            config: TrialConfig {
+                y_mm: 250.0,
+                speed_mm_min: 600.0,
+                repetitions: 1,
+                x_limit_mm: 180.0,
+                source: TrialSource::Testbed { seed: 1 },
+            },
+        };
+        view.take(
+            "wakeline/r1/trial",
+            &encoding_string::<TrialEvent>(),
+            &encode(&ev),
+        );
+        // A range sample on the edge's status key.
+        view.take(
+            "wakeline/r1/status/edge",
+            &encoding_string::<RangeSample>(),
+            &encode(&range(1, 10.0)),
+        );
+        assert_eq!(view.malformed, 2);
+        assert!(view
+            .robots
+            .get("r1")
+            .is_none_or(|r| r.trial.is_empty() && r.status.is_none()));
+    }
 
     fn range(seq: u64, x_mm: f32) -> RangeSample {
         RangeSample {

@@ -62,12 +62,14 @@ impl Plausible for RangeSample {
 
 impl Plausible for TrialConfig {
     fn implausible(&self) -> Option<String> {
-        let positive = |what: &str, v: f32, max: f32| {
-            (!(v.is_finite() && v > 0.0 && v <= max)).then(|| format!("{what} {v}"))
+        // A leader that holds still is a trial too: speed and travel may be 0.
+        let within = |what: &str, v: f32, min_exclusive: bool, max: f32| {
+            let low = if min_exclusive { v > 0.0 } else { v >= 0.0 };
+            (!(v.is_finite() && low && v <= max)).then(|| format!("{what} {v}"))
         };
-        positive("y mm", self.y_mm, 10_000.0)
-            .or_else(|| positive("speed mm/min", self.speed_mm_min, 100_000.0))
-            .or_else(|| positive("x limit mm", self.x_limit_mm, MAX_X_MM))
+        within("y mm", self.y_mm, true, 10_000.0)
+            .or_else(|| within("speed mm/min", self.speed_mm_min, false, 100_000.0))
+            .or_else(|| within("x limit mm", self.x_limit_mm, false, MAX_X_MM))
     }
 }
 
