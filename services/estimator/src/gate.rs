@@ -13,7 +13,8 @@ use wakeline_model::modelfile::{self, LoadedModel, Release};
 use wakeline_schema::AnyModelRecord;
 use wakeline_trust::TrustSet;
 
-/// Larger records are refused before they are decoded (the shipped model is 332 kB).
+/// Larger records are refused before they are decoded, by the estimator's subscriber (the
+/// shipped model is 332 kB).
 pub const DEFAULT_MAX_MODEL_BYTES: usize = 16 << 20;
 
 #[derive(Debug, thiserror::Error)]
@@ -32,7 +33,6 @@ struct State {
 pub struct ModelGate {
     follow: String,
     trust: Option<TrustSet>,
-    pub max_bytes: usize,
     state_path: Option<PathBuf>,
     state: State,
 }
@@ -54,7 +54,6 @@ impl ModelGate {
         Ok(Self {
             follow: follow.to_owned(),
             trust,
-            max_bytes: DEFAULT_MAX_MODEL_BYTES,
             state_path,
             state,
         })
@@ -111,17 +110,6 @@ impl ModelGate {
                 self.state.highest.insert(name, r.version);
                 self.save()?;
             }
-        }
-        Ok(())
-    }
-
-    /// Checks the record's size first (before it is decoded).
-    pub fn fits(&self, bytes: usize) -> Result<(), String> {
-        if bytes > self.max_bytes {
-            return Err(format!(
-                "{bytes} bytes, over the limit of {} bytes",
-                self.max_bytes
-            ));
         }
         Ok(())
     }

@@ -153,7 +153,6 @@ pub async fn run(
     let (gate, model) = match &cfg.follow {
         Some(name) => {
             let mut g = ModelGate::open(name, cfg.trust.clone(), cfg.model_state.clone())?;
-            g.max_bytes = cfg.max_model_bytes;
             let now_ms = wakeline_common::unix_ns() / 1_000_000;
             let model = g.resume(model, &device, now_ms)?;
             (Some(g), model)

@@ -147,7 +147,7 @@ impl Trial {
     /// `wakeline/<robot>/all/pressure`, the laser from `…/all/range`, events from `…/trial`), of
     /// one robot, and only if it parses and can be true; everything else is counted in
     /// [`Trial::skipped`] by reason. Only a file that is not MCAP at all, or a trial with no
-    /// Start or no pressure left, is an error.
+    /// event or no pressure left, is an error.
     pub fn from_mcap_parts(origin: &str, parts: &[&[u8]]) -> Result<Self, TrialError> {
         let (mut pressure, mut range, mut events) = (Vec::new(), Vec::new(), Vec::new());
         let mut skipped: BTreeMap<String, u64> = BTreeMap::new();
