@@ -300,13 +300,7 @@ async fn start_storage(session: &zenoh::Session, watcher: &zenoh::Session, name:
 
 impl Storage {
     fn counter(&self, name: &str) -> u64 {
-        self.status
-            .items
-            .lock()
-            .expect("lock")
-            .last()
-            .and_then(|s| s.counter(name))
-            .unwrap_or(0)
+        self.status.last_counter(name)
     }
     async fn stop(self) -> (PathBuf, storage::StorageReport) {
         let report = stop_service(&self.stop, self.task, "storage").await;
@@ -584,13 +578,7 @@ async fn start_estimator(
 
 impl Est {
     fn counter(&self, name: &str) -> u64 {
-        self.status
-            .items
-            .lock()
-            .expect("lock")
-            .last()
-            .and_then(|s| s.counter(name))
-            .unwrap_or(0)
+        self.status.last_counter(name)
     }
     async fn until(&self, name: &str, value: u64) -> bool {
         wait_until(Duration::from_secs(30), || self.counter(name) >= value).await
@@ -663,14 +651,7 @@ async fn row04_a_signed_model_cannot_be_rolled_back_renamed_or_expired() {
         "both refused after the restart"
     );
     // It runs the newest release it ran before, not its older start-up model.
-    let running = est
-        .status
-        .items
-        .lock()
-        .expect("lock")
-        .last()
-        .map(|s| s.state.clone())
-        .unwrap_or_default();
+    let running = est.status.last().map(|s| s.state).unwrap_or_default();
     assert!(
         running.contains(&format!("model={}", today.header.model_id)),
         "{running}"
@@ -686,7 +667,7 @@ async fn row04_without_trust_the_status_says_so_and_huge_records_are_refused() {
     let est_session = listener(port).await;
     let client = connector(port).await;
     let est = start_estimator(&est_session, &client, "est-row4b", "paper-grid", None, None).await;
-    let last = |est: &Est| est.status.items.lock().expect("lock").last().cloned();
+    let last = |est: &Est| est.status.last();
     assert!(
         wait_until(Duration::from_secs(30), || last(&est)
             .is_some_and(|s| s.counter("trust_off") == Some(1)))

@@ -90,6 +90,21 @@ impl<M: Message + Send + 'static> Collector<M> {
     pub fn take(&self) -> Vec<M> {
         std::mem::take(&mut *self.items.lock().expect("lock"))
     }
+
+    /// The newest collected message.
+    pub fn last(&self) -> Option<M>
+    where
+        M: Clone,
+    {
+        self.items.lock().expect("lock").last().cloned()
+    }
+}
+
+impl Collector<wakeline_schema::ServiceStatus> {
+    /// A counter of the newest status (0 before the first, or when it has no such counter).
+    pub fn last_counter(&self, name: &str) -> u64 {
+        self.last().and_then(|s| s.counter(name)).unwrap_or(0)
+    }
 }
 
 /// Waits until `session` sees the liveliness token `key` (a service declares it once it listens),

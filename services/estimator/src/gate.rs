@@ -114,35 +114,30 @@ impl ModelGate {
         Ok(())
     }
 
-    /// Admits a record to run at `now_ms`, or says why not. The version it carries is recorded
-    /// before it is handed over.
+    /// Admits a record to run at `now_ms`, or says why not. Its name and release are checked
+    /// first (cheap, from the header), then its id, signature and weights; the version it
+    /// carries is recorded before it is handed over.
     pub fn admit(
         &mut self,
         rec: AnyModelRecord,
         device: &Device,
         now_ms: u64,
     ) -> Result<LoadedModel, String> {
-        let name = rec.header().name.clone();
+        let record = modelfile::from_any(rec).map_err(|e| e.to_string())?;
+        let name = record.header.name.clone();
         if name != self.follow {
             return Err(format!(
                 "a record named {name:?} on the key of {:?}",
                 self.follow
             ));
         }
-        let record = modelfile::from_any(rec.clone()).map_err(|e| e.to_string())?;
-        let admitted =
-            modelfile::admit(rec, self.trust.as_ref(), device).map_err(|e| e.to_string())?;
-        let model = admitted.model;
-        let release = match (model.meta.release, &self.trust) {
-            (Some(r), _) => Some(r),
-            (None, Some(_)) => {
-                return Err(format!(
-                    "{} is signed without a release (version, expiry): re-sign it",
-                    model.id()
-                ))
-            }
-            (None, None) => None,
-        };
+        let id = record.header.model_id.clone();
+        let release = modelfile::release_of(&record);
+        if release.is_none() && self.trust.is_some() {
+            return Err(format!(
+                "{id} is signed without a release (version, expiry): re-sign it"
+            ));
+        }
         if let Some(Release {
             version,
             not_after_unix_ms,
@@ -150,24 +145,29 @@ impl ModelGate {
         {
             if now_ms > not_after_unix_ms {
                 return Err(format!(
-                    "{} expired at {not_after_unix_ms} ms (now {now_ms} ms)",
-                    model.id()
+                    "{id} expired at {not_after_unix_ms} ms (now {now_ms} ms)"
                 ));
             }
             if let Some(h) = self.highest(&name) {
                 if version <= h {
                     return Err(format!(
-                        "{} is release {version}, not newer than {h} already run (a rollback or a replay)",
-                        model.id()
+                        "{id} is release {version}, not newer than {h} already run (a rollback or a replay)"
                     ));
                 }
             }
+        }
+        // The release is the record's own only once its id and signature hold.
+        let kept = release.is_some().then(|| record.clone());
+        let model = modelfile::admit(AnyModelRecord::V2(record), self.trust.as_ref(), device)
+            .map_err(|e| e.to_string())?
+            .model;
+        if let (Some(r), Some(record)) = (release, kept) {
             // The record first, then the version: a crash between the two leaves the old
             // version with a record it does not match, which a restart ignores.
             if let Some(p) = self.record_path() {
                 modelfile::write(&p, &record).map_err(|e| format!("keeping the release: {e}"))?;
             }
-            self.state.highest.insert(name, version);
+            self.state.highest.insert(name, r.version);
             self.save().map_err(|e| e.to_string())?;
         }
         Ok(model)

@@ -148,8 +148,9 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", cfg.key))?;
     // New models arrive as records on wakeline/models/<name>; the worker swaps between batches.
-    // A record that is too large or does not decode is passed on as its error, so the worker
-    // counts the refusal; the queue is short, and what does not fit in it is counted as refused.
+    // A record that is too large or does not decode is refused by the subscriber (counted for the
+    // worker, never queued), so junk cannot crowd a real record out of the short queue; a
+    // decodable record that does not fit in it is refused too.
     let (gate, model) = match &cfg.follow {
         Some(name) => {
             let mut g = ModelGate::open(name, cfg.trust.clone(), cfg.model_state.clone())?;
@@ -159,27 +160,33 @@ pub async fn run(
         }
         None => (None, model),
     };
-    let dropped_models = Arc::new(AtomicU64::new(0));
-    let (model_tx, model_rx) = sync_channel::<Result<AnyModelRecord, String>>(4);
+    let early: Arc<std::sync::Mutex<EarlyRefusals>> = Arc::default();
+    let (model_tx, model_rx) = sync_channel::<AnyModelRecord>(4);
     let _model_sub = match &cfg.follow {
         Some(name) => {
             let key = keys::model(name)?;
-            let (max, dropped) = (cfg.max_model_bytes, dropped_models.clone());
+            let (max, early) = (cfg.max_model_bytes, early.clone());
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |s| {
                     let len = s.payload().len();
-                    let item = if len > max {
-                        Err(format!("{len} bytes, over the limit of {max} bytes"))
+                    let why = if len > max {
+                        format!("{len} bytes, over the limit of {max} bytes")
                     } else {
-                        AnyModelRecord::decode(
+                        match AnyModelRecord::decode(
                             Some(&s.encoding().to_string()),
                             &s.payload().to_bytes(),
-                        )
-                        .map_err(|e| format!("does not decode: {e}"))
+                        ) {
+                            Ok(rec) => match model_tx.try_send(rec) {
+                                Ok(()) => return,
+                                Err(_) => "arrived faster than records are checked".into(),
+                            },
+                            Err(e) => format!("does not decode: {e}"),
+                        }
                     };
-                    if model_tx.try_send(item).is_err() {
-                        dropped.fetch_add(1, Ordering::Relaxed);
+                    if let Ok(mut r) = early.lock() {
+                        r.count += 1;
+                        r.last = Some(why);
                     }
                 })
                 .await
@@ -213,7 +220,7 @@ pub async fn run(
         let models = Models {
             rx: model_rx,
             gate,
-            dropped: dropped_models,
+            early,
         };
         worker(cfg, model, device, session, presence, rx, models, shutdown)
     })
@@ -323,10 +330,18 @@ fn publish_loop(
 
 /// Published records on their way to the worker, and the gate that admits them.
 struct Models {
-    rx: Receiver<Result<AnyModelRecord, String>>,
+    rx: Receiver<AnyModelRecord>,
     gate: Option<ModelGate>,
-    /// Records the subscriber could not queue.
-    dropped: Arc<AtomicU64>,
+    /// Records the subscriber refused before they were queued.
+    early: Arc<std::sync::Mutex<EarlyRefusals>>,
+}
+
+/// Records refused as they arrived (too large, undecodable, no room in the queue): how many
+/// since the worker last looked, and the last one's reason.
+#[derive(Debug, Default)]
+struct EarlyRefusals {
+    count: u64,
+    last: Option<String>,
 }
 
 fn worker(
@@ -368,26 +383,25 @@ fn worker(
     let mut last_refusal: Option<String> = None;
     let mut batch = Vec::with_capacity(cfg.max_batch);
     while !shutdown.is_set() {
-        let dropped = models.dropped.swap(0, Ordering::Relaxed);
-        if dropped > 0 {
-            engine.counters.models_refused += dropped;
-            last_refusal = Some(format!(
-                "{dropped} records arrived faster than they are checked"
-            ));
+        let early = models
+            .early
+            .lock()
+            .map(|mut r| std::mem::take(&mut *r))
+            .unwrap_or_default();
+        if let Some(why) = early.last {
+            engine.counters.models_refused += early.count;
+            tracing::error!(why = %why, records = early.count, keeping = %engine.model().id(), "refused published records");
+            last_refusal = Some(why);
         }
         while let Ok(rec) = models.rx.try_recv() {
             let now_ms = wakeline_common::unix_ns() / 1_000_000;
-            let refusal = match (rec, models.gate.as_mut()) {
-                (Ok(rec), Some(gate)) => {
-                    let id = rec.header().model_id.escape_debug().to_string();
-                    gate.admit(rec, &device, now_ms)
-                        .and_then(|m| engine.swap(m).map_err(|e| e.to_string()))
-                        .err()
-                        .map(|e| format!("{id}: {e}"))
-                }
-                (Ok(_), None) => None,
-                (Err(e), _) => Some(e),
-            };
+            let refusal = models.gate.as_mut().and_then(|gate| {
+                let id = rec.header().model_id.escape_debug().to_string();
+                gate.admit(rec, &device, now_ms)
+                    .and_then(|m| engine.swap(m).map_err(|e| e.to_string()))
+                    .err()
+                    .map(|e| format!("{id}: {e}"))
+            });
             if let Some(why) = refusal {
                 engine.counters.models_refused += 1;
                 tracing::error!(why = %why, keeping = %engine.model().id(), "refused a published model");

@@ -34,8 +34,10 @@ pub struct RecordCounters {
     /// Payloads that decode but cannot be true (a NaN reading, an impossible configuration, a
     /// control character in an id): refused as data, kept raw on the rejected channel.
     pub implausible: u64,
-    /// Samples put on a wildcard key expression, or larger than the size limit: dropped.
+    /// Samples put on a wildcard key expression: dropped.
     pub wildcard: u64,
+    /// Payloads over the size limit: dropped by the service's subscribers before they are
+    /// queued (so never copied), counted here for the status.
     pub oversize: u64,
     pub write_errors: u64,
     pub files_finished: u64,
@@ -56,8 +58,8 @@ enum Conversion {
     Refused(String),
 }
 
-/// The largest message storage records by default: a sample or an event is a few hundred bytes,
-/// a status a few kilobytes.
+/// The largest message storage records by default (the service's subscribers drop larger
+/// ones): a sample or an event is a few hundred bytes, a status a few kilobytes.
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 1 << 20;
 
 #[derive(Debug, Default)]
@@ -78,8 +80,6 @@ pub struct Recorder {
     finished: Vec<TrialEntry>,
     /// Trials the previous run of storage left unfinished, by robot.
     resumable: HashMap<String, Interrupted>,
-    /// Larger payloads are dropped and counted.
-    pub max_message_bytes: usize,
 }
 
 fn trial_metadata(robot: &str, e: &TrialEvent) -> Vec<(String, BTreeMap<String, String>)> {
@@ -117,7 +117,6 @@ impl Recorder {
             counters: RecordCounters::default(),
             finished: Vec::new(),
             resumable: HashMap::new(),
-            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
         }
     }
 
@@ -292,21 +291,10 @@ impl Recorder {
         }
     }
 
-    /// Converts a payload as its key says: the key's type only, decoded, plausible.
+    /// Converts a payload as its key says: the key's type only, decoded, plausible. A type
+    /// storage does not convert (a model, a command, a key outside the keyspace) is kept raw.
     fn convert(&mut self, key: &str, encoding: &str, payload: &[u8]) -> Conversion {
-        use wakeline_schema::topology::type_of_key;
-        let expected = type_of_key(key);
-        let claimed = convert::type_of(encoding).or_else(|| {
-            wakeline_schema::codec::parse_encoding(encoding).map(|(name, _)| {
-                if expected == Some(name) {
-                    // A type of the keyspace storage keeps raw (a model, a command).
-                    "raw"
-                } else {
-                    "other"
-                }
-            })
-        });
-        if let Some(want) = expected {
+        if let Some(want) = wakeline_schema::topology::type_of_key(key) {
             let got = wakeline_schema::codec::parse_encoding(encoding).map(|(n, _)| n);
             if got != Some(want) {
                 self.counters.wrong_type += 1;
@@ -315,13 +303,6 @@ impl Recorder {
                     got.unwrap_or("non-wakeline payload")
                 ));
             }
-        }
-        match claimed {
-            Some("raw") | Some("other") | None => {
-                self.counters.raw += 1;
-                return Conversion::Raw;
-            }
-            _ => {}
         }
         match convert::to_json(encoding, payload) {
             Ok(c) => match c.implausible {
@@ -353,18 +334,6 @@ impl Recorder {
                     key,
                     wildcard = self.counters.wildcard,
                     "a sample on a wildcard key expression dropped"
-                );
-            }
-            return;
-        }
-        if payload.len() > self.max_message_bytes {
-            self.counters.oversize += 1;
-            if self.counters.oversize % 1000 == 1 {
-                tracing::warn!(
-                    key,
-                    bytes = payload.len(),
-                    limit = self.max_message_bytes,
-                    "a sample over the size limit dropped"
                 );
             }
             return;

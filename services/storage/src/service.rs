@@ -201,16 +201,14 @@ pub async fn run(
         .iter()
         .filter_map(|r| r.interrupted.clone())
         .collect();
-    let (max_message_bytes, oversize_seen) = (cfg.max_message_bytes, oversize.clone());
     let (counters, presence) = tokio::task::spawn_blocking(move || {
         let mut rec = Recorder::new(&dir);
-        rec.max_message_bytes = max_message_bytes;
         rec.resume(interrupted);
         let mut last_flush = Instant::now();
-        // What the subscribers dropped for size, beside what the recorder counted.
+        // What the subscribers dropped for size (the recorder never sees it).
         let counted = |rec: &Recorder| {
             let mut k = rec.counters;
-            k.oversize += oversize_seen.load(std::sync::atomic::Ordering::Relaxed);
+            k.oversize = oversize.load(std::sync::atomic::Ordering::Relaxed);
             k
         };
         let put_status = |presence: &mut Presence, rec: &Recorder, state: &str| {

@@ -164,14 +164,14 @@ impl Trial {
                 let Ok((r, topic)) = parse_robot_key(&m.topic) else {
                     continue;
                 };
-                let want = match topic {
-                    RobotTopic::Pressure => "PressureSample",
-                    RobotTopic::Range => "RangeSample",
-                    RobotTopic::Trial => "TrialEvent",
-                    // Estimates, statuses, commands: not training data.
-                    _ => continue,
-                };
-                if m.ty.as_deref() != Some(want) {
+                // Estimates, statuses, commands: not training data.
+                if !matches!(
+                    topic,
+                    RobotTopic::Pressure | RobotTopic::Range | RobotTopic::Trial
+                ) {
+                    continue;
+                }
+                if m.ty.as_deref() != wakeline_schema::topology::type_of_key(&m.topic) {
                     skip("another type than its key's");
                     continue;
                 }
