@@ -14,7 +14,7 @@ use wakeline_trust::{Refusal, Signer, TrustSet, MODEL_DOMAIN};
 use crate::kernels::FusedNet;
 use crate::metrics::Metrics;
 use crate::model::{ModelConfig, Prediction, WakeNet};
-use crate::norm::Norm;
+use crate::norm::{Norm, WindowNorm};
 use crate::recipe::TrainConfig;
 use wakeline_estimate::input::InputStage;
 use wakeline_estimate::pass::PassConfig;
@@ -59,6 +59,9 @@ pub struct ModelMeta {
     /// The release this record is, stamped when it is signed (absent: never released).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub release: Option<Release>,
+    /// The per-window step of the normalisation (absent: none).
+    #[serde(default, skip_serializing_if = "WindowNorm::is_none")]
+    pub window_norm: WindowNorm,
 }
 
 /// What a signature binds beside the content (the name is in the header): a version that only
@@ -115,6 +118,7 @@ impl ModelMeta {
             input,
             pass: PassConfig::default(),
             release: None,
+            window_norm: WindowNorm::None,
         }
     }
 }
@@ -313,8 +317,13 @@ pub fn pack(
         .into_bytes()
         .map_err(|e| ModelFileError::Weights(e.to_string()))?
         .to_vec();
+    // The window step is the normalisation's: the configuration records the one `norm` has.
+    let meta = ModelMeta {
+        window_norm: norm.window,
+        ..meta.clone()
+    };
     let config_json =
-        serde_json::to_string(meta).map_err(|e| ModelFileError::Header(e.to_string()))?;
+        serde_json::to_string(&meta).map_err(|e| ModelFileError::Header(e.to_string()))?;
     let created_unix_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as u64);
@@ -436,6 +445,7 @@ fn build(rec: ModelRecord, device: &Device) -> Result<LoadedModel, ModelFileErro
     let norm = Norm {
         mean: rec.header.norm_mean.clone(),
         std: rec.header.norm_std.clone(),
+        window: meta.window_norm,
     };
     let engine = FusedNet::from_net(&net, m);
     Ok(LoadedModel {
@@ -494,6 +504,7 @@ mod tests {
         Norm {
             mean: vec![1.0, 2.0, 3.0],
             std: vec![10.0, 20.0, 30.0],
+            window: WindowNorm::None,
         }
     }
 

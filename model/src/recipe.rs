@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::norm::WindowNorm;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SplitKind {
@@ -14,6 +16,10 @@ pub enum SplitKind {
     /// validation, the rest for training. Nothing of a test trial (its drift, its turbulence
     /// realisation) is seen in training. Needs several trials per configuration.
     Trial,
+    /// Training and validation only: per trial, 15 % of the round trips (at least one) validate
+    /// (early stopping), the rest train. The test data is not in the dataset at all (recordings
+    /// or groups of recordings held out whole, see the trainer's `csv --split`).
+    TrainVal,
 }
 
 impl std::str::FromStr for SplitKind {
@@ -23,7 +29,10 @@ impl std::str::FromStr for SplitKind {
             "round-trip" | "round_trip" => Ok(Self::RoundTrip),
             "random" => Ok(Self::Random),
             "trial" => Ok(Self::Trial),
-            _ => Err(format!("unknown split {s:?} (round-trip, trial or random)")),
+            "train-val" | "train_val" => Ok(Self::TrainVal),
+            _ => Err(format!(
+                "unknown split {s:?} (round-trip, trial, random or train-val)"
+            )),
         }
     }
 }
@@ -79,6 +88,36 @@ pub struct TrainConfig {
     /// What trained it (absent in files written before there was a choice: burn).
     #[serde(default = "trained_by_burn")]
     pub engine: TrainEngine,
+    /// The per-window step after the per-channel normalisation (absent: none).
+    #[serde(default, skip_serializing_if = "WindowNorm::is_none")]
+    pub window_norm: WindowNorm,
+    /// Training windows drawn with a random gain and offset (absent: as recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augment: Option<Augment>,
+}
+
+/// Each training window (not validation or test ones) is changed as a source at another
+/// distance or a sensor with another offset would change it: its pressures times a gain drawn
+/// log-uniformly in [1/gain, gain], plus per channel an offset drawn from N(0, offset_pa²).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Augment {
+    pub gain: f32,
+    pub offset_pa: f32,
+}
+
+impl Augment {
+    /// Why it cannot be used, if it cannot.
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.gain.is_finite() && self.gain >= 1.0)
+            || !(self.offset_pa.is_finite() && self.offset_pa >= 0.0)
+        {
+            return Err(format!(
+                "augmentation gain {} must be ≥ 1 and offset {} Pa ≥ 0, both finite",
+                self.gain, self.offset_pa
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl Default for TrainConfig {
@@ -96,6 +135,8 @@ impl Default for TrainConfig {
             adam_epsilon: 1e-8,
             max_windows_per_epoch: None,
             engine: TrainEngine::Fused,
+            window_norm: WindowNorm::None,
+            augment: None,
         }
     }
 }

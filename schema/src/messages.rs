@@ -129,6 +129,9 @@ pub enum TrialSource {
     Guide,
     /// An operator's command.
     Operator,
+    /// A recording made elsewhere and imported (`wakeline-storage import`): the file's name.
+    /// Its clock is the file's (or the nominal 50 Hz where it has no time column).
+    Recording { file: String },
 }
 
 /// The configuration of one trial (the paper's grid: y ∈ {250, 300} mm, 400–800 mm/min).

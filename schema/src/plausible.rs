@@ -5,7 +5,7 @@
 
 use crate::messages::{
     Estimate, PressureSample, RangeSample, ServiceStatus, StateEstimate, TrialConfig, TrialEvent,
-    TrialEventKind,
+    TrialEventKind, TrialSource,
 };
 
 /// Most sensors one sample may carry (the ALL has three; a bench rig a few more).
@@ -62,6 +62,11 @@ impl Plausible for RangeSample {
 
 impl Plausible for TrialConfig {
     fn implausible(&self) -> Option<String> {
+        if let TrialSource::Recording { file } = &self.source {
+            if let Some(why) = plain_text("the recording's file name", file) {
+                return Some(why);
+            }
+        }
         // A leader that holds still is a trial too: speed and travel may be 0.
         let within = |what: &str, v: f32, min_exclusive: bool, max: f32| {
             let low = if min_exclusive { v > 0.0 } else { v >= 0.0 };
@@ -129,7 +134,7 @@ impl Plausible for ServiceStatus {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::messages::{SensorReading, TrialSource};
+    use crate::messages::SensorReading;
 
     fn reading(debiased_pa: f32, fault: u8) -> SensorReading {
         SensorReading {

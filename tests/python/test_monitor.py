@@ -125,3 +125,27 @@ def test_the_monitor_follows_the_shared_pairing_cases(case):
         expected = [tuple(p) for p in want["awaiting"]]
     assert sorted(r.awaiting) == expected
     assert fleet.malformed == 0
+
+
+def test_single_window_and_fused_parts_are_scored_apart_from_the_pass():
+    """What ``eval`` scores per window (single-window and fused) is in the summary beside the
+    per-pass figures; an imported recording's trial (source Recording) is scored like any."""
+    config = schema.TrialConfig(y_mm=1.0, speed_mm_min=800.0, repetitions=1, x_limit_mm=180.0,
+                                source=schema.Recording(file="E020.csv"))
+    start = schema.TrialEvent(trial_id="import-E020", device_time_us=0, host_time_ns=0,
+                              kind=schema.PassStart(index=0, direction=schema.Direction.N),
+                              config=config)
+    e = _estimate(1, 60.0)
+    single = schema.StateEstimate(x_norm=0.25, x_mm=30.0, speed_probs=[0.2, 0.8],
+                                  direction_probs=[0.3, 0.7])
+    e = schema.Estimate(**{**e.__dict__, "single": single})
+    fleet = monitor.Fleet()
+    for key, msg in [("trial", start), ("all/range", _range(1, 50.0)), ("estimate", e)]:
+        fleet.take(f"wakeline/{ROBOT}/{key}", msg, 0.0)
+    s = fleet.summary()["robots"][ROBOT]
+    # Fused: 10 mm off, class 600 (wrong: the trial's is 800), direction P (wrong: N).
+    assert s["scored"] == 1 and abs(s["rmse_mm"] - 10.0) < 1e-4, s
+    assert (s["fused_speed_acc"], s["fused_dir_acc"]) == (0.0, 0.0), s
+    # Single: 20 mm off, class 800 and direction N, both right.
+    assert abs(s["single_rmse_mm"] - 20.0) < 1e-4, s
+    assert (s["single_speed_acc"], s["single_dir_acc"]) == (1.0, 1.0), s

@@ -45,6 +45,12 @@ class Score:
     se_x: float = 0.0
     speed_ok: int = 0
     dir_ok: int = 0
+    #: The same estimates' single-window and fused parts (what ``eval`` scores per window).
+    single_se_x: float = 0.0
+    single_speed_ok: int = 0
+    single_dir_ok: int = 0
+    fused_speed_ok: int = 0
+    fused_dir_ok: int = 0
 
     def text(self) -> str:
         if not self.n:
@@ -248,6 +254,15 @@ class Fleet:
                            and abs(classes[schema.argmax(e.pass_.speed_probs)] - v) < 1.0)
             s.dir_ok += schema.argmax(e.pass_.direction_probs) == d.index
 
+            def speed_right(probs) -> bool:
+                return bool(classes) and abs(classes[schema.argmax(probs)] - v) < 1.0
+
+            s.single_se_x += (e.single.x_mm - x) ** 2
+            s.single_speed_ok += speed_right(e.single.speed_probs)
+            s.single_dir_ok += schema.argmax(e.single.direction_probs) == d.index
+            s.fused_speed_ok += speed_right(e.fused.speed_probs)
+            s.fused_dir_ok += schema.argmax(e.fused.direction_probs) == d.index
+
     def on_alive(self, sample) -> None:
         key = str(sample.key_expr)
         with self.lock:
@@ -317,9 +332,20 @@ class Fleet:
                                "unpaired": r.unpaired + len(r.awaiting), "scored": r.score.n,
                                "rmse_mm": math.sqrt(r.score.se_x / r.score.n) if r.score.n else None,
                                "pass_speed_acc": r.score.speed_ok / r.score.n if r.score.n else None,
-                               "pass_dir_acc": r.score.dir_ok / r.score.n if r.score.n else None}
+                               "pass_dir_acc": r.score.dir_ok / r.score.n if r.score.n else None,
+                               **_parts(r.score)}
                            for n, r in self.robots.items()},
             }
+
+
+def _parts(s: Score) -> dict[str, Any]:
+    """The single-window and fused scores of the same estimates (none before the first)."""
+    if not s.n:
+        return {k: None for k in ("single_rmse_mm", "single_speed_acc", "single_dir_acc",
+                                  "fused_speed_acc", "fused_dir_acc")}
+    return {"single_rmse_mm": math.sqrt(s.single_se_x / s.n),
+            "single_speed_acc": s.single_speed_ok / s.n, "single_dir_acc": s.single_dir_ok / s.n,
+            "fused_speed_acc": s.fused_speed_ok / s.n, "fused_dir_acc": s.fused_dir_ok / s.n}
 
 
 try:

@@ -165,8 +165,13 @@ class Operator(_Variant):
     pass
 
 
+@dataclass(frozen=True)
+class Recording(_Variant):
+    file: str
+
+
 #: Who produced a trial (tags in this order).
-TrialSource = Union[Testbed, Guide, Operator]
+TrialSource = Union[Testbed, Guide, Operator, Recording]
 
 
 @dataclass(frozen=True)

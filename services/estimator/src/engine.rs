@@ -413,6 +413,7 @@ mod tests {
         let norm = Norm {
             mean: vec![0.0; 3],
             std: vec![10.0; 3],
+            window: Default::default(),
         };
         let rec = pack(&net, "test", &paper_labels(), &norm, &meta).expect("packs");
         Engine::new(

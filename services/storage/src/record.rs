@@ -94,6 +94,10 @@ fn trial_metadata(robot: &str, e: &TrialEvent) -> Vec<(String, BTreeMap<String, 
         TrialSource::Testbed { seed } => ("testbed", seed.to_string()),
         TrialSource::Guide => ("guide", String::new()),
         TrialSource::Operator => ("operator", String::new()),
+        TrialSource::Recording { file } => {
+            m.insert("recording".into(), file.clone());
+            ("recording", String::new())
+        }
     };
     m.insert("source".into(), source.into());
     if !seed.is_empty() {

@@ -69,6 +69,27 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Import CSV recordings (described by a label specification) as trial files in DIR, one
+    /// trial per file: `replay` plays them, the trainer's `--trial` reads them.
+    Import {
+        /// Label specification (JSON; see examples/leg-kick-labels.json).
+        #[arg(long)]
+        labels: PathBuf,
+        #[arg(long = "csv", required = true, num_args = 1..)]
+        files: Vec<PathBuf>,
+        /// The robot the trials are of.
+        #[arg(long)]
+        robot: String,
+        #[arg(long, default_value = "wakeline-data")]
+        dir: PathBuf,
+        /// The distance from the source to the array, mm, if known (a trial's configuration
+        /// needs one; for the leg-kick recordings the level is a stand-in).
+        #[arg(long, default_value_t = 1.0)]
+        y_mm: f32,
+        /// Host time of the first row, s since the Unix epoch (default: now).
+        #[arg(long)]
+        start_unix_s: Option<f64>,
+    },
     /// Publish a stored trial onto zenoh at its original timing (or --rate times faster; 0 = unpaced).
     Replay {
         file: PathBuf,
@@ -204,6 +225,37 @@ async fn run(cli: Cli) -> Result<()> {
                 .into_iter()
                 .filter(|e| robot.as_ref().is_none_or(|r| &e.robot == r))
                 .collect();
+            print_entries(&entries);
+            Ok(())
+        }
+        Cmd::Import {
+            labels,
+            files,
+            robot,
+            dir,
+            y_mm,
+            start_unix_s,
+        } => {
+            let robot = wakeline_schema::RobotId::new(&robot)?;
+            let lf = wakeline_recordings::LabelFile::read(&labels)?;
+            let start_ns = match start_unix_s {
+                Some(s) if s.is_finite() && s >= 0.0 && s < 1e10 => (s * 1e9) as u64,
+                Some(s) => bail!("--start-unix-s {s} is not a time since 1970 (s)"),
+                None => std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64),
+            };
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("creating {}", dir.display()))?;
+            let opts = wakeline_storage::import::ImportOptions {
+                robot,
+                y_mm,
+                start_ns,
+            };
+            let (entries, done) = wakeline_storage::import::import(&dir, &files, &lf, &opts)?;
+            for d in &done {
+                println!("{}", wakeline_storage::import::describe(d));
+            }
             print_entries(&entries);
             Ok(())
         }

@@ -10,10 +10,11 @@ use std::collections::BTreeSet;
 
 pub use wakeline_estimate::input::InputStage;
 pub use wakeline_model::labels::{paper_labels, Label};
-pub use wakeline_model::norm::{window_into, Norm};
+pub use wakeline_model::norm::{window_into, Norm, WindowNorm};
+pub use wakeline_model::recipe::Augment;
 pub use wakeline_model::recipe::SplitKind;
 use wakeline_rng::Rng;
-use wakeline_schema::{Direction, LabelSpec, TrialEventKind};
+use wakeline_schema::{Direction, LabelSpec, TrialEventKind, TrialSource};
 
 use crate::data::trial::Trial;
 
@@ -33,8 +34,12 @@ pub enum DatasetError {
     },
     #[error("{0}: no labelled samples (no pass events, or never at constant speed)")]
     NoLabels(String),
-    #[error("split by round trip needs at least 3 round trips per trial; {origin} has {found}")]
-    TooFewRoundTrips { origin: String, found: usize },
+    #[error("split by round trip needs at least {needs} round trips per trial; {origin} has {found}")]
+    TooFewRoundTrips {
+        origin: String,
+        found: usize,
+        needs: usize,
+    },
     #[error("split by trial needs at least 3 trials per configuration; y = {y} mm, {speed} mm/min has {found}")]
     TooFewTrials { y: f32, speed: f32, found: usize },
     #[error("the dataset has no trials")]
@@ -209,6 +214,9 @@ impl Series {
         }
         let v_nom = f64::from(speed) / 60.0;
         let h = CRUISE_FIT_HALF;
+        // An imported recording's passes are the rows that move (its speed is a class, not a
+        // velocity): every sample of a pass is labelled, as the recording's own labelling does.
+        let imported = matches!(t.config.source, TrialSource::Recording { .. });
         let clip = spec.x_clip_mm;
         let mut pi = 0usize;
         for i in 0..s.len() {
@@ -219,7 +227,21 @@ impl Series {
             let Some(&(t0, t1, index, dir)) = passes.get(pi) else {
                 break;
             };
-            if t_ns < t0 || t_ns >= t1 || i < h || i + h >= s.len() {
+            if t_ns < t0 || t_ns >= t1 {
+                continue;
+            }
+            if imported {
+                if s.x_mm[i].is_finite() && s.x_mm[i].abs() <= spec.x_clip_mm {
+                    s.labels[i] = Some(Label {
+                        x_norm: s.x_mm[i] / spec.x_clip_mm,
+                        speed: speed_class as u8,
+                        dir: dir.index() as u8,
+                        pass: index,
+                    });
+                }
+                continue;
+            }
+            if i < h || i + h >= s.len() {
                 continue;
             }
             let (a, b) = (i - h, i + h);
@@ -418,23 +440,34 @@ impl Dataset {
     ) -> Result<Split, DatasetError> {
         let mut rng = Rng::fork(seed, 0x5711);
         match kind {
-            SplitKind::RoundTrip => {
-                // Per trial: round trips shuffled, 20 % test, 10 % validation, the rest training.
+            SplitKind::RoundTrip | SplitKind::TrainVal => {
+                // Per trial: round trips shuffled, 20 % test, 10 % validation, the rest training
+                // (TrainVal: no test, 15 % validation).
+                let (test_frac, val_frac) = match kind {
+                    SplitKind::TrainVal => (0.0, 0.15),
+                    _ => (0.2, 0.1),
+                };
                 let mut role = Vec::with_capacity(self.series.len());
                 for s in &self.series {
                     let trips: BTreeSet<u32> =
                         s.labels.iter().flatten().map(Label::round_trip).collect();
                     let mut trips: Vec<u32> = trips.into_iter().collect();
-                    if trips.len() < 3 {
+                    let needs = if test_frac > 0.0 { 3 } else { 2 };
+                    if trips.len() < needs {
                         return Err(DatasetError::TooFewRoundTrips {
                             origin: s.origin.clone(),
                             found: trips.len(),
+                            needs,
                         });
                     }
                     shuffle(&mut trips, &mut rng);
                     let n = trips.len();
-                    let n_test = ((n as f64 * 0.2).round() as usize).max(1);
-                    let n_val = ((n as f64 * 0.1).round() as usize).max(1);
+                    let n_test = if test_frac > 0.0 {
+                        ((n as f64 * test_frac).round() as usize).max(1)
+                    } else {
+                        0
+                    };
+                    let n_val = ((n as f64 * val_frac).round() as usize).max(1);
                     let test: BTreeSet<u32> = trips[..n_test].iter().copied().collect();
                     let val: BTreeSet<u32> =
                         trips[n_test..n_test + n_val].iter().copied().collect();
@@ -570,7 +603,11 @@ impl Dataset {
             .zip(&sq)
             .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0).sqrt().max(1e-3)) as f32)
             .collect();
-        Norm { mean, std }
+        Norm {
+            mean,
+            std,
+            window: WindowNorm::None,
+        }
     }
 
     /// Normalised inputs `[b, channels, sl]` (row-major) for these windows.
@@ -587,6 +624,38 @@ impl Dataset {
                 norm,
                 &mut out[b * c * sl..(b + 1) * c * sl],
             );
+        }
+    }
+}
+
+impl Dataset {
+    /// As `inputs`, each window first changed by `aug` (a gain for the whole window, an offset
+    /// per channel), drawn from `rng`.
+    pub fn inputs_augmented(
+        &self,
+        ws: &[WindowRef],
+        norm: &Norm,
+        aug: &Augment,
+        rng: &mut Rng,
+        out: &mut Vec<f32>,
+    ) {
+        let (c, sl) = (self.channels, self.sl);
+        out.clear();
+        out.resize(ws.len() * c * sl, 0.0);
+        let mut raw = vec![0f32; c * sl];
+        let log_gain = f64::from(aug.gain.max(1.0)).ln();
+        for (b, w) in ws.iter().enumerate() {
+            let s = &self.series[w.series as usize];
+            let start = w.end as usize + 1 - sl;
+            raw.copy_from_slice(&s.p[start * c..(start + sl) * c]);
+            let g = (log_gain * (2.0 * rng.uniform() - 1.0)).exp() as f32;
+            let off: Vec<f32> = (0..c)
+                .map(|_| (rng.normal() * f64::from(aug.offset_pa)) as f32)
+                .collect();
+            for (i, v) in raw.iter_mut().enumerate() {
+                *v = *v * g + off[i % c];
+            }
+            window_into(&raw, c, norm, &mut out[b * c * sl..(b + 1) * c * sl]);
         }
     }
 }

@@ -120,6 +120,7 @@ impl Trained {
             input: self.input.clone(),
             pass: self.pass.clone(),
             release: None,
+            window_norm: self.norm.window,
         };
         modelfile::pack(&self.model, name, labels, &self.norm, &meta)
     }
@@ -243,7 +244,11 @@ pub fn train_resumable<N: Net>(
     if split.val.is_empty() {
         return Err(TrainError::EmptySplit("validation"));
     }
-    let norm = ds.fit_norm(&split.train);
+    let mut norm = ds.fit_norm(&split.train);
+    norm.window = tc.window_norm;
+    if let Some(a) = &tc.augment {
+        a.check().map_err(TrainError::Config)?;
+    }
     let t_start = Instant::now();
     let dev = cpu().autodiff();
     let mut model: N = wakeline_model::seeded(model_cfg, &dev, tc.seed);
@@ -354,7 +359,10 @@ pub fn train_resumable<N: Net>(
             if chunk.len() < 2 {
                 continue; // BatchNorm needs more than one sample
             }
-            ds.inputs(chunk, &norm, &mut inputs);
+            match &tc.augment {
+                Some(a) => ds.inputs_augmented(chunk, &norm, a, &mut rng, &mut inputs),
+                None => ds.inputs(chunk, &norm, &mut inputs),
+            }
             let labels: Vec<Label> = chunk.iter().map(|w| ds.label(*w)).collect();
             let parts = if let Some((engine, adam, drop)) = fused.as_mut() {
                 let l = engine.train_step(&inputs, &labels, tc.lambda, tc.lr, adam, drop);

@@ -5,4 +5,5 @@
 
 pub mod experiment;
 pub mod passes;
+pub mod recordings;
 pub mod windows;

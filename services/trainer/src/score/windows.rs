@@ -39,7 +39,7 @@ pub fn evaluate_fused<N: Net>(
     let mut stretches: BTreeMap<(u32, u32), (usize, usize)> = BTreeMap::new();
     for w in scored {
         let key = match kind {
-            SplitKind::RoundTrip => (w.series, ds.label(*w).round_trip()),
+            SplitKind::RoundTrip | SplitKind::TrainVal => (w.series, ds.label(*w).round_trip()),
             SplitKind::Random | SplitKind::Trial => (w.series, 0),
         };
         let e = w.end as usize;

@@ -1,16 +1,21 @@
-//! `eval`: a model on freshly simulated trials, every labelled window, single and fused.
+//! `eval`: a model on freshly simulated trials, every labelled window, single and fused; or on
+//! CSV recordings (`--labels SPEC --csv FILES`): single, fused and the running estimates.
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use wakeline_estimate::FusionConfig;
 use wakeline_trainer::fit::train::cpu;
 use wakeline_trainer::score::windows::evaluate_model;
+use wakeline_trainer::data::csv;
+use wakeline_trainer::data::dataset::InputStage;
+use wakeline_trainer::score::recordings::judge;
 use wakeline_trainer::Dataset;
 
 use super::args::DataArgs;
-use super::common::load_model;
+use super::common::{load_model, PASS_HOP};
+use super::csv::print_judged;
 
 /// Score a model on freshly simulated trials (every labelled window), single and fused.
 #[derive(Args, Debug)]
@@ -23,6 +28,13 @@ pub struct Eval {
     /// Fusion parameters as JSON (fields of FusionConfig; missing fields keep their defaults).
     #[arg(long)]
     fusion: Option<String>,
+    /// Judge on these CSV recordings instead (with --labels: the label specification the
+    /// model was trained with).
+    #[arg(long = "csv", num_args = 1.., requires = "labels", conflicts_with_all = ["trials", "fusion"])]
+    csv: Vec<PathBuf>,
+    /// The recordings' label specification (JSON, see examples/).
+    #[arg(long, requires = "csv")]
+    labels: Option<PathBuf>,
 }
 
 impl Eval {
@@ -33,6 +45,9 @@ impl Eval {
         };
         let dev = cpu();
         let m = load_model(self.model.as_deref(), &dev)?;
+        if let Some(labels) = &self.labels {
+            return on_recordings(&m, labels, &self.csv);
+        }
         let (trials, what) = self.data.load()?;
         let ds = Dataset::for_model(&trials, &m)?;
         let e = evaluate_model(&m, &ds, 1, &fcfg);
@@ -45,4 +60,47 @@ impl Eval {
         );
         Ok(())
     }
+}
+
+/// The model on CSV recordings: every labelled window of each, single-window, fused and the
+/// running estimates, each recording replayed whole.
+fn on_recordings(
+    m: &wakeline_model::modelfile::LoadedModel,
+    labels: &std::path::Path,
+    files: &[PathBuf],
+) -> Result<()> {
+    let lf = csv::LabelFile::read(labels)?;
+    let spec = lf.spec();
+    if m.header.labels.speed_classes_mm_min.len() != spec.speed_classes_mm_min.len()
+        || m.header.labels.x_clip_mm != spec.x_clip_mm
+        || m.header.labels.direction_classes != spec.direction_classes
+    {
+        bail!(
+            "model {} was trained for other labels ({} classes, x clip {} mm) than {} gives ({} classes, x clip {} mm)",
+            m.id(),
+            m.header.labels.speed_classes_mm_min.len(),
+            m.header.labels.x_clip_mm,
+            labels.display(),
+            spec.speed_classes_mm_min.len(),
+            spec.x_clip_mm
+        );
+    }
+    if m.meta.input != InputStage::Debiased {
+        bail!(
+            "model {} prepares its pressures as {}; CSV recordings are debiased only",
+            m.id(),
+            m.meta.input.describe()
+        );
+    }
+    let ds = csv::dataset(files, &lf, m.cfg().sl)?;
+    let ws = ds.windows(1);
+    let j = judge(&m.net, &ds, &m.norm, m.cfg(), &ws, false, &m.meta.pass, PASS_HOP);
+    println!(
+        "model {} on {} recordings ({} sweeps), every labelled window:",
+        m.id(),
+        j.recordings,
+        j.sweeps
+    );
+    print_judged(&j, &lf);
+    Ok(())
 }

@@ -146,6 +146,7 @@ fn table1(
                     SplitKind::RoundTrip => "by round trip",
                     SplitKind::Trial => "by trial",
                     SplitKind::Random => "random 9:1 (paper)",
+                    SplitKind::TrainVal => "training and validation only",
                 },
                 m(&|r| get(r).rmse),
                 m(&|r| get(r).acc_speed),
