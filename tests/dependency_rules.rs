@@ -3,7 +3,7 @@
 //! - the runtime services (edge, estimator, storage, router) depend on no other service, on the testbed
 //!   or on the trainer, except through dev-dependencies or an optional dependency that no default
 //!   feature turns on (the edge's `sim`);
-//! - the shared crates (schema, rng, trust, sensors, common, estimate, model) depend on no
+//! - the shared crates (schema, rng, trust, sensors, common, estimate, model, recordings) depend on no
 //!   service, not even for their tests (dev-dependencies count here); the estimation chain
 //!   (estimate) on nothing of ours but the schema, the random generator (rng) on nothing of
 //!   ours, and the model on nothing of ours but the schema, the estimation chain and trust;
@@ -42,6 +42,7 @@ const SHARED: &[&str] = &[
     "wakeline-common",
     "wakeline-estimate",
     "wakeline-model",
+    "wakeline-recordings",
 ];
 const TESTBED: &str = "wakeline-testbed";
 const TRAINER: &str = "wakeline-trainer";
@@ -137,6 +138,8 @@ fn violations(metadata: &Value) -> Vec<String> {
                 && !["wakeline-schema", "wakeline-rng"].contains(&d)
             {
                 Some("the estimation chain depends on the schema only (the generator in its tests)")
+            } else if name == "wakeline-recordings" && d != "wakeline-schema" {
+                Some("the recordings' reader depends on the schema only")
             } else if name == "wakeline-rng" {
                 Some("the random generator depends on nothing of ours")
             } else if name == TESTBED && !SHARED.contains(&d) {

@@ -3,47 +3,13 @@
 //! and labels (class, direction, x) as `csv` and `eval --csv` do, so a model judged on either
 //! is judged on the same windows.
 
-use std::path::PathBuf;
+mod support;
 
 use wakeline_schema::RobotId;
 use wakeline_storage::import::{import, ImportOptions};
 use wakeline_trainer::data::csv::{self, LabelFile};
 use wakeline_trainer::data::dataset::InputStage;
 use wakeline_trainer::{Dataset, Trial};
-
-fn recording(dir: &std::path::Path) -> PathBuf {
-    let mut csv = String::from(",0,1,2,3,4\n");
-    let mut row = 0usize;
-    let mut put = |csv: &mut String, pos: f64, class: u8| {
-        let t = row as f64 * 0.02;
-        let w = (t * 7.0).sin();
-        csv.push_str(&format!(
-            "{row},{:.2},{:.2},{:.2},{pos},{class}\n",
-            1000.0 + 0.05 * w,
-            1000.5 + 0.03 * w * (pos / 400.0),
-            1001.0 - 0.04 * w
-        ));
-        row += 1;
-    };
-    for _ in 0..120 {
-        put(&mut csv, 250.0, 0);
-    }
-    // Two round trips at 0.5 mm per row with dwells, class value 5 (E).
-    for _ in 0..2 {
-        for k in 0..600 {
-            put(&mut csv, 250.0 + 0.5 * f64::from(k), 5);
-        }
-        for _ in 0..40 {
-            put(&mut csv, 550.0, 5);
-        }
-        for k in 0..600 {
-            put(&mut csv, 550.0 - 0.5 * f64::from(k), 5);
-        }
-    }
-    let path = dir.join("E030.csv");
-    std::fs::write(&path, csv).expect("write");
-    path
-}
 
 #[test]
 fn an_imported_recording_is_the_recording() {
@@ -52,7 +18,7 @@ fn an_imported_recording_is_the_recording() {
     std::fs::create_dir_all(&dir).expect("dir");
     let lf: LabelFile =
         serde_json::from_str(include_str!("../../../examples/leg-kick-labels.json")).expect("spec");
-    let file = recording(&dir);
+    let file = support::recording(&dir, "E030", 5, 1.0, 2);
     let store = dir.join("store");
     let opts = ImportOptions {
         robot: RobotId::new("lab1").expect("robot"),
@@ -92,6 +58,7 @@ fn an_imported_recording_is_the_recording() {
     let two = dir.join("two.csv");
     let text = std::fs::read_to_string(&file).expect("read");
     std::fs::write(&two, text.replace(",5\n1300,", ",2\n1300,")).expect("write");
+    assert_ne!(text, std::fs::read_to_string(&two).expect("read"), "the second class is in");
     let store2 = dir.join("store2");
     let err = import(&store2, &[two], &lf, &opts).expect_err("two classes");
     assert!(err.to_string().contains("holds classes"), "{err}");

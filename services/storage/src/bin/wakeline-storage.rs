@@ -113,11 +113,14 @@ fn print_entries(entries: &[TrialEntry]) {
         let cfg = e
             .config
             .as_ref()
-            .map(|c| {
-                format!(
+            .map(|c| match &c.source {
+                wakeline_schema::TrialSource::Recording { file } => {
+                    format!("recording {file}, class index {}", c.speed_mm_min)
+                }
+                _ => format!(
                     "y {} mm, {} mm/min, {} reps",
                     c.y_mm, c.speed_mm_min, c.repetitions
-                )
+                ),
             })
             .unwrap_or_default();
         println!(

@@ -67,12 +67,14 @@ pub struct Csv {
     /// for training, validation or normalisation.
     #[arg(long = "test-csv", num_args = 1..)]
     test_files: Vec<PathBuf>,
-    #[arg(long, default_value_t = 64)]
+    /// Window length, rows (256: a sweep's direction and a kick's pattern need about a
+    /// quarter of a sweep; docs/recordings.md).
+    #[arg(long, default_value_t = 256)]
     sl: usize,
     /// The per-window step after the per-channel normalisation: none, centre (each channel's
     /// window mean removed) or scale (centred, then divided by the window's RMS). The model
     /// file records it; the estimator applies it.
-    #[arg(long, default_value = "none")]
+    #[arg(long, default_value = "scale")]
     window_norm: WindowNorm,
     /// Training windows times a gain drawn log-uniformly in [1/G, G] (1: none).
     #[arg(long, default_value_t = 1.0)]
@@ -86,7 +88,8 @@ pub struct Csv {
     patience: usize,
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
-    #[arg(long, default_value_t = 2)]
+    /// Training windows end every STRIDE rows.
+    #[arg(long, default_value_t = 16)]
     stride: usize,
     #[arg(long, default_value_t = 1)]
     seed: u64,
