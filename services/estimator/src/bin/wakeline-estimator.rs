@@ -212,8 +212,8 @@ fn inspect(path: Option<&Path>) -> Result<()> {
     );
     println!("  architecture: {}", serde_json::to_string(c)?);
     println!(
-        "  normalisation: mean {:?} Pa, std {:?} Pa",
-        m.norm.mean, m.norm.std
+        "  normalisation: mean {:?} Pa, std {:?} Pa, then per window: {:?}",
+        m.norm.mean, m.norm.std, m.norm.window
     );
     println!("  trained on: {}", m.meta.data);
     println!("  input stage: {}", m.meta.input.describe());

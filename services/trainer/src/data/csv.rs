@@ -2,8 +2,9 @@
 //! class column, described by a label specification file (JSON, read by `wakeline-recordings`),
 //! so a lab can train on its own flow sources. The regression target is the position (centred,
 //! clipped range as for the paper), the first categorical head learns the class column (names
-//! from the file), the second the direction of motion (P / N from the position's slope). Each sweep (a run in one
-//! direction) is a unit of the split: held-out sweeps are never seen in training.
+//! from the file), the second the direction of motion (P / N from the position's slope). Each
+//! sweep (a run in one direction) is a unit of the sweep split: held-out sweeps are never seen in
+//! training. `group_of` names the group of a recording for splits that hold out whole groups.
 
 use std::path::Path;
 

@@ -745,6 +745,29 @@ mod tests {
         let mut x = Vec::new();
         d.inputs(&split.train[..2], &norm, &mut x);
         assert_eq!(x.len(), 2 * 3 * 64);
+        // Training and validation only: every trial trains and validates, none is tested.
+        let tv = d.split(SplitKind::TrainVal, 4, 2, 1).expect("split");
+        let (tr, va) = (trips(&tv.train), trips(&tv.val));
+        assert!(tv.test.is_empty() && tr.is_disjoint(&va), "{va:?}");
+        assert_eq!(tr.len() + va.len(), 6);
+        for s in 0..2u32 {
+            assert!(va.iter().any(|t| t.0 == s) && tr.iter().any(|t| t.0 == s));
+        }
+        // Augmented windows: the gain and offsets change each window, the layout stays.
+        let aug = Augment {
+            gain: 2.0,
+            offset_pa: 5.0,
+        };
+        let mut y = Vec::new();
+        d.inputs_augmented(&split.train[..2], &norm, &aug, &mut Rng::new(3), &mut y);
+        assert_eq!(y.len(), x.len());
+        assert!(x.iter().zip(&y).any(|(a, b)| (a - b).abs() > 1e-3));
+        let none = Augment {
+            gain: 1.0,
+            offset_pa: 0.0,
+        };
+        d.inputs_augmented(&split.train[..2], &norm, &none, &mut Rng::new(3), &mut y);
+        assert_eq!(x, y, "no gain and no offset leave the windows as they are");
     }
 
     #[test]
