@@ -273,30 +273,46 @@ impl Recording {
     }
 
     /// Each row's motion: none where the position's slope over ±`FIT_HALF` rows is below the
-    /// specification's minimum speed (or the fit does not fit). Sweeps count the changes of
-    /// direction.
+    /// specification's minimum speed (or the fit does not fit), and none in a run of motion
+    /// shorter than `FIT_HALF` rows (the slope flickering about the threshold as the carriage
+    /// turns). Sweeps count the changes of direction.
     pub fn motion(&self, lf: &LabelFile) -> Vec<Option<RowMotion>> {
         let (n, x) = (self.len(), &self.x_mm);
-        let mut out = vec![None; n];
-        let (mut sweep, mut last_dir): (u32, Option<u8>) = (0, None);
-        for (i, o) in out
+        let mut dir: Vec<Option<u8>> = vec![None; n];
+        for (i, d) in dir
             .iter_mut()
             .enumerate()
             .take(n.saturating_sub(FIT_HALF))
             .skip(FIT_HALF)
         {
             let slope = (x[i + FIT_HALF] - x[i - FIT_HALF]) / (2 * FIT_HALF) as f64;
-            if slope.abs() < lf.min_speed_mm_per_sample {
-                continue;
+            if slope.abs() >= lf.min_speed_mm_per_sample {
+                *d = Some(u8::from(slope < 0.0));
             }
-            let dir = u8::from(slope < 0.0);
-            if last_dir.is_some_and(|d| d != dir) {
+        }
+        let mut i = 0;
+        while i < n {
+            let Some(d) = dir[i] else {
+                i += 1;
+                continue;
+            };
+            let end = (i..n).find(|&j| dir[j] != Some(d)).unwrap_or(n);
+            if end - i < FIT_HALF {
+                dir[i..end].iter_mut().for_each(|v| *v = None);
+            }
+            i = end;
+        }
+        let (mut sweep, mut last_dir): (u32, Option<u8>) = (0, None);
+        let mut out = vec![None; n];
+        for (i, (o, d)) in out.iter_mut().zip(&dir).enumerate() {
+            let Some(d) = *d else { continue };
+            if last_dir.is_some_and(|l| l != d) {
                 sweep += 1;
             }
-            last_dir = Some(dir);
+            last_dir = Some(d);
             *o = Some(RowMotion {
                 sweep,
-                dir,
+                dir: d,
                 labelled: self.class[i].is_some() && x[i].abs() <= f64::from(lf.x_clip_mm),
             });
         }
@@ -347,6 +363,42 @@ mod tests {
         std::fs::write(&bad, ",0,1,2,3\n0,1,1,1,2\n").expect("write");
         let e = Recording::read(&bad, &lf).expect_err("no class column").to_string();
         assert!(e.contains(r#"no column "4""#), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_turn_that_flickers_about_the_minimum_speed_is_no_motion() {
+        let dir = std::env::temp_dir().join(format!("wakeline-flicker-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let lf: LabelFile =
+            serde_json::from_str(include_str!("../../examples/leg-kick-labels.json"))
+                .expect("spec");
+        let bad = dir.join("turn.csv");
+        let mut csv = String::from(",0,1,2,3,4\n");
+        let mut pos = 250.0;
+        // (The slope over ±25 rows crosses 0.1 mm per row in two runs of 21 rows.)
+        let mut steps: Vec<f64> = vec![0.5; 300];
+        for _ in 0..3 {
+            steps.extend([0.14; 30]);
+            steps.extend([0.04; 30]);
+        }
+        steps.extend(vec![-0.5; 300]);
+        for (i, s) in std::iter::once(0.0).chain(steps).enumerate() {
+            pos += s;
+            csv.push_str(&format!("{i},1000,1000,1000,{pos},1\n"));
+        }
+        std::fs::write(&bad, csv).expect("write");
+        let r = Recording::read(&bad, &lf).expect("reads");
+        let m = r.motion(&lf);
+        let sweeps: std::collections::BTreeSet<(u32, u8)> =
+            m.iter().flatten().map(|m| (m.sweep, m.dir)).collect();
+        assert_eq!(sweeps.into_iter().collect::<Vec<_>>(), [(0, 0), (1, 1)]);
+        let runs = m
+            .windows(2)
+            .filter(|w| w[0].is_none() && w[1].is_some())
+            .count()
+            + usize::from(m[0].is_some());
+        assert_eq!(runs, 2, "one run of motion per sweep");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
