@@ -25,7 +25,7 @@ export RUST_LOG=warn
 echo "== wakeline-trainer eval --model $MODEL --labels $LABELS --csv $CSV"
 "$BIN/wakeline-trainer" eval --model "$MODEL" --labels "$LABELS" --csv "$CSV" 2>/dev/null >"$DIR/eval.txt"
 sed -n '1,3p' "$DIR/eval.txt"
-grep -E '^\| per pass \| [0-9.]+ \|' "$DIR/eval.txt" |
+grep -E '^\| per pass \| [0-9.]+ \|' "$DIR/eval.txt" | tail -1 |
   awk -F'|' '{printf "  per pass (RMSE, class, direction): %s %s %s\n", $3, $4, $5}'
 echo "== wakeline-storage import"
 "$BIN/wakeline-storage" import --labels "$LABELS" --csv "$CSV" --robot rec1 --dir "$DIR/data" | sed -n 1p
