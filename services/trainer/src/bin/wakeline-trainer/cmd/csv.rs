@@ -88,8 +88,8 @@ pub struct Csv {
     patience: usize,
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
-    /// Training windows end every STRIDE rows.
-    #[arg(long, default_value_t = 16)]
+    /// Training windows end every STRIDE rows (16 trains in half the time, a little worse).
+    #[arg(long, default_value_t = 8)]
     stride: usize,
     #[arg(long, default_value_t = 1)]
     seed: u64,
