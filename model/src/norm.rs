@@ -43,7 +43,9 @@ impl std::str::FromStr for WindowNorm {
             "none" => Ok(Self::None),
             "centre" | "center" => Ok(Self::Centre),
             "scale" => Ok(Self::Scale),
-            _ => Err(format!("unknown window normalisation {s:?} (none, centre or scale)")),
+            _ => Err(format!(
+                "unknown window normalisation {s:?} (none, centre or scale)"
+            )),
         }
     }
 }

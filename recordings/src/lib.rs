@@ -354,14 +354,19 @@ mod tests {
                 "0,1000,1,1,2,9",
                 r#"bad.csv:3: column "4": "9" is neither a class"#,
             ),
-            ("0,1e308,1,1,2,0", r#"bad.csv:3: column "0": out of range after scaling"#),
+            (
+                "0,1e308,1,1,2,0",
+                r#"bad.csv:3: column "0": out of range after scaling"#,
+            ),
         ] {
             std::fs::write(&bad, format!(",0,1,2,3,4\n0,1000,1,1,2,0\n{row}\n")).expect("write");
             let e = Recording::read(&bad, &lf).expect_err(row).to_string();
             assert!(e.contains(expect), "{row}: {e}");
         }
         std::fs::write(&bad, ",0,1,2,3\n0,1,1,1,2\n").expect("write");
-        let e = Recording::read(&bad, &lf).expect_err("no class column").to_string();
+        let e = Recording::read(&bad, &lf)
+            .expect_err("no class column")
+            .to_string();
         assert!(e.contains(r#"no column "4""#), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

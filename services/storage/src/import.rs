@@ -19,8 +19,8 @@ use wakeline_schema::codec::{encode, encoding_string};
 use wakeline_schema::keys::RobotId;
 use wakeline_schema::plausible::{Plausible, MAX_X_MM};
 use wakeline_schema::{
-    Direction, PressureSample, RangeSample, SensorReading, TrialConfig, TrialEvent,
-    TrialEventKind, TrialSource,
+    Direction, PressureSample, RangeSample, SensorReading, TrialConfig, TrialEvent, TrialEventKind,
+    TrialSource,
 };
 
 use crate::index::TrialEntry;
@@ -128,7 +128,12 @@ fn import_one(
         }
     };
     let motion = rec.motion(lf);
-    let sweeps = motion.iter().flatten().map(|m| m.sweep).max().map_or(0, |s| s + 1);
+    let sweeps = motion
+        .iter()
+        .flatten()
+        .map(|m| m.sweep)
+        .max()
+        .map_or(0, |s| s + 1);
     let x_limit = rec
         .x_mm
         .iter()
@@ -144,8 +149,17 @@ fn import_one(
     let trial_id = format!("import-{stem}");
     let debiased = rec.debiased();
     let c = rec.channels;
-    let (pk, rk, tk) = (opts.robot.pressure(), opts.robot.range(), opts.robot.trial());
-    let at = |i: usize| (t0 + i as u64 * NOMINAL_ROW_NS, i as u64 * NOMINAL_ROW_NS / 1000);
+    let (pk, rk, tk) = (
+        opts.robot.pressure(),
+        opts.robot.range(),
+        opts.robot.trial(),
+    );
+    let at = |i: usize| {
+        (
+            t0 + i as u64 * NOMINAL_ROW_NS,
+            i as u64 * NOMINAL_ROW_NS / 1000,
+        )
+    };
     let mut put = |key: &str, enc: &str, bytes: Vec<u8>, host_ns: u64| {
         out.record(key, enc, &bytes, host_ns);
     };
@@ -189,7 +203,11 @@ fn import_one(
             }
         }
         if let (None, Some(m)) = (open, here) {
-            let direction = if m.dir == 0 { Direction::P } else { Direction::N };
+            let direction = if m.dir == 0 {
+                Direction::P
+            } else {
+                Direction::N
+            };
             let e = event(
                 TrialEventKind::PassStart {
                     index: passes,

@@ -245,7 +245,10 @@ fn import_makes_a_trial_of_a_recording_and_refuses_bad_cells() {
     let dir = std::env::temp_dir().join(format!("wakeline-import-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
-    let labels = concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/leg-kick-labels.json");
+    let labels = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../examples/leg-kick-labels.json"
+    );
     let mut csv = String::from(",0,1,2,3,4\n");
     for i in 0..60 {
         csv.push_str(&format!("{i},1000.00,1000.50,1001.00,250.0,0\n"));
@@ -253,13 +256,25 @@ fn import_makes_a_trial_of_a_recording_and_refuses_bad_cells() {
     for k in 0..800 {
         let pos = 250.0 + 0.4 * f64::from(k);
         let w = (f64::from(k) * 0.3).sin() * 0.05;
-        csv.push_str(&format!("{},{:.2},1000.50,1001.00,{pos},3\n", 60 + k, 1000.0 + w));
+        csv.push_str(&format!(
+            "{},{:.2},1000.50,1001.00,{pos},3\n",
+            60 + k,
+            1000.0 + w
+        ));
     }
     let good = dir.join("C010.csv");
     std::fs::write(&good, &csv).expect("write");
     let store = dir.join("data");
     let out = Command::new(bin())
-        .args(["import", "--labels", labels, "--robot", "lab1", "--start-unix-s", "1700000000"])
+        .args([
+            "import",
+            "--labels",
+            labels,
+            "--robot",
+            "lab1",
+            "--start-unix-s",
+            "1700000000",
+        ])
         .arg("--dir")
         .arg(&store)
         .arg("--csv")
@@ -267,8 +282,15 @@ fn import_makes_a_trial_of_a_recording_and_refuses_bad_cells() {
         .output()
         .expect("run import");
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(text.contains("trial import-C010 (860 rows, 1 passes, class C)"), "{text}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("trial import-C010 (860 rows, 1 passes, class C)"),
+        "{text}"
+    );
     assert!(
         text.contains("complete") && text.contains("recording C010.csv, class index 2"),
         "{text}"
@@ -287,7 +309,10 @@ fn import_makes_a_trial_of_a_recording_and_refuses_bad_cells() {
         .expect("run import");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("bad.csv:72: column \"0\": \"nan\" is not a finite number"), "{err}");
+    assert!(
+        err.contains("bad.csv:72: column \"0\": \"nan\" is not a finite number"),
+        "{err}"
+    );
     assert!(!store2.exists() || wakeline_storage::index::scan(&store2).is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -30,7 +30,10 @@ fn an_imported_recording_is_the_recording() {
     assert_eq!(done[0].class, "E");
     assert_eq!(done[0].passes, 4, "{:?}", done[0]);
     let e = &entries[0];
-    assert!(e.is_trial && e.robot == "lab1" && e.name == "import-E030", "{e:?}");
+    assert!(
+        e.is_trial && e.robot == "lab1" && e.name == "import-E030",
+        "{e:?}"
+    );
     let meta = &e.metadata[wakeline_storage::index::META_TRIAL];
     assert_eq!(meta["recording"], "E030.csv", "{meta:?}");
 
@@ -58,7 +61,11 @@ fn an_imported_recording_is_the_recording() {
     let two = dir.join("two.csv");
     let text = std::fs::read_to_string(&file).expect("read");
     std::fs::write(&two, text.replace(",5\n1300,", ",2\n1300,")).expect("write");
-    assert_ne!(text, std::fs::read_to_string(&two).expect("read"), "the second class is in");
+    assert_ne!(
+        text,
+        std::fs::read_to_string(&two).expect("read"),
+        "the second class is in"
+    );
     let store2 = dir.join("store2");
     let err = import(&store2, &[two], &lf, &opts).expect_err("two classes");
     assert!(err.to_string().contains("holds classes"), "{err}");

@@ -20,7 +20,10 @@ fn trainer(args: &[&str]) -> (i32, String, String) {
     )
 }
 
-const LABELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/leg-kick-labels.json");
+const LABELS: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../examples/leg-kick-labels.json"
+);
 
 #[test]
 fn splits_by_recording_and_group_and_eval_on_recordings() {
@@ -37,13 +40,23 @@ fn splits_by_recording_and_group_and_eval_on_recordings() {
     let small = ["--epochs", "1", "--stride", "16", "--labels", LABELS];
     let mut args: Vec<&str> = vec!["csv"];
     args.extend(small);
-    args.extend(["--split", "group", "--group-by", r"^[A-F](\d{3})", "--folds", "group"]);
+    args.extend([
+        "--split",
+        "group",
+        "--group-by",
+        r"^[A-F](\d{3})",
+        "--folds",
+        "group",
+    ]);
     args.push("--csv");
     args.extend(files.iter().map(String::as_str));
     let (code, out, err) = trainer(&args);
     assert_eq!(code, 0, "{err}");
     for level in ["020", "060", "100"] {
-        assert!(out.contains(&format!("== fold {level}: 4 recordings train, 2 judged")), "{out}");
+        assert!(
+            out.contains(&format!("== fold {level}: 4 recordings train, 2 judged")),
+            "{out}"
+        );
         assert!(out.contains(&format!("\n| {level} | 0.")), "{out}");
     }
     assert!(out.contains("| mean ± 95 % (t over 3 folds) |"), "{out}");
@@ -78,14 +91,27 @@ fn splits_by_recording_and_group_and_eval_on_recordings() {
     let (code, out, err) = trainer(&args);
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("on 2 recordings"), "{out}");
-    assert_eq!(single(&out), trained, "eval --csv judges the windows csv judged");
+    assert_eq!(
+        single(&out),
+        trained,
+        "eval --csv judges the windows csv judged"
+    );
 
     // Refusals: a file both trained and judged, a group split without its pattern, folds of
     // sweeps, a pattern that matches no file name.
     for (extra, expect) in [
-        (vec!["--test-csv", files[0].as_str()], "is both a training (--csv) and a test"),
-        (vec!["--split", "group"], "--split group needs --group-by REGEX"),
-        (vec!["--folds", "group"], "--folds group needs --split group"),
+        (
+            vec!["--test-csv", files[0].as_str()],
+            "is both a training (--csv) and a test",
+        ),
+        (
+            vec!["--split", "group"],
+            "--split group needs --group-by REGEX",
+        ),
+        (
+            vec!["--folds", "group"],
+            "--folds group needs --split group",
+        ),
         (
             vec!["--split", "group", "--group-by", "^Z(\\d+)"],
             "does not match the group pattern",

@@ -248,8 +248,7 @@ async fn run(cli: Cli) -> Result<()> {
                     .duration_since(std::time::UNIX_EPOCH)
                     .map_or(0, |d| d.as_nanos() as u64),
             };
-            std::fs::create_dir_all(&dir)
-                .with_context(|| format!("creating {}", dir.display()))?;
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let opts = wakeline_storage::import::ImportOptions {
                 robot,
                 y_mm,

@@ -99,7 +99,9 @@ pub fn dataset(
 /// A dataset of recordings already read (`series` not empty).
 pub fn of_series(series: Vec<Series>, lf: &LabelFile, sl: usize) -> Dataset {
     Dataset {
-        channels: series.first().map_or(lf.pressure_columns.len(), |s| s.channels),
+        channels: series
+            .first()
+            .map_or(lf.pressure_columns.len(), |s| s.channels),
         series,
         spec: lf.spec(),
         sl,

@@ -34,7 +34,9 @@ pub enum DatasetError {
     },
     #[error("{0}: no labelled samples (no pass events, or never at constant speed)")]
     NoLabels(String),
-    #[error("split by round trip needs at least {needs} round trips per trial; {origin} has {found}")]
+    #[error(
+        "split by round trip needs at least {needs} round trips per trial; {origin} has {found}"
+    )]
     TooFewRoundTrips {
         origin: String,
         found: usize,

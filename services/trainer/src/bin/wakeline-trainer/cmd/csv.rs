@@ -13,7 +13,7 @@ use wakeline_model::modelfile;
 use wakeline_rng::Rng;
 use wakeline_trainer::data::csv::{self, LabelFile};
 use wakeline_trainer::data::dataset::{shuffle, Augment, WindowNorm};
-use wakeline_trainer::fit::train::{train_resumable, Trained, TrainConfig, TrainEngine};
+use wakeline_trainer::fit::train::{train_resumable, TrainConfig, TrainEngine, Trained};
 use wakeline_trainer::score::recordings::{judge, recording_pass_config, Judged};
 use wakeline_trainer::SplitKind;
 
@@ -182,7 +182,10 @@ impl Csv {
                 .iter()
                 .find(|t| self.files.iter().any(|f| same(f, t)))
             {
-                bail!("{} is both a training (--csv) and a test (--test-csv) recording", f.display());
+                bail!(
+                    "{} is both a training (--csv) and a test (--test-csv) recording",
+                    f.display()
+                );
             }
             return Ok((
                 vec![Fold {
@@ -312,7 +315,12 @@ impl Csv {
         &self,
         lf: &LabelFile,
         f: &Fold,
-    ) -> Result<(Trained<WakeNet>, FoldResult, ModelConfig, wakeline_trainer::Dataset)> {
+    ) -> Result<(
+        Trained<WakeNet>,
+        FoldResult,
+        ModelConfig,
+        wakeline_trainer::Dataset,
+    )> {
         let ds = csv::dataset(&f.train, lf, self.sl)?;
         let held_out_sweeps = f.test.is_empty();
         let cfg = ModelConfig::reference(ds.channels, self.sl, lf.classes.len(), 2);
@@ -336,16 +344,22 @@ impl Csv {
             }),
             ..TrainConfig::default()
         };
-        let t = train_resumable::<WakeNet>(
-            &ds,
-            &cfg,
-            &tc,
-            self.checkpoint.get().as_ref(),
-            &mut |l| tracing::info!("{}", l.line()),
-        )?;
+        let t =
+            train_resumable::<WakeNet>(&ds, &cfg, &tc, self.checkpoint.get().as_ref(), &mut |l| {
+                tracing::info!("{}", l.line())
+            })?;
         let pass = recording_pass_config(&t.pass);
         let judged = if held_out_sweeps {
-            judge(&t.model, &ds, &t.norm, &cfg, &t.split.test, true, &pass, PASS_HOP)
+            judge(
+                &t.model,
+                &ds,
+                &t.norm,
+                &cfg,
+                &t.split.test,
+                true,
+                &pass,
+                PASS_HOP,
+            )
         } else {
             let test = csv::dataset(&f.test, lf, self.sl)?;
             let ws = test.windows(1);
@@ -384,8 +398,9 @@ fn names(files: &[PathBuf]) -> String {
     files
         .iter()
         .map(|f| {
-            f.file_name()
-                .map_or(f.display().to_string(), |n| n.to_string_lossy().into_owned())
+            f.file_name().map_or(f.display().to_string(), |n| {
+                n.to_string_lossy().into_owned()
+            })
         })
         .collect::<Vec<_>>()
         .join(", ")

@@ -6,11 +6,11 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use wakeline_estimate::FusionConfig;
-use wakeline_trainer::fit::train::cpu;
-use wakeline_trainer::score::windows::evaluate_model;
 use wakeline_trainer::data::csv;
 use wakeline_trainer::data::dataset::InputStage;
+use wakeline_trainer::fit::train::cpu;
 use wakeline_trainer::score::recordings::judge;
+use wakeline_trainer::score::windows::evaluate_model;
 use wakeline_trainer::Dataset;
 
 use super::args::DataArgs;
@@ -94,7 +94,16 @@ fn on_recordings(
     }
     let ds = csv::dataset(files, &lf, m.cfg().sl)?;
     let ws = ds.windows(1);
-    let j = judge(&m.net, &ds, &m.norm, m.cfg(), &ws, false, &m.meta.pass, PASS_HOP);
+    let j = judge(
+        &m.net,
+        &ds,
+        &m.norm,
+        m.cfg(),
+        &ws,
+        false,
+        &m.meta.pass,
+        PASS_HOP,
+    );
     println!(
         "model {} on {} recordings ({} sweeps), every labelled window:",
         m.id(),
