@@ -324,13 +324,18 @@ impl Recording {
 mod tests {
     use super::*;
 
+    /// A scratch directory of this name and the leg-kick label specification.
+    fn setup(name: &str) -> (std::path::PathBuf, LabelFile) {
+        let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let lf = serde_json::from_str(include_str!("../../examples/leg-kick-labels.json"))
+            .expect("spec");
+        (dir, lf)
+    }
+
     #[test]
     fn bad_cells_are_refused_with_file_line_and_column() {
-        let dir = std::env::temp_dir().join(format!("wakeline-rec-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let lf: LabelFile =
-            serde_json::from_str(include_str!("../../examples/leg-kick-labels.json"))
-                .expect("spec");
+        let (dir, lf) = setup("wakeline-rec");
         let bad = dir.join("bad.csv");
         for (row, expect) in [
             (
@@ -373,11 +378,7 @@ mod tests {
 
     #[test]
     fn a_turn_that_flickers_about_the_minimum_speed_is_no_motion() {
-        let dir = std::env::temp_dir().join(format!("wakeline-flicker-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let lf: LabelFile =
-            serde_json::from_str(include_str!("../../examples/leg-kick-labels.json"))
-                .expect("spec");
+        let (dir, lf) = setup("wakeline-flicker");
         let bad = dir.join("turn.csv");
         let mut csv = String::from(",0,1,2,3,4\n");
         let mut pos = 250.0;

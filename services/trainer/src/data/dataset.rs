@@ -614,23 +614,10 @@ impl Dataset {
 
     /// Normalised inputs `[b, channels, sl]` (row-major) for these windows.
     pub fn inputs(&self, ws: &[WindowRef], norm: &Norm, out: &mut Vec<f32>) {
-        let (c, sl) = (self.channels, self.sl);
-        out.clear();
-        out.resize(ws.len() * c * sl, 0.0);
-        for (b, w) in ws.iter().enumerate() {
-            let s = &self.series[w.series as usize];
-            let start = w.end as usize + 1 - sl;
-            window_into(
-                &s.p[start * c..(start + sl) * c],
-                c,
-                norm,
-                &mut out[b * c * sl..(b + 1) * c * sl],
-            );
-        }
+        let c = self.channels;
+        self.each_window(ws, out, |w, dst| window_into(w, c, norm, dst));
     }
-}
 
-impl Dataset {
     /// As `inputs`, each window first changed by `aug` (a gain for the whole window, an offset
     /// per channel), drawn from `rng`.
     pub fn inputs_augmented(
@@ -641,15 +628,11 @@ impl Dataset {
         rng: &mut Rng,
         out: &mut Vec<f32>,
     ) {
-        let (c, sl) = (self.channels, self.sl);
-        out.clear();
-        out.resize(ws.len() * c * sl, 0.0);
-        let mut raw = vec![0f32; c * sl];
+        let c = self.channels;
+        let mut raw = vec![0f32; c * self.sl];
         let log_gain = f64::from(aug.gain.max(1.0)).ln();
-        for (b, w) in ws.iter().enumerate() {
-            let s = &self.series[w.series as usize];
-            let start = w.end as usize + 1 - sl;
-            raw.copy_from_slice(&s.p[start * c..(start + sl) * c]);
+        self.each_window(ws, out, |w, dst| {
+            raw.copy_from_slice(w);
             let g = (log_gain * (2.0 * rng.uniform() - 1.0)).exp() as f32;
             let off: Vec<f32> = (0..c)
                 .map(|_| (rng.normal() * f64::from(aug.offset_pa)) as f32)
@@ -657,7 +640,28 @@ impl Dataset {
             for (i, v) in raw.iter_mut().enumerate() {
                 *v = *v * g + off[i % c];
             }
-            window_into(&raw, c, norm, &mut out[b * c * sl..(b + 1) * c * sl]);
+            window_into(&raw, c, norm, dst);
+        });
+    }
+
+    /// `out` sized `[b, channels, sl]`; `f` gets each window's interleaved samples and its
+    /// place in `out`.
+    fn each_window(
+        &self,
+        ws: &[WindowRef],
+        out: &mut Vec<f32>,
+        mut f: impl FnMut(&[f32], &mut [f32]),
+    ) {
+        let (c, sl) = (self.channels, self.sl);
+        out.clear();
+        out.resize(ws.len() * c * sl, 0.0);
+        for (b, w) in ws.iter().enumerate() {
+            let s = &self.series[w.series as usize];
+            let start = w.end as usize + 1 - sl;
+            f(
+                &s.p[start * c..(start + sl) * c],
+                &mut out[b * c * sl..(b + 1) * c * sl],
+            );
         }
     }
 }
