@@ -7,6 +7,8 @@
 mod formation;
 mod monitor;
 mod retrain;
+mod topic;
+mod view;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -42,6 +44,12 @@ enum Cmd {
     /// firmware relays no markers, so this is how a tank trial gets its structure and its
     /// still-water baseline.
     Trial(TrialCmd),
+    /// Serve the live keys to Foxglove / Lichtblick (Foxglove WebSocket protocol), with derived
+    /// channels to plot (x̂ against the laser, the per-pass estimate, formation offsets) and a
+    /// page of its own at http://HOST:PORT/.
+    View(view::ViewArgs),
+    /// Keys on the network now: `list`, `echo KEY`, `hz KEY`, `info KEY` (as `ros2 topic`).
+    Topic(topic::TopicArgs),
     /// Watch live wakeline data on zenoh (pressure, range, trial events, status).
     Monitor {
         /// Key expression to watch.
@@ -438,6 +446,8 @@ async fn run(cli: Cli) -> Result<()> {
         Cmd::Retrain(a) => retrain::run(a).await,
         Cmd::Formation(a) => formation::run(a).await,
         Cmd::Trial(c) => trial(c).await,
+        Cmd::Topic(t) => topic::run(t).await,
+        Cmd::View(v) => view::run(v).await,
         Cmd::Monitor {
             key,
             duration,

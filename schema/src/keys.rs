@@ -151,6 +151,12 @@ pub fn storage_trials(node: &str) -> Result<String, KeyError> {
     Ok(format!("{ROOT}/storage/{node}/trials"))
 }
 
+/// `wakeline/storage/<node>/snapshot`: the queryable of a storage node in snapshot mode.
+pub fn storage_snapshot(node: &str) -> Result<String, KeyError> {
+    validate_name("storage node", node)?;
+    Ok(format!("{ROOT}/storage/{node}/snapshot"))
+}
+
 /// `wakeline/storage/<node>/status`: the storage node's `ServiceStatus`.
 pub fn storage_status(node: &str) -> Result<String, KeyError> {
     validate_name("storage node", node)?;

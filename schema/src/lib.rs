@@ -10,6 +10,8 @@
 //! crate's tests write.
 
 pub mod codec;
+#[cfg(feature = "json")]
+pub mod json;
 pub mod keys;
 pub mod messages;
 pub mod plausible;

@@ -123,6 +123,14 @@ pub const STORAGE_TRIALS: Key = Key {
     ),
     about: "queryable; `<node>` may be `*`: every node answers",
 };
+pub const STORAGE_SNAPSHOT: Key = Key {
+    pattern: "wakeline/storage/<node>/snapshot",
+    payload: Payload::Replies(
+        "a query writes the last `--snapshot` seconds (storage in snapshot mode) and is answered \
+            with the directory written",
+    ),
+    about: "snapshot mode's trigger",
+};
 pub const STORAGE_STATUS: Key = Key {
     pattern: "wakeline/storage/<node>/status",
     payload: Payload::of::<ServiceStatus>(),
@@ -231,7 +239,7 @@ pub fn type_of_key(key: &str) -> Option<&'static str> {
 }
 
 /// Every key of the keyspace, in the table's order ([`EVERY`] aside).
-pub const KEYS: [&Key; 15] = [
+pub const KEYS: [&Key; 16] = [
     &PRESSURE,
     &RANGE,
     &TRIAL,
@@ -240,6 +248,7 @@ pub const KEYS: [&Key; 15] = [
     &STATUS,
     &ALIVE,
     &STORAGE_TRIALS,
+    &STORAGE_SNAPSHOT,
     &STORAGE_STATUS,
     &STORAGE_ALIVE,
     &MODEL,
@@ -345,6 +354,7 @@ const STORAGE_FLOWS: &[Flow] = &[
     flow(Subscribe, &STATUS),
     flow(Subscribe, &EVERY),
     flow(Answer, &STORAGE_TRIALS),
+    flow(Answer, &STORAGE_SNAPSHOT),
     flow(Publish, &STORAGE_STATUS),
     flow(Token, &STORAGE_ALIVE),
 ];
@@ -356,7 +366,12 @@ const TRAINER_FLOWS: &[Flow] = &[
     flow(Publish, &MODEL),
 ];
 
-const CONTROLLER_FLOWS: &[Flow] = &[flow(Publish, &TRIAL), flow(Subscribe, &EVERY)];
+const CONTROLLER_FLOWS: &[Flow] = &[
+    flow(Publish, &TRIAL),
+    flow(Subscribe, &EVERY),
+    // "Save the last minute": the operator's snapshot.
+    flow(Query, &STORAGE_SNAPSHOT),
+];
 
 const FORMATION_FLOWS: &[Flow] = &[
     flow(Subscribe, &ESTIMATE),
@@ -369,7 +384,11 @@ const FORMATION_FLOWS: &[Flow] = &[
     flow(Token, &FORMATION_ALIVE),
 ];
 
-const MONITOR_FLOWS: &[Flow] = &[flow(Subscribe, &EVERY), flow(Query, &STORAGE_TRIALS)];
+const MONITOR_FLOWS: &[Flow] = &[
+    flow(Subscribe, &EVERY),
+    flow(Query, &STORAGE_TRIALS),
+    flow(Query, &STORAGE_SNAPSHOT),
+];
 
 /// What each role does on which key. Robot-scoped keys are bound to the role's robot (an
 /// estimator's node) where the deployment gives one.
@@ -530,6 +549,10 @@ mod tests {
         assert_eq!(
             STORAGE_TRIALS.expr(&node),
             format!("{}/**", keys::storage_trials("lab").expect("ok"))
+        );
+        assert_eq!(
+            STORAGE_SNAPSHOT.expr(&node),
+            keys::storage_snapshot("lab").expect("ok")
         );
         assert_eq!(
             STORAGE_STATUS.expr(&node),

@@ -160,3 +160,82 @@ def test_the_notebook_example_runs_against_the_storage_node(recorded, tmp_path):
     print(out)
     rmse = float(out.split("fused x̂ RMSE ")[-1].split(" mm")[0])
     assert rmse < 30.0, out
+
+
+# The Rust enums as the ROS 2 messages carry them: `variant` is the index in declaration order.
+_VARIANTS = {
+    "TrialEventKind": ["Start", "PropellerOn", "PassStart", "PassEnd", "Stop"],
+    "TrialSource": ["Testbed", "Guide", "Operator", "Recording"],
+    "Direction": ["P", "N"],
+}
+
+
+def _same(ros, js, path):
+    """`ros` (a rosbags message) holds what `js` (storage's JSON of the message) holds: every
+    field, f32 compared as f32, and each enum as its variant index plus that variant's fields."""
+    import dataclasses
+
+    import numpy as np
+    name = type(ros).__name__.split("__")[-1]
+    if name in _VARIANTS:
+        tag, inner = (js, {}) if isinstance(js, str) else next(iter(js.items()))
+        assert _VARIANTS[name][ros.variant] == tag, (path, ros.variant, tag)
+        for k, v in inner.items():
+            _same(getattr(ros, k), v, f"{path}.{k}")
+        return
+    if isinstance(js, dict):
+        fields = [f.name for f in dataclasses.fields(ros)]
+        assert sorted(fields) == sorted(js), (path, fields, list(js))
+        for k, v in js.items():
+            _same(getattr(ros, k), v, f"{path}.{k}")
+    elif isinstance(js, list):
+        assert len(ros) == len(js), path
+        for i, (a, b) in enumerate(zip(ros, js)):
+            _same(a, b, f"{path}[{i}]")
+    elif isinstance(js, float) or (isinstance(ros, (float, np.floating)) and isinstance(js, int)):
+        assert np.float32(ros) == np.float32(js), (path, ros, js)
+    else:
+        assert ros == js and type(ros) is type(js), (path, ros, js)
+
+
+def test_the_trial_as_a_ros2_bag_reads_back_with_rosbags(recorded, tmp_path):
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    info, = [t for t in recorded.wl.trials(robot=ROBOT) if t.is_trial]
+    trial_file = tmp_path / "trial.mcap"
+    trial_file.write_bytes(recorded.wl.fetch(ROBOT, info.name))
+    out = tmp_path / "bag"
+    r = subprocess.run([str(BIN / "wakeline-storage"), "export", str(trial_file), "--format", "rosbag2", "--out",
+                        str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (out / "metadata.yaml").is_file() and (out / "bag_0.mcap").is_file(), list(out.iterdir())
+    # A second export into the same directory is refused, not merged.
+    again = subprocess.run([str(BIN / "wakeline-storage"), "export", str(trial_file), "--format", "rosbag2",
+                            "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert again.returncode != 0 and "not empty" in again.stderr, again.stderr
+
+    want = {}
+    with open(trial_file, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.message_encoding == "json":
+                topic = "/" + channel.topic
+                want.setdefault(topic, []).append((message.log_time, schema.name, json.loads(message.data)))
+    assert {t.split("/")[-1] for t in want} >= {"pressure", "range", "trial", "estimate"}, list(want)
+    assert any("/status/" in t for t in want), list(want)
+
+    got = {}
+    with AnyReader([out]) as reader:
+        for conn in reader.connections:
+            assert conn.msgtype.startswith("wakeline_msgs/msg/"), conn.msgtype
+        for conn, t, raw in reader.messages():
+            got.setdefault(conn.topic, []).append((t, conn.msgtype, reader.deserialize(raw, conn.msgtype)))
+    assert sorted(got) == sorted(want)
+    n = 0
+    for topic, msgs in want.items():
+        assert len(got[topic]) == len(msgs), topic
+        for (t, schema, js), (t2, ty, ros) in zip(msgs, got[topic]):
+            assert t2 == t and ty == "wakeline_msgs/msg/" + schema.removeprefix("wakeline."), (topic, t, ty)
+            _same(ros, js, topic)
+            n += 1
+    assert n > 3000, n

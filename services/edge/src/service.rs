@@ -208,13 +208,21 @@ fn acquisition_loop(
     });
     let mut first = true;
     let mut backoff = Duration::from_millis(100);
+    let mut open_failures = 0u64;
     let mut buf = vec![0u8; 4096];
     'outer: while !shutdown.is_set() {
         let mut link = match cfg.link.open() {
             Ok(l) => l,
             Err(e) if e.is_permanent() || (first && !cfg.wait_for_port) => return Err(e.into()),
             Err(e) => {
-                tracing::warn!(error = %e, retry_in = ?backoff, "cannot open link");
+                // One warning per outage; the retries after it are debug lines (the status key
+                // says "reconnecting" all along).
+                open_failures += 1;
+                if open_failures == 1 {
+                    tracing::warn!(error = %e, "cannot open link; retrying (up to every {:?})", cfg.max_backoff);
+                } else {
+                    tracing::debug!(error = %e, retry_in = ?backoff, attempt = open_failures, "cannot open link");
+                }
                 let st = status(&presence, "reconnecting", &acq, sink.publish_errors);
                 presence.publish(&st);
                 shutdown.sleep(backoff);
@@ -224,10 +232,11 @@ fn acquisition_loop(
         };
         if !first {
             acq.counters.reconnects += 1;
-            tracing::info!(reconnects = acq.counters.reconnects, "link re-opened");
+            tracing::info!(reconnects = acq.counters.reconnects, failed_attempts = open_failures, "link re-opened");
             acq.link_restarted(&mut sink);
         }
         first = false;
+        open_failures = 0;
         backoff = Duration::from_millis(100);
         let mut last_data = Instant::now();
         let mut stalled = false;

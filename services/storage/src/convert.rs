@@ -120,17 +120,13 @@ pub fn from_json(ty: &str, json: &[u8]) -> Result<(Vec<u8>, String), ConvertErro
     })
 }
 
-/// The JSON Schema of a type (draft 2020-12, as schemars writes it).
+/// The JSON Schema of a type storage converts (draft 2020-12, as schemars writes it): the live
+/// tools' ([`wakeline_schema::json`]).
 pub fn json_schema(ty: &str) -> Option<String> {
-    let s = match ty {
-        "PressureSample" => schemars::schema_for!(PressureSample),
-        "RangeSample" => schemars::schema_for!(RangeSample),
-        "TrialEvent" => schemars::schema_for!(TrialEvent),
-        "Estimate" => schemars::schema_for!(Estimate),
-        "ServiceStatus" => schemars::schema_for!(ServiceStatus),
-        _ => return None,
-    };
-    serde_json::to_string(&s).ok()
+    if !TYPES.contains(&ty) {
+        return None;
+    }
+    wakeline_schema::json::json_schema(ty)
 }
 
 /// MCAP schema name of a type.

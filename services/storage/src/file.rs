@@ -44,6 +44,8 @@ pub struct TrialFile {
     channels: HashMap<(String, &'static str), u16>,
     sequence: u32,
     pub messages: u64,
+    /// Bytes of messages written (before compression).
+    pub bytes: u64,
     pub first_ns: Option<u64>,
     pub last_ns: u64,
 }
@@ -130,6 +132,7 @@ impl TrialFile {
             channels: HashMap::new(),
             sequence: 0,
             messages: 0,
+            bytes: 0,
             first_ns: None,
             last_ns: 0,
         })
@@ -233,6 +236,7 @@ impl TrialFile {
             .write_to_known_channel(&header, data)
             .map_err(|e| self.err(e))?;
         self.messages += 1;
+        self.bytes += data.len() as u64;
         self.first_ns.get_or_insert(log_ns);
         self.last_ns = log_ns;
         Ok(())

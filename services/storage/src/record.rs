@@ -46,6 +46,10 @@ pub struct RecordCounters {
     pub trials_resumed: u64,
     /// Continuation files a trial event of another trial refuted (kept, not as a trial).
     pub parts_unattributed: u64,
+    /// Session files closed by `--split-size` / `--split-duration` (a new one follows).
+    pub session_splits: u64,
+    /// Snapshots written on request (snapshot mode).
+    pub snapshots_written: u64,
     /// Messages recorded up to the last flush that wrote every open file: what a SIGKILL cannot
     /// lose (the restart recovers it).
     pub flushed: u64,
@@ -71,9 +75,30 @@ struct RobotFiles {
     unconfirmed: Option<Vec<(String, BTreeMap<String, String>)>>,
 }
 
+/// When a session file (what a robot sends outside any trial) is closed and a new one begun, as
+/// rosbag2's `--max-bag-size` / `--max-bag-duration`. A trial is always one file: its index entry,
+/// its recovery and the trainer read it whole.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SessionSplit {
+    /// Bytes of messages (before compression).
+    pub max_bytes: Option<u64>,
+    /// From the file's first message to its last, ns.
+    pub max_ns: Option<u64>,
+}
+
+impl SessionSplit {
+    fn due(&self, tf: &TrialFile) -> bool {
+        let long = tf
+            .first_ns
+            .is_some_and(|f| self.max_ns.is_some_and(|m| tf.last_ns.saturating_sub(f) >= m));
+        long || self.max_bytes.is_some_and(|m| tf.bytes >= m)
+    }
+}
+
 #[derive(Debug)]
 pub struct Recorder {
     root: PathBuf,
+    pub split: SessionSplit,
     robots: HashMap<String, RobotFiles>,
     pub counters: RecordCounters,
     /// Entries of files finished since the last call to `take_finished`.
@@ -117,6 +142,7 @@ impl Recorder {
     pub fn new(root: &Path) -> Self {
         Self {
             root: root.to_owned(),
+            split: SessionSplit::default(),
             robots: HashMap::new(),
             counters: RecordCounters::default(),
             finished: Vec::new(),
@@ -406,9 +432,20 @@ impl Recorder {
         } else {
             target.write(key, ty, encoding, &data, recv_ns, publish_ns)
         };
+        let split = self.split;
         match written {
-            Ok(()) if rejected => {}
-            Ok(()) => self.counters.recorded += 1,
+            Ok(()) => {
+                if !rejected {
+                    self.counters.recorded += 1;
+                }
+                let files = self.robots.entry(robot.clone()).or_default();
+                if files.trial.is_none() && files.session.as_ref().is_some_and(|tf| split.due(tf)) {
+                    if let Some(tf) = files.session.take() {
+                        self.counters.session_splits += 1;
+                        self.finish_file(tf);
+                    }
+                }
+            }
             Err(e) => {
                 // Drop the failing file (the disk may be full); the next message tries afresh.
                 let files = self.robots.entry(robot.clone()).or_default();

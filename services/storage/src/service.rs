@@ -15,6 +15,7 @@ use wakeline_schema::{keys, ServiceStatus};
 use crate::index::{self, FileStatus, TrialEntry};
 use crate::record::{RecordCounters, Recorder};
 use crate::recover;
+use crate::snapshot::{Held, Snapshot};
 
 #[derive(Debug, Clone)]
 pub struct StorageConfig {
@@ -25,6 +26,17 @@ pub struct StorageConfig {
     pub queue: usize,
     /// Payloads larger than this are dropped and counted (`oversize`), before they are queued.
     pub max_message_bytes: usize,
+    /// When session files are split (`--split-size`, `--split-duration`).
+    pub split: crate::record::SessionSplit,
+    /// Snapshot mode: hold the last seconds, write only when asked.
+    pub snapshot: Option<SnapshotConfig>,
+}
+
+/// `--snapshot S [--snapshot-max-mb M]`.
+#[derive(Debug, Clone, Copy)]
+pub struct SnapshotConfig {
+    pub keep: Duration,
+    pub max_bytes: u64,
 }
 
 impl StorageConfig {
@@ -36,6 +48,8 @@ impl StorageConfig {
             flush_interval: Duration::from_millis(500),
             queue: 65_536,
             max_message_bytes: crate::record::DEFAULT_MAX_MESSAGE_BYTES,
+            split: crate::record::SessionSplit::default(),
+            snapshot: None,
         }
     }
 }
@@ -111,6 +125,8 @@ fn status(presence: &Presence, state: &str, k: &RecordCounters, recovered: u64) 
             ("trials_resumed", k.trials_resumed),
             ("parts_unattributed", k.parts_unattributed),
             ("flushed", k.flushed),
+            ("session_splits", k.session_splits),
+            ("snapshots_written", k.snapshots_written),
         ],
     )
 }
@@ -184,6 +200,35 @@ pub async fn run(
         .callback(move |q| serve_query(&q, &prefix, &root, &ix))
         .await
         .map_err(|e| anyhow::anyhow!("declaring queryable: {e}"))?;
+    // Snapshot mode: a query asks the recorder thread to write what it holds.
+    type SnapReply = tokio::sync::oneshot::Sender<Result<String, String>>;
+    let (snap_tx, snap_rx) = std::sync::mpsc::channel::<SnapReply>();
+    let snap_task = match cfg.snapshot {
+        None => None,
+        Some(_) => {
+            let key = keys::storage_snapshot(&cfg.node)?;
+            let q = session
+                .declare_queryable(key.clone())
+                .await
+                .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
+            Some(tokio::spawn(async move {
+                while let Ok(query) = q.recv_async().await {
+                    let (tx, rx) = tokio::sync::oneshot::channel();
+                    let answer = match snap_tx.send(tx) {
+                        Ok(()) => rx.await.unwrap_or_else(|_| Err("storage is stopping".into())),
+                        Err(_) => Err("storage is stopping".into()),
+                    };
+                    let r = match answer {
+                        Ok(dir) => query.reply(key.clone(), dir.into_bytes()).await,
+                        Err(why) => query.reply_err(why.into_bytes()).await,
+                    };
+                    if let Err(e) = r {
+                        tracing::warn!(error = %e, "snapshot reply failed");
+                    }
+                }
+            }))
+        }
+    };
     let mut presence = Presence::declare(
         session,
         "storage",
@@ -194,6 +239,7 @@ pub async fn run(
     )
     .await?;
     let dir = cfg.dir.clone();
+    let (split, snapshot) = (cfg.split, cfg.snapshot);
     let flush_every = cfg.flush_interval.min(Duration::from_secs(1));
     let ix = index.clone();
     let recovered = recoveries.iter().filter(|r| r.output.is_some()).count() as u64;
@@ -204,6 +250,20 @@ pub async fn run(
     let (counters, presence) = tokio::task::spawn_blocking(move || {
         let mut rec = Recorder::new(&dir);
         rec.resume(interrupted);
+        rec.split = split;
+        let mut snap = snapshot.map(|c| Snapshot::new(c.keep.as_nanos() as u64, c.max_bytes));
+        let take = |rec: &mut Recorder, snap: &mut Option<Snapshot>, r: Received| match snap {
+            Some(s) => {
+                rec.counters.received += 1;
+                s.push(Held {
+                    key: r.key,
+                    encoding: r.encoding,
+                    payload: r.payload,
+                    recv_ns: r.recv_ns,
+                });
+            }
+            None => rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns),
+        };
         let mut last_flush = Instant::now();
         // What the subscribers dropped for size (the recorder never sees it).
         let counted = |rec: &Recorder| {
@@ -217,12 +277,29 @@ pub async fn run(
         };
         loop {
             match rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(r) => rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns),
+                Ok(r) => take(&mut rec, &mut snap, r),
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
+            while let Ok(reply) = snap_rx.try_recv() {
+                let answer = match snap.as_mut() {
+                    Some(s) => match s.write(&dir, wakeline_common::unix_ns()) {
+                        Ok(w) => {
+                            rec.counters.snapshots_written += 1;
+                            tracing::info!(dir = %w.dir.display(), messages = w.messages, files = w.files, "snapshot written");
+                            Ok(w.dir.display().to_string())
+                        }
+                        Err(e) => {
+                            rec.counters.write_errors += 1;
+                            Err(format!("writing the snapshot: {e}"))
+                        }
+                    },
+                    None => Err("this storage node is not in snapshot mode".into()),
+                };
+                let _ = reply.send(answer);
+            }
             if presence.due() {
-                put_status(&mut presence, &rec, "running");
+                put_status(&mut presence, &rec, if snap.is_some() { "holding" } else { "running" });
             }
             if last_flush.elapsed() >= flush_every {
                 last_flush = Instant::now();
@@ -237,7 +314,7 @@ pub async fn run(
             if shutdown.is_set() {
                 // Take what is already queued, then finish every file.
                 while let Ok(r) = rx.try_recv() {
-                    rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns);
+                    take(&mut rec, &mut snap, r);
                 }
                 break;
             }
@@ -256,6 +333,9 @@ pub async fn run(
     .map_err(|e| anyhow::anyhow!("recorder thread: {e}"))?;
     drop(subs);
     drop(queryable);
+    if let Some(t) = snap_task {
+        t.abort();
+    }
     drop(presence);
     tracing::info!(?counters, "storage stopped");
     Ok(StorageReport {

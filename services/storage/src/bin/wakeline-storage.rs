@@ -13,7 +13,9 @@ use wakeline_schema::{PressureSample, RangeSample};
 use wakeline_storage::index::{self, TrialEntry};
 use wakeline_storage::read::{self, StoredMessage};
 use wakeline_storage::service::{self, StorageConfig};
-use zenoh::Wait;
+use wakeline_storage::play;
+
+mod replay;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -45,6 +47,27 @@ enum Cmd {
         /// Largest payload recorded, bytes; larger ones are dropped and counted (`oversize`).
         #[arg(long, default_value_t = wakeline_storage::record::DEFAULT_MAX_MESSAGE_BYTES)]
         max_message_bytes: usize,
+        /// Close a session file (a robot's traffic outside trials) at this many MB of messages
+        /// and begin the next; a trial is always one file.
+        #[arg(long)]
+        split_size: Option<f64>,
+        /// Close a session file once it spans this many seconds and begin the next.
+        #[arg(long)]
+        split_duration: Option<f64>,
+        /// Snapshot mode: hold the last S seconds in memory and write nothing until a query on
+        /// wakeline/storage/<node>/snapshot (`wakeline-storage snapshot`) asks.
+        #[arg(long)]
+        snapshot: Option<f64>,
+        /// Snapshot mode's bound on what it holds, MB of payload.
+        #[arg(long, default_value_t = 512.0)]
+        snapshot_max_mb: f64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// Ask a storage node in snapshot mode to write what it holds; prints the directory.
+    Snapshot {
+        #[arg(long, default_value = "lab")]
+        node: String,
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
@@ -63,11 +86,15 @@ enum Cmd {
     },
     /// Channels, encodings, counts and metadata of a trial file.
     Inspect { file: PathBuf },
-    /// Pressure and range of a trial as CSV (one row per sample, joined on seq).
+    /// A trial as CSV (pressure and range, one row per sample, joined on seq; --out a file) or
+    /// as a ROS 2 bag (--format rosbag2; --out a new directory: metadata.yaml and MCAP with CDR
+    /// messages of the wakeline_msgs types, docs/ros2.md).
     Export {
         file: PathBuf,
         #[arg(long)]
         out: PathBuf,
+        #[arg(long, value_enum, default_value = "csv")]
+        format: ExportFormat,
     },
     /// Import CSV recordings (described by a label specification) as trial files in DIR, one
     /// trial per file: `replay` plays them, the trainer's `--trial` reads them.
@@ -90,7 +117,9 @@ enum Cmd {
         #[arg(long)]
         start_unix_s: Option<f64>,
     },
-    /// Publish a stored trial onto zenoh at its original timing (or --rate times faster; 0 = unpaced).
+    /// Publish a stored trial onto zenoh at its original timing (or --rate times faster; 0 =
+    /// unpaced). While it plays, space pauses and resumes, the right arrow (or n) steps one
+    /// message while paused, q stops (keys from the terminal, or bytes on stdin).
     Replay {
         file: PathBuf,
         #[arg(long, default_value_t = 1.0)]
@@ -98,9 +127,30 @@ enum Cmd {
         /// Publish under this robot id instead of the recorded one.
         #[arg(long)]
         robot: Option<String>,
+        /// Play the window again and again until stopped (each repeat a new sensor epoch).
+        #[arg(long = "loop")]
+        looping: bool,
+        /// Start at this many seconds after the file's first message.
+        #[arg(long, default_value_t = 0.0)]
+        start: f64,
+        /// Stop at this many seconds after the file's first message.
+        #[arg(long)]
+        end: Option<f64>,
+        /// Only messages on these key expressions (e.g. 'wakeline/*/all/**').
+        #[arg(long, num_args = 1..)]
+        keys: Vec<String>,
+        /// Wait for space (or a step) before the first message.
+        #[arg(long)]
+        start_paused: bool,
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum ExportFormat {
+    Csv,
+    Rosbag2,
 }
 
 fn print_entries(entries: &[TrialEntry]) {
@@ -161,6 +211,10 @@ async fn run(cli: Cli) -> Result<()> {
             keys,
             flush,
             max_message_bytes,
+            split_size,
+            split_duration,
+            snapshot,
+            snapshot_max_mb,
             zenoh,
         } => {
             if !(flush > 0.0 && flush.is_finite()) {
@@ -176,6 +230,27 @@ async fn run(cli: Cli) -> Result<()> {
                 bail!("--max-message-bytes must be positive");
             }
             cfg.max_message_bytes = max_message_bytes;
+            let positive = |flag: &str, v: f64| -> Result<f64> {
+                if !(v.is_finite() && v > 0.0) {
+                    bail!("{flag} {v}: must be a positive number");
+                }
+                Ok(v)
+            };
+            if let Some(mb) = split_size {
+                cfg.split.max_bytes = Some((positive("--split-size", mb)? * 1e6) as u64);
+            }
+            if let Some(s) = split_duration {
+                cfg.split.max_ns = Some((positive("--split-duration", s)? * 1e9) as u64);
+            }
+            if let Some(s) = snapshot {
+                if split_size.is_some() || split_duration.is_some() {
+                    bail!("--snapshot writes only when asked: --split-size and --split-duration do not apply");
+                }
+                cfg.snapshot = Some(wakeline_storage::service::SnapshotConfig {
+                    keep: Duration::from_secs_f64(positive("--snapshot", s)?),
+                    max_bytes: (positive("--snapshot-max-mb", snapshot_max_mb)? * 1e6) as u64,
+                });
+            }
             // Local arguments first: a bad node name or directory is named before the network.
             cfg.check()?;
             let session = zenoh.open().await?;
@@ -183,6 +258,34 @@ async fn run(cli: Cli) -> Result<()> {
             let report = service::run(cfg, &session, shutdown).await?;
             println!("{}", serde_json::to_string(&report.counters)?);
             wakeline_common::close(session).await
+        }
+        Cmd::Snapshot { node, zenoh } => {
+            let key = wakeline_schema::keys::storage_snapshot(&node)?;
+            let session = zenoh.open_connected().await?;
+            let replies = session
+                .get(key.clone())
+                .timeout(Duration::from_secs(30))
+                .await
+                .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
+            let mut answered = false;
+            let mut result = Ok(());
+            while let Ok(r) = replies.recv_async().await {
+                answered = true;
+                match r.result() {
+                    Ok(s) => println!("snapshot written: {}", String::from_utf8_lossy(&s.payload().to_bytes())),
+                    Err(e) => {
+                        result = Err(anyhow::anyhow!(
+                            "storage node {node}: {}",
+                            String::from_utf8_lossy(&e.payload().to_bytes())
+                        ))
+                    }
+                }
+            }
+            wakeline_common::close(session).await?;
+            if !answered {
+                bail!("no storage node {node} in snapshot mode answered on {key}");
+            }
+            result
         }
         Cmd::List {
             dir,
@@ -284,7 +387,36 @@ async fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Export { file, out } => {
+        Cmd::Export {
+            file,
+            out,
+            format: ExportFormat::Rosbag2,
+        } => {
+            let msgs = read_file(&file)?;
+            let r = wakeline_storage::rosbag2::export(&msgs, &out)
+                .with_context(|| format!("exporting {}", file.display()))?;
+            println!(
+                "wrote {} (rosbag2, mcap storage, cdr): {} messages on {} topics",
+                r.dir.display(),
+                r.messages,
+                r.topics.len()
+            );
+            for (topic, (ty, n)) in &r.topics {
+                println!("  {topic:<40} {ty:<36} {n:>8}");
+            }
+            if r.skipped > 0 {
+                println!(
+                    "{} payloads with no wakeline_msgs type (kept raw or refused by the recorder) are not in the bag",
+                    r.skipped
+                );
+            }
+            Ok(())
+        }
+        Cmd::Export {
+            file,
+            out,
+            format: ExportFormat::Csv,
+        } => {
             let msgs = read_file(&file)?;
             let mut ranges: BTreeMap<(u32, u64), RangeSample> = BTreeMap::new();
             // Data messages that do not parse mean a damaged file: an error naming the first.
@@ -359,57 +491,29 @@ async fn run(cli: Cli) -> Result<()> {
             file,
             rate,
             robot,
+            looping,
+            start,
+            end,
+            keys,
+            start_paused,
             zenoh,
         } => {
-            if !(rate >= 0.0 && rate.is_finite()) {
-                bail!("--rate must be a non-negative number");
-            }
             let robot = robot
                 .map(|r| wakeline_schema::RobotId::new(&r))
                 .transpose()?;
+            let opts = play::PlayOptions {
+                rate,
+                start_s: start,
+                end_s: end,
+                keys,
+                robot: robot.map(|r| r.as_str().to_owned()),
+            };
             let msgs = read_file(&file)?;
+            let slots = play::schedule(&msgs, &opts).with_context(|| file.display().to_string())?;
             let session = zenoh.open_connected().await?;
-            let t0 = msgs.first().map(|m| m.log_time).unwrap_or(0);
-            let wall0 = std::time::Instant::now();
-            let mut sent = 0u64;
-            let rejected = msgs.iter().filter(|m| m.is_rejected()).count();
-            for m in msgs.iter().filter(|m| !m.is_rejected()) {
-                if rate > 0.0 {
-                    let due =
-                        Duration::from_secs_f64(m.log_time.saturating_sub(t0) as f64 / 1e9 / rate);
-                    if let Some(wait) = due.checked_sub(wall0.elapsed()) {
-                        tokio::time::sleep(wait).await;
-                    }
-                }
-                let (payload, encoding) = m.wire()?;
-                let key = match &robot {
-                    Some(r) => {
-                        let mut parts: Vec<&str> = m.topic.split('/').collect();
-                        if parts.len() > 2 {
-                            parts[1] = r.as_str();
-                        }
-                        parts.join("/")
-                    }
-                    None => m.topic.clone(),
-                };
-                session
-                    .put(key, payload)
-                    .encoding(zenoh::bytes::Encoding::from(encoding))
-                    .congestion_control(zenoh::qos::CongestionControl::Block)
-                    .wait()
-                    .map_err(|e| anyhow::anyhow!("publishing: {e}"))?;
-                sent += 1;
-            }
-            println!(
-                "replayed {sent} messages in {:.1} s{}",
-                wall0.elapsed().as_secs_f64(),
-                if rejected > 0 {
-                    format!(" ({rejected} payloads the recorder had refused were not replayed)")
-                } else {
-                    String::new()
-                }
-            );
-            wakeline_common::close(session).await
+            let r = replay::run(&session, &msgs, &slots, &opts, looping, start_paused).await;
+            wakeline_common::close(session).await?;
+            r
         }
     }
 }

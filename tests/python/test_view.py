@@ -1,0 +1,118 @@
+"""`wakeline view` as a Foxglove client sees it: the `foxglove.websocket.v1` handshake, serverInfo,
+channels advertised with JSON Schemas as keys come alive, subscribe / unsubscribe, binary
+messageData frames, and every message valid against its channel's advertised schema. Also the
+page on the same port, and a client that does not speak the protocol."""
+
+import json
+import signal
+import struct
+import subprocess
+import time
+import urllib.request
+
+import jsonschema
+from websockets.sync.client import connect
+
+from conftest import BIN, free_port, wait_until
+
+PROTO = "foxglove.websocket.v1"
+
+
+def _recv_until(ws, cond, deadline_s, what):
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        try:
+            m = ws.recv(timeout=max(0.05, end - time.monotonic()))
+        except TimeoutError:
+            break
+        if cond(m):
+            return m
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_view_serves_live_keys_over_the_foxglove_protocol(endpoint):
+    port = free_port()
+    view = subprocess.Popen([str(BIN / "wakeline"), "view", "--port", str(port), "--listen", endpoint, "--mode", "peer",
+                             "--no-multicast-scouting"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    edge = None
+    try:
+        assert "Foxglove WebSocket" in view.stdout.readline()
+        # The page is served on the same port.
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        assert PROTO in page and "<canvas" in page
+        with connect(f"ws://127.0.0.1:{port}/", subprotocols=[PROTO], open_timeout=10) as ws:
+            assert ws.subprotocol == PROTO
+            info = json.loads(ws.recv(timeout=10))
+            assert info["op"] == "serverInfo" and info["name"] == "wakeline view", info
+            first = json.loads(ws.recv(timeout=10))
+            assert first == {"op": "advertise", "channels": []}, first
+            edge = subprocess.Popen(
+                [str(BIN / "wakeline-edge"), "--robot", "pyv", "--simulate", "--rate", "20", "--repetitions", "1",
+                 "--speed", "800", "--mode", "peer", "--connect", endpoint, "--no-multicast-scouting"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            channels = {}
+
+            def advertised(m):
+                if isinstance(m, str):
+                    op = json.loads(m)
+                    if op["op"] == "advertise":
+                        for c in op["channels"]:
+                            channels[c["id"]] = c
+                return {"wakeline/pyv/all/pressure", "wakeline/pyv/all/range"} <= {c["topic"] for c in channels.values()}
+            _recv_until(ws, advertised, 60, "the pressure and range channels")
+            for c in channels.values():
+                assert c["encoding"] == "json" and c["schemaEncoding"] == "jsonschema", c
+                json.loads(c["schema"])
+            by_topic = {c["topic"]: c for c in channels.values()}
+            p, r = by_topic["wakeline/pyv/all/pressure"], by_topic["wakeline/pyv/all/range"]
+            assert p["schemaName"] == "wakeline.PressureSample" and r["schemaName"] == "wakeline.RangeSample"
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 10, "channelId": p["id"]},
+                                                                      {"id": 11, "channelId": r["id"]}]}))
+            validators = {10: jsonschema.Draft202012Validator(json.loads(p["schema"])),
+                          11: jsonschema.Draft202012Validator(json.loads(r["schema"]))}
+            got = {10: [], 11: []}
+
+            def data(m):
+                if isinstance(m, bytes):
+                    op, sub, t = struct.unpack_from("<BIQ", m)
+                    assert op == 1 and sub in got, (op, sub)
+                    msg = json.loads(m[13:])
+                    validators[sub].validate(msg)
+                    assert t == msg["host_time_ns"], "the frame's time is the message's host time"
+                    got[sub].append(msg)
+                return min(len(v) for v in got.values()) >= 100
+            _recv_until(ws, data, 60, "100 samples on each subscription")
+            assert all(len(m["sensors"]) == 3 for m in got[10])
+            seqs = [m["seq"] for m in got[11]]
+            assert seqs == sorted(seqs), "in order"
+            # Unsubscribed: no more frames for 10, still frames for 11.
+            ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [10]}))
+            time.sleep(0.3)
+            while True:
+                try:
+                    ws.recv(timeout=0.05)
+                except TimeoutError:
+                    break
+            after = []
+
+            def only_range(m):
+                if isinstance(m, bytes):
+                    after.append(struct.unpack_from("<BI", m)[1])
+                return len(after) >= 20
+            _recv_until(ws, only_range, 30, "range frames after the unsubscribe")
+            assert set(after) == {11}, set(after)
+            # A channel that does not exist is answered with a status, not silence.
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 12, "channelId": 9999}]}))
+            status = _recv_until(ws, lambda m: isinstance(m, str) and json.loads(m)["op"] == "status", 10, "a status")
+            assert "9999" in json.loads(status)["message"]
+        # A client that does not offer the subprotocol is told so.
+        with connect(f"ws://127.0.0.1:{port}/", open_timeout=10) as ws:
+            assert PROTO in json.loads(ws.recv(timeout=10))["message"]
+    finally:
+        if edge is not None:
+            edge.kill()
+            edge.wait()
+        view.send_signal(signal.SIGINT)
+        out, err = view.communicate(timeout=30)
+    assert view.returncode == 0, err
+    assert ", 0 refused," in out, out
