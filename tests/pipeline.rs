@@ -83,6 +83,7 @@ async fn run_pipeline(
         unplug: None,
         reset_at: None,
         record: true,
+        linger: Duration::ZERO,
     };
     opts(&mut so);
     let server = std::thread::spawn(move || pty::serve(emu, &so, &|| false).expect("serve"));

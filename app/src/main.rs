@@ -366,6 +366,9 @@ async fn demo(a: DemoArgs) -> Result<()> {
             a.seed.to_string(),
             "--start-delay".into(),
             "1.5".into(),
+            // The board stays plugged in after the trial until the demo has stopped the edge.
+            "--linger".into(),
+            "30".into(),
         ],
     )?;
     // Wait for the pty link before starting the edge.
@@ -398,14 +401,21 @@ async fn demo(a: DemoArgs) -> Result<()> {
     let z = ZenohArgs::loopback(vec![], vec![endpoint]);
     let session = z.open().await?;
     let mon = monitor::Monitor::start(&session, wakeline_schema::keys::EVERYTHING).await?;
-    // Until the testbed finishes its trial (or Ctrl-C / SIGTERM).
+    // Until the trial stops (or the testbed ends, or Ctrl-C / SIGTERM).
     let stop = wakeline_common::shutdown_signal();
     tokio::pin!(stop);
+    let mut tick = 0u32;
     let result = loop {
         tokio::select! {
             _ = &mut stop => break Ok(()),
-            _ = tokio::time::sleep(Duration::from_millis(500)) => {
-                mon.print_line();
+            _ = tokio::time::sleep(Duration::from_millis(100)) => {
+                tick += 1;
+                if tick % 5 == 0 {
+                    mon.print_line();
+                }
+                if mon.trial_stopped(&a.robot) {
+                    break Ok(());
+                }
                 match tb.child.try_wait() {
                     Ok(Some(st)) if st.success() => break Ok(()),
                     Ok(Some(st)) => break Err(anyhow::anyhow!("testbed exited with {st}")),
@@ -415,7 +425,13 @@ async fn demo(a: DemoArgs) -> Result<()> {
             }
         }
     };
+    // The order that leaves nothing to complain about: the edge while its board is still
+    // plugged in (the testbed lingers), then the estimator once its last estimates are out, then
+    // storage, which has everything by then; the testbed last.
+    ed.stop();
     tokio::time::sleep(Duration::from_millis(700)).await;
+    mon.print_line();
+    estimator.stop();
     if let Some(st) = storage {
         st.stop();
         println!(
@@ -429,14 +445,12 @@ async fn demo(a: DemoArgs) -> Result<()> {
             .args(["--robot", &a.robot])
             .status();
     }
-    ed.stop();
-    estimator.stop();
     let _ = tb.child.kill();
     let _ = tb.child.wait();
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    mon.print_summary();
     let _ = std::fs::remove_dir_all(&dir);
     wakeline_common::close(session).await?;
+    mon.print_summary();
+    println!();
     result
 }
 

@@ -74,6 +74,8 @@ struct RobotView {
     status: Option<ServiceStatus>,
     rate_mark: Option<(Instant, u64)>,
     rate_hz: f64,
+    /// The trial's Stop has come (and no Start since).
+    stopped: bool,
     /// Truth from the trial: speed (mm/min) and the direction of the pass in progress.
     speed_mm_min: Option<f32>,
     direction: Option<Direction>,
@@ -281,6 +283,7 @@ impl View {
                         r.pass_ended(index);
                     }
                     r.trial = e.trial_id.clone();
+                    r.stopped = matches!(e.kind, TrialEventKind::Stop { .. });
                     r.speed_mm_min = Some(e.config.speed_mm_min);
                     r.direction = match e.kind {
                         TrialEventKind::PassStart { direction, .. } => Some(direction),
@@ -420,6 +423,13 @@ impl Monitor {
                 );
             }
         }
+    }
+
+    /// Whether `robot`'s trial has stopped (its Stop event came, and no Start after it).
+    pub fn trial_stopped(&self, robot: &str) -> bool {
+        self.view
+            .lock()
+            .is_ok_and(|v| v.robots.get(robot).is_some_and(|r| r.stopped))
     }
 
     pub fn print_summary(&self) {

@@ -194,6 +194,9 @@ pub async fn run(
     Ok(report)
 }
 
+/// How long a board may stay silent after its port is opened before it counts as stalled.
+const BOOT_SILENCE: Duration = Duration::from_secs(3);
+
 fn acquisition_loop(
     cfg: EdgeConfig,
     mut sink: ZenohSink<'static>,
@@ -239,6 +242,9 @@ fn acquisition_loop(
         open_failures = 0;
         backoff = Duration::from_millis(100);
         let mut last_data = Instant::now();
+        // Opening a USB Arduino's port resets it (DTR): its bootloader keeps it silent for up to
+        // about 2 s, so the first silence after an open is not yet a stall.
+        let mut heard = false;
         let mut stalled = false;
         let mut state = "streaming";
         loop {
@@ -266,6 +272,7 @@ fn acquisition_loop(
                 Ok(n) => {
                     acq.push(&buf[..n], wakeline_common::unix_ns(), &mut sink);
                     last_data = Instant::now();
+                    heard = true;
                     stalled = false;
                     state = "streaming";
                 }
@@ -276,7 +283,12 @@ fn acquisition_loop(
                     ) =>
                 {
                     let silence = last_data.elapsed();
-                    if silence > cfg.stall_timeout && !stalled {
+                    let stall_after = if heard {
+                        cfg.stall_timeout
+                    } else {
+                        cfg.stall_timeout.max(BOOT_SILENCE)
+                    };
+                    if silence > stall_after && !stalled {
                         stalled = true;
                         state = "stalled";
                         acq.counters.stalls += 1;

@@ -24,6 +24,9 @@ pub struct ServeOptions {
     pub reset_at: Option<f64>,
     /// Keep every sent sample (with its truth) in the report.
     pub record: bool,
+    /// After the trial, keep the port open (and silent) this long before it goes away, as a
+    /// board stays plugged in after a trial; the one who started the testbed ends it.
+    pub linger: Duration,
 }
 
 #[derive(Debug, Default)]
@@ -146,8 +149,11 @@ pub fn serve(
             }
         }
     }
-    // Give the reader time to drain the pty before it disappears.
-    std::thread::sleep(Duration::from_millis(300));
+    // Give the reader time to drain the pty before it disappears (or linger, when asked).
+    let until = Instant::now() + opts.linger.max(Duration::from_millis(300));
+    while Instant::now() < until && !stop() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
     let _ = std::fs::remove_file(&opts.link);
     Ok(report)
 }

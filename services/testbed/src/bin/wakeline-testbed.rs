@@ -149,6 +149,9 @@ struct ServeArgs {
     /// Reset the board at this simulator time, s.
     #[arg(long)]
     reset_at: Option<f64>,
+    /// Keep the port open (silent) this many seconds after the trial before unplugging.
+    #[arg(long, default_value_t = 0.0)]
+    linger: f64,
 }
 
 fn main() {
@@ -192,6 +195,9 @@ fn serve(a: ServeArgs) -> Result<()> {
     if !(a.rate >= 0.0 && a.rate.is_finite()) {
         bail!("--rate must be a non-negative number");
     }
+    if !(a.linger >= 0.0 && a.linger.is_finite()) {
+        bail!("--linger must be a non-negative number of seconds");
+    }
     let emu = a.trial.emulator()?;
     let opts = ServeOptions {
         link: a.link.clone(),
@@ -200,6 +206,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         unplug: a.unplug_at.map(|t| (t, a.unplug_for)),
         reset_at: a.reset_at,
         record: false,
+        linger: Duration::from_secs_f64(a.linger.clamp(0.0, 86_400.0)),
     };
     // Ctrl-C ends the process; a stale link is replaced at the next start.
     let report = pty::serve(emu, &opts, &|| false)?;
