@@ -18,8 +18,6 @@ use wakeline_schema::topology::{self, Access, Payload};
 pub struct TopicArgs {
     #[command(subcommand)]
     cmd: TopicCmd,
-    #[command(flatten)]
-    zenoh: ZenohArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -32,6 +30,8 @@ enum TopicCmd {
         /// How long to listen before printing, s.
         #[arg(long = "for", default_value_t = 2.0)]
         listen_s: f64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
     },
     /// Every sample on the keys, decoded by the type the keyspace gives the key.
     Echo {
@@ -45,6 +45,8 @@ enum TopicCmd {
         /// Stop after this many seconds.
         #[arg(long)]
         duration: Option<f64>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
     },
     /// Rates per key over a sliding window: mean, min/max/std of the intervals.
     Hz {
@@ -58,6 +60,8 @@ enum TopicCmd {
         /// Stop after this many seconds.
         #[arg(long)]
         duration: Option<f64>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
     },
     /// What a key is (keyspace entry, type, which roles publish it) and who is on it now.
     Info {
@@ -65,6 +69,8 @@ enum TopicCmd {
         /// How long to listen, s.
         #[arg(long = "for", default_value_t = 2.0)]
         listen_s: f64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
     },
 }
 
@@ -126,8 +132,13 @@ fn expected_type(key: &str) -> Result<&'static str, &'static str> {
 }
 
 /// Decodes one sample as its key's type: the JSON, or why it was refused.
-fn decode(key: &str, encoding: &str, payload: &[u8]) -> Result<(&'static str, serde_json::Value), String> {
-    let ty = expected_type(key).map_err(|why| format!("a sample on a key with no message type ({why})"))?;
+fn decode(
+    key: &str,
+    encoding: &str,
+    payload: &[u8],
+) -> Result<(&'static str, serde_json::Value), String> {
+    let ty = expected_type(key)
+        .map_err(|why| format!("a sample on a key with no message type ({why})"))?;
     let v = to_json(ty, Some(encoding), payload).map_err(|e| format!("refused as {ty}: {e}"))?;
     Ok((ty, v))
 }
@@ -199,38 +210,64 @@ fn check_expr(expr: &str) -> Result<()> {
 }
 
 pub async fn run(a: TopicArgs) -> Result<()> {
-    match &a.cmd {
-        TopicCmd::List { expr, .. } | TopicCmd::Echo { expr, .. } | TopicCmd::Hz { expr, .. } => {
-            check_expr(expr)?
+    let zenoh = match &a.cmd {
+        TopicCmd::List { expr, zenoh, .. }
+        | TopicCmd::Echo { expr, zenoh, .. }
+        | TopicCmd::Hz { expr, zenoh, .. } => {
+            check_expr(expr)?;
+            zenoh.clone()
         }
-        TopicCmd::Info { key, .. } => {
+        TopicCmd::Info { key, zenoh, .. } => {
             check_expr(key)?;
             if !topology::is_concrete(key) {
                 bail!("info takes one key, not a pattern ({key}); `topic list` finds the keys");
             }
+            zenoh.clone()
         }
-    }
-    let session = a.zenoh.open().await?;
+    };
+    let session = zenoh.open().await?;
     let r = match a.cmd {
-        TopicCmd::List { expr, listen_s } => list(&session, &expr, secs(listen_s, "--for")?).await,
+        TopicCmd::List { expr, listen_s, .. } => {
+            list(&session, &expr, secs(listen_s, "--for")?).await
+        }
         TopicCmd::Echo {
             expr,
             json,
             count,
             duration,
-        } => echo(&session, &expr, json, count, duration.map(|d| secs(d, "--duration")).transpose()?).await,
+            ..
+        } => {
+            echo(
+                &session,
+                &expr,
+                json,
+                count,
+                duration.map(|d| secs(d, "--duration")).transpose()?,
+            )
+            .await
+        }
         TopicCmd::Hz {
             expr,
             window,
             every,
             duration,
+            ..
         } => {
             if window < 2 {
                 bail!("--window {window}: at least 2 intervals");
             }
-            hz(&session, &expr, window, secs(every, "--every")?, duration.map(|d| secs(d, "--duration")).transpose()?).await
+            hz(
+                &session,
+                &expr,
+                window,
+                secs(every, "--every")?,
+                duration.map(|d| secs(d, "--duration")).transpose()?,
+            )
+            .await
         }
-        TopicCmd::Info { key, listen_s } => info(&session, &key, secs(listen_s, "--for")?).await,
+        TopicCmd::Info { key, listen_s, .. } => {
+            info(&session, &key, secs(listen_s, "--for")?).await
+        }
     };
     wakeline_common::close(session).await?;
     r
@@ -263,10 +300,16 @@ async fn list(session: &zenoh::Session, expr: &str, listen_for: Duration) -> Res
         );
     }
     for key in live.iter().filter(|k| !t.contains_key(*k)) {
-        println!("{key:<44} {:<16} {:>8} {:>7} {:>8}", "liveliness", "-", "-", "-");
+        println!(
+            "{key:<44} {:<16} {:>8} {:>7} {:>8}",
+            "liveliness", "-", "-", "-"
+        );
     }
     if t.is_empty() && live.is_empty() {
-        println!("(nothing under {expr} in {:.1} s)", listen_for.as_secs_f64());
+        println!(
+            "(nothing under {expr} in {:.1} s)",
+            listen_for.as_secs_f64()
+        );
     }
     Ok(())
 }
@@ -396,9 +439,11 @@ async fn info(session: &zenoh::Session, key: &str, listen_for: Duration) -> Resu
         let roles: Vec<&str> = topology::ROLES
             .iter()
             .filter(|r| {
-                topology::flows(**r)
-                    .iter()
-                    .any(|f| f.access == access && std::ptr::eq(f.key, entry) && f.service.is_none_or(|s| key.split('/').any(|seg| seg == s)))
+                topology::flows(**r).iter().any(|f| {
+                    f.access == access
+                        && std::ptr::eq(f.key, entry)
+                        && f.service.is_none_or(|s| key.split('/').any(|seg| seg == s))
+                })
             })
             .map(|r| r.name())
             .collect();
@@ -417,11 +462,23 @@ async fn info(session: &zenoh::Session, key: &str, listen_for: Duration) -> Resu
     let t = table.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;
     match t.get(key) {
         Some(st) => {
-            println!("live:     {} sample(s) in {:.1} s, {} bytes, {} refused", st.count, listen_for.as_secs_f64(), st.bytes, st.refused);
+            println!(
+                "live:     {} sample(s) in {:.1} s, {} bytes, {} refused",
+                st.count,
+                listen_for.as_secs_f64(),
+                st.bytes,
+                st.refused
+            );
             println!("          {}", hz_line(key, st));
-            println!("encoding: {}", st.encodings.iter().cloned().collect::<Vec<_>>().join(", "));
+            println!(
+                "encoding: {}",
+                st.encodings.iter().cloned().collect::<Vec<_>>().join(", ")
+            );
             if !st.sources.is_empty() {
-                println!("zenoh sources: {}", st.sources.iter().cloned().collect::<Vec<_>>().join(", "));
+                println!(
+                    "zenoh sources: {}",
+                    st.sources.iter().cloned().collect::<Vec<_>>().join(", ")
+                );
             }
         }
         None => println!("live:     no sample in {:.1} s", listen_for.as_secs_f64()),
@@ -432,7 +489,9 @@ async fn info(session: &zenoh::Session, key: &str, listen_for: Duration) -> Resu
             .lock()
             .ok()
             .and_then(|s| s.get(service).cloned())
-            .map_or(String::new(), |(node, state)| format!(" on node {node} ({state})"));
+            .map_or(String::new(), |(node, state)| {
+                format!(" on node {node} ({state})")
+            });
         println!("alive:    {tok}{node}");
     }
     Ok(())
@@ -455,9 +514,11 @@ async fn listen_statuses(
                 return;
             }
             if let Ok((_, v)) = decode(key, &s.encoding().to_string(), &s.payload().to_bytes()) {
-                if let (Some(svc), Some(node), Some(state)) =
-                    (v["service"].as_str(), v["node"].as_str(), v["state"].as_str())
-                {
+                if let (Some(svc), Some(node), Some(state)) = (
+                    v["service"].as_str(),
+                    v["node"].as_str(),
+                    v["state"].as_str(),
+                ) {
                     if let Ok(mut o) = o.lock() {
                         o.insert(svc.to_owned(), (node.to_owned(), state.to_owned()));
                     }

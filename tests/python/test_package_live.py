@@ -170,6 +170,10 @@ _VARIANTS = {
 }
 
 
+# JSON names the ROS 2 definitions spell otherwise (docs/ros2.md): `pass` is a Python keyword.
+_ROS_NAME = {"pass": "pass_estimate"}
+
+
 def _same(ros, js, path):
     """`ros` (a rosbags message) holds what `js` (storage's JSON of the message) holds: every
     field, f32 compared as f32, and each enum as its variant index plus that variant's fields."""
@@ -184,10 +188,10 @@ def _same(ros, js, path):
             _same(getattr(ros, k), v, f"{path}.{k}")
         return
     if isinstance(js, dict):
-        fields = [f.name for f in dataclasses.fields(ros)]
-        assert sorted(fields) == sorted(js), (path, fields, list(js))
+        fields = [f.name for f in dataclasses.fields(ros) if not f.name.startswith("__")]
+        assert sorted(_ROS_NAME.get(k, k) for k in js) == sorted(fields), (path, fields, list(js))
         for k, v in js.items():
-            _same(getattr(ros, k), v, f"{path}.{k}")
+            _same(getattr(ros, _ROS_NAME.get(k, k)), v, f"{path}.{k}")
     elif isinstance(js, list):
         assert len(ros) == len(js), path
         for i, (a, b) in enumerate(zip(ros, js)):

@@ -47,7 +47,7 @@ def test_view_serves_live_keys_over_the_foxglove_protocol(endpoint):
             first = json.loads(ws.recv(timeout=10))
             assert first == {"op": "advertise", "channels": []}, first
             edge = subprocess.Popen(
-                [str(BIN / "wakeline-edge"), "--robot", "pyv", "--simulate", "--rate", "20", "--repetitions", "1",
+                [str(BIN / "wakeline-edge"), "--robot", "pyv", "--simulate", "--rate", "5", "--repetitions", "1",
                  "--speed", "800", "--mode", "peer", "--connect", endpoint, "--no-multicast-scouting"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             channels = {}
@@ -87,12 +87,13 @@ def test_view_serves_live_keys_over_the_foxglove_protocol(endpoint):
             assert seqs == sorted(seqs), "in order"
             # Unsubscribed: no more frames for 10, still frames for 11.
             ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [10]}))
-            time.sleep(0.3)
-            while True:
+            # What was in flight before the server read the unsubscribe: half a second of it.
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
                 try:
                     ws.recv(timeout=0.05)
                 except TimeoutError:
-                    break
+                    pass
             after = []
 
             def only_range(m):
@@ -116,3 +117,56 @@ def test_view_serves_live_keys_over_the_foxglove_protocol(endpoint):
         out, err = view.communicate(timeout=30)
     assert view.returncode == 0, err
     assert ", 0 refused," in out, out
+
+
+def test_the_page_plots_live_estimates_in_headless_chromium(endpoint, tmp_path):
+    """The page `wakeline view` serves, in headless Chromium (tools/view-screenshot drives it over
+    the DevTools protocol), plots x̂ against the laser while a trial runs: points arrive, both
+    lines are drawn, and the picture moves between two screenshots 2 s apart."""
+    import os
+    import shutil
+    import sys
+
+    import pytest
+
+    from conftest import ROOT
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.skip("Chromium is not installed (apt-get install chromium; .ci/run installs it)")
+    z = ["--mode", "peer", "--no-multicast-scouting"]
+    env = dict(os.environ, RUST_LOG="warn")
+    port = free_port()
+    procs = []
+    try:
+        est = subprocess.Popen([str(BIN / "wakeline-estimator"), "run", "--listen", endpoint, *z],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+        procs.append(est)
+        view = subprocess.Popen([str(BIN / "wakeline"), "view", "--port", str(port), "--connect", endpoint, *z],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        procs.append(view)
+        assert "Foxglove WebSocket" in view.stdout.readline()
+        edge = subprocess.Popen([str(BIN / "wakeline-edge"), "--robot", "pyc", "--simulate", "--rate", "4",
+                                 "--repetitions", "1", "--speed", "800", "--connect", endpoint, *z],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+        procs.append(edge)
+        out = tmp_path / "view.png"
+        shot = subprocess.run([sys.executable, str(ROOT / "tools" / "view-screenshot"), f"http://127.0.0.1:{port}/",
+                               str(out), "--wait", "8", "--chromium", chromium],
+                              capture_output=True, text=True, timeout=180)
+        assert shot.returncode == 0, shot.stderr
+        r = json.loads(shot.stdout)
+        a, b = r["first"]["robots"].get("pyc"), r["second"]["robots"].get("pyc")
+        assert a and b, r
+        assert b["points"] > a["points"] > 50, r
+        assert b["blue_px"] > 200 and b["red_px"] > 200, r
+        assert b["pass"].startswith("pass "), r
+        assert r["changed"], "the plot did not move in 2 s"
+        assert out.stat().st_size > 10_000
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+            try:
+                p.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -82,12 +82,19 @@ const OFFSETS_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-1
 
 impl Derived {
     /// Updates the truth and returns the derived messages (topic, schema name, schema, JSON).
-    fn take(&mut self, key: &str, ty: &str, v: &Value) -> Vec<(String, &'static str, &'static str, Value)> {
+    fn take(
+        &mut self,
+        key: &str,
+        ty: &str,
+        v: &Value,
+    ) -> Vec<(String, &'static str, &'static str, Value)> {
         let robot = key.split('/').nth(1).unwrap_or("").to_owned();
         let mut out = Vec::new();
         match ty {
             "RangeSample" => {
-                if let (Some(e), Some(s), Some(x)) = (v["epoch"].as_u64(), v["seq"].as_u64(), num(&v["x_mm"])) {
+                if let (Some(e), Some(s), Some(x)) =
+                    (v["epoch"].as_u64(), v["seq"].as_u64(), num(&v["x_mm"]))
+                {
                     let r = self.robots.entry(robot).or_default();
                     r.laser.push_back(((e, s), x));
                     while r.laser.len() > LASER_HISTORY {
@@ -101,14 +108,25 @@ impl Derived {
                 let kind = &v["kind"];
                 if let Some(d) = kind["PassStart"]["direction"].as_str() {
                     r.direction = Some(d.to_owned());
-                } else if kind.get("PassEnd").is_some() || kind.get("Stop").is_some() || kind == "Start" {
+                } else if kind.get("PassEnd").is_some()
+                    || kind.get("Stop").is_some()
+                    || kind == "Start"
+                {
                     r.direction = None;
                 }
             }
             "Estimate" => {
                 let r = self.robots.entry(robot.clone()).or_default();
-                let at = (v["epoch"].as_u64().unwrap_or(0), v["seq"].as_u64().unwrap_or(0));
-                let laser = r.laser.iter().rev().find(|(k, _)| *k == at).map(|(_, x)| *x);
+                let at = (
+                    v["epoch"].as_u64().unwrap_or(0),
+                    v["seq"].as_u64().unwrap_or(0),
+                );
+                let laser = r
+                    .laser
+                    .iter()
+                    .rev()
+                    .find(|(k, _)| *k == at)
+                    .map(|(_, x)| *x);
                 let t = v["host_time_ns"].as_u64().unwrap_or(0);
                 out.push((
                     format!("wakeline/{robot}/view/x"),
@@ -123,9 +141,13 @@ impl Derived {
                 let speed = argmax(&pass["speed_probs"])
                     .filter(|_| known)
                     .and_then(|i| num(&v["speed_classes_mm_min"][i]));
-                let dir = argmax(&pass["direction_probs"])
-                    .filter(|_| known)
-                    .map(|i| if i == 0 { "P" } else { "N" });
+                let dir = argmax(&pass["direction_probs"]).filter(|_| known).map(|i| {
+                    if i == 0 {
+                        "P"
+                    } else {
+                        "N"
+                    }
+                });
                 out.push((
                     format!("wakeline/{robot}/view/pass"),
                     "wakeline.view.Pass",
@@ -140,7 +162,9 @@ impl Derived {
                 let mut o = serde_json::Map::new();
                 o.insert("host_time_ns".into(), v["host_time_ns"].clone());
                 for p in v["robots"].as_array().into_iter().flatten() {
-                    if let (Some(r), Some(x)) = (p["robot"].as_str(), num(&p["offset_from_head_mm"])) {
+                    if let (Some(r), Some(x)) =
+                        (p["robot"].as_str(), num(&p["offset_from_head_mm"]))
+                    {
                         o.insert(r.to_owned(), json!(x));
                     }
                 }
@@ -173,12 +197,20 @@ fn on_sample(hub: &Hub, derived: &Mutex<Derived>, key: &str, encoding: &str, pay
     };
     let now = wakeline_common::unix_ns();
     let t = v["host_time_ns"].as_u64().filter(|t| *t > 0).unwrap_or(now);
-    let id = hub.channel(key, &format!("wakeline.{ty}"), || json_schema(ty).unwrap_or_else(|| "{}".into()));
+    let id = hub.channel(key, &format!("wakeline.{ty}"), || {
+        json_schema(ty).unwrap_or_else(|| "{}".into())
+    });
     hub.publish(id, t, v.to_string().into_bytes());
-    let extra = derived.lock().map(|mut d| d.take(key, ty, &v)).unwrap_or_default();
+    let extra = derived
+        .lock()
+        .map(|mut d| d.take(key, ty, &v))
+        .unwrap_or_default();
     for (topic, name, schema, value) in extra {
         let id = hub.channel(&topic, name, || schema.to_owned());
-        let t = value["host_time_ns"].as_u64().filter(|t| *t > 0).unwrap_or(now);
+        let t = value["host_time_ns"]
+            .as_u64()
+            .filter(|t| *t > 0)
+            .unwrap_or(now);
         hub.publish(id, t, value.to_string().into_bytes());
     }
 }
@@ -187,7 +219,9 @@ pub async fn run(a: ViewArgs) -> Result<()> {
     zenoh::key_expr::KeyExpr::try_from(a.key.clone())
         .map_err(|e| anyhow::anyhow!("--key {:?}: {e}", a.key))?;
     let deadline = match a.duration {
-        Some(d) if !(d.is_finite() && d > 0.0) => bail!("--duration {d}: a positive number of seconds"),
+        Some(d) if !(d.is_finite() && d > 0.0) => {
+            bail!("--duration {d}: a positive number of seconds")
+        }
         d => d.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d)),
     };
     let addr = std::net::SocketAddr::new(a.bind, a.port);
@@ -202,7 +236,13 @@ pub async fn run(a: ViewArgs) -> Result<()> {
     let sub = session
         .declare_subscriber(a.key.clone())
         .callback(move |s| {
-            on_sample(&h, &d, s.key_expr().as_str(), &s.encoding().to_string(), &s.payload().to_bytes());
+            on_sample(
+                &h,
+                &d,
+                s.key_expr().as_str(),
+                &s.encoding().to_string(),
+                &s.payload().to_bytes(),
+            );
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", a.key))?;
@@ -243,10 +283,18 @@ mod tests {
     fn estimates_pair_with_the_laser_at_their_own_sample() {
         let mut d = Derived::default();
         for seq in 0..10u64 {
-            d.take("wakeline/f1/all/range", "RangeSample", &json!({"epoch": 2, "seq": seq, "x_mm": seq as f64 * 10.0}));
+            d.take(
+                "wakeline/f1/all/range",
+                "RangeSample",
+                &json!({"epoch": 2, "seq": seq, "x_mm": seq as f64 * 10.0}),
+            );
         }
-        d.take("wakeline/f1/trial", "TrialEvent", &json!({"kind": {"PassStart": {"index": 0, "direction": "N"}},
-                                                           "config": {"speed_mm_min": 600.0}}));
+        d.take(
+            "wakeline/f1/trial",
+            "TrialEvent",
+            &json!({"kind": {"PassStart": {"index": 0, "direction": "N"}},
+                                                           "config": {"speed_mm_min": 600.0}}),
+        );
         let est = json!({"epoch": 2, "seq": 7, "host_time_ns": 5, "fused": {"x_mm": 71.0},
             "single": {"x_mm": 69.0}, "x_reliable": true, "speed_classes_mm_min": [400.0, 600.0],
             "pass": {"index": 0, "since_start_s": 3.0, "span_s": 2.0, "speed_probs": [0.2, 0.8],
@@ -260,10 +308,16 @@ mod tests {
         // An estimate at a sample the view never saw has no laser value, rather than a wrong one.
         let mut late = est.clone();
         late["seq"] = json!(99);
-        assert_eq!(d.take("wakeline/f1/estimate", "Estimate", &late)[0].3["x_laser_mm"], Value::Null);
+        assert_eq!(
+            d.take("wakeline/f1/estimate", "Estimate", &late)[0].3["x_laser_mm"],
+            Value::Null
+        );
         // Before the pass has any span, it says nothing about the speed.
         late["pass"]["span_s"] = json!(0.0);
-        assert_eq!(d.take("wakeline/f1/estimate", "Estimate", &late)[1].3["speed_mm_min"], Value::Null);
+        assert_eq!(
+            d.take("wakeline/f1/estimate", "Estimate", &late)[1].3["speed_mm_min"],
+            Value::Null
+        );
         for s in [X_SCHEMA, PASS_SCHEMA, OFFSETS_SCHEMA] {
             serde_json::from_str::<Value>(s).expect("the derived schemas are JSON");
         }

@@ -25,7 +25,9 @@ const PAGE: &str = include_str!("page.html");
 #[derive(Debug, Deserialize)]
 #[serde(tag = "op", rename_all = "camelCase")]
 enum ClientOp {
-    Subscribe { subscriptions: Vec<Subscription> },
+    Subscribe {
+        subscriptions: Vec<Subscription>,
+    },
     Unsubscribe {
         #[serde(rename = "subscriptionIds")]
         subscription_ids: Vec<u32>,
@@ -135,8 +137,10 @@ async fn client(stream: TcpStream, hub: Arc<Hub>) -> anyhow::Result<()> {
             .filter_map(|v| v.to_str().ok())
             .any(|v| v.split(',').any(|p| p.trim() == SUBPROTOCOL));
         if ok {
-            resp.headers_mut()
-                .insert("sec-websocket-protocol", HeaderValue::from_static(SUBPROTOCOL));
+            resp.headers_mut().insert(
+                "sec-websocket-protocol",
+                HeaderValue::from_static(SUBPROTOCOL),
+            );
         }
         if let Ok(mut o) = offered.lock() {
             *o = ok;
@@ -159,7 +163,8 @@ async fn client(stream: TcpStream, hub: Arc<Hub>) -> anyhow::Result<()> {
         "supportedEncodings": [], "metadata": {}, "sessionId": hub.session_id(),
     });
     tx.send(WsMessage::Text(info.to_string().into())).await?;
-    tx.send(WsMessage::Text(advertise(&hub.channels()).into())).await?;
+    tx.send(WsMessage::Text(advertise(&hub.channels()).into()))
+        .await?;
     // channel id → subscription id
     let mut subs: HashMap<u32, u32> = HashMap::new();
     loop {

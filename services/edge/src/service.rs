@@ -235,7 +235,11 @@ fn acquisition_loop(
         };
         if !first {
             acq.counters.reconnects += 1;
-            tracing::info!(reconnects = acq.counters.reconnects, failed_attempts = open_failures, "link re-opened");
+            tracing::info!(
+                reconnects = acq.counters.reconnects,
+                failed_attempts = open_failures,
+                "link re-opened"
+            );
             acq.link_restarted(&mut sink);
         }
         first = false;

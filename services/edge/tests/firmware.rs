@@ -185,7 +185,10 @@ fn firmware_reads_the_edges_commands_and_refuses_others() {
     let good = encode_command(0x10);
     let chunk = |b: &[u8]| -> String {
         let body = b.strip_suffix(&[0]).unwrap_or(b);
-        format!("C {}", body.iter().map(|x| format!("{x:02x}")).collect::<String>())
+        format!(
+            "C {}",
+            body.iter().map(|x| format!("{x:02x}")).collect::<String>()
+        )
     };
     let mut bad_crc = good.clone();
     bad_crc[1] ^= 0x01;
@@ -204,7 +207,11 @@ fn firmware_reads_the_edges_commands_and_refuses_others() {
 
 #[test]
 fn firmware_compiles_for_the_uno() {
-    if Command::new("arduino-builder").arg("-version").output().is_err() {
+    if Command::new("arduino-builder")
+        .arg("-version")
+        .output()
+        .is_err()
+    {
         eprintln!(
             "SKIP: arduino-builder is not installed (apt-get install arduino-builder \
              arduino-core-avr); the sketch is not compiled"

@@ -11,5 +11,5 @@ pub mod read;
 pub mod record;
 pub mod recover;
 pub mod rosbag2;
-pub mod snapshot;
 pub mod service;
+pub mod snapshot;

@@ -264,26 +264,82 @@ mod tests {
     fn the_window_and_the_keys_choose_the_messages() {
         let msgs: Vec<_> = (0..100)
             .map(|i| {
-                let k = if i % 2 == 0 { "wakeline/r1/all/range" } else { "wakeline/r1/trial" };
+                let k = if i % 2 == 0 {
+                    "wakeline/r1/all/range"
+                } else {
+                    "wakeline/r1/trial"
+                };
                 msg(k, i * 200)
             })
             .collect();
         // 10 s to 12 s: messages at 10.0, 10.2, …, 12.0 (inclusive), times from 10 s.
-        let s = schedule(&msgs, &PlayOptions { start_s: 10.0, end_s: Some(12.0), ..opts() }).unwrap();
+        let s = schedule(
+            &msgs,
+            &PlayOptions {
+                start_s: 10.0,
+                end_s: Some(12.0),
+                ..opts()
+            },
+        )
+        .unwrap();
         assert_eq!(s.len(), 11);
-        assert_eq!(s[0], Slot { index: 50, at: Duration::ZERO });
+        assert_eq!(
+            s[0],
+            Slot {
+                index: 50,
+                at: Duration::ZERO
+            }
+        );
         assert_eq!(s[10].at, Duration::from_secs(2));
-        let only = PlayOptions { keys: vec!["wakeline/*/all/**".into()], ..opts() };
+        let only = PlayOptions {
+            keys: vec!["wakeline/*/all/**".into()],
+            ..opts()
+        };
         let s = schedule(&msgs, &only).unwrap();
         assert_eq!(s.len(), 50);
         assert!(s.iter().all(|x| msgs[x.index].topic.ends_with("range")));
         // Bad windows and keys are refused, and an empty result is an error, not a silent 0.
-        assert!(schedule(&msgs, &PlayOptions { start_s: 5.0, end_s: Some(5.0), ..opts() }).is_err());
-        assert!(schedule(&msgs, &PlayOptions { start_s: f64::NAN, ..opts() }).is_err());
-        assert!(schedule(&msgs, &PlayOptions { rate: -1.0, ..opts() }).is_err());
-        assert!(schedule(&msgs, &PlayOptions { keys: vec!["a//b".into()], ..opts() }).is_err());
+        assert!(schedule(
+            &msgs,
+            &PlayOptions {
+                start_s: 5.0,
+                end_s: Some(5.0),
+                ..opts()
+            }
+        )
+        .is_err());
+        assert!(schedule(
+            &msgs,
+            &PlayOptions {
+                start_s: f64::NAN,
+                ..opts()
+            }
+        )
+        .is_err());
+        assert!(schedule(
+            &msgs,
+            &PlayOptions {
+                rate: -1.0,
+                ..opts()
+            }
+        )
+        .is_err());
+        assert!(schedule(
+            &msgs,
+            &PlayOptions {
+                keys: vec!["a//b".into()],
+                ..opts()
+            }
+        )
+        .is_err());
         assert!(matches!(
-            schedule(&msgs, &PlayOptions { start_s: 100.0, ..opts() }),
+            schedule(
+                &msgs,
+                &PlayOptions {
+                    start_s: 100.0,
+                    ..opts()
+                }
+            ),
             Err(PlayError::Empty)
         ));
     }
@@ -292,7 +348,10 @@ mod tests {
     fn pause_step_and_loop() {
         let mut keys = KeyReader::default();
         let got: Vec<_> = b" n\x1b[Cxq".iter().filter_map(|b| keys.feed(*b)).collect();
-        assert_eq!(got, [Control::Toggle, Control::Step, Control::Step, Control::Quit]);
+        assert_eq!(
+            got,
+            [Control::Toggle, Control::Step, Control::Step, Control::Quit]
+        );
         let mut p = Player::new(true);
         assert!(!p.may_send());
         p.control(Control::Step);
@@ -316,7 +375,14 @@ mod tests {
         let v: serde_json::Value =
             serde_json::from_slice(&in_repeat(br#"{"epoch":3,"seq":1}"#, 2).unwrap()).unwrap();
         assert_eq!((v["epoch"].as_u64(), v["seq"].as_u64()), (Some(5), Some(1)));
-        assert_eq!(in_repeat(br#"{"kind":"start"}"#, 1), None, "no epoch: unchanged");
-        assert_eq!(key_for("wakeline/r1/all/range", Some("f2")), "wakeline/f2/all/range");
+        assert_eq!(
+            in_repeat(br#"{"kind":"start"}"#, 1),
+            None,
+            "no epoch: unchanged"
+        );
+        assert_eq!(
+            key_for("wakeline/r1/all/range", Some("f2")),
+            "wakeline/f2/all/range"
+        );
     }
 }

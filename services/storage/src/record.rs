@@ -88,9 +88,10 @@ pub struct SessionSplit {
 
 impl SessionSplit {
     fn due(&self, tf: &TrialFile) -> bool {
-        let long = tf
-            .first_ns
-            .is_some_and(|f| self.max_ns.is_some_and(|m| tf.last_ns.saturating_sub(f) >= m));
+        let long = tf.first_ns.is_some_and(|f| {
+            self.max_ns
+                .is_some_and(|m| tf.last_ns.saturating_sub(f) >= m)
+        });
         long || self.max_bytes.is_some_and(|m| tf.bytes >= m)
     }
 }

@@ -162,7 +162,7 @@ pub const ESTIMATE: Def = Def {
         ("host_time_ns", Ty::U64),
         ("fused", Ty::Msg(&STATE_ESTIMATE)),
         ("single", Ty::Msg(&STATE_ESTIMATE)),
-        ("pass", Ty::Msg(&PASS_ESTIMATE)),
+        ("pass_estimate", Ty::Msg(&PASS_ESTIMATE)),
         ("x_reliable", Ty::Bool),
         ("speed_classes_mm_min", F32S),
         ("model_id", Ty::Str),
@@ -187,6 +187,18 @@ pub const SERVICE_STATUS: Def = Def {
     ],
     variants: &[],
 };
+
+/// ROS field names that are not the JSON's: `pass` is a keyword in Python, and ROS 2's Python
+/// code (and rosbags) would rename it `pass_`.
+const RENAMED: &[(&str, &str)] = &[("pass_estimate", "pass")];
+
+/// The JSON field a ROS field is read from.
+fn json_name(ros: &str) -> &str {
+    RENAMED
+        .iter()
+        .find(|(r, _)| *r == ros)
+        .map_or(ros, |(_, j)| j)
+}
 
 /// The top-level messages a trial file holds (storage's [`crate::convert::TYPES`]).
 pub const DEFS: [&Def; 5] = [
@@ -271,7 +283,12 @@ pub fn schema_text(d: &Def) -> String {
         deps(f, &mut nested);
     }
     for n in nested {
-        s += &format!("{}\nMSG: {PACKAGE}/{}\n{}", "=".repeat(80), n.name, msg_text(n));
+        s += &format!(
+            "{}\nMSG: {PACKAGE}/{}\n{}",
+            "=".repeat(80),
+            n.name,
+            msg_text(n)
+        );
     }
     s
 }
@@ -351,7 +368,10 @@ fn encode_ty(
     let uint = |max: u64| -> Result<u64, RosbagError> {
         match v {
             None => Ok(0),
-            Some(v) => v.as_u64().filter(|x| *x <= max).ok_or_else(|| bad("an unsigned integer")),
+            Some(v) => v
+                .as_u64()
+                .filter(|x| *x <= max)
+                .ok_or_else(|| bad("an unsigned integer")),
         }
     };
     match t {
@@ -404,7 +424,9 @@ fn encode_msg(c: &mut Cdr, d: &Def, v: Option<&Value>) -> Result<(), RosbagError
         match v {
             None => None,
             Some(Value::Object(o)) => Some(o),
-            Some(other) => return Err(field_err(d, "", format!("an object expected, got {other}"))),
+            Some(other) => {
+                return Err(field_err(d, "", format!("an object expected, got {other}")))
+            }
         }
     } else {
         // serde's externally tagged enum: "Name" for a unit variant, {"Name": {..}} otherwise.
@@ -415,7 +437,13 @@ fn encode_msg(c: &mut Cdr, d: &Def, v: Option<&Value>) -> Result<(), RosbagError
                 let (k, inner) = o.iter().next().expect("one entry");
                 (k.as_str(), inner.as_object())
             }
-            Some(other) => return Err(field_err(d, "variant", format!("a variant expected, got {other}"))),
+            Some(other) => {
+                return Err(field_err(
+                    d,
+                    "variant",
+                    format!("a variant expected, got {other}"),
+                ))
+            }
         };
         let i = d
             .variants
@@ -426,7 +454,7 @@ fn encode_msg(c: &mut Cdr, d: &Def, v: Option<&Value>) -> Result<(), RosbagError
         inner
     };
     for (name, t) in d.fields {
-        encode_ty(c, d, name, t, fields.and_then(|o| o.get(*name)))?;
+        encode_ty(c, d, name, t, fields.and_then(|o| o.get(json_name(name))))?;
     }
     Ok(())
 }
@@ -448,7 +476,9 @@ fn check_complete(d: &Def, v: &Value) -> Result<(), RosbagError> {
         .as_object()
         .ok_or_else(|| field_err(d, "", "an object expected"))?;
     for (name, t) in d.fields {
-        let f = o.get(*name).ok_or_else(|| field_err(d, name, "missing"))?;
+        let f = o
+            .get(json_name(name))
+            .ok_or_else(|| field_err(d, name, "missing"))?;
         match t {
             Ty::Msg(n) => check_complete(n, f)?,
             Ty::Seq(Ty::Msg(n)) => {
@@ -470,10 +500,13 @@ pub fn topic_name(key: &str) -> String {
         if seg.starts_with(|c: char| c.is_ascii_digit()) {
             out.push('_');
         }
-        out.extend(
-            seg.chars()
-                .map(|c| if c.is_ascii_alphanumeric() || c == '_' { c } else { '_' }),
-        );
+        out.extend(seg.chars().map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        }));
     }
     out
 }
@@ -496,12 +529,7 @@ pub fn export(msgs: &[StoredMessage], dir: &Path) -> Result<ExportReport, Rosbag
         let path = path.to_owned();
         move |source| RosbagError::Io { path, source }
     };
-    if dir.exists()
-        && std::fs::read_dir(dir)
-            .map_err(io(dir))?
-            .next()
-            .is_some()
-    {
+    if dir.exists() && std::fs::read_dir(dir).map_err(io(dir))?.next().is_some() {
         return Err(RosbagError::Exists(dir.to_owned()));
     }
     std::fs::create_dir_all(dir).map_err(io(dir))?;
@@ -530,11 +558,10 @@ pub fn export(msgs: &[StoredMessage], dir: &Path) -> Result<ExportReport, Rosbag
     let (mut first, mut last) = (u64::MAX, 0u64);
     let mut seq = 0u32;
     for m in msgs {
-        let Some(d) = m
-            .ty
-            .as_deref()
-            .filter(|_| !m.is_rejected() && m.message_encoding == "json")
-            .and_then(def_of)
+        let Some(d) =
+            m.ty.as_deref()
+                .filter(|_| !m.is_rejected() && m.message_encoding == "json")
+                .and_then(def_of)
         else {
             report.skipped += 1;
             continue;
@@ -598,10 +625,14 @@ pub fn export(msgs: &[StoredMessage], dir: &Path) -> Result<ExportReport, Rosbag
 
 /// rosbag2's `metadata.yaml`, version 5 (what Humble writes; later distributions read it).
 fn metadata_yaml(r: &ExportReport, file: &str, start_ns: u64, duration_ns: u64) -> String {
-    let mut s = String::from("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n");
+    let mut s =
+        String::from("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n");
     s += &format!("  duration:\n    nanoseconds: {duration_ns}\n");
     s += &format!("  starting_time:\n    nanoseconds_since_epoch: {start_ns}\n");
-    s += &format!("  message_count: {}\n  topics_with_message_count:\n", r.messages);
+    s += &format!(
+        "  message_count: {}\n  topics_with_message_count:\n",
+        r.messages
+    );
     for (topic, (ty, n)) in &r.topics {
         s += &format!(
             "    - topic_metadata:\n        name: {topic}\n        type: {ty}\n        serialization_format: cdr\n        offered_qos_profiles: \"\"\n      message_count: {n}\n"
@@ -623,11 +654,23 @@ mod tests {
     #[test]
     fn definitions_read_as_ros_writes_them() {
         let t = schema_text(&TRIAL_EVENT);
-        assert!(t.starts_with("string trial_id\nwakeline_msgs/TrialEventKind kind\n"), "{t}");
-        assert!(t.contains("MSG: wakeline_msgs/TrialEventKind\nuint8 START=0\nuint8 PROPELLER_ON=1\n"));
+        assert!(
+            t.starts_with("string trial_id\nwakeline_msgs/TrialEventKind kind\n"),
+            "{t}"
+        );
+        assert!(
+            t.contains("MSG: wakeline_msgs/TrialEventKind\nuint8 START=0\nuint8 PROPELLER_ON=1\n")
+        );
         assert!(t.contains("MSG: wakeline_msgs/Direction\nuint8 P=0\nuint8 N=1\nuint8 variant\n"));
-        assert_eq!(t.matches("MSG: wakeline_msgs/TrialSource").count(), 1, "each nested type once");
-        assert_eq!(topic_name("wakeline/1a/status/edge-2"), "/wakeline/_1a/status/edge_2");
+        assert_eq!(
+            t.matches("MSG: wakeline_msgs/TrialSource").count(),
+            1,
+            "each nested type once"
+        );
+        assert_eq!(
+            topic_name("wakeline/1a/status/edge-2"),
+            "/wakeline/_1a/status/edge_2"
+        );
     }
 
     #[test]
@@ -648,9 +691,17 @@ mod tests {
         assert_eq!(f32::from_le_bytes(p[40..44].try_into().unwrap()), -1.25);
         // A struct variant: the tag, then every field of every variant.
         let mut c = Cdr::new();
-        encode_msg(&mut c, &TRIAL_EVENT_KIND, Some(&serde_json::json!({"PassStart": {"index": 3, "direction": "N"}}))).unwrap();
+        encode_msg(
+            &mut c,
+            &TRIAL_EVENT_KIND,
+            Some(&serde_json::json!({"PassStart": {"index": 3, "direction": "N"}})),
+        )
+        .unwrap();
         // variant 2 @0, pad, index u32 @4, direction variant 1 @8, completed @9, pad, reason "" @12.
-        assert_eq!(&c.buf[4..], &[2, 0, 0, 0, 3, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 0]);
+        assert_eq!(
+            &c.buf[4..],
+            &[2, 0, 0, 0, 3, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 0]
+        );
         // A missing field, a wrong type, an out-of-range integer and an unknown variant are errors.
         let mut missing = v.clone();
         missing.as_object_mut().unwrap().remove("adc");

@@ -215,7 +215,9 @@ pub async fn run(
                 while let Ok(query) = q.recv_async().await {
                     let (tx, rx) = tokio::sync::oneshot::channel();
                     let answer = match snap_tx.send(tx) {
-                        Ok(()) => rx.await.unwrap_or_else(|_| Err("storage is stopping".into())),
+                        Ok(()) => rx
+                            .await
+                            .unwrap_or_else(|_| Err("storage is stopping".into())),
                         Err(_) => Err("storage is stopping".into()),
                     };
                     let r = match answer {

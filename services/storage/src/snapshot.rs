@@ -81,7 +81,9 @@ impl Snapshot {
 
     /// Writes what is held (it stays held) under `root/snapshots/<now ms>/`.
     pub fn write(&mut self, root: &Path, now_ns: u64) -> std::io::Result<Written> {
-        let mut dir = root.join("snapshots").join((now_ns / 1_000_000).to_string());
+        let mut dir = root
+            .join("snapshots")
+            .join((now_ns / 1_000_000).to_string());
         let mut n = 1;
         while dir.exists() {
             n += 1;
@@ -141,7 +143,15 @@ mod tests {
         let _ = std::fs::remove_dir_all(&root);
         let mut s = Snapshot::new(60_000_000_000, 1 << 20);
         for seq in 0..20u64 {
-            let r = RangeSample { seq, epoch: 1, device_time_us: seq * 20_000, host_time_ns: seq, adc: 10, range_mm: 300.0, x_mm: 1.0 };
+            let r = RangeSample {
+                seq,
+                epoch: 1,
+                device_time_us: seq * 20_000,
+                host_time_ns: seq,
+                adc: 10,
+                range_mm: 300.0,
+                x_mm: 1.0,
+            };
             s.push(Held {
                 key: "wakeline/r1/all/range".into(),
                 encoding: encoding_string::<RangeSample>(),

@@ -359,11 +359,32 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
     let (got, _sub) = count_on(&s, "wakeline/w1/**").await;
     let out = replay(
         &file,
-        &["--rate", "0", "--robot", "w1", "--start", "0.1", "--end", "0.2", "--keys", "wakeline/*/all/pressure", "--connect", &ep],
+        &[
+            "--rate",
+            "0",
+            "--robot",
+            "w1",
+            "--start",
+            "0.1",
+            "--end",
+            "0.2",
+            "--keys",
+            "wakeline/*/all/pressure",
+            "--connect",
+            &ep,
+        ],
     )
     .await;
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("replayed 100 messages"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("replayed 100 messages"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     wait_for(&got, 100).await;
     let seqs: Vec<u64> = got.lock().expect("lock").iter().map(|x| x.1).collect();
     assert_eq!(seqs, (100..200).collect::<Vec<_>>());
@@ -378,22 +399,47 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
     let mut child = Command::new(bin())
         .arg("replay")
         .arg(&file)
-        .args(["--rate", "0", "--robot", "w2", "--start", "0.15", "--keys", "wakeline/*/all/pressure", "--loop"])
-        .args(["--connect", &ep, "--mode", "peer", "--no-multicast-scouting"])
+        .args([
+            "--rate",
+            "0",
+            "--robot",
+            "w2",
+            "--start",
+            "0.15",
+            "--keys",
+            "wakeline/*/all/pressure",
+            "--loop",
+        ])
+        .args([
+            "--connect",
+            &ep,
+            "--mode",
+            "peer",
+            "--no-multicast-scouting",
+        ])
         .env("RUST_LOG", "error")
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("replay --loop");
     wait_for(&looped, 150).await;
-    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
-    let status = tokio::task::spawn_blocking(move || child.wait()).await.expect("join").expect("wait");
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    let status = tokio::task::spawn_blocking(move || child.wait())
+        .await
+        .expect("join")
+        .expect("wait");
     assert!(status.success(), "{status}");
     let l = looped.lock().expect("lock").clone();
     assert!(l.len() >= 150, "{}", l.len());
     // Each repeat is samples 150…199 of epoch 0, 1, 2, …
     for (i, (epoch, seq)) in l.iter().take(150).enumerate() {
-        assert_eq!((*epoch, *seq), ((i / 50) as u32, 150 + (i % 50) as u64), "message {i}");
+        assert_eq!(
+            (*epoch, *seq),
+            ((i / 50) as u32, 150 + (i % 50) as u64),
+            "message {i}"
+        );
     }
 
     // --start-paused, then three steps (n, the right arrow, n) and q: three messages.
@@ -401,8 +447,20 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
     let mut child = Command::new(bin())
         .arg("replay")
         .arg(&file)
-        .args(["--robot", "w3", "--keys", "wakeline/*/all/pressure", "--start-paused"])
-        .args(["--connect", &ep, "--mode", "peer", "--no-multicast-scouting"])
+        .args([
+            "--robot",
+            "w3",
+            "--keys",
+            "wakeline/*/all/pressure",
+            "--start-paused",
+        ])
+        .args([
+            "--connect",
+            &ep,
+            "--mode",
+            "peer",
+            "--no-multicast-scouting",
+        ])
         .env("RUST_LOG", "error")
         .stdin(std::process::Stdio::piped())
         .stdout(std::process::Stdio::piped())
@@ -412,15 +470,29 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
     let mut stdin = child.stdin.take().expect("stdin");
     // Paused: nothing goes out until a step.
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    assert!(stepped.lock().expect("lock").is_empty(), "paused, yet it published");
+    assert!(
+        stepped.lock().expect("lock").is_empty(),
+        "paused, yet it published"
+    );
     use std::io::Write as _;
     stdin.write_all(b"n\x1b[Cn").expect("keys");
     stdin.flush().expect("flush");
     wait_for(&stepped, 3).await;
     stdin.write_all(b"q").expect("q");
-    let out = tokio::task::spawn_blocking(move || child.wait_with_output()).await.expect("join").expect("wait");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("replayed 3 messages"), "{}", String::from_utf8_lossy(&out.stdout));
+    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
+        .await
+        .expect("join")
+        .expect("wait");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("replayed 3 messages"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     let seqs: Vec<u64> = stepped.lock().expect("lock").iter().map(|x| x.1).collect();
     assert_eq!(seqs, [0, 1, 2]);
     let _ = s.close().await;
@@ -462,18 +534,27 @@ async fn snapshot_mode_writes_the_last_seconds_when_asked() {
     // Storage's liveliness says it is subscribed.
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     loop {
-        let replies = s.liveliness().get("wakeline/storage/snap/alive").await.expect("get");
+        let replies = s
+            .liveliness()
+            .get("wakeline/storage/snap/alive")
+            .await
+            .expect("get");
         if replies.recv_async().await.is_ok() {
             break;
         }
-        assert!(tokio::time::Instant::now() < deadline, "storage never came up");
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "storage never came up"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     let put = |seq| {
         let s = &s;
         async move {
             s.put("wakeline/s1/all/range", range(seq))
-                .encoding(zenoh::bytes::Encoding::from(encoding_string::<RangeSample>()))
+                .encoding(zenoh::bytes::Encoding::from(
+                    encoding_string::<RangeSample>(),
+                ))
                 .await
                 .expect("put");
         }
@@ -487,12 +568,24 @@ async fn snapshot_mode_writes_the_last_seconds_when_asked() {
         put(seq).await;
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
-    assert!(!dir.join("s1").exists(), "snapshot mode wrote before it was asked");
+    assert!(
+        !dir.join("s1").exists(),
+        "snapshot mode wrote before it was asked"
+    );
     let ask = |node: &'static str| {
         let ep = ep.clone();
         tokio::task::spawn_blocking(move || {
             Command::new(bin())
-                .args(["snapshot", "--node", node, "--connect", &ep, "--mode", "peer", "--no-multicast-scouting"])
+                .args([
+                    "snapshot",
+                    "--node",
+                    node,
+                    "--connect",
+                    &ep,
+                    "--mode",
+                    "peer",
+                    "--no-multicast-scouting",
+                ])
                 .env("RUST_LOG", "error")
                 .output()
                 .expect("snapshot")
@@ -500,11 +593,21 @@ async fn snapshot_mode_writes_the_last_seconds_when_asked() {
     };
     let out = ask("snap").await.expect("join");
     let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
-    let written = std::path::PathBuf::from(
-        text.trim().strip_prefix("snapshot written: ").expect("the directory"),
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
     );
-    assert!(written.starts_with(dir.join("snapshots")), "{}", written.display());
+    let written = std::path::PathBuf::from(
+        text.trim()
+            .strip_prefix("snapshot written: ")
+            .expect("the directory"),
+    );
+    assert!(
+        written.starts_with(dir.join("snapshots")),
+        "{}",
+        written.display()
+    );
     let files = wakeline_storage::index::scan(&written);
     assert_eq!(files.len(), 1, "{files:?}");
     let bytes = std::fs::read(written.join(&files[0].file)).expect("read");
@@ -518,8 +621,13 @@ async fn snapshot_mode_writes_the_last_seconds_when_asked() {
     let out = ask("nobody").await.expect("join");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no storage node nobody"));
-    let _ = Command::new("kill").args(["-TERM", &store.id().to_string()]).status();
-    let status = tokio::task::spawn_blocking(move || store.wait()).await.expect("join").expect("wait");
+    let _ = Command::new("kill")
+        .args(["-TERM", &store.id().to_string()])
+        .status();
+    let status = tokio::task::spawn_blocking(move || store.wait())
+        .await
+        .expect("join")
+        .expect("wait");
     assert!(status.success());
     let _ = s.close().await;
     let _ = std::fs::remove_dir_all(&dir);
@@ -569,7 +677,12 @@ fn session_files_split_at_the_bound_and_trials_do_not() {
         })
     };
     let tenc = encoding_string::<TrialEvent>();
-    rec.record("wakeline/s2/trial", &tenc, &ev(TrialEventKind::Start), 2_000);
+    rec.record(
+        "wakeline/s2/trial",
+        &tenc,
+        &ev(TrialEventKind::Start),
+        2_000,
+    );
     for seq in 5..40 {
         rec.record("wakeline/s2/all/range", &enc, &range(seq), 2_000 + seq);
     }
@@ -580,9 +693,16 @@ fn session_files_split_at_the_bound_and_trials_do_not() {
     rec.record("wakeline/s2/trial", &tenc, &ev(stop), 3_000);
     rec.finish_all();
     let files = wakeline_storage::index::scan(&dir.join("s"));
-    let trials: Vec<_> = files.iter().filter(|f| f.name.starts_with("s2-0001")).collect();
+    let trials: Vec<_> = files
+        .iter()
+        .filter(|f| f.name.starts_with("s2-0001"))
+        .collect();
     assert_eq!(trials.len(), 1, "{files:?}");
     assert_eq!(trials[0].messages, 37);
-    assert_eq!(files.len(), 6, "five one-message session files and the trial");
+    assert_eq!(
+        files.len(),
+        6,
+        "five one-message session files and the trial"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

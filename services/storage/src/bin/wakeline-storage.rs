@@ -11,9 +11,9 @@ use clap::{Parser, Subcommand};
 use wakeline_common::ZenohArgs;
 use wakeline_schema::{PressureSample, RangeSample};
 use wakeline_storage::index::{self, TrialEntry};
+use wakeline_storage::play;
 use wakeline_storage::read::{self, StoredMessage};
 use wakeline_storage::service::{self, StorageConfig};
-use wakeline_storage::play;
 
 mod replay;
 
@@ -272,7 +272,10 @@ async fn run(cli: Cli) -> Result<()> {
             while let Ok(r) = replies.recv_async().await {
                 answered = true;
                 match r.result() {
-                    Ok(s) => println!("snapshot written: {}", String::from_utf8_lossy(&s.payload().to_bytes())),
+                    Ok(s) => println!(
+                        "snapshot written: {}",
+                        String::from_utf8_lossy(&s.payload().to_bytes())
+                    ),
                     Err(e) => {
                         result = Err(anyhow::anyhow!(
                             "storage node {node}: {}",

@@ -86,7 +86,12 @@ fn controls() -> (mpsc::UnboundedReceiver<Control>, Option<RawTerminal>) {
     (rx, raw)
 }
 
-fn publish(session: &zenoh::Session, m: &StoredMessage, repeat: u32, robot: Option<&str>) -> Result<()> {
+fn publish(
+    session: &zenoh::Session,
+    m: &StoredMessage,
+    repeat: u32,
+    robot: Option<&str>,
+) -> Result<()> {
     let (payload, encoding) = match (&m.ty, play::in_repeat(&m.data, repeat)) {
         (Some(ty), Some(json)) => convert::from_json(ty, &json)?,
         _ => m.wire()?,
@@ -146,7 +151,13 @@ pub async fn run(
             let due = origin + scaled(slot.at);
             // Keys that came while publishing flat out (nothing below waits then).
             while let Ok(c) = ctl.try_recv() {
-                apply(&mut p, c, &mut origin, scaled(slot.at), slot.at.as_secs_f64() + o.start_s);
+                apply(
+                    &mut p,
+                    c,
+                    &mut origin,
+                    scaled(slot.at),
+                    slot.at.as_secs_f64() + o.start_s,
+                );
             }
             if p.quit || shutdown.is_set() {
                 break 'play;
@@ -154,7 +165,11 @@ pub async fn run(
             if p.may_send() && (p.paused || Instant::now() >= due) {
                 break;
             }
-            let wait_until = if p.may_send() { due } else { Instant::now() + Duration::from_secs(3600) };
+            let wait_until = if p.may_send() {
+                due
+            } else {
+                Instant::now() + Duration::from_secs(3600)
+            };
             tokio::select! {
                 _ = shutdown.wait() => break 'play,
                 _ = tokio::time::sleep_until(wait_until) => {}
