@@ -121,6 +121,9 @@ impl KeyStats {
 
 type Table = Arc<Mutex<BTreeMap<String, KeyStats>>>;
 
+/// Lines `echo` holds for a slow terminal.
+const ECHO_QUEUE: usize = 10_000;
+
 /// What the keyspace says a concrete key carries: its type name, or why it carries none.
 fn expected_type(key: &str) -> Result<&'static str, &'static str> {
     match topology::key_of(key).map(|k| k.payload) {
@@ -282,8 +285,9 @@ fn type_column(key: &str) -> String {
 
 async fn list(session: &zenoh::Session, expr: &str, listen_for: Duration) -> Result<()> {
     let (table, sub) = listen(session, expr, 1000).await?;
-    let live = tokens(session, expr).await?;
+    // Asked at the end of the window: a session just opened may not reach its peers yet.
     tokio::time::sleep(listen_for.saturating_sub(Duration::from_millis(800))).await;
+    let live = tokens(session, expr).await?;
     drop(sub);
     let t = table.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;
     println!(
@@ -321,7 +325,10 @@ async fn echo(
     count: Option<u64>,
     duration: Option<Duration>,
 ) -> Result<()> {
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    // Bounded: a terminal slower than the key drops lines (counted), it does not grow memory.
+    let (tx, mut rx) = tokio::sync::mpsc::channel(ECHO_QUEUE);
+    let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let d = dropped.clone();
     let _sub = session
         .declare_subscriber(expr.to_owned())
         .callback(move |s| {
@@ -339,7 +346,9 @@ async fn echo(
                 .to_string(),
                 Err(why) => format!("{key} REFUSED: {why}"),
             };
-            let _ = tx.send(line);
+            if tx.try_send(line).is_err() {
+                d.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {expr}: {e}"))?;
@@ -364,6 +373,10 @@ async fn echo(
                 if count.is_some_and(|c| n >= c) { break; }
             }
         }
+    }
+    let lost = dropped.load(std::sync::atomic::Ordering::Relaxed);
+    if lost > 0 {
+        eprintln!("topic echo: {lost} sample(s) not shown: the output fell behind");
     }
     Ok(())
 }
@@ -454,9 +467,9 @@ async fn info(session: &zenoh::Session, key: &str, listen_for: Duration) -> Resu
     // Who is on it now: the samples, and the services alive on the same robot or service.
     let (table, sub) = listen(session, key, 1000).await?;
     let owner = key.split('/').take(2).collect::<Vec<_>>().join("/");
-    let alive = tokens(session, &format!("{owner}/**")).await?;
     let (statuses, status_sub) = listen_statuses(session, &owner).await?;
     tokio::time::sleep(listen_for.saturating_sub(Duration::from_millis(800))).await;
+    let alive = tokens(session, &format!("{owner}/**")).await?;
     drop(sub);
     drop(status_sub);
     let t = table.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;

@@ -170,3 +170,62 @@ def test_the_page_plots_live_estimates_in_headless_chromium(endpoint, tmp_path):
                 p.communicate(timeout=30)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_topic_list_echo_hz_and_info_on_a_live_edge(endpoint):
+    """`wakeline topic` against a simulated edge: the keys with their types and rates, decoded
+    samples (and a sample of the wrong type refused, not decoded), rates, and what a key is."""
+    import zenoh
+
+    z = ["--mode", "peer", "--no-multicast-scouting", "--connect", endpoint]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    edge = None
+    with zenoh.open(conf) as session:
+        try:
+            edge = subprocess.Popen(
+                [str(BIN / "wakeline-edge"), "--robot", "pyt", "--simulate", "--rate", "2", "--repetitions", "1",
+                 "--speed", "800", *z], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            topic = lambda *a: subprocess.run([str(BIN / "wakeline"), "topic", *a, *z], capture_output=True,  # noqa: E731
+                                              text=True, timeout=120)
+            listed = topic("list", "wakeline/pyt/**", "--for", "3")
+            assert listed.returncode == 0, listed.stderr
+            rows = {line.split()[0]: line.split() for line in listed.stdout.splitlines()[1:]}
+            assert rows["wakeline/pyt/all/pressure"][1] == "PressureSample", listed.stdout
+            assert float(rows["wakeline/pyt/all/pressure"][2]) > 0 and int(rows["wakeline/pyt/all/pressure"][3]) > 10
+            assert rows["wakeline/pyt/alive/edge"][1] == "liveliness", listed.stdout
+
+            # A RangeSample's encoding on the pressure key: echo refuses it and decodes the rest.
+            def forge():
+                time.sleep(1.5)
+                session.put("wakeline/pyt/all/pressure", b"\x00" * 8,
+                            encoding="application/octet-stream;wakeline.RangeSample.v1")
+            import threading
+            threading.Thread(target=forge, daemon=True).start()
+            echoed = topic("echo", "wakeline/pyt/all/pressure", "--json", "--duration", "3")
+            assert echoed.returncode == 0, echoed.stderr
+            lines = [json.loads(x) for x in echoed.stdout.splitlines()]
+            good = [x for x in lines if "message" in x]
+            bad = [x for x in lines if "refused" in x]
+            assert len(good) > 10 and all(x["type"] == "PressureSample" and len(x["message"]["sensors"]) == 3
+                                          for x in good)
+            assert len(bad) == 1 and "RangeSample" in bad[0]["refused"], bad
+
+            hz = topic("hz", "wakeline/pyt/all/pressure", "--every", "1", "--duration", "2")
+            assert hz.returncode == 0, hz.stderr
+            assert "average rate" in hz.stdout and "window" in hz.stdout, hz.stdout
+
+            info = topic("info", "wakeline/pyt/all/pressure", "--for", "2")
+            assert info.returncode == 0, info.stderr
+            assert "type:     PressureSample v2" in info.stdout and "published by  edge" in info.stdout, info.stdout
+            assert "alive:    wakeline/pyt/alive/edge" in info.stdout, info.stdout
+            # A pattern is not one key; a key outside the keyspace is named as such.
+            assert topic("info", "wakeline/*/all/pressure").returncode != 0
+            outside = topic("info", "elsewhere/x")
+            assert outside.returncode != 0 and "not a key of the wakeline keyspace" in outside.stderr, outside.stderr
+        finally:
+            if edge is not None:
+                edge.kill()
+                edge.wait()

@@ -545,6 +545,7 @@ pub fn export(msgs: &[StoredMessage], dir: &Path) -> Result<ExportReport, Rosbag
         source,
     };
     let mut w = WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
         .profile("ros2")
         .library(concat!("wakeline-storage ", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::new(f))

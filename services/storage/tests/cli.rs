@@ -335,6 +335,26 @@ async fn count_on(s: &zenoh::Session, key: &str) -> (Seqs, zenoh::pubsub::Subscr
     (got, sub)
 }
 
+/// `replay FILE ARGS` connected to `ep`, running: stdout piped, stderr dropped, stdin as given.
+fn replay_child(
+    file: &std::path::Path,
+    ep: &str,
+    args: &[&str],
+    stdin: std::process::Stdio,
+) -> std::process::Child {
+    Command::new(bin())
+        .arg("replay")
+        .arg(file)
+        .args(args)
+        .args(["--connect", ep, "--mode", "peer", "--no-multicast-scouting"])
+        .env("RUST_LOG", "error")
+        .stdin(stdin)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start replay")
+}
+
 async fn wait_for(got: &Seqs, n: usize) {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     while got.lock().expect("lock").len() < n && tokio::time::Instant::now() < deadline {
@@ -396,10 +416,10 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
 
     // --loop: the window again and again, each repeat a new epoch, until SIGTERM.
     let (looped, _sub2) = count_on(&s, "wakeline/w2/all/pressure").await;
-    let mut child = Command::new(bin())
-        .arg("replay")
-        .arg(&file)
-        .args([
+    let mut child = replay_child(
+        &file,
+        &ep,
+        &[
             "--rate",
             "0",
             "--robot",
@@ -409,19 +429,9 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
             "--keys",
             "wakeline/*/all/pressure",
             "--loop",
-        ])
-        .args([
-            "--connect",
-            &ep,
-            "--mode",
-            "peer",
-            "--no-multicast-scouting",
-        ])
-        .env("RUST_LOG", "error")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("replay --loop");
+        ],
+        std::process::Stdio::null(),
+    );
     wait_for(&looped, 150).await;
     let _ = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
@@ -444,29 +454,18 @@ async fn replay_plays_a_window_of_some_keys_loops_and_steps() {
 
     // --start-paused, then three steps (n, the right arrow, n) and q: three messages.
     let (stepped, _sub3) = count_on(&s, "wakeline/w3/all/pressure").await;
-    let mut child = Command::new(bin())
-        .arg("replay")
-        .arg(&file)
-        .args([
+    let mut child = replay_child(
+        &file,
+        &ep,
+        &[
             "--robot",
             "w3",
             "--keys",
             "wakeline/*/all/pressure",
             "--start-paused",
-        ])
-        .args([
-            "--connect",
-            &ep,
-            "--mode",
-            "peer",
-            "--no-multicast-scouting",
-        ])
-        .env("RUST_LOG", "error")
-        .stdin(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("replay --start-paused");
+        ],
+        std::process::Stdio::piped(),
+    );
     let mut stdin = child.stdin.take().expect("stdin");
     // Paused: nothing goes out until a step.
     tokio::time::sleep(Duration::from_millis(1500)).await;

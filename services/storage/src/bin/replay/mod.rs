@@ -198,7 +198,10 @@ pub async fn run(
         }
         if p.next == 0 {
             origin = Instant::now();
-            eprintln!("replay: loop {} from {:.1} s", p.repeat + 1, o.start_s);
+            // Unpaced, a loop takes milliseconds: no line per loop then.
+            if o.rate > 0.0 {
+                eprintln!("replay: loop {} from {:.1} s", p.repeat + 1, o.start_s);
+            }
         }
     }
     println!(
