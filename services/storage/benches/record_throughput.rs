@@ -3,7 +3,6 @@
 //!
 //!     cargo bench -p wakeline-storage --bench record_throughput
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use wakeline_common::Shutdown;

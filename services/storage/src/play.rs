@@ -281,7 +281,7 @@ mod tests {
                 ..opts()
             },
         )
-        .unwrap();
+        .expect("in the test");
         assert_eq!(s.len(), 11);
         assert_eq!(
             s[0],
@@ -295,7 +295,7 @@ mod tests {
             keys: vec!["wakeline/*/all/**".into()],
             ..opts()
         };
-        let s = schedule(&msgs, &only).unwrap();
+        let s = schedule(&msgs, &only).expect("in the test");
         assert_eq!(s.len(), 50);
         assert!(s.iter().all(|x| msgs[x.index].topic.ends_with("range")));
         // Bad windows and keys are refused, and an empty result is an error, not a silent 0.
@@ -373,7 +373,8 @@ mod tests {
     fn a_repeat_is_a_new_epoch() {
         assert_eq!(in_repeat(br#"{"epoch":3,"seq":1}"#, 0), None);
         let v: serde_json::Value =
-            serde_json::from_slice(&in_repeat(br#"{"epoch":3,"seq":1}"#, 2).unwrap()).unwrap();
+            serde_json::from_slice(&in_repeat(br#"{"epoch":3,"seq":1}"#, 2).expect("in the test"))
+                .expect("in the test");
         assert_eq!((v["epoch"].as_u64(), v["seq"].as_u64()), (Some(5), Some(1)));
         assert_eq!(
             in_repeat(br#"{"kind":"start"}"#, 1),

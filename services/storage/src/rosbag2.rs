@@ -261,12 +261,10 @@ pub fn msg_text(d: &Def) -> String {
 
 fn deps(t: &Ty, out: &mut Vec<&'static Def>) {
     match t {
-        Ty::Msg(d) => {
-            if !out.iter().any(|x| std::ptr::eq(*x, *d)) {
-                out.push(d);
-                for (_, f) in d.fields {
-                    deps(f, out);
-                }
+        Ty::Msg(d) if !out.iter().any(|x| std::ptr::eq(*x, *d)) => {
+            out.push(d);
+            for (_, f) in d.fields {
+                deps(f, out);
             }
         }
         Ty::Seq(e) => deps(e, out),
@@ -678,18 +676,36 @@ mod tests {
     fn cdr_aligns_and_flattens_enums() {
         let v: Value = serde_json::json!({"seq": 7, "epoch": 1, "device_time_us": 2, "host_time_ns": 3,
             "adc": 513, "range_mm": 400.5, "x_mm": -1.25});
-        let b = encode_json(&RANGE_SAMPLE, &v).unwrap();
+        let b = encode_json(&RANGE_SAMPLE, &v).expect("in the test");
         // header, seq u64 @0, epoch u32 @8, pad to 16, device u64 @16, host u64 @24, adc u16 @32,
         // pad to 36, range f32 @36, x f32 @40.
         assert_eq!(&b[..4], &[0, 1, 0, 0]);
         let p = &b[4..];
         assert_eq!(p.len(), 44);
-        assert_eq!(u64::from_le_bytes(p[0..8].try_into().unwrap()), 7);
-        assert_eq!(u32::from_le_bytes(p[8..12].try_into().unwrap()), 1);
-        assert_eq!(u64::from_le_bytes(p[16..24].try_into().unwrap()), 2);
-        assert_eq!(u16::from_le_bytes(p[32..34].try_into().unwrap()), 513);
-        assert_eq!(f32::from_le_bytes(p[36..40].try_into().unwrap()), 400.5);
-        assert_eq!(f32::from_le_bytes(p[40..44].try_into().unwrap()), -1.25);
+        assert_eq!(
+            u64::from_le_bytes(p[0..8].try_into().expect("in the test")),
+            7
+        );
+        assert_eq!(
+            u32::from_le_bytes(p[8..12].try_into().expect("in the test")),
+            1
+        );
+        assert_eq!(
+            u64::from_le_bytes(p[16..24].try_into().expect("in the test")),
+            2
+        );
+        assert_eq!(
+            u16::from_le_bytes(p[32..34].try_into().expect("in the test")),
+            513
+        );
+        assert_eq!(
+            f32::from_le_bytes(p[36..40].try_into().expect("in the test")),
+            400.5
+        );
+        assert_eq!(
+            f32::from_le_bytes(p[40..44].try_into().expect("in the test")),
+            -1.25
+        );
         // A struct variant: the tag, then every field of every variant.
         let mut c = Cdr::new();
         encode_msg(
@@ -697,7 +713,7 @@ mod tests {
             &TRIAL_EVENT_KIND,
             Some(&serde_json::json!({"PassStart": {"index": 3, "direction": "N"}})),
         )
-        .unwrap();
+        .expect("in the test");
         // variant 2 @0, pad, index u32 @4, direction variant 1 @8, completed @9, pad, reason "" @12.
         assert_eq!(
             &c.buf[4..],
@@ -705,7 +721,7 @@ mod tests {
         );
         // A missing field, a wrong type, an out-of-range integer and an unknown variant are errors.
         let mut missing = v.clone();
-        missing.as_object_mut().unwrap().remove("adc");
+        missing.as_object_mut().expect("in the test").remove("adc");
         assert!(encode_json(&RANGE_SAMPLE, &missing).is_err());
         let mut wide = v.clone();
         wide["adc"] = 70_000.into();
