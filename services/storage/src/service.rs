@@ -291,9 +291,10 @@ pub async fn run(
                             tracing::info!(dir = %w.dir.display(), messages = w.messages, files = w.files, "snapshot written");
                             Ok(w.dir.display().to_string())
                         }
+                        Err(e @ crate::snapshot::SnapshotError::TooSoon) => Err(e.to_string()),
                         Err(e) => {
                             rec.counters.write_errors += 1;
-                            Err(format!("writing the snapshot: {e}"))
+                            Err(e.to_string())
                         }
                     },
                     None => Err("this storage node is not in snapshot mode".into()),

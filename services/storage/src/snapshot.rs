@@ -28,7 +28,23 @@ pub struct Snapshot {
     /// Messages let go before their time because the byte bound was reached.
     pub evicted_for_bytes: u64,
     pub written: u64,
+    /// When the last snapshot was written (ns): each query writes up to the byte bound to disk,
+    /// so queries closer together than [`MIN_INTERVAL_NS`] are refused.
+    last_write_ns: Option<u64>,
+    /// Queries refused for coming too soon after a snapshot.
+    pub refused_too_soon: u64,
 }
+
+#[derive(Debug, thiserror::Error)]
+pub enum SnapshotError {
+    #[error("a snapshot was written less than 1 s ago; ask again")]
+    TooSoon,
+    #[error("writing the snapshot: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// The least time between two snapshots.
+pub const MIN_INTERVAL_NS: u64 = 1_000_000_000;
 
 /// What one snapshot wrote.
 #[derive(Debug)]
@@ -48,6 +64,8 @@ impl Snapshot {
             bytes: 0,
             evicted_for_bytes: 0,
             written: 0,
+            last_write_ns: None,
+            refused_too_soon: 0,
         }
     }
 
@@ -79,8 +97,15 @@ impl Snapshot {
         }
     }
 
-    /// Writes what is held (it stays held) under `root/snapshots/<now ms>/`.
-    pub fn write(&mut self, root: &Path, now_ns: u64) -> std::io::Result<Written> {
+    /// Writes what is held (it stays held) under `root/snapshots/<now ms>/`; refused within
+    /// [`MIN_INTERVAL_NS`] of the last one.
+    pub fn write(&mut self, root: &Path, now_ns: u64) -> Result<Written, SnapshotError> {
+        if let Some(last) = self.last_write_ns {
+            if now_ns.saturating_sub(last) < MIN_INTERVAL_NS {
+                self.refused_too_soon += 1;
+                return Err(SnapshotError::TooSoon);
+            }
+        }
         let mut dir = root
             .join("snapshots")
             .join((now_ns / 1_000_000).to_string());
@@ -98,6 +123,7 @@ impl Snapshot {
         }
         rec.finish_all();
         self.written += 1;
+        self.last_write_ns = Some(now_ns);
         Ok(Written {
             dir,
             messages: self.held.len(),
@@ -167,8 +193,13 @@ mod tests {
         assert_eq!(entries[0].messages, 20);
         // The main directory's index does not see snapshots.
         assert!(crate::index::scan(&root).is_empty());
-        // A second snapshot in the same millisecond gets a name of its own.
-        let w2 = s.write(&root, 5_000_000_000).expect("written");
+        // A second query within a second is refused; one a second later gets a directory of its own.
+        assert!(matches!(
+            s.write(&root, 5_500_000_000),
+            Err(SnapshotError::TooSoon)
+        ));
+        assert_eq!(s.refused_too_soon, 1);
+        let w2 = s.write(&root, 6_000_000_000).expect("written");
         assert_ne!(w2.dir, w.dir);
         let _ = std::fs::remove_dir_all(&root);
     }
