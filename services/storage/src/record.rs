@@ -50,6 +50,8 @@ pub struct RecordCounters {
     pub session_splits: u64,
     /// Snapshots written on request (snapshot mode).
     pub snapshots_written: u64,
+    /// Snapshot queries refused for coming within a second of the last snapshot.
+    pub snapshots_refused: u64,
     /// Messages recorded up to the last flush that wrote every open file: what a SIGKILL cannot
     /// lose (the restart recovers it).
     pub flushed: u64,

@@ -127,6 +127,7 @@ fn status(presence: &Presence, state: &str, k: &RecordCounters, recovered: u64) 
             ("flushed", k.flushed),
             ("session_splits", k.session_splits),
             ("snapshots_written", k.snapshots_written),
+            ("snapshots_refused", k.snapshots_refused),
         ],
     )
 }
@@ -291,7 +292,10 @@ pub async fn run(
                             tracing::info!(dir = %w.dir.display(), messages = w.messages, files = w.files, "snapshot written");
                             Ok(w.dir.display().to_string())
                         }
-                        Err(e @ crate::snapshot::SnapshotError::TooSoon) => Err(e.to_string()),
+                        Err(e @ crate::snapshot::SnapshotError::TooSoon) => {
+                            rec.counters.snapshots_refused += 1;
+                            Err(e.to_string())
+                        }
                         Err(e) => {
                             rec.counters.write_errors += 1;
                             Err(e.to_string())
