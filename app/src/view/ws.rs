@@ -6,6 +6,7 @@
 
 use std::collections::HashMap;
 use std::sync::Arc;
+use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
 use serde::Deserialize;
@@ -82,7 +83,7 @@ pub async fn serve(listener: TcpListener, hub: Arc<Hub>) {
             }
             Err(e) => {
                 tracing::warn!(error = %e, "accepting a view client");
-                tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                tokio::time::sleep(Duration::from_millis(100)).await;
             }
         }
     }
@@ -100,7 +101,7 @@ async fn wants_websocket(stream: &TcpStream) -> std::io::Result<bool> {
         if n == 0 {
             return Ok(false);
         }
-        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        tokio::time::sleep(Duration::from_millis(5)).await;
     }
     Ok(false)
 }
@@ -124,30 +125,39 @@ async fn page(mut stream: TcpStream) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// How long a connection may take to say what it wants (a page, or the WebSocket handshake): a
+/// client that opens a socket and says nothing does not hold a task for ever.
+const HANDSHAKE: Duration = Duration::from_secs(10);
+
 async fn client(stream: TcpStream, hub: Arc<Hub>) -> anyhow::Result<()> {
     if !wants_websocket(&stream).await? {
-        return page(stream).await;
+        return tokio::time::timeout(HANDSHAKE, page(stream))
+            .await
+            .map_err(|_| anyhow::anyhow!("no request in {HANDSHAKE:?}"))?;
     }
     let offered = std::sync::Mutex::new(false);
-    let ws = tokio_tungstenite::accept_hdr_async(stream, |req: &Request, mut resp: Response| {
-        let ok = req
-            .headers()
-            .get_all("sec-websocket-protocol")
-            .iter()
-            .filter_map(|v| v.to_str().ok())
-            .any(|v| v.split(',').any(|p| p.trim() == SUBPROTOCOL));
-        if ok {
-            resp.headers_mut().insert(
-                "sec-websocket-protocol",
-                HeaderValue::from_static(SUBPROTOCOL),
-            );
-        }
-        if let Ok(mut o) = offered.lock() {
-            *o = ok;
-        }
-        Ok(resp)
-    })
-    .await?;
+    let handshake =
+        tokio_tungstenite::accept_hdr_async(stream, |req: &Request, mut resp: Response| {
+            let ok = req
+                .headers()
+                .get_all("sec-websocket-protocol")
+                .iter()
+                .filter_map(|v| v.to_str().ok())
+                .any(|v| v.split(',').any(|p| p.trim() == SUBPROTOCOL));
+            if ok {
+                resp.headers_mut().insert(
+                    "sec-websocket-protocol",
+                    HeaderValue::from_static(SUBPROTOCOL),
+                );
+            }
+            if let Ok(mut o) = offered.lock() {
+                *o = ok;
+            }
+            Ok(resp)
+        });
+    let ws = tokio::time::timeout(HANDSHAKE, handshake)
+        .await
+        .map_err(|_| anyhow::anyhow!("no WebSocket handshake in {HANDSHAKE:?}"))??;
     let (mut tx, mut rx) = ws.split();
     if !offered.lock().map(|o| *o).unwrap_or(false) {
         tx.send(WsMessage::Text(
