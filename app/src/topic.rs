@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 use wakeline_common::ZenohArgs;
-use wakeline_schema::json::to_json;
+use wakeline_schema::json::key_to_json;
 use wakeline_schema::keys::EVERYTHING;
 use wakeline_schema::topology::{self, Access, Payload};
 
@@ -140,10 +140,7 @@ fn decode(
     encoding: &str,
     payload: &[u8],
 ) -> Result<(&'static str, serde_json::Value), String> {
-    let ty = expected_type(key)
-        .map_err(|why| format!("a sample on a key with no message type ({why})"))?;
-    let v = to_json(ty, Some(encoding), payload).map_err(|e| format!("refused as {ty}: {e}"))?;
-    Ok((ty, v))
+    key_to_json(key, encoding, payload).map_err(|e| e.to_string())
 }
 
 fn source_of(s: &zenoh::sample::Sample) -> Option<String> {

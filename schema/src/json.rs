@@ -32,6 +32,10 @@ pub enum JsonError {
     Decode(#[from] DecodeError),
     #[error("{0} is not a wakeline message type")]
     Unknown(String),
+    #[error(
+        "{0} carries no message (a liveliness token, queryable replies, or outside the keyspace)"
+    )]
+    NoType(String),
     #[error("JSON of {name}: {source}")]
     Json {
         name: &'static str,
@@ -95,6 +99,18 @@ pub fn to_json(
         }
         other => Err(JsonError::Unknown(other.to_owned())),
     }
+}
+
+/// A sample on the concrete key `key` as JSON, decoded as the one type the keyspace gives that key
+/// (`encoding` must name it): the type's name and the JSON. A sample of another type is an error,
+/// never decoded as what it claims.
+pub fn key_to_json(
+    key: &str,
+    encoding: &str,
+    payload: &[u8],
+) -> Result<(&'static str, serde_json::Value), JsonError> {
+    let ty = crate::topology::type_of_key(key).ok_or_else(|| JsonError::NoType(key.to_owned()))?;
+    Ok((ty, to_json(ty, Some(encoding), payload)?))
 }
 
 /// The JSON Schema (draft 2020-12, as schemars writes it) of the JSON [`to_json`] gives for `ty`.

@@ -126,10 +126,9 @@ pub const STORAGE_TRIALS: Key = Key {
 pub const STORAGE_SNAPSHOT: Key = Key {
     pattern: "wakeline/storage/<node>/snapshot",
     payload: Payload::Replies(
-        "a query writes the last `--snapshot` seconds (storage in snapshot mode) and is answered \
-            with the directory written",
+        "a query writes the last `--snapshot` seconds; the reply names where",
     ),
-    about: "snapshot mode's trigger",
+    about: "snapshot mode",
 };
 pub const STORAGE_STATUS: Key = Key {
     pattern: "wakeline/storage/<node>/status",

@@ -22,8 +22,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::{json, Value};
 use wakeline_common::ZenohArgs;
-use wakeline_schema::json::{json_schema, to_json};
-use wakeline_schema::topology;
+use wakeline_schema::json::{json_schema, key_to_json};
 
 use hub::Hub;
 
@@ -183,12 +182,8 @@ impl Derived {
 }
 
 fn on_sample(hub: &Hub, derived: &Mutex<Derived>, key: &str, encoding: &str, payload: &[u8]) {
-    let Some(ty) = topology::type_of_key(key) else {
-        hub.refused.fetch_add(1, Ordering::Relaxed);
-        return;
-    };
-    let v = match to_json(ty, Some(encoding), payload) {
-        Ok(v) => v,
+    let (ty, v) = match key_to_json(key, encoding, payload) {
+        Ok(x) => x,
         Err(e) => {
             hub.refused.fetch_add(1, Ordering::Relaxed);
             tracing::debug!(key, error = %e, "refused");

@@ -59,15 +59,11 @@ fn unhex(s: &str) -> Vec<u8> {
         .collect()
 }
 
-/// splitmix64: the cases are the same on every run.
-struct Cases(u64);
+/// The house's generator with a fixed seed: the cases are the same on every run.
+struct Cases(wakeline_rng::Rng);
 impl Cases {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     /// A value of `bits` bits, often 0 or all ones: COBS's edge cases are zeros and runs.
     fn word(&mut self, bits: u32) -> u64 {
@@ -81,7 +77,7 @@ impl Cases {
 }
 
 fn frames() -> Vec<DeviceFrame> {
-    let mut c = Cases(0x5EED_F12E);
+    let mut c = Cases(wakeline_rng::Rng::new(0x5EED_F12E));
     let mut out = vec![
         // Every byte zero but the type, and every byte 0xFF: the two COBS extremes.
         DeviceFrame::Sample(RawSample {

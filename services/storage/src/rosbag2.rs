@@ -451,8 +451,15 @@ fn encode_msg(c: &mut Cdr, d: &Def, v: Option<&Value>) -> Result<(), RosbagError
         c.put(&[i as u8]);
         inner
     };
+    // A struct that is there must have every field (a missing one would become a silent 0); the
+    // fields of an enum's other variants, and of a struct that is not there, are 0 or empty.
+    let required = d.variants.is_empty() && fields.is_some();
     for (name, t) in d.fields {
-        encode_ty(c, d, name, t, fields.and_then(|o| o.get(json_name(name))))?;
+        let f = fields.and_then(|o| o.get(json_name(name)));
+        if required && f.is_none() {
+            return Err(field_err(d, name, "missing"));
+        }
+        encode_ty(c, d, name, t, f)?;
     }
     Ok(())
 }
@@ -460,34 +467,9 @@ fn encode_msg(c: &mut Cdr, d: &Def, v: Option<&Value>) -> Result<(), RosbagError
 /// One message's JSON as CDR bytes under its definition. Every field of a struct must be there
 /// (a missing one is an error: it would otherwise become a silent 0).
 pub fn encode_json(d: &'static Def, json: &Value) -> Result<Vec<u8>, RosbagError> {
-    check_complete(d, json)?;
     let mut c = Cdr::new();
     encode_msg(&mut c, d, Some(json))?;
     Ok(c.buf)
-}
-
-fn check_complete(d: &Def, v: &Value) -> Result<(), RosbagError> {
-    if !d.variants.is_empty() {
-        return Ok(());
-    }
-    let o = v
-        .as_object()
-        .ok_or_else(|| field_err(d, "", "an object expected"))?;
-    for (name, t) in d.fields {
-        let f = o
-            .get(json_name(name))
-            .ok_or_else(|| field_err(d, name, "missing"))?;
-        match t {
-            Ty::Msg(n) => check_complete(n, f)?,
-            Ty::Seq(Ty::Msg(n)) => {
-                for it in f.as_array().into_iter().flatten() {
-                    check_complete(n, it)?;
-                }
-            }
-            _ => {}
-        }
-    }
-    Ok(())
 }
 
 /// A wakeline key as a ROS 2 topic name.

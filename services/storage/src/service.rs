@@ -93,13 +93,6 @@ impl Index {
     }
 }
 
-struct Received {
-    key: String,
-    encoding: String,
-    payload: Vec<u8>,
-    recv_ns: u64,
-}
-
 #[derive(Debug, Clone, Copy, Default)]
 pub struct StorageReport {
     pub counters: RecordCounters,
@@ -164,7 +157,7 @@ pub async fn run(
         tracing::info!(files = ix.done.len(), dir = %cfg.dir.display(), "storage index loaded");
     }
 
-    let (tx, rx) = sync_channel::<Received>(cfg.queue);
+    let (tx, rx) = sync_channel::<Held>(cfg.queue);
     let oversize = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let mut subs = Vec::new();
     for k in &cfg.keys {
@@ -178,7 +171,7 @@ pub async fn run(
                     over.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     return;
                 }
-                let r = Received {
+                let r = Held {
                     key: s.key_expr().as_str().to_owned(),
                     encoding: s.encoding().to_string(),
                     payload: s.payload().to_bytes().into_owned(),
@@ -255,15 +248,10 @@ pub async fn run(
         rec.resume(interrupted);
         rec.split = split;
         let mut snap = snapshot.map(|c| Snapshot::new(c.keep.as_nanos() as u64, c.max_bytes));
-        let take = |rec: &mut Recorder, snap: &mut Option<Snapshot>, r: Received| match snap {
+        let take = |rec: &mut Recorder, snap: &mut Option<Snapshot>, r: Held| match snap {
             Some(s) => {
                 rec.counters.received += 1;
-                s.push(Held {
-                    key: r.key,
-                    encoding: r.encoding,
-                    payload: r.payload,
-                    recv_ns: r.recv_ns,
-                });
+                s.push(r);
             }
             None => rec.record(&r.key, &r.encoding, &r.payload, r.recv_ns),
         };

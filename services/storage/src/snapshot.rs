@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use crate::record::{RecordCounters, Recorder};
 
-/// One message as it arrived.
+/// One message as it arrived (what the service's subscribers queue for the recorder).
 #[derive(Debug, Clone)]
 pub struct Held {
     pub key: String,
