@@ -123,6 +123,11 @@ async fn run_pipeline(
     .await;
     let edge = stop_service(&shutdown, edge, "edge").await;
     wait_until(Duration::from_secs(5), || alive.lock().expect("lock").1 > 0).await;
+    // The final status and the token's withdrawal travel apart: wait for the status too.
+    wait_until(Duration::from_secs(5), || {
+        status.count(|s| s.state == "stopped") > 0
+    })
+    .await;
     let alive = *alive.lock().expect("lock");
     let run = Run {
         serve,
