@@ -43,6 +43,7 @@ fn an_estimate() -> Estimate {
         speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
         model_id: "m".into(),
         latency_us: 1,
+        node: "estimator".into(),
     }
 }
 

@@ -264,6 +264,7 @@ fn estimate(robot: &str, seq: u64, x_mm: f32) -> Estimate {
         speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
         model_id: "test".into(),
         latency_us: 1000,
+        node: "estimator".into(),
     }
 }
 

@@ -47,7 +47,12 @@ pub struct FormationArgs {
     /// The formation service's control configuration (JSON; `wakeline-formation defaults`).
     #[arg(long)]
     control: Option<PathBuf>,
-    /// Kill the estimator this many seconds after the leader starts (the fault run).
+    /// Estimators: 1, or a pool of N (`wakeline-estimator run --pool column`) sharing the
+    /// followers, so that a killed member's links are taken over by another.
+    #[arg(long, default_value_t = 1)]
+    estimators: usize,
+    /// Kill the estimator (in a pool: the member estimating f1) this many seconds after the
+    /// leader starts (the fault run).
     #[arg(long)]
     kill_estimator_at: Option<f64>,
     /// Restart it this many seconds later.
@@ -89,6 +94,9 @@ struct Seen {
 pub async fn run(a: FormationArgs) -> Result<()> {
     if !(2..=16).contains(&a.robots) {
         bail!("--robots {}: a column has 2 to 16", a.robots);
+    }
+    if !(1..=8).contains(&a.estimators) {
+        bail!("--estimators {}: 1 to 8", a.estimators);
     }
     let names: Vec<String> = std::iter::once("lead".to_string())
         .chain((1..a.robots).map(|i| format!("f{i}")))
@@ -191,7 +199,46 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         est_args.extend(["--model".into(), m.display().to_string()]);
     }
     let estimator_bin = sibling("wakeline-estimator")?;
-    let mut estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
+    // One estimator, or the members of pool `column`, est1 … estN.
+    let member_args = |i: usize| -> Vec<String> {
+        let mut v = est_args.clone();
+        if a.estimators > 1 {
+            v.extend([
+                "--pool".into(),
+                "column".into(),
+                "--node".into(),
+                format!("est{i}"),
+            ]);
+        }
+        v
+    };
+    let mut estimators: BTreeMap<usize, Service> = BTreeMap::new();
+    for i in 1..=a.estimators {
+        estimators.insert(
+            i,
+            Service::spawn("estimator", &estimator_bin, &member_args(i))?,
+        );
+    }
+    // Which member estimates each follower (from the estimates' `node`).
+    let owners: Arc<Mutex<BTreeMap<String, String>>> = Arc::default();
+    let _owners = {
+        let owners = owners.clone();
+        session
+            .declare_subscriber(keys::ALL_ESTIMATES)
+            .callback(move |s| {
+                if let Ok(e) = decode_with_encoding::<wakeline_schema::Estimate>(
+                    &s.encoding().to_string(),
+                    &s.payload().to_bytes(),
+                ) {
+                    if let Ok(mut o) = owners.lock() {
+                        o.insert(e.robot, e.node);
+                    }
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing to the estimates: {e}"))?
+    };
+    let mut victim: Option<usize> = None;
     services.extend(a.record.spawn("formation", &connect)?);
     let mut fm_args = vec![
         "run".to_string(),
@@ -271,10 +318,24 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         let t = t0.elapsed().as_secs_f64();
         if let (Some(k), None) = (kill_at, killed_at) {
             if t >= k {
-                if let Some(e) = estimator.take() {
-                    println!("t = {:5.1} s: estimator killed (SIGKILL)", t - move_start);
+                // In a pool, the member that estimates f1 now.
+                let owner = owners.lock().ok().and_then(|o| o.get("f1").cloned());
+                let i = owner
+                    .as_deref()
+                    .and_then(|n| n.strip_prefix("est"))
+                    .and_then(|n| n.parse::<usize>().ok())
+                    .filter(|i| estimators.contains_key(i))
+                    .unwrap_or(1);
+                if let Some(e) = estimators.remove(&i) {
+                    let who = if a.estimators > 1 {
+                        format!("estimator est{i} (f1's)")
+                    } else {
+                        "estimator".into()
+                    };
+                    println!("t = {:5.1} s: {who} killed (SIGKILL)", t - move_start);
                     e.kill();
                 }
+                victim = Some(i);
                 killed_at = Some(t);
             }
         }
@@ -291,10 +352,15 @@ pub async fn run(a: FormationArgs) -> Result<()> {
             }
         }
         if let Some(k) = killed_at.filter(|_| a.kill_estimator_at.is_some()) {
-            if estimator.is_none() && t >= k + a.kill_for {
-                println!("t = {:5.1} s: estimator restarted", t - move_start);
-                estimator = Some(Service::spawn("estimator", &estimator_bin, &est_args)?);
-                restarted_at = Some(t);
+            if let Some(i) = victim.filter(|i| !estimators.contains_key(i)) {
+                if t >= k + a.kill_for {
+                    println!("t = {:5.1} s: estimator restarted", t - move_start);
+                    estimators.insert(
+                        i,
+                        Service::spawn("estimator", &estimator_bin, &member_args(i))?,
+                    );
+                    restarted_at = Some(t);
+                }
             }
         }
         if !a.quiet {
@@ -331,7 +397,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     for s in edges.into_values().chain(services) {
         s.stop();
     }
-    if let Some(e) = estimator {
+    for e in estimators.into_values() {
         e.stop();
     }
     let _ = tb.child.kill();

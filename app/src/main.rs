@@ -6,6 +6,7 @@
 
 mod formation;
 mod monitor;
+mod pool;
 mod retrain;
 mod topic;
 mod view;
@@ -40,6 +41,10 @@ enum Cmd {
     /// A column of robots following robots in closed loop on the simulated testbed: testbed,
     /// one edge per follower, one estimator, storage and the formation service as processes.
     Formation(formation::FormationArgs),
+    /// An estimator pool's failover end to end: N members share R synthetic robots, one is
+    /// SIGKILLed and started again; prints each robot's longest gap between estimates, the
+    /// estimates made twice and the robots per member.
+    Pool(pool::PoolArgs),
     /// Publish a trial event as the trial controller (an operator, or the guide's PC): the real
     /// firmware relays no markers, so this is how a tank trial gets its structure and its
     /// still-water baseline.
@@ -459,6 +464,7 @@ async fn run(cli: Cli) -> Result<()> {
         Cmd::Demo(a) => demo(a).await,
         Cmd::Retrain(a) => retrain::run(a).await,
         Cmd::Formation(a) => formation::run(a).await,
+        Cmd::Pool(a) => pool::run(a).await,
         Cmd::Trial(c) => trial(c).await,
         Cmd::Topic(t) => topic::run(t).await,
         Cmd::View(v) => view::run(v).await,

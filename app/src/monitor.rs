@@ -560,6 +560,7 @@ mod tests {
             speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
             model_id: "m".into(),
             latency_us: 0,
+            node: "estimator".into(),
         }
     }
 
@@ -661,6 +662,7 @@ mod tests {
                 speed_classes_mm_min: classes.clone(),
                 model_id: "m".into(),
                 latency_us: 0,
+                node: "estimator".into(),
             }
         };
         let event = |kind: TrialEventKind, speed: f32| TrialEvent {

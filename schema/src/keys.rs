@@ -26,13 +26,15 @@ pub enum KeyError {
     NotRobotKey(String),
     #[error("robot id {0:?} is reserved: wakeline/{0}/… belongs to a service")]
     ReservedRobotId(String),
+    #[error("invalid {what} {value}: out of range")]
+    Invalid { what: &'static str, value: String },
 }
 
 /// Second segments of the keyspace that belong to services, never robots. A robot of one of
 /// these names would make keys ambiguous: `wakeline/models/estimate` is also model `estimate`'s
 /// record, `wakeline/formation/status/status` the status of formation `status`, and
 /// `wakeline/storage/<node>/…` a storage node's.
-pub const RESERVED_ROBOT_IDS: [&str; 3] = ["storage", "models", "formation"];
+pub const RESERVED_ROBOT_IDS: [&str; 5] = ["storage", "models", "formation", "pool", "farm"];
 
 /// Validates a path segment: robot id, service, node or model name (`[a-z0-9_-]{1,64}`).
 pub fn validate_name(what: &'static str, value: &str) -> Result<(), KeyError> {
@@ -193,6 +195,79 @@ pub fn formation_alive(name: &str) -> Result<String, KeyError> {
     Ok(format!("{ROOT}/formation/{name}/alive"))
 }
 
+/// `wakeline/pool/<name>/member/<node>/<weight>`: an estimator pool member's liveliness token;
+/// `weight` is its capacity weight in thousandths (1000: one share), 1 to [`MAX_WEIGHT`].
+pub fn pool_member(name: &str, node: &str, weight: u32) -> Result<String, KeyError> {
+    validate_name("pool name", name)?;
+    validate_name("estimator node", node)?;
+    if !(1..=MAX_WEIGHT).contains(&weight) {
+        return Err(KeyError::Invalid {
+            what: "pool weight",
+            value: weight.to_string(),
+        });
+    }
+    Ok(format!("{ROOT}/pool/{name}/member/{node}/{weight}"))
+}
+
+/// Every member token of pool `name`.
+pub fn pool_members(name: &str) -> Result<String, KeyError> {
+    validate_name("pool name", name)?;
+    Ok(format!("{ROOT}/pool/{name}/member/*/*"))
+}
+
+/// The largest capacity weight a pool member or worker may give, in thousandths.
+pub const MAX_WEIGHT: u32 = 1_000_000;
+
+/// `(node, weight)` of a pool member's token key of pool `name` (None: not one of them, or a
+/// weight out of range).
+pub fn parse_pool_member(name: &str, key: &str) -> Option<(String, u32)> {
+    let rest = key.strip_prefix(&format!("{ROOT}/pool/{name}/member/"))?;
+    let (node, weight) = rest.split_once('/')?;
+    validate_name("estimator node", node).ok()?;
+    let w: u32 = weight.parse().ok()?;
+    ((1..=MAX_WEIGHT).contains(&w) && w.to_string() == weight).then(|| (node.to_owned(), w))
+}
+
+/// `wakeline/farm/<name>/worker/<node>/<slots>`: a training worker's liveliness token; `slots`
+/// is how many jobs it runs at once (1 to [`MAX_SLOTS`]).
+pub fn farm_worker(name: &str, node: &str, slots: u32) -> Result<String, KeyError> {
+    validate_name("farm name", name)?;
+    validate_name("worker node", node)?;
+    if !(1..=MAX_SLOTS).contains(&slots) {
+        return Err(KeyError::Invalid {
+            what: "worker slots",
+            value: slots.to_string(),
+        });
+    }
+    Ok(format!("{ROOT}/farm/{name}/worker/{node}/{slots}"))
+}
+
+/// Every worker token of farm `name`.
+pub fn farm_workers(name: &str) -> Result<String, KeyError> {
+    validate_name("farm name", name)?;
+    Ok(format!("{ROOT}/farm/{name}/worker/*/*"))
+}
+
+/// The most jobs one worker may say it runs at once.
+pub const MAX_SLOTS: u32 = 1024;
+
+/// `(node, slots)` of a worker's token key of farm `name`.
+pub fn parse_farm_worker(name: &str, key: &str) -> Option<(String, u32)> {
+    let rest = key.strip_prefix(&format!("{ROOT}/farm/{name}/worker/"))?;
+    let (node, slots) = rest.split_once('/')?;
+    validate_name("worker node", node).ok()?;
+    let s: u32 = slots.parse().ok()?;
+    ((1..=MAX_SLOTS).contains(&s) && s.to_string() == slots).then(|| (node.to_owned(), s))
+}
+
+/// `wakeline/farm/<name>/job/<node>`: the worker's queryable; a query carries a job, the reply
+/// its result.
+pub fn farm_job(name: &str, node: &str) -> Result<String, KeyError> {
+    validate_name("farm name", name)?;
+    validate_name("worker node", node)?;
+    Ok(format!("{ROOT}/farm/{name}/job/{node}"))
+}
+
 /// Every robot's liveliness tokens, of every service.
 pub const ALL_ALIVE: &str = "wakeline/*/alive/*";
 /// Every robot's laser samples.
@@ -212,6 +287,39 @@ pub fn model(name: &str) -> Result<String, KeyError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pool_and_farm_keys_round_trip_and_refuse_what_they_must() {
+        let k = pool_member("fleet", "gpu-1", 4000).expect("valid");
+        assert_eq!(k, "wakeline/pool/fleet/member/gpu-1/4000");
+        assert_eq!(parse_pool_member("fleet", &k), Some(("gpu-1".into(), 4000)));
+        assert_eq!(parse_pool_member("other", &k), None);
+        for bad in [
+            "wakeline/pool/fleet/member/gpu-1/0",
+            "wakeline/pool/fleet/member/gpu-1/01000",
+            "wakeline/pool/fleet/member/gpu-1/-5",
+            "wakeline/pool/fleet/member/gpu-1/99999999",
+            "wakeline/pool/fleet/member/GPU/1000",
+            "wakeline/pool/fleet/member/gpu-1",
+            "wakeline/pool/fleet/member/gpu-1/1000/x",
+        ] {
+            assert_eq!(parse_pool_member("fleet", bad), None, "{bad}");
+        }
+        assert!(pool_member("fleet", "e1", 0).is_err());
+        assert!(pool_member("fleet", "e1", MAX_WEIGHT + 1).is_err());
+        let w = farm_worker("paper", "w1", 4).expect("valid");
+        assert_eq!(parse_farm_worker("paper", &w), Some(("w1".into(), 4)));
+        assert_eq!(
+            parse_farm_worker("paper", "wakeline/farm/paper/worker/w1/0"),
+            None
+        );
+        assert!(farm_worker("paper", "w1", MAX_SLOTS + 1).is_err());
+        assert_eq!(
+            farm_job("paper", "w1").expect("valid"),
+            "wakeline/farm/paper/job/w1"
+        );
+        assert!(RobotId::new("pool").is_err() && RobotId::new("farm").is_err());
+    }
 
     #[test]
     fn robot_ids_are_validated() {

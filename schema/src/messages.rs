@@ -303,12 +303,14 @@ pub struct Estimate {
     pub model_id: String,
     /// Time from the window's last sample arriving to the estimate being ready, µs.
     pub latency_us: u32,
+    /// The estimator node that made it (in a pool, the member that owns the robot).
+    pub node: String,
 }
 
 impl Message for Estimate {
     const NAME: &'static str = "Estimate";
-    /// v2: `pass`, `x_reliable`; v3: `robot`, `epoch`; v4: `pass.x_mm`.
-    const VERSION: u32 = 4;
+    /// v2: `pass`, `x_reliable`; v3: `robot`, `epoch`; v4: `pass.x_mm`; v5: `node`.
+    const VERSION: u32 = 5;
 }
 
 /// A named counter of a service's status.

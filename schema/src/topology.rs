@@ -64,6 +64,8 @@ impl Key {
                 "<service>" => bind.service.unwrap_or("*"),
                 "<node>" => bind.node.unwrap_or("*"),
                 "<name>" => bind.name.unwrap_or("*"),
+                // A variable the binding has no field for (a pool member's weight).
+                s if s.starts_with('<') => "*",
                 s => s,
             })
             .collect::<Vec<_>>()
@@ -98,7 +100,8 @@ pub const ESTIMATE: Key = Key {
     payload: Payload::of::<Estimate>(),
     about:
         "the window's epoch and seq; single-window, fused and per-pass estimates of x̂, speed and \
-            direction; x̂ reliable; model id, latency µs (fields: schema/SCHEMA.md)",
+            direction; x̂ reliable; model id, latency µs, the estimator's node (fields: \
+            schema/SCHEMA.md)",
 };
 pub const CMD_LATERAL: Key = Key {
     pattern: "wakeline/<robot>/cmd/lateral",
@@ -108,12 +111,13 @@ pub const CMD_LATERAL: Key = Key {
 pub const STATUS: Key = Key {
     pattern: "wakeline/<robot>/status/<service>",
     payload: Payload::of::<ServiceStatus>(),
-    about: "state and named counters, once a second; an estimator's `<robot>` is its node",
+    about:
+        "state and named counters, once a second; an estimator's or worker's `<robot>` is its node",
 };
 pub const ALIVE: Key = Key {
     pattern: "wakeline/<robot>/alive/<service>",
     payload: Payload::Liveliness,
-    about: "liveliness token of the service (an estimator's `<robot>` is its node)",
+    about: "liveliness token of the service (an estimator's or worker's `<robot>` is its node)",
 };
 pub const STORAGE_TRIALS: Key = Key {
     pattern: "wakeline/storage/<node>/trials/**",
@@ -168,6 +172,24 @@ pub const FORMATION_ALIVE: Key = Key {
     pattern: "wakeline/formation/<name>/alive",
     payload: Payload::Liveliness,
     about: "the formation service's liveliness token",
+};
+pub const POOL_MEMBER: Key = Key {
+    pattern: "wakeline/pool/<name>/member/<node>/<weight>",
+    payload: Payload::Liveliness,
+    about: "a pool member's token, once its windows are warm; `<weight>`: its capacity \
+            (1000: one share); robots go to members by rendezvous hashing",
+};
+pub const FARM_WORKER: Key = Key {
+    pattern: "wakeline/farm/<name>/worker/<node>/<slots>",
+    payload: Payload::Liveliness,
+    about: "a training worker's token; `<slots>`: jobs at once",
+};
+pub const FARM_JOB: Key = Key {
+    pattern: "wakeline/farm/<name>/job/<node>",
+    payload: Payload::Replies(
+        "a query carries a job (JSON, named by its hash), the reply its result",
+    ),
+    about: "the worker's queryable",
 };
 /// Every key: what a tool (monitor, recorder of `--key`) may subscribe to.
 pub const EVERY: Key = Key {
@@ -238,7 +260,7 @@ pub fn type_of_key(key: &str) -> Option<&'static str> {
 }
 
 /// Every key of the keyspace, in the table's order ([`EVERY`] aside).
-pub const KEYS: [&Key; 16] = [
+pub const KEYS: [&Key; 19] = [
     &PRESSURE,
     &RANGE,
     &TRIAL,
@@ -255,6 +277,9 @@ pub const KEYS: [&Key; 16] = [
     &FORMATION_STATE,
     &FORMATION_STATUS,
     &FORMATION_ALIVE,
+    &POOL_MEMBER,
+    &FARM_WORKER,
+    &FARM_JOB,
 ];
 
 /// How a role uses a key.
@@ -309,6 +334,8 @@ pub enum Role {
     Storage,
     /// The trainer: trials in (from storage or live), models out.
     Trainer,
+    /// A training farm's worker: jobs in, results out (recorded trials from storage).
+    Worker,
     /// The trial controller (`wakeline trial`, the guide's PC): trial events out.
     Controller,
     /// The formation service: estimates in, lateral commands and the formation's state out.
@@ -342,6 +369,9 @@ const ESTIMATOR_FLOWS: &[Flow] = &[
     flow(Publish, &ESTIMATE),
     of_service(Publish, &STATUS, "estimator"),
     of_service(Token, &ALIVE, "estimator"),
+    // A pool's members see one another.
+    flow(Token, &POOL_MEMBER),
+    flow(Subscribe, &POOL_MEMBER),
 ];
 
 const STORAGE_FLOWS: &[Flow] = &[
@@ -363,6 +393,18 @@ const TRAINER_FLOWS: &[Flow] = &[
     // Live collection of trials, and whatever a training host watches.
     flow(Subscribe, &EVERY),
     flow(Publish, &MODEL),
+    // The coordinator of a training farm: sends jobs to the live workers.
+    flow(Subscribe, &FARM_WORKER),
+    flow(Query, &FARM_JOB),
+];
+
+const WORKER_FLOWS: &[Flow] = &[
+    flow(Token, &FARM_WORKER),
+    of_service(Publish, &STATUS, "worker"),
+    of_service(Token, &ALIVE, "worker"),
+    flow(Answer, &FARM_JOB),
+    // Recorded trials a job names are fetched from storage.
+    flow(Query, &STORAGE_TRIALS),
 ];
 
 const CONTROLLER_FLOWS: &[Flow] = &[
@@ -398,18 +440,20 @@ pub fn flows(role: Role) -> &'static [Flow] {
         Role::Estimator => ESTIMATOR_FLOWS,
         Role::Storage => STORAGE_FLOWS,
         Role::Trainer => TRAINER_FLOWS,
+        Role::Worker => WORKER_FLOWS,
         Role::Controller => CONTROLLER_FLOWS,
         Role::Formation => FORMATION_FLOWS,
         Role::Monitor => MONITOR_FLOWS,
     }
 }
 
-pub const ROLES: [Role; 8] = [
+pub const ROLES: [Role; 9] = [
     Role::Edge,
     Role::Actuator,
     Role::Estimator,
     Role::Storage,
     Role::Trainer,
+    Role::Worker,
     Role::Controller,
     Role::Formation,
     Role::Monitor,
@@ -423,6 +467,7 @@ impl Role {
             Role::Estimator => "estimator",
             Role::Storage => "storage",
             Role::Trainer => "trainer",
+            Role::Worker => "training worker",
             Role::Controller => "trial controller",
             Role::Formation => "formation",
             Role::Monitor => "monitors",
@@ -582,6 +627,33 @@ mod tests {
             FORMATION_ALIVE.expr(&name),
             keys::formation_alive("col").expect("ok")
         );
+        assert_eq!(
+            POOL_MEMBER.expr(&Bind {
+                name: Some("fleet"),
+                node: Some("gpu-1"),
+                ..Bind::default()
+            }),
+            "wakeline/pool/fleet/member/gpu-1/*"
+        );
+        assert_eq!(
+            POOL_MEMBER.expr(&name).replace("col", "fleet"),
+            keys::pool_members("fleet").expect("ok")
+        );
+        assert_eq!(
+            FARM_WORKER.expr(&Bind {
+                name: Some("farm"),
+                ..Bind::default()
+            }),
+            keys::farm_workers("farm").expect("ok")
+        );
+        assert_eq!(
+            FARM_JOB.expr(&Bind {
+                name: Some("f"),
+                node: Some("w1"),
+                ..Bind::default()
+            }),
+            keys::farm_job("f", "w1").expect("ok")
+        );
         assert_eq!(PRESSURE.any(), keys::ALL_PRESSURE);
         assert_eq!(ESTIMATE.any(), keys::ALL_ESTIMATES);
         assert_eq!(CMD_LATERAL.any(), keys::ALL_LATERAL_COMMANDS);
@@ -627,6 +699,12 @@ mod tests {
             Some("FormationState")
         );
         assert_eq!(key_of("wakeline/r1/alive/edge"), Some(&ALIVE));
+        assert_eq!(
+            key_of("wakeline/pool/fleet/member/e1/1000"),
+            Some(&POOL_MEMBER)
+        );
+        assert_eq!(key_of("wakeline/farm/f/worker/w1/2"), Some(&FARM_WORKER));
+        assert_eq!(key_of("wakeline/farm/f/job/w1"), Some(&FARM_JOB));
         for wild in [
             "wakeline/r1/*",
             "wakeline/r1/**",

@@ -101,6 +101,7 @@ fn seeds() -> Vec<Vec<u8>> {
             speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
             model_id: "m-1".into(),
             latency_us: 300,
+            node: "est-1".into(),
         }),
         encode(&ServiceStatus {
             service: "edge".into(),

@@ -195,6 +195,7 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                 speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
                 model_id: "ref-64@3f2a".into(),
                 latency_us: 812,
+                node: "gpu-1".into(),
             },
         ),
         ex(

@@ -49,7 +49,7 @@ def _mcap(pressures: list[dict]) -> bytes:
     rid = w.register_schema(name="wakeline.Estimate", encoding="jsonschema", data=b"{}")
     # Another type than its key's, on the range key.
     bad = w.register_channel(topic="wakeline/m1/all/range", message_encoding="json", schema_id=rid,
-                             metadata={"zenoh_encoding": "application/octet-stream;wakeline.Estimate.v4"})
+                             metadata={"zenoh_encoding": "application/octet-stream;wakeline.Estimate.v5"})
     for i, p in enumerate(pressures):
         w.add_message(channel_id=cid, log_time=i + 1, publish_time=i + 1, data=json.dumps(p).encode())
     w.add_message(channel_id=bad, log_time=99, publish_time=99, data=b'{"robot": "m1"}')

@@ -31,7 +31,7 @@ def _estimate(seq: int, x_mm: float) -> schema.Estimate:
                                    speed_probs=[0.9, 0.1], direction_probs=[0.8, 0.2], x_mm=x_mm)
     return schema.Estimate(robot=ROBOT, epoch=0, seq=seq, host_time_ns=0, fused=state, single=state,
                            pass_=per_pass, x_reliable=True, speed_classes_mm_min=CLASSES, model_id="m",
-                           latency_us=0)
+                           latency_us=0, node="estimator")
 
 
 def _fleet_with(order: list) -> monitor.Robot:
@@ -75,7 +75,8 @@ def _golden_estimate(epoch: int, seq: int, x_mm: float) -> schema.Estimate:
                                    speed_probs=[0.9, 0.1], direction_probs=[0.8, 0.2], x_mm=x_mm)
     return schema.Estimate(robot=GOLDEN["robot"], epoch=epoch, seq=seq, host_time_ns=0, fused=state,
                            single=state, pass_=per_pass, x_reliable=True,
-                           speed_classes_mm_min=GOLDEN["speed_classes_mm_min"], model_id="m", latency_us=0)
+                           speed_classes_mm_min=GOLDEN["speed_classes_mm_min"], model_id="m", latency_us=0,
+                           node="estimator")
 
 
 def _golden_event(kind, speed: float) -> schema.TrialEvent:

@@ -257,7 +257,7 @@ class PassEstimate(_Wire):
 @dataclass(frozen=True)
 class Estimate(_Wire):
     NAME: ClassVar[str] = "Estimate"
-    VERSION: ClassVar[int] = 4
+    VERSION: ClassVar[int] = 5
     robot: str
     epoch: U32
     seq: U64
@@ -270,6 +270,8 @@ class Estimate(_Wire):
     speed_classes_mm_min: list[F32]
     model_id: str
     latency_us: U32
+    #: The estimator node that made it (in a pool, the robot's owner).
+    node: str
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,8 @@ use wakeline_estimate::{single_state, FusionConfig, Rebaser, Track};
 use wakeline_model::modelfile::{LoadedModel, ModelFileError};
 use wakeline_model::norm::window_into;
 
+use crate::pool::{Interest, Shares};
+
 /// One delivery from zenoh.
 #[derive(Debug, Clone)]
 pub struct Delivery {
@@ -55,6 +57,10 @@ pub struct EngineCounters {
     /// Models swapped in while running, and models refused.
     pub models_loaded: u64,
     pub models_refused: u64,
+    /// In a pool: samples of robots another member owns (dropped before decoding), and robots
+    /// whose windows were dropped because they went to another member.
+    pub others: u64,
+    pub robots_handed_over: u64,
     /// Where the worker's time went, µs: decoding and windowing, inference, fusion and the
     /// per-pass stage.
     pub prepare_us: u64,
@@ -89,6 +95,9 @@ struct RobotState {
     phase: u64,
     /// When it was last heard ([`Engine::process`] calls).
     heard: u64,
+    /// Whether this engine estimated it at its last full window (in a pool it may only keep
+    /// the window warm).
+    owned: bool,
 }
 
 /// A robot's phase for `--every`: its id's FNV-1a hash. Robots that start together (every robot
@@ -140,6 +149,10 @@ pub struct Engine {
     /// Robots first taken a sample from since [`Engine::take_new_robots`] was last called, with
     /// the key of that sample.
     new_robots: Vec<(RobotId, String)>,
+    /// The node named in every estimate.
+    node: String,
+    /// In a pool: which robots are this member's (None: every robot is).
+    shares: Option<Shares>,
 }
 
 impl Engine {
@@ -156,7 +169,30 @@ impl Engine {
             raw: Vec::new(),
             every: 1,
             new_robots: Vec::new(),
+            node: String::new(),
+            shares: None,
         }
+    }
+
+    /// Names the node in every estimate it makes.
+    pub fn with_node(mut self, node: &str) -> Self {
+        self.node = node.to_owned();
+        self
+    }
+
+    /// Takes part in a pool as `shares` sees it: estimates the robots it owns, keeps windows
+    /// warm for those it would inherit and drops the rest (their windows too).
+    pub fn set_shares(&mut self, shares: Shares) {
+        self.shares = Some(shares);
+    }
+
+    pub fn shares(&self) -> Option<&Shares> {
+        self.shares.as_ref()
+    }
+
+    /// Robots estimated at their last full window (in a pool: owned, not only warm).
+    pub fn owned_robots(&self) -> usize {
+        self.robots.values().filter(|st| st.owned).count()
     }
 
     /// Estimates each robot at every `every`-th sample only (1: at every sample). The fuser
@@ -256,6 +292,17 @@ impl Engine {
                     continue;
                 }
             };
+            let interest = self
+                .shares
+                .as_ref()
+                .map_or(Interest::Own, |s| s.interest(robot.as_str()));
+            if interest == Interest::Other {
+                self.counters.others += 1;
+                if self.robots.remove(robot.as_str()).is_some() {
+                    self.counters.robots_handed_over += 1;
+                }
+                continue;
+            }
             let s = match codec::decode_with_encoding::<PressureSample>(&d.encoding, &d.payload) {
                 Ok(s) => s,
                 Err(DecodeError::Malformed { .. }) => {
@@ -291,6 +338,7 @@ impl Engine {
                         track: Self::new_track(fusion, every, model),
                         phase: phase_of(robot.as_str()),
                         heard,
+                        owned: false,
                     }
                 });
             st.heard = heard;
@@ -333,6 +381,16 @@ impl Engine {
                 st.window.drain(..excess);
             }
             if st.window.len() >= sl * c {
+                if interest != Interest::Own {
+                    // Warm only: the window is ready for a takeover; the fuser starts afresh
+                    // then (what another member fused is not carried over).
+                    if st.owned {
+                        st.owned = false;
+                        st.track.reset();
+                    }
+                    continue;
+                }
+                st.owned = true;
                 if !on_phase(st.phase, s.seq, every) {
                     continue;
                 }
@@ -389,6 +447,7 @@ impl Engine {
                     speed_classes_mm_min: self.model.header.labels.speed_classes_mm_min.clone(),
                     model_id: self.model.header.model_id.clone(),
                     latency_us: r.received.elapsed().as_micros().min(u128::from(u32::MAX)) as u32,
+                    node: self.node.clone(),
                 },
             ));
         }
@@ -669,5 +728,79 @@ mod tests {
             assert!(out.iter().all(|(_, est)| est.seq != 40));
             assert_eq!(out[9].1.seq, 72, "case {k}");
         }
+    }
+
+    #[test]
+    fn a_pool_member_estimates_its_robots_warms_its_heirs_and_takes_over_without_a_refill() {
+        let sl = 16;
+        let mut e = engine(sl).with_node("e1");
+        let mut shares = Shares::new("e1", 1000);
+        shares.join("e2", 1000);
+        shares.join("e3", 1000);
+        // Robots by what e1 does with them once live.
+        let mut live = shares.clone();
+        live.go_live();
+        let by = |i: Interest| {
+            (0..200)
+                .map(|k| format!("r{k}"))
+                .find(|r| live.interest(r) == i)
+                .expect("a robot")
+        };
+        let (own, warm, other) = (by(Interest::Own), by(Interest::Warm), by(Interest::Other));
+        // Warming up: not live yet, nothing published, every window but the others' filled.
+        e.set_shares(shares);
+        let feed = |e: &mut Engine, seq: u64| {
+            e.process(&[
+                sample(&own, seq, 0),
+                sample(&warm, seq, 0),
+                sample(&other, seq, 0),
+            ])
+        };
+        for seq in 0..sl as u64 {
+            assert!(feed(&mut e, seq).is_empty(), "nothing before the token");
+        }
+        assert_eq!(e.robots(), 2, "the other member's robot is not windowed");
+        assert_eq!(e.counters.others, sl as u64);
+        // Live: its own robot at once (its window is already full), the warm one never.
+        e.set_shares(live.clone());
+        let out = feed(&mut e, sl as u64);
+        let names: Vec<&str> = out.iter().map(|(r, _)| r.as_str()).collect();
+        assert_eq!(names, [own.as_str()]);
+        assert_eq!(out[0].1.node, "e1");
+        // The owner of the warm robot leaves: e1 estimates it at its next sample.
+        let owner = live.owner(&warm).expect("owner").to_owned();
+        let mut after = live.clone();
+        after.leave(&owner);
+        e.set_shares(after.clone());
+        let out = feed(&mut e, sl as u64 + 1);
+        let names: Vec<&str> = out.iter().map(|(r, _)| r.as_str()).collect();
+        assert!(names.contains(&warm.as_str()), "{names:?}");
+        // A newcomer that wins e1's robot takes it; e1 stops estimating it but, now second,
+        // keeps its window warm. A second newcomer above e1 too: e1 drops the window.
+        let outranks = |base: &Shares, from: usize| {
+            (from..from + 2000)
+                .map(|k| format!("n{k}"))
+                .find(|n| {
+                    let mut s = base.clone();
+                    s.join(n, 1000);
+                    s.owner(&own) == Some(n.as_str())
+                })
+                .expect("a newcomer winning the robot")
+        };
+        let mut joined = after.clone();
+        joined.join(&outranks(&after, 0), 1000);
+        assert_eq!(joined.interest(&own), Interest::Warm);
+        e.set_shares(joined.clone());
+        let out = feed(&mut e, sl as u64 + 2);
+        assert!(out.iter().all(|(r, _)| r.as_str() != own), "handed over");
+        assert!(e.robots.contains_key(&own), "kept warm");
+        let mut third = joined.clone();
+        third.join(&outranks(&joined, 5000), 1000);
+        assert_eq!(third.interest(&own), Interest::Other);
+        e.set_shares(third);
+        let before = e.counters.robots_handed_over;
+        feed(&mut e, sl as u64 + 3);
+        assert!(!e.robots.contains_key(&own), "dropped");
+        assert!(e.counters.robots_handed_over > before);
     }
 }

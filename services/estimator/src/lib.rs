@@ -4,4 +4,5 @@
 
 pub mod engine;
 pub mod gate;
+pub mod pool;
 pub mod service;

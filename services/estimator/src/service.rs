@@ -18,6 +18,7 @@ use zenoh::Wait;
 
 use crate::engine::{Delivery, Engine, EngineCounters};
 use crate::gate::ModelGate;
+use crate::pool::Shares;
 use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::modelfile::LoadedModel;
 
@@ -42,6 +43,20 @@ pub struct EstimatorConfig {
     pub model_state: Option<std::path::PathBuf>,
     /// Published records larger than this are refused before they are decoded.
     pub max_model_bytes: usize,
+    /// Share the fleet with the other members of this pool (None: estimate every robot).
+    pub pool: Option<PoolConfig>,
+}
+
+/// Membership of an estimator pool.
+#[derive(Debug, Clone)]
+pub struct PoolConfig {
+    pub name: String,
+    /// Capacity weight in thousandths ([`crate::pool::UNIT_WEIGHT`] is one share).
+    pub weight: u32,
+    /// How long the member fills windows for the robots it will own before it declares its
+    /// token (None: one second plus the model's window at 50 Hz), so that the robots it takes
+    /// over on joining are estimated at once.
+    pub warmup: Option<Duration>,
 }
 
 impl EstimatorConfig {
@@ -58,6 +73,7 @@ impl EstimatorConfig {
             trust: None,
             model_state: None,
             max_model_bytes: crate::gate::DEFAULT_MAX_MODEL_BYTES,
+            pool: None,
         }
     }
 }
@@ -80,8 +96,13 @@ fn status(
     publish_errors: u64,
     last_refusal: &Option<String>,
     trusted: bool,
+    pool_refused: u64,
 ) -> ServiceStatus {
     let k = engine.counters;
+    let owned = engine.owned_robots() as u64;
+    let (members, live) = engine.shares().map_or((0, 0), |s| {
+        (s.members().len() as u64, u64::from(s.is_live()))
+    });
     // The last refused model and why, so an operator sees it without the log.
     let state = match last_refusal {
         Some(why) => format!("{state} model={} last_refused={why}", engine.model().id()),
@@ -115,6 +136,19 @@ fn status(
             ("prepare_us", k.prepare_us),
             ("infer_us", k.infer_us),
             ("fuse_us", k.fuse_us),
+            // In a pool: members seen (itself included), whether its token is declared, the
+            // robots it estimates and those it keeps warm, samples of other members' robots,
+            // robots handed to another member, and member tokens refused (a bad key).
+            ("pool_members", members),
+            ("pool_live", live),
+            ("pool_owned", owned),
+            (
+                "pool_warm",
+                engine.robots() as u64 - owned.min(engine.robots() as u64),
+            ),
+            ("pool_others", k.others),
+            ("robots_handed_over", k.robots_handed_over),
+            ("pool_refused", pool_refused),
         ],
     )
 }
@@ -203,6 +237,38 @@ pub async fn run(
         }
         None => None,
     };
+    // A pool's membership: every member token, those alive now first (history). Each change
+    // goes to the worker, which applies it between two batches.
+    let (pool_tx, pool_rx) = std::sync::mpsc::channel::<PoolEvent>();
+    let pool_refused = Arc::new(AtomicU64::new(0));
+    let _pool_sub = match &cfg.pool {
+        Some(p) => {
+            let key = keys::pool_members(&p.name)?;
+            let (name, refused) = (p.name.clone(), pool_refused.clone());
+            let sub = session
+                .liveliness()
+                .declare_subscriber(key.clone())
+                .history(true)
+                .callback(move |s| {
+                    let Some((node, weight)) =
+                        keys::parse_pool_member(&name, s.key_expr().as_str())
+                    else {
+                        refused.fetch_add(1, Ordering::Relaxed);
+                        return;
+                    };
+                    let ev = match s.kind() {
+                        zenoh::sample::SampleKind::Put => PoolEvent::Join(node, weight),
+                        zenoh::sample::SampleKind::Delete => PoolEvent::Leave(node),
+                    };
+                    let _ = pool_tx.send(ev);
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+            tracing::info!(pool = %p.name, weight = p.weight, "joining the estimator pool");
+            Some(sub)
+        }
+        None => None,
+    };
     // Alive once it listens: a peer that sees the token has seen the subscribers declared
     // before it on the same session.
     let presence = Presence::declare(
@@ -222,20 +288,47 @@ pub async fn run(
             gate,
             early,
         };
-        worker(cfg, model, device, session, presence, rx, models, shutdown)
+        let pool = cfg.pool.clone().map(|p| {
+            let sl = model.cfg().sl as u64;
+            Membership {
+                shares: Shares::new(cfg.node.as_str(), p.weight),
+                warm_until: Instant::now()
+                    + p.warmup.unwrap_or(Duration::from_millis(1000 + 20 * sl)),
+                rx: pool_rx,
+                refused: pool_refused,
+                token: None,
+                cfg: p,
+            }
+        });
+        worker(
+            cfg, model, device, session, presence, rx, models, pool, shutdown,
+        )
     })
     .await
     .context("estimator thread failed")??;
     Ok(report)
 }
 
-/// The estimate key expressions the declarer thread has declared, by robot, for the publisher
-/// thread to declare each robot's publisher on.
-type Declared = Arc<std::sync::Mutex<HashMap<String, zenoh::key_expr::KeyExpr<'static>>>>;
+/// The estimate publishers the declarer thread has declared, by robot, for the publisher thread
+/// to take at each robot's first estimate (a robot a pool member keeps warm has its publisher
+/// ready before it inherits the robot, so a takeover declares nothing).
+type Declared = Arc<std::sync::Mutex<HashMap<String, zenoh::pubsub::Publisher<'static>>>>;
+
+/// Declares an estimate publisher as the publisher thread puts on it.
+fn estimate_publisher(
+    session: &zenoh::Session,
+    ke: zenoh::key_expr::KeyExpr<'static>,
+) -> zenoh::Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(ke)
+        .encoding(wakeline_common::encoding::<Estimate>())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+}
 
 /// Declares to the session the pressure key and the estimate key of every robot the worker has
-/// begun to track, for zenoh's cached routes (see [`wakeline_common::KnownKeys`]), while the
-/// robot's window fills. Each declaration takes zenoh's routing tables for a time that grows
+/// begun to track, for zenoh's cached routes (see [`wakeline_common::KnownKeys`]), and its
+/// estimate publisher, while the robot's window fills. Each declaration takes zenoh's routing tables for a time that grows
 /// with the keys they hold, so it runs on its own thread: with a thousand robots starting
 /// together, declaring from the worker held the worker for 0.4–1 s while samples queued. Ends
 /// when the worker drops its sender, or at `shutdown` (what is left undeclared is only a cache).
@@ -256,8 +349,15 @@ fn declare_loop(
             }
             let _ = pressure.learn(session, &key);
             if let Some(ke) = estimate.learn(session, &robot.estimate()) {
-                if let Ok(mut d) = declared.lock() {
-                    d.insert(robot.as_str().to_owned(), ke);
+                match estimate_publisher(session, ke) {
+                    Ok(p) => {
+                        if let Ok(mut d) = declared.lock() {
+                            d.insert(robot.as_str().to_owned(), p);
+                        }
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, robot = %robot, "cannot declare estimate publisher")
+                    }
                 }
             }
         }
@@ -280,37 +380,27 @@ fn publish_loop(
         let t0 = Instant::now();
         for (robot, est) in batch {
             if !publishers.contains_key(robot.as_str()) {
-                let key = robot.estimate();
-                // A key the declarer has not reached yet is put on as it is: zenoh finds the
-                // key's route by its name once the declarer has declared it.
-                let ke = match declared
+                let ready = declared
                     .lock()
                     .ok()
-                    .and_then(|d| d.get(robot.as_str()).cloned())
-                {
-                    Some(ke) => ke,
-                    None => match zenoh::key_expr::KeyExpr::new(key.clone()) {
-                        Ok(ke) => ke,
-                        Err(e) => {
-                            errors.fetch_add(1, Ordering::Relaxed);
-                            tracing::warn!(error = %e, key, "not a key expression");
-                            continue;
-                        }
+                    .and_then(|mut d| d.remove(robot.as_str()));
+                let p = match ready {
+                    Some(p) => Ok(p),
+                    // A robot the declarer has not reached yet: zenoh finds the key's route by
+                    // its name.
+                    None => match zenoh::key_expr::KeyExpr::new(robot.estimate()) {
+                        Ok(ke) => estimate_publisher(session, ke),
+                        Err(e) => Err(e),
                     },
                 };
-                match session
-                    .declare_publisher(ke)
-                    .encoding(wakeline_common::encoding::<Estimate>())
-                    .congestion_control(CongestionControl::Block)
-                    .wait()
-                {
+                match p {
                     Ok(p) => {
                         tracing::info!(robot = %robot, "estimating for a new robot");
                         publishers.insert(robot.as_str().to_owned(), p);
                     }
                     Err(e) => {
                         errors.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(error = %e, key, "cannot declare estimate publisher");
+                        tracing::warn!(error = %e, robot = %robot, "cannot declare estimate publisher");
                         continue;
                     }
                 }
@@ -336,6 +426,63 @@ struct Models {
     early: Arc<std::sync::Mutex<EarlyRefusals>>,
 }
 
+/// A change of a pool's membership, as liveliness reports it.
+#[derive(Debug)]
+enum PoolEvent {
+    Join(String, u32),
+    Leave(String),
+}
+
+/// This member's part in its pool: the members it sees, its token once declared.
+struct Membership {
+    cfg: PoolConfig,
+    shares: Shares,
+    rx: Receiver<PoolEvent>,
+    /// When it declares its token (its windows for the robots it will own are full by then).
+    warm_until: Instant,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    refused: Arc<AtomicU64>,
+}
+
+impl Membership {
+    /// Applies the membership changes reported since the last call, and declares the token once
+    /// warm; true if what this member estimates may have changed.
+    fn update(&mut self, session: &zenoh::Session) -> Result<bool> {
+        let mut changed = false;
+        while let Ok(ev) = self.rx.try_recv() {
+            match ev {
+                PoolEvent::Join(node, w) => {
+                    if self.shares.members().get(&node) != Some(&w) {
+                        tracing::info!(member = %node, weight = w, "pool member joined");
+                        self.shares.join(&node, w);
+                        changed = true;
+                    }
+                }
+                PoolEvent::Leave(node) => {
+                    if node != self.shares.me() && self.shares.members().contains_key(&node) {
+                        tracing::info!(member = %node, "pool member left");
+                        self.shares.leave(&node);
+                        changed = true;
+                    }
+                }
+            }
+        }
+        if self.token.is_none() && Instant::now() >= self.warm_until {
+            let key = keys::pool_member(&self.cfg.name, self.shares.me(), self.cfg.weight)?;
+            let token = session
+                .liveliness()
+                .declare_token(key.clone())
+                .wait()
+                .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
+            self.token = Some(token);
+            self.shares.go_live();
+            tracing::info!(key, members = ?self.shares.members(), "pool member live");
+            changed = true;
+        }
+        Ok(changed)
+    }
+}
+
 /// Records refused as they arrived (too large, undecodable, no room in the queue): how many
 /// since the worker last looked, and the last one's reason.
 #[derive(Debug, Default)]
@@ -352,6 +499,7 @@ fn worker(
     mut presence: Presence,
     rx: Receiver<Delivery>,
     mut models: Models,
+    mut pool: Option<Membership>,
     shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     // Estimates are encoded and put by their own thread, so inference never waits on zenoh
@@ -379,7 +527,12 @@ fn worker(
             .spawn(move || declare_loop(&session, new_rx, &declared, &busy, &stop))
             .context("starting the declarer thread")?
     };
-    let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone()).with_every(cfg.every);
+    let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone())
+        .with_every(cfg.every)
+        .with_node(cfg.node.as_str());
+    if let Some(p) = &pool {
+        engine.set_shares(p.shares.clone());
+    }
     let mut last_refusal: Option<String> = None;
     let mut batch = Vec::with_capacity(cfg.max_batch);
     while !shutdown.is_set() {
@@ -406,6 +559,11 @@ fn worker(
                 engine.counters.models_refused += 1;
                 tracing::error!(why = %why, keeping = %engine.model().id(), "refused a published model");
                 last_refusal = Some(why);
+            }
+        }
+        if let Some(p) = pool.as_mut() {
+            if p.update(&session)? {
+                engine.set_shares(p.shares.clone());
             }
         }
         batch.clear();
@@ -439,8 +597,16 @@ fn worker(
                 publish_errors,
                 &last_refusal,
                 cfg.trust.is_some(),
+                pool.as_ref()
+                    .map_or(0, |p| p.refused.load(Ordering::Relaxed)),
             );
             presence.publish(&st);
+        }
+    }
+    // Leave the pool first: the others take the robots over while this one winds down.
+    if let Some(t) = pool.as_mut().and_then(|p| p.token.take()) {
+        if let Err(e) = t.undeclare().wait() {
+            tracing::warn!(error = %e, "undeclaring the pool token");
         }
     }
     drop(out_tx);
@@ -459,6 +625,8 @@ fn worker(
         publish_errors,
         &last_refusal,
         cfg.trust.is_some(),
+        pool.as_ref()
+            .map_or(0, |p| p.refused.load(Ordering::Relaxed)),
     );
     presence.publish(&st);
     Ok(EstimatorReport {

@@ -20,7 +20,7 @@
 //! router's users and ACL, so its certificate and password open nothing.
 //!
 //! Identities: `robot-<R>` (robot R's edge), `estimator-<R>` (an estimator for robot R),
-//! `estimator` (one estimator for every robot), `trainer`, `storage`, `controller` (the trial
+//! `estimator` (one estimator for every robot), `trainer`, `worker` (a training farm's worker), `storage`, `controller` (the trial
 //! controller), `formation` (the formation service: the only identity that commands robots),
 //! and `monitor`. What each may do is what its roles do in the schema's topology
 //! ([`role_rules`]).
@@ -103,6 +103,8 @@ pub enum Role {
     Robot(RobotId),
     Estimator(Option<RobotId>),
     Trainer,
+    /// A training farm's worker (`wakeline-trainer worker`): answers the trainer's jobs.
+    Worker,
     Storage,
     Controller,
     Formation,
@@ -125,6 +127,7 @@ impl LabSpec {
         for (user, role) in [
             ("estimator", Role::Estimator(None)),
             ("trainer", Role::Trainer),
+            ("worker", Role::Worker),
             ("storage", Role::Storage),
             ("controller", Role::Controller),
             ("formation", Role::Formation),
@@ -205,6 +208,7 @@ fn plays(role: &Role) -> (&'static [topology::Role], Option<String>) {
         Role::Robot(r) => (&[T::Edge, T::Actuator], Some(r.to_string())),
         Role::Estimator(r) => (&[T::Estimator], r.as_ref().map(ToString::to_string)),
         Role::Trainer => (&[T::Trainer], None),
+        Role::Worker => (&[T::Worker], None),
         Role::Storage => (&[T::Storage], None),
         Role::Controller => (&[T::Controller], None),
         Role::Formation => (&[T::Formation], None),
@@ -320,11 +324,22 @@ pub fn router_config(spec: &LabSpec, dir: &Path, ids: &[Identity]) -> Value {
     })
 }
 
+/// The link lease of the identities whose death others act on (estimators in a pool, training
+/// workers), ms: the router expires a link after this long without a message from its peer, and
+/// the peer sends a keep-alive every `lease / keep_alive`, so a host that dies is seen gone, its
+/// tokens with it, within about a second instead of zenoh's default ten.
+pub const FAST_LEASE_MS: u64 = 1_000;
+
+/// Whether an identity's death must be seen within a second (its config gets [`FAST_LEASE_MS`]).
+fn fast_lease(user: &str) -> bool {
+    user == "worker" || user == "estimator" || user.starts_with("estimator-")
+}
+
 /// One identity's client config.
 pub fn client_config(spec: &LabSpec, dir: &Path, user: &str, password: &str) -> Value {
     let tls = dir.join("tls");
     let host = spec.hosts.first().map_or("localhost", String::as_str);
-    json!({
+    let mut c = json!({
         "mode": "client",
         "connect": { "endpoints": [format!("tls/{host}:{}", spec.port)] },
         "scouting": { "multicast": { "enabled": false } },
@@ -339,7 +354,11 @@ pub fn client_config(spec: &LabSpec, dir: &Path, user: &str, password: &str) -> 
             },
             "auth": { "usrpwd": { "user": user, "password": password } },
         },
-    })
+    });
+    if fast_lease(user) {
+        c["transport"]["link"]["tx"] = json!({ "lease": FAST_LEASE_MS, "keep_alive": 4 });
+    }
+    c
 }
 
 fn password() -> Result<String, LabError> {
@@ -622,6 +641,7 @@ mod tests {
                 "estimator-r2",
                 "estimator",
                 "trainer",
+                "worker",
                 "storage",
                 "controller",
                 "formation",

@@ -417,6 +417,82 @@ async fn the_lab_router_delivers_what_roles_allow_and_refuses_the_rest() {
         let n = replies((*s).clone()).await;
         assert_eq!(n > 0, *allowed, "{who} asking storage's index: {n} replies");
     }
+    // The training farm: a worker answers the trainer's jobs and nobody else's; the trainer
+    // sees its token, and a robot cannot pose as a worker.
+    let worker = client(&files, "worker").await;
+    let job_key = "wakeline/farm/lab/job/w1";
+    let _jobs = worker
+        .declare_queryable(job_key)
+        .callback(|q| {
+            let _ = q.reply(q.key_expr().clone(), "result").wait();
+        })
+        .await
+        .expect("the worker's queryable");
+    let _token = worker
+        .liveliness()
+        .declare_token("wakeline/farm/lab/worker/w1/2")
+        .await
+        .expect("the worker's token");
+    let _forged = robot1
+        .liveliness()
+        .declare_token("wakeline/farm/lab/worker/r1/64")
+        .await;
+    let answered = |s: zenoh::Session| async move {
+        let r = s
+            .get(job_key)
+            .payload("job")
+            .timeout(Duration::from_secs(3))
+            .await
+            .expect("get");
+        let mut n = 0;
+        while let Ok(reply) = r.recv_async().await {
+            n += usize::from(reply.result().is_ok());
+        }
+        n
+    };
+    let t0 = Instant::now();
+    while answered(trainer.clone()).await == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the worker never answered the trainer"
+        );
+    }
+    for (who, s) in [
+        ("monitor", &monitor_s),
+        ("robot r1", &robot1),
+        ("estimator r1", &est1),
+        ("controller", &controller),
+    ] {
+        assert_eq!(answered((*s).clone()).await, 0, "{who} had a job answered");
+    }
+    let workers = |s: zenoh::Session| async move {
+        let r = s
+            .liveliness()
+            .get("wakeline/farm/lab/worker/*/*")
+            .timeout(Duration::from_secs(3))
+            .await
+            .expect("liveliness get");
+        let mut keys = Vec::new();
+        while let Ok(reply) = r.recv_async().await {
+            if let Ok(s) = reply.result() {
+                keys.push(s.key_expr().as_str().to_owned());
+            }
+        }
+        keys
+    };
+    let t0 = Instant::now();
+    let seen = loop {
+        let k = workers(trainer.clone()).await;
+        if k.iter().any(|k| k.ends_with("/w1/2")) || t0.elapsed() > Duration::from_secs(20) {
+            break k;
+        }
+    };
+    assert_eq!(
+        seen,
+        ["wakeline/farm/lab/worker/w1/2"],
+        "workers the trainer sees"
+    );
+    let _ = worker.close().await;
     stop.set();
     storage_task.await.expect("joins").expect("storage ran");
     let _ = std::fs::remove_dir_all(&node_dir);

@@ -167,6 +167,7 @@ pub const ESTIMATE: Def = Def {
         ("speed_classes_mm_min", F32S),
         ("model_id", Ty::Str),
         ("latency_us", Ty::U32),
+        ("node", Ty::Str),
     ],
     variants: &[],
 };

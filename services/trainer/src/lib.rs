@@ -7,6 +7,7 @@
 //! the live estimator never links this crate.
 
 pub mod data;
+pub mod farm;
 pub mod fit;
 pub mod remote;
 pub mod report;

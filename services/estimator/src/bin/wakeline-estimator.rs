@@ -22,6 +22,8 @@ struct Cli {
     cmd: Cmd,
 }
 
+// Parsed once at start-up: the size of its largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Estimate live: subscribe to every robot's pressure, publish wakeline/<robot>/estimate.
@@ -60,6 +62,18 @@ enum Cmd {
         /// Published model records larger than this are refused before they are decoded, bytes.
         #[arg(long, default_value_t = wakeline_estimator::gate::DEFAULT_MAX_MODEL_BYTES)]
         max_model_bytes: usize,
+        /// Share the fleet with the other members of estimator pool NAME: each robot is
+        /// estimated by one member (rendezvous hashing over the live members), and a member's
+        /// robots go to the others when it leaves or dies.
+        #[arg(long)]
+        pool: Option<String>,
+        /// This member's capacity weight in a pool (1: one share; a GPU host might take 4).
+        #[arg(long, default_value_t = 1.0, requires = "pool")]
+        weight: f64,
+        /// Seconds a joining member fills the windows of the robots it will own before it
+        /// declares itself (default: 1 s plus the model's window at 50 Hz).
+        #[arg(long, requires = "pool")]
+        pool_warmup: Option<f64>,
         #[command(flatten)]
         device: DeviceArgs,
         #[command(flatten)]
@@ -111,6 +125,9 @@ fn main() {
                 trust,
                 model_state,
                 max_model_bytes,
+                pool,
+                weight,
+                pool_warmup,
                 device,
                 zenoh,
             } => {
@@ -123,6 +140,31 @@ fn main() {
                 }
                 wakeline_common::validate_key_expr("--key", &key)?;
                 let mut cfg = EstimatorConfig::new(RobotId::new(&node).context("--node")?);
+                if let Some(name) = pool {
+                    let w = weight * f64::from(wakeline_estimator::pool::UNIT_WEIGHT);
+                    if !w.is_finite() || w < 1.0 || w > f64::from(wakeline_schema::keys::MAX_WEIGHT)
+                    {
+                        bail!(
+                            "--weight must be between 0.001 and {}",
+                            wakeline_schema::keys::MAX_WEIGHT
+                                / wakeline_estimator::pool::UNIT_WEIGHT
+                        );
+                    }
+                    let weight = w.round() as u32;
+                    wakeline_schema::keys::pool_member(&name, &node, weight).context("--pool")?;
+                    let warmup = match pool_warmup {
+                        Some(s) if s.is_finite() && (0.0..=600.0).contains(&s) => {
+                            Some(std::time::Duration::from_secs_f64(s))
+                        }
+                        Some(s) => bail!("--pool-warmup {s}: give 0 to 600 seconds"),
+                        None => None,
+                    };
+                    cfg.pool = Some(service::PoolConfig {
+                        name,
+                        weight,
+                        warmup,
+                    });
+                }
                 let device = device.device()?;
                 let trust = if trust.is_empty() {
                     None

@@ -16,6 +16,7 @@ use crate::fit::optim::Evaluate;
 
 /// What one fitness evaluation trains on and for how long.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FitnessSpec {
     pub y_mm: f64,
     pub repetitions: u32,

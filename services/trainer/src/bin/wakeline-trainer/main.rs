@@ -35,6 +35,8 @@ enum Cmd {
     Fitness(cmd::fitness::Fitness),
     /// Task weights by WOA, GA and PSO, then full trainings against random weights.
     Weights(cmd::weights::Weights),
+    /// A training farm's worker: runs the jobs a coordinator (`weights --pool`) sends.
+    Worker(cmd::worker::Worker),
     /// Baselines beside the CNN-BiLSTM: a plain 1-D CNN and an STFT + 2-D CNN.
     Baselines(cmd::baselines::Baselines),
     /// Sequence-length study: the CNN-BiLSTM at sl ∈ {32, 48, 64, 80}.
@@ -72,6 +74,7 @@ fn main() {
             Cmd::Table1(c) => c.run(),
             Cmd::Fitness(c) => c.run(),
             Cmd::Weights(c) => c.run(),
+            Cmd::Worker(c) => c.run().await,
             Cmd::Baselines(c) => c.run(),
             Cmd::Seqlen(c) => c.run(),
             Cmd::Figures(c) => c.run(),

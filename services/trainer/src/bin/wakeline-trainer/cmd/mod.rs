@@ -23,3 +23,4 @@ pub mod table1;
 pub mod templates;
 pub mod train;
 pub mod weights;
+pub mod worker;

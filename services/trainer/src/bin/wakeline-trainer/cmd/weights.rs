@@ -6,13 +6,15 @@ use std::path::PathBuf;
 use anyhow::Context;
 use wakeline_estimate::FusionConfig;
 use wakeline_model::model::ModelConfig;
-use wakeline_trainer::fit::optim::{minimize, Method, OptConfig};
+use wakeline_trainer::farm::FarmEval;
+use wakeline_trainer::fit::optim::{minimize, Evaluate, Method, OptConfig};
 use wakeline_trainer::fit::task_weights::{FitnessSpec, SubprocessEval};
 use wakeline_trainer::fit::train::{human_s, TrainConfig};
 use wakeline_trainer::report::svg;
 use wakeline_trainer::score::experiment::{
     paper_case, score_fresh, train_and_score, RunResult, FRESH_SEED,
 };
+use zenoh::Wait;
 
 use super::args::Budget;
 use super::common::{fresh_of, or_seed, over, pm};
@@ -64,6 +66,60 @@ pub struct Weights {
     final_seeds: Vec<u64>,
     #[arg(long, default_value = "results/weights")]
     out: PathBuf,
+    /// Send the fitness evaluations to the workers of training farm NAME
+    /// (`wakeline-trainer worker --pool NAME`) instead of child processes here; results are
+    /// kept by job hash under OUT/jobs and shared with runs without the farm.
+    #[arg(long)]
+    pool: Option<String>,
+    /// Zenoh session of the farm's coordinator (with --pool).
+    #[command(flatten)]
+    zenoh: wakeline_common::ZenohArgs,
+}
+
+/// Where the fitness evaluations run: child processes here, or a farm's workers.
+enum Eval {
+    Local(SubprocessEval),
+    Farm(Box<FarmEval>),
+}
+
+impl Evaluate for Eval {
+    fn evaluate(&mut self, population: &[Vec<f64>]) -> Vec<f64> {
+        match self {
+            Eval::Local(e) => e.evaluate(population),
+            Eval::Farm(e) => e.evaluate(population),
+        }
+    }
+}
+
+impl Eval {
+    fn cached(&self) -> usize {
+        match self {
+            Eval::Local(e) => e.cached(),
+            Eval::Farm(e) => e.cached(),
+        }
+    }
+
+    fn history(&self) -> &[wakeline_trainer::fit::task_weights::FitnessResult] {
+        match self {
+            Eval::Local(e) => &e.history,
+            Eval::Farm(e) => &e.history,
+        }
+    }
+
+    fn trained(&self) -> usize {
+        match self {
+            Eval::Local(e) => e.trained,
+            Eval::Farm(e) => e.trained,
+        }
+    }
+}
+
+/// Runs `f` on a thread of its own, outside the async runtime (zenoh's blocking calls).
+fn off_runtime<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    std::thread::scope(|s| match s.spawn(f).join() {
+        Ok(v) => v,
+        Err(p) => std::panic::resume_unwind(p),
+    })
 }
 
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
@@ -91,6 +147,17 @@ impl Weights {
             lr: self.budget.lr,
         };
         let tag = format!("y{}", self.y);
+        let session = match &self.pool {
+            Some(name) => {
+                wakeline_schema::keys::farm_workers(name).context("--pool")?;
+                let c = self.zenoh.config()?;
+                let s = off_runtime(|| zenoh::open(c).wait())
+                    .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
+                tracing::info!(farm = %name, "sending the fitness evaluations to the farm");
+                Some(s)
+            }
+            None => None,
+        };
         let mut rows = Vec::new();
         // (method, best validation g, its candidates' training time in minutes): the paper's
         // figure comparing the optimisers.
@@ -103,7 +170,15 @@ impl Weights {
             let mut searches: Vec<(f64, f64)> = Vec::new();
             for (k, &search_seed) in search_seeds.iter().enumerate() {
                 let cache = self.out.join(spec.cache_name());
-                let mut eval = SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache);
+                let mut eval = match (&self.pool, &session) {
+                    (Some(name), Some(s)) => {
+                        let (s, spec, dir) = (s.clone(), spec.clone(), self.out.join("jobs"));
+                        Eval::Farm(Box::new(off_runtime(|| {
+                            FarmEval::new(s, name, spec, dir, cache)
+                        })?))
+                    }
+                    _ => Eval::Local(SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache)),
+                };
                 let cached = eval.cached();
                 let cfg = OptConfig {
                     method,
@@ -122,11 +197,11 @@ impl Weights {
                     cached,
                     "optimising task weights"
                 );
-                let r = minimize(&cfg, &mut eval);
+                let r = off_runtime(|| minimize(&cfg, &mut eval));
                 let secs = t0.elapsed().as_secs_f64();
                 // The compute a search costs, cache or not: its distinct candidates' training time.
                 let distinct: std::collections::BTreeMap<String, f64> = eval
-                    .history
+                    .history()
                     .iter()
                     .map(|h| {
                         (
@@ -139,7 +214,7 @@ impl Weights {
                 let best: [f64; 3] = [r.best[0], r.best[1], r.best[2]];
                 println!(
                     "{method:?} (search seed {search_seed}): best λ = ({:.3}, {:.3}, {:.3}), validation g {:.4}; {} evaluations, {} distinct, {} trained by this run; candidates' training time {}, this run {}",
-                    best[0], best[1], best[2], r.best_fitness, r.evaluations, distinct.len(), eval.trained, human_s(compute), human_s(secs)
+                    best[0], best[1], best[2], r.best_fitness, r.evaluations, distinct.len(), eval.trained(), human_s(compute), human_s(secs)
                 );
                 searches.push((r.best_fitness, compute));
                 rows.push(format!(
