@@ -396,6 +396,7 @@ fn analyse(
     let before_kill = killed_at.map(|k| (k - Duration::from_secs(2), k));
     let mut gaps = Vec::with_capacity(a.robots);
     let mut victims_gaps = Vec::new();
+    let mut kill_gaps = Vec::new();
     let (mut dup_near, mut dup_far) = (0u64, 0u64);
     let mut csv = String::from("robot,longest_gap_s,gap_ends_s,estimates,duplicates,owners\n");
     for (k, es) in per_robot.iter_mut().enumerate() {
@@ -439,6 +440,12 @@ fn analyse(
         });
         if owned_by_victim {
             victims_gaps.push(longest.0);
+            // Its gap across the kill: the last estimate before it to the first after it.
+            if let Some(k) = killed_at {
+                let before = first.iter().rev().find(|t| **t < k).copied().unwrap_or(t0);
+                let after = first.iter().find(|t| **t >= k).copied().unwrap_or(end);
+                kill_gaps.push((after - before).as_secs_f64());
+            }
         }
         let mut owners: Vec<&str> = es.iter().map(|e| e.node.as_str()).collect();
         owners.dedup();
@@ -465,10 +472,12 @@ fn analyse(
     let mut vg = victims_gaps.clone();
     if killed_at.is_some() {
         text.push_str(&format!(
-            "  the {} robots e{victim} held at the kill: longest gap max {:.3} s, p50 {:.3} s\n",
+            "  the {} robots e{victim} held at the kill: longest gap max {:.3} s, p50 {:.3} s; across the kill max {:.3} s, p50 {:.3} s\n",
             vg.len(),
             pct(&mut vg, 1.0),
-            pct(&mut vg, 0.5)
+            pct(&mut vg, 0.5),
+            pct(&mut kill_gaps.clone(), 1.0),
+            pct(&mut kill_gaps.clone(), 0.5)
         ));
     }
     text.push_str(&format!(
@@ -525,6 +534,8 @@ fn analyse(
         "longest_gap_p50_s": pct(&mut gaps.clone(), 0.5),
         "victim_robots": victims_gaps.len(),
         "victim_longest_gap_max_s": pct(&mut victims_gaps.clone(), 1.0),
+        "victim_gap_across_kill_max_s": pct(&mut kill_gaps.clone(), 1.0),
+        "victim_gap_across_kill_p50_s": pct(&mut kill_gaps.clone(), 0.5),
         "duplicates_near_change": dup_near,
         "duplicates_outside": dup_far,
         "split": json_phases,

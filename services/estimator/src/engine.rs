@@ -75,6 +75,10 @@ pub const DEFAULT_MAX_ROBOTS: usize = 16_384;
 /// one waits for the next sample to confirm it.
 pub const MAX_SEQ_JUMP: u64 = 3_000;
 
+/// How long after a pool's change the shares before it still judge the samples taken before
+/// it, ns.
+pub const PREVIOUS_SHARES_NS: u64 = 10_000_000_000;
+
 /// Samples kept per robot beyond the window, so a model with a longer window can be swapped in
 /// without waiting.
 pub const HISTORY: usize = 256;
@@ -151,8 +155,16 @@ pub struct Engine {
     new_robots: Vec<(RobotId, String)>,
     /// The node named in every estimate.
     node: String,
-    /// In a pool: which robots are this member's (None: every robot is).
+    /// In a pool: which robots are this member's (None: every robot is), since when (ns since
+    /// the Unix epoch), and the shares before. A sample belongs to whoever owned its robot when
+    /// it was taken (its `host_time_ns`): every member judges a sample alike however far behind
+    /// its queue is, so a member that lags after a change neither estimates what the old owner
+    /// did nor leaves out what it did not.
     shares: Option<Shares>,
+    shares_since_ns: u64,
+    previous_shares: Option<Shares>,
+    /// The newest `host_time_ns` of a sample taken so far (the clock the shares go by).
+    newest_host_ns: u64,
 }
 
 impl Engine {
@@ -171,6 +183,9 @@ impl Engine {
             new_robots: Vec::new(),
             node: String::new(),
             shares: None,
+            shares_since_ns: 0,
+            previous_shares: None,
+            newest_host_ns: 0,
         }
     }
 
@@ -183,11 +198,30 @@ impl Engine {
     /// Takes part in a pool as `shares` sees it: estimates the robots it owns, keeps windows
     /// warm for those it would inherit and drops the rest (their windows too).
     pub fn set_shares(&mut self, shares: Shares) {
-        self.shares = Some(shares);
+        self.set_shares_at(shares, wakeline_common::unix_ns());
+    }
+
+    /// [`Engine::set_shares`] as of `at_ns` (ns since the Unix epoch): samples taken before it
+    /// go by the shares before.
+    pub fn set_shares_at(&mut self, shares: Shares, at_ns: u64) {
+        self.previous_shares = self.shares.replace(shares);
+        self.shares_since_ns = at_ns;
     }
 
     pub fn shares(&self) -> Option<&Shares> {
         self.shares.as_ref()
+    }
+
+    /// Robots whose window is full, and robots tracked (a pool member declares itself once its
+    /// windows are full).
+    pub fn windows_full(&self) -> (usize, usize) {
+        let need = self.model.cfg().sl * self.model.cfg().channels;
+        let full = self
+            .robots
+            .values()
+            .filter(|st| st.window.len() >= need)
+            .count();
+        (full, self.robots.len())
     }
 
     /// Robots estimated at their last full window (in a pool: owned, not only warm).
@@ -281,6 +315,13 @@ impl Engine {
         self.calls += 1;
         let (c, sl) = (self.model.cfg().channels, self.model.cfg().sl);
         let every = self.every;
+        // The shares before the last change matter for samples taken before it: after
+        // `PREVIOUS_SHARES_NS` none is left to judge (a later sample restarts a robot's window).
+        if self.previous_shares.is_some()
+            && self.newest_host_ns > self.shares_since_ns.saturating_add(PREVIOUS_SHARES_NS)
+        {
+            self.previous_shares = None;
+        }
         let mut ready = Vec::new();
         self.inputs.clear();
         for d in batch {
@@ -292,11 +333,16 @@ impl Engine {
                     continue;
                 }
             };
-            let interest = self
+            let now = self
                 .shares
                 .as_ref()
                 .map_or(Interest::Own, |s| s.interest(robot.as_str()));
-            if interest == Interest::Other {
+            let before = self
+                .previous_shares
+                .as_ref()
+                .map_or(now, |s| s.interest(robot.as_str()));
+            if now == Interest::Other && before == Interest::Other {
+                // Not this member's, before or after the last change: not even decoded.
                 self.counters.others += 1;
                 if self.robots.remove(robot.as_str()).is_some() {
                     self.counters.robots_handed_over += 1;
@@ -317,6 +363,20 @@ impl Engine {
             };
             if s.sensors.len() != c {
                 self.counters.wrong_channels += 1;
+                continue;
+            }
+            self.newest_host_ns = self.newest_host_ns.max(s.host_time_ns);
+            // A robot the last change moved: the sample goes by when it was taken.
+            let interest = if now != before && s.host_time_ns < self.shares_since_ns {
+                before
+            } else {
+                now
+            };
+            if interest == Interest::Other {
+                self.counters.others += 1;
+                if self.robots.remove(robot.as_str()).is_some() {
+                    self.counters.robots_handed_over += 1;
+                }
                 continue;
             }
             if !self.robots.contains_key(robot.as_str()) && self.robots.len() >= self.max_robots {
@@ -747,8 +807,9 @@ mod tests {
                 .expect("a robot")
         };
         let (own, warm, other) = (by(Interest::Own), by(Interest::Warm), by(Interest::Other));
+        // (Each change applies to every sample from here on: `set_shares_at(…, 0)`.)
         // Warming up: not live yet, nothing published, every window but the others' filled.
-        e.set_shares(shares);
+        e.set_shares_at(shares, 0);
         let feed = |e: &mut Engine, seq: u64| {
             e.process(&[
                 sample(&own, seq, 0),
@@ -762,7 +823,7 @@ mod tests {
         assert_eq!(e.robots(), 2, "the other member's robot is not windowed");
         assert_eq!(e.counters.others, sl as u64);
         // Live: its own robot at once (its window is already full), the warm one never.
-        e.set_shares(live.clone());
+        e.set_shares_at(live.clone(), 0);
         let out = feed(&mut e, sl as u64);
         let names: Vec<&str> = out.iter().map(|(r, _)| r.as_str()).collect();
         assert_eq!(names, [own.as_str()]);
@@ -771,7 +832,7 @@ mod tests {
         let owner = live.owner(&warm).expect("owner").to_owned();
         let mut after = live.clone();
         after.leave(&owner);
-        e.set_shares(after.clone());
+        e.set_shares_at(after.clone(), 0);
         let out = feed(&mut e, sl as u64 + 1);
         let names: Vec<&str> = out.iter().map(|(r, _)| r.as_str()).collect();
         assert!(names.contains(&warm.as_str()), "{names:?}");
@@ -790,17 +851,40 @@ mod tests {
         let mut joined = after.clone();
         joined.join(&outranks(&after, 0), 1000);
         assert_eq!(joined.interest(&own), Interest::Warm);
-        e.set_shares(joined.clone());
+        e.set_shares_at(joined.clone(), 0);
         let out = feed(&mut e, sl as u64 + 2);
         assert!(out.iter().all(|(r, _)| r.as_str() != own), "handed over");
         assert!(e.robots.contains_key(&own), "kept warm");
         let mut third = joined.clone();
         third.join(&outranks(&joined, 5000), 1000);
         assert_eq!(third.interest(&own), Interest::Other);
-        e.set_shares(third);
+        e.set_shares_at(third, 0);
         let before = e.counters.robots_handed_over;
         feed(&mut e, sl as u64 + 3);
         assert!(!e.robots.contains_key(&own), "dropped");
         assert!(e.counters.robots_handed_over > before);
+    }
+
+    #[test]
+    fn a_sample_belongs_to_whoever_owned_its_robot_when_it_was_taken() {
+        let sl = 8;
+        let mut e = engine(sl).with_node("e1");
+        let warming = Shares::new("e1", 1000);
+        let mut live = warming.clone();
+        live.go_live();
+        e.set_shares(warming);
+        for seq in 0..sl as u64 {
+            assert!(e.process(&[sample("r1", seq, 0)]).is_empty());
+        }
+        // The token is declared between the samples taken at seq sl and sl + 1 (their host times
+        // are 20 ms apart): the first is still the warm-up's, however late it is processed.
+        let host_ns = |seq: u64| 1_000_000_000 + seq * 20_000_000;
+        e.set_shares_at(live, host_ns(sl as u64) + 10_000_000);
+        assert!(
+            e.process(&[sample("r1", sl as u64, 0)]).is_empty(),
+            "taken before the change"
+        );
+        let out = e.process(&[sample("r1", sl as u64 + 1, 0)]);
+        assert_eq!(out.len(), 1, "taken after it");
     }
 }

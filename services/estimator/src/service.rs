@@ -96,12 +96,19 @@ fn status(
     publish_errors: u64,
     last_refusal: &Option<String>,
     trusted: bool,
-    pool_refused: u64,
+    pool: Option<&Membership>,
 ) -> ServiceStatus {
+    let pool_refused = pool.map_or(0, |p| p.refused.load(Ordering::Relaxed));
     let k = engine.counters;
     let owned = engine.owned_robots() as u64;
     let (members, live) = engine.shares().map_or((0, 0), |s| {
         (s.members().len() as u64, u64::from(s.is_live()))
+    });
+    let (early_others, warm_dropped) = pool.map_or((0, 0), |p| {
+        (
+            p.gate.others.load(Ordering::Relaxed),
+            p.gate.dropped.load(Ordering::Relaxed),
+        )
     });
     // The last refused model and why, so an operator sees it without the log.
     let state = match last_refusal {
@@ -146,7 +153,8 @@ fn status(
                 "pool_warm",
                 engine.robots() as u64 - owned.min(engine.robots() as u64),
             ),
-            ("pool_others", k.others),
+            ("pool_others", k.others + early_others),
+            ("pool_warmup_dropped", warm_dropped),
             ("robots_handed_over", k.robots_handed_over),
             ("pool_refused", pool_refused),
         ],
@@ -167,17 +175,36 @@ pub async fn run(
     shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     let (tx, rx) = sync_channel::<Delivery>(cfg.queue);
+    let pool_gate = cfg.pool.as_ref().map(|_| Arc::new(PoolGate::default()));
+    let sub_gate = pool_gate.clone();
     let _sub = session
         .declare_subscriber(cfg.key.clone())
         .callback(move |s| {
+            let key = s.key_expr().as_str();
+            if let Some(g) = &sub_gate {
+                if g.other_members(key) {
+                    return;
+                }
+            }
             let d = Delivery {
-                key: s.key_expr().as_str().to_owned(),
+                key: key.to_owned(),
                 encoding: s.encoding().to_string(),
                 payload: s.payload().to_bytes().into_owned(),
                 received: Instant::now(),
             };
-            // Blocks when the engine is behind: back-pressure, not loss.
-            let _ = tx.send(d);
+            match &sub_gate {
+                // A pool member still warming up never holds the fleet back: its queue full, a
+                // sample is dropped (its window restarts after the gap).
+                Some(g) if !g.live.load(Ordering::Relaxed) => {
+                    if tx.try_send(d).is_err() {
+                        g.dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                // Blocks when the engine is behind: back-pressure, not loss.
+                _ => {
+                    let _ = tx.send(d);
+                }
+            }
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", cfg.key))?;
@@ -257,8 +284,12 @@ pub async fn run(
                         return;
                     };
                     let ev = match s.kind() {
-                        zenoh::sample::SampleKind::Put => PoolEvent::Join(node, weight),
-                        zenoh::sample::SampleKind::Delete => PoolEvent::Leave(node),
+                        zenoh::sample::SampleKind::Put => {
+                            PoolEvent::Join(node, weight, wakeline_common::unix_ns())
+                        }
+                        zenoh::sample::SampleKind::Delete => {
+                            PoolEvent::Leave(node, wakeline_common::unix_ns())
+                        }
                     };
                     let _ = pool_tx.send(ev);
                 })
@@ -291,6 +322,7 @@ pub async fn run(
         let pool = cfg.pool.clone().map(|p| {
             let sl = model.cfg().sl as u64;
             Membership {
+                gate: pool_gate.clone().unwrap_or_default(),
                 shares: Shares::new(cfg.node.as_str(), p.weight),
                 warm_until: Instant::now()
                     + p.warmup.unwrap_or(Duration::from_millis(1000 + 20 * sl)),
@@ -337,6 +369,7 @@ fn declare_loop(
     rx: Receiver<Vec<(RobotId, String)>>,
     declared: &Declared,
     busy_us: &AtomicU64,
+    done: &AtomicU64,
     shutdown: &Shutdown,
 ) {
     let mut pressure = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
@@ -360,6 +393,7 @@ fn declare_loop(
                     }
                 }
             }
+            done.fetch_add(1, Ordering::Relaxed);
         }
         busy_us.fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
     }
@@ -429,13 +463,62 @@ struct Models {
 /// A change of a pool's membership, as liveliness reports it.
 #[derive(Debug)]
 enum PoolEvent {
-    Join(String, u32),
-    Leave(String),
+    /// With the time it was seen, ns since the Unix epoch.
+    Join(String, u32, u64),
+    Leave(String, u64),
 }
+
+/// What the pressure subscriber's callback needs of the pool: samples of robots that are
+/// another member's, before and after the last change, are dropped there (never queued, never
+/// copied), and a member warming up drops rather than blocks when its queue is full.
+#[derive(Debug, Default)]
+struct PoolGate {
+    /// The shares now and before the last change, and when it came.
+    shares: std::sync::RwLock<(Option<Shares>, Option<Shares>, Option<Instant>)>,
+    live: std::sync::atomic::AtomicBool,
+    /// Samples dropped in the callback: other members' robots, and a full queue while warming.
+    others: AtomicU64,
+    dropped: AtomicU64,
+}
+
+impl PoolGate {
+    /// Whether the sample on `key` is another member's robot's, now and before the last change
+    /// (counted if so).
+    fn other_members(&self, key: &str) -> bool {
+        let Ok((robot, _)) = keys::parse_robot_key(key) else {
+            return false;
+        };
+        let Ok(g) = self.shares.read() else {
+            return false;
+        };
+        let other = |s: &Option<Shares>| {
+            s.as_ref()
+                .is_some_and(|s| s.interest(robot.as_str()) == crate::pool::Interest::Other)
+        };
+        let recent = g.2.is_some_and(|at| at.elapsed() < Duration::from_secs(10));
+        let drop = other(&g.0) && (!recent || g.1.is_none() || other(&g.1));
+        if drop {
+            self.others.fetch_add(1, Ordering::Relaxed);
+        }
+        drop
+    }
+
+    fn set(&self, shares: &Shares) {
+        if let Ok(mut g) = self.shares.write() {
+            let before = g.0.replace(shares.clone());
+            *g = (g.0.take(), before, Some(Instant::now()));
+        }
+        self.live.store(shares.is_live(), Ordering::Relaxed);
+    }
+}
+
+/// The longest a joining member waits past its warm-up for its declarations.
+const MAX_EXTRA_WARMUP: Duration = Duration::from_secs(10);
 
 /// This member's part in its pool: the members it sees, its token once declared.
 struct Membership {
     cfg: PoolConfig,
+    gate: Arc<PoolGate>,
     shares: Shares,
     rx: Receiver<PoolEvent>,
     /// When it declares its token (its windows for the robots it will own are full by then).
@@ -446,28 +529,36 @@ struct Membership {
 
 impl Membership {
     /// Applies the membership changes reported since the last call, and declares the token once
-    /// warm; true if what this member estimates may have changed.
-    fn update(&mut self, session: &zenoh::Session) -> Result<bool> {
-        let mut changed = false;
+    /// warm; the moment of the last change (ns since the Unix epoch) if what this member
+    /// estimates may have changed (the samples taken before it go by the shares before).
+    fn update(&mut self, session: &zenoh::Session, ready_all: bool) -> Result<Option<u64>> {
+        let mut changed = None;
         while let Ok(ev) = self.rx.try_recv() {
             match ev {
-                PoolEvent::Join(node, w) => {
+                PoolEvent::Join(node, w, at) => {
                     if self.shares.members().get(&node) != Some(&w) {
                         tracing::info!(member = %node, weight = w, "pool member joined");
                         self.shares.join(&node, w);
-                        changed = true;
+                        changed = Some(at);
                     }
                 }
-                PoolEvent::Leave(node) => {
+                PoolEvent::Leave(node, at) => {
                     if node != self.shares.me() && self.shares.members().contains_key(&node) {
                         tracing::info!(member = %node, "pool member left");
                         self.shares.leave(&node);
-                        changed = true;
+                        changed = Some(at);
                     }
                 }
             }
         }
-        if self.token.is_none() && Instant::now() >= self.warm_until {
+        // Live once warm, every robot it tracks has a full window (a sample dropped while warming
+        // restarts one) and its keys and publisher declared (a declaration costs milliseconds: a
+        // member that took robots before would declare them while it should estimate them), or
+        // at the latest `MAX_EXTRA_WARMUP` later.
+        let now = Instant::now();
+        let ready =
+            now >= self.warm_until && (ready_all || now >= self.warm_until + MAX_EXTRA_WARMUP);
+        if self.token.is_none() && ready {
             let key = keys::pool_member(&self.cfg.name, self.shares.me(), self.cfg.weight)?;
             let token = session
                 .liveliness()
@@ -477,7 +568,7 @@ impl Membership {
             self.token = Some(token);
             self.shares.go_live();
             tracing::info!(key, members = ?self.shares.members(), "pool member live");
-            changed = true;
+            changed = Some(wakeline_common::unix_ns());
         }
         Ok(changed)
     }
@@ -520,11 +611,15 @@ fn worker(
     // is sent once, and the declarer's tables stop at `MAX_KNOWN_KEYS`.
     let declare_us = Arc::new(AtomicU64::new(0));
     let (new_tx, new_rx) = std::sync::mpsc::channel::<Vec<(RobotId, String)>>();
+    // Robots handed to the declarer, and robots it has declared: a pool member declares its
+    // token only once they are equal (a takeover then finds every publisher ready).
+    let (mut handed, declared_robots) = (0u64, Arc::new(AtomicU64::new(0)));
     let declarer = {
         let (session, busy, stop) = (session.clone(), declare_us.clone(), shutdown.clone());
+        let done = declared_robots.clone();
         std::thread::Builder::new()
             .name("key-declarer".into())
-            .spawn(move || declare_loop(&session, new_rx, &declared, &busy, &stop))
+            .spawn(move || declare_loop(&session, new_rx, &declared, &busy, &done, &stop))
             .context("starting the declarer thread")?
     };
     let mut engine = Engine::new(model, cfg.fusion.clone(), device.clone())
@@ -532,6 +627,7 @@ fn worker(
         .with_node(cfg.node.as_str());
     if let Some(p) = &pool {
         engine.set_shares(p.shares.clone());
+        p.gate.set(&p.shares);
     }
     let mut last_refusal: Option<String> = None;
     let mut batch = Vec::with_capacity(cfg.max_batch);
@@ -562,8 +658,11 @@ fn worker(
             }
         }
         if let Some(p) = pool.as_mut() {
-            if p.update(&session)? {
-                engine.set_shares(p.shares.clone());
+            let (full, tracked) = engine.windows_full();
+            let ready_all = declared_robots.load(Ordering::Relaxed) >= handed && full == tracked;
+            if let Some(at) = p.update(&session, ready_all)? {
+                engine.set_shares_at(p.shares.clone(), at);
+                p.gate.set(&p.shares);
             }
         }
         batch.clear();
@@ -582,6 +681,7 @@ fn worker(
         // Only keys of robots the engine took a valid sample from: made-up keys fill no table.
         // The declarer declares a new robot's pressure and estimate keys while its window fills.
         let new_robots = engine.take_new_robots();
+        handed += new_robots.len() as u64;
         if !new_robots.is_empty() && new_tx.send(new_robots).is_err() {
             anyhow::bail!("the declarer thread stopped");
         }
@@ -597,8 +697,7 @@ fn worker(
                 publish_errors,
                 &last_refusal,
                 cfg.trust.is_some(),
-                pool.as_ref()
-                    .map_or(0, |p| p.refused.load(Ordering::Relaxed)),
+                pool.as_ref(),
             );
             presence.publish(&st);
         }
@@ -625,8 +724,7 @@ fn worker(
         publish_errors,
         &last_refusal,
         cfg.trust.is_some(),
-        pool.as_ref()
-            .map_or(0, |p| p.refused.load(Ordering::Relaxed)),
+        pool.as_ref(),
     );
     presence.publish(&st);
     Ok(EstimatorReport {

@@ -37,6 +37,8 @@ enum Cmd {
     Weights(cmd::weights::Weights),
     /// A training farm's worker: runs the jobs a coordinator (`weights --pool`) sends.
     Worker(cmd::worker::Worker),
+    /// The paper profile's trainings, their measured cost here, and the wall time on a farm.
+    Plan(cmd::plan::Plan),
     /// Baselines beside the CNN-BiLSTM: a plain 1-D CNN and an STFT + 2-D CNN.
     Baselines(cmd::baselines::Baselines),
     /// Sequence-length study: the CNN-BiLSTM at sl ∈ {32, 48, 64, 80}.
@@ -75,6 +77,7 @@ fn main() {
             Cmd::Fitness(c) => c.run(),
             Cmd::Weights(c) => c.run(),
             Cmd::Worker(c) => c.run().await,
+            Cmd::Plan(c) => c.run(),
             Cmd::Baselines(c) => c.run(),
             Cmd::Seqlen(c) => c.run(),
             Cmd::Figures(c) => c.run(),

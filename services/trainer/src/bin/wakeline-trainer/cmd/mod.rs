@@ -14,6 +14,7 @@ pub mod fitness;
 pub mod keygen;
 pub mod lag;
 pub mod passes;
+pub mod plan;
 pub mod publish;
 pub mod report;
 pub mod seqlen;

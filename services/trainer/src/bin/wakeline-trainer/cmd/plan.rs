@@ -1,0 +1,182 @@
+//! `plan`: the paper profile's trainings (`./run-experiments paper`), what one costs here, and the
+//! wall time on 1, 4 and 16 farm workers. The cost of an epoch is measured, not assumed: two
+//! fitness evaluations at the paper's budget (one and two epochs, the way a worker runs them: a
+//! child process, one thread) give the fixed cost (simulating the trials, building the windows,
+//! validating) and the cost of one more epoch.
+
+use std::process::Command;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use wakeline_trainer::farm::Job;
+use wakeline_trainer::fit::task_weights::{FitnessResult, FitnessSpec};
+use wakeline_trainer::fit::train::human_s;
+
+/// The paper profile's trainings, their cost measured here, and the wall time on a farm.
+#[derive(Args, Debug)]
+pub struct Plan {
+    /// Workers to plan for (one job each at a time).
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+    workers: Vec<usize>,
+    /// Use this cost instead of measuring it: fixed seconds and seconds per epoch of one
+    /// fitness job at the paper's budget (`FIXED,PER_EPOCH`).
+    #[arg(long, value_delimiter = ',')]
+    cost: Vec<f64>,
+}
+
+/// One line of the plan: a step of the profile.
+struct Step {
+    name: &'static str,
+    jobs: f64,
+    /// Epochs per job (an upper bound where early stopping may end it sooner).
+    epochs: f64,
+    /// Whether its jobs run on the farm (else in the coordinator's process, one after another).
+    farm: bool,
+}
+
+/// A fitness evaluation at the paper's budget (lr 1e-4, every window, 10 round trips per speed).
+fn paper_spec(epochs: usize) -> FitnessSpec {
+    FitnessSpec {
+        y_mm: 250.0,
+        repetitions: 10,
+        data_seed: 7,
+        seed: 1,
+        epochs,
+        stride: 1,
+        lr: 1e-4,
+    }
+}
+
+fn measure(epochs: usize) -> Result<f64> {
+    let exe = std::env::current_exe().context("locating wakeline-trainer")?;
+    let job = Job::Fitness {
+        spec: paper_spec(epochs),
+        lambda: vec![1.0, 1.0, 1.0],
+    };
+    let out = Command::new(exe)
+        .args(job.args())
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "warn")
+        .output()
+        .context("running a fitness evaluation")?;
+    if !out.status.success() {
+        bail!("the fitness evaluation failed: {}", out.status);
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let r: FitnessResult = serde_json::from_str(text.lines().last().unwrap_or(""))
+        .context("reading the fitness evaluation's result")?;
+    Ok(r.seconds)
+}
+
+impl Plan {
+    pub fn run(self) -> Result<()> {
+        if self.workers.is_empty() || self.workers.contains(&0) {
+            bail!("--workers: one or more counts of at least 1");
+        }
+        let (fixed, per_epoch) = match self.cost.as_slice() {
+            [f, e] if f.is_finite() && e.is_finite() && *f >= 0.0 && *e > 0.0 => (*f, *e),
+            [] => {
+                eprintln!("measuring one fitness job at the paper's budget, 1 and 2 epochs …");
+                let one = measure(1)?;
+                let two = measure(2)?;
+                let e = (two - one).max(1e-3);
+                ((one - e).max(0.0), e)
+            }
+            _ => bail!("--cost FIXED,PER_EPOCH: two finite seconds, the second positive"),
+        };
+        // `./run-experiments paper`, per case (y = 250 and 300) unless said: 3 methods × 5
+        // search seeds × 30 agents × 10 iterations fitness evaluations of 20 epochs (an upper
+        // bound: candidates met again come from the cache), the full trainings of up to 200
+        // epochs (patience 10).
+        let cases = 2.0;
+        let steps = [
+            Step {
+                name: "weight search: fitness evaluations (20 epochs)",
+                jobs: cases * 3.0 * 5.0 * 30.0 * 10.0,
+                epochs: 20.0,
+                farm: true,
+            },
+            Step {
+                name: "weight search: full trainings (4 × 10 seeds + 10 controls)",
+                jobs: cases * 50.0,
+                epochs: 200.0,
+                farm: false,
+            },
+            Step {
+                name: "Table I (2 cases × 2 splits × 3 seeds)",
+                jobs: 12.0,
+                epochs: 200.0,
+                farm: false,
+            },
+            Step {
+                name: "baselines (2 models × 3 seeds)",
+                jobs: cases * 6.0,
+                epochs: 200.0,
+                farm: false,
+            },
+            Step {
+                name: "sequence length (4 lengths × 3 seeds)",
+                jobs: cases * 12.0,
+                epochs: 200.0,
+                farm: false,
+            },
+        ];
+        println!(
+            "one job at the paper's budget, measured here (one thread): {} fixed + {} per epoch\n",
+            human_s(fixed),
+            human_s(per_epoch)
+        );
+        println!(
+            "| step | jobs | epochs each (at most) | one job | all of them, one core | where |"
+        );
+        println!("|---|---|---|---|---|---|");
+        // The optimisers evaluate a population of 30 at a time and wait for all of it: the
+        // farm's part runs in rounds of `ceil(30 / workers)` jobs per worker.
+        let population = 30.0;
+        let (mut farm_job, mut farm_jobs, mut serial) = (0.0, 0.0, 0.0);
+        for s in &steps {
+            let one = fixed + s.epochs * per_epoch;
+            let all = s.jobs * one;
+            if s.farm {
+                farm_job = one;
+                farm_jobs += s.jobs;
+            } else {
+                serial += all;
+            }
+            println!(
+                "| {} | {} | {} | {} | {} | {} |",
+                s.name,
+                s.jobs,
+                s.epochs,
+                human_s(one),
+                human_s(all),
+                if s.farm {
+                    "farm"
+                } else {
+                    "coordinator (one after another)"
+                }
+            );
+        }
+        println!(
+            "\nThe other trainings are not farm jobs yet: they run in the coordinator's process, \
+             one after another (each on every core the coordinator has; counted here at one core)."
+        );
+        println!(
+            "\nThe farm's part: populations of {population} evaluated at once, each in rounds of \
+             ceil({population} / workers) jobs per worker."
+        );
+        println!("\n| workers | the farm's part | the coordinator's part | wall time |");
+        println!("|---|---|---|---|");
+        for &w in &self.workers {
+            let rounds = (farm_jobs / population) * (population / w as f64).ceil();
+            let f = rounds * farm_job;
+            println!(
+                "| {w} | {} | {} | {} |",
+                human_s(f),
+                human_s(serial),
+                human_s(f + serial)
+            );
+        }
+        Ok(())
+    }
+}

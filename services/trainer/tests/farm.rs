@@ -1,0 +1,132 @@
+//! The training farm end to end at a tiny budget: a worker (in this process, running jobs in
+//! child processes of the built `wakeline-trainer`) answers a coordinator's fitness jobs with
+//! the results a run without the farm gives; a restarted coordinator resumes from the results
+//! kept by hash without asking anyone; a forged job is refused and counted.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use wakeline_common::{Shutdown, ZenohArgs};
+use wakeline_trainer::farm::{self, Envelope, FarmEval, Job, WorkerConfig};
+use wakeline_trainer::fit::optim::Evaluate;
+use wakeline_trainer::fit::task_weights::{FitnessSpec, SubprocessEval};
+
+fn spec() -> FitnessSpec {
+    FitnessSpec {
+        y_mm: 250.0,
+        repetitions: 3,
+        data_seed: 7,
+        seed: 1,
+        epochs: 1,
+        stride: 16,
+        lr: 1e-3,
+    }
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("wakeline-farm-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_farm_gives_the_one_process_results_and_a_restart_resumes_from_them() {
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_wakeline-trainer"));
+    let population = vec![vec![0.5, 0.25, 1.0], vec![1.0, 0.1, 0.3]];
+    // Without the farm: child processes here.
+    let local_dir = temp("local");
+    let local = {
+        let (exe, pop, cache) = (
+            exe.clone(),
+            population.clone(),
+            local_dir.join("cache.jsonl"),
+        );
+        tokio::task::spawn_blocking(move || {
+            SubprocessEval::new(exe, spec(), 2, cache).evaluate(&pop)
+        })
+        .await
+        .expect("joins")
+    };
+    assert!(local.iter().all(|g| g.is_finite()), "{local:?}");
+
+    let ep = "tcp/127.0.0.1:17791".to_string();
+    let worker_session = ZenohArgs::loopback(vec![ep.clone()], vec![])
+        .open()
+        .await
+        .expect("listen");
+    let coordinator = ZenohArgs::loopback(vec![], vec![ep])
+        .open_connected()
+        .await
+        .expect("connect");
+    let stop = Shutdown::new();
+    let worker = {
+        let (s, stop) = (worker_session.clone(), stop.clone());
+        let cfg = WorkerConfig {
+            farm: "test".into(),
+            node: "w1".into(),
+            slots: 2,
+            exe: exe.clone(),
+        };
+        tokio::spawn(async move { farm::serve(cfg, &s, stop).await })
+    };
+    let farm_dir = temp("farm");
+    let (c, pop, dir) = (coordinator.clone(), population.clone(), farm_dir.clone());
+    let (on_farm, trained) = tokio::task::spawn_blocking(move || {
+        let mut e = FarmEval::new(c, "test", spec(), dir.join("jobs"), dir.join("cache.jsonl"))
+            .expect("coordinator");
+        (e.evaluate(&pop), e.trained)
+    })
+    .await
+    .expect("joins");
+    assert_eq!(trained, 2);
+    // The same fitness to the last bit: the same job, the same binary, one thread.
+    assert_eq!(on_farm, local);
+    let kept = std::fs::read_dir(farm_dir.join("jobs"))
+        .expect("jobs dir")
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "json"))
+        })
+        .count();
+    assert_eq!(kept, 2, "one file per job, named by its hash");
+
+    // A forged job (named by another hash) is refused, with the reason, and counted.
+    let good = Envelope::new(Job::Fitness {
+        spec: spec(),
+        lambda: vec![0.5, 0.25, 1.0],
+    });
+    let mut forged = serde_json::to_value(&good).expect("value");
+    forged["job"]["spec"]["epochs"] = serde_json::json!(9999);
+    let replies = coordinator
+        .get("wakeline/farm/test/job/w1")
+        .payload(serde_json::to_vec(&forged).expect("bytes"))
+        .timeout(Duration::from_secs(5))
+        .await
+        .expect("get");
+    let reply = replies.recv_async().await.expect("a reply");
+    let err = reply.result().expect_err("refused");
+    let why = String::from_utf8_lossy(&err.payload().to_bytes()).into_owned();
+    assert!(why.contains("hashes to"), "{why}");
+
+    // The coordinator restarts with no worker alive and no cache file: every result is found
+    // by its job's hash, and nothing is sent.
+    stop.set();
+    let counters = worker.await.expect("joins").expect("worker ran");
+    assert_eq!((counters.done, counters.refused), (2, 1), "{counters:?}");
+    std::fs::remove_file(farm_dir.join("cache.jsonl")).expect("cache file");
+    let (c, pop, dir) = (coordinator.clone(), population.clone(), farm_dir.clone());
+    let (resumed, trained) = tokio::task::spawn_blocking(move || {
+        let mut e = FarmEval::new(c, "test", spec(), dir.join("jobs"), dir.join("cache.jsonl"))
+            .expect("coordinator");
+        (e.evaluate(&pop), e.trained)
+    })
+    .await
+    .expect("joins");
+    assert_eq!((resumed, trained), (local, 0));
+    for s in [worker_session, coordinator] {
+        let _ = s.close().await;
+    }
+    let _ = std::fs::remove_dir_all(&local_dir);
+    let _ = std::fs::remove_dir_all(&farm_dir);
+}
