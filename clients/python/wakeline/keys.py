@@ -9,7 +9,7 @@ ROOT = "wakeline"
 _NAME = re.compile(r"[a-z0-9_-]{1,64}")
 #: Second segments of the keyspace that belong to services, never robots (Rust's
 #: ``RESERVED_ROBOT_IDS``): ``wakeline/models/estimate`` is model ``estimate``'s record.
-RESERVED_ROBOT_IDS = ("storage", "models", "formation")
+RESERVED_ROBOT_IDS = ("storage", "models", "formation", "pool", "farm")
 #: Every robot's pressure samples / estimates.
 ALL_PRESSURE = "wakeline/*/all/pressure"
 ALL_ESTIMATES = "wakeline/*/estimate"

@@ -288,7 +288,7 @@ pub async fn run(
                             PoolEvent::Join(node, weight, wakeline_common::unix_ns())
                         }
                         zenoh::sample::SampleKind::Delete => {
-                            PoolEvent::Leave(node, wakeline_common::unix_ns())
+                            PoolEvent::Leave(node, weight, wakeline_common::unix_ns())
                         }
                     };
                     let _ = pool_tx.send(ev);
@@ -360,10 +360,11 @@ fn estimate_publisher(
 
 /// Declares to the session the pressure key and the estimate key of every robot the worker has
 /// begun to track, for zenoh's cached routes (see [`wakeline_common::KnownKeys`]), and its
-/// estimate publisher, while the robot's window fills. Each declaration takes zenoh's routing tables for a time that grows
-/// with the keys they hold, so it runs on its own thread: with a thousand robots starting
-/// together, declaring from the worker held the worker for 0.4–1 s while samples queued. Ends
-/// when the worker drops its sender, or at `shutdown` (what is left undeclared is only a cache).
+/// estimate publisher, while the robot's window fills. Each declaration takes zenoh's routing
+/// tables for a time that grows with the keys they hold, so it runs on its own thread: with a
+/// thousand robots starting together, declaring from the worker held the worker for 0.4–1 s
+/// while samples queued. Ends when the worker drops its sender, or at `shutdown` (what is left
+/// undeclared is only a cache).
 fn declare_loop(
     session: &zenoh::Session,
     rx: Receiver<Vec<(RobotId, String)>>,
@@ -465,7 +466,9 @@ struct Models {
 enum PoolEvent {
     /// With the time it was seen, ns since the Unix epoch.
     Join(String, u32, u64),
-    Leave(String, u64),
+    /// The token of the member at this weight went (a member restarted at another weight has
+    /// declared its new token already, maybe).
+    Leave(String, u32, u64),
 }
 
 /// What the pressure subscriber's callback needs of the pool: samples of robots that are
@@ -542,8 +545,8 @@ impl Membership {
                         changed = Some(at);
                     }
                 }
-                PoolEvent::Leave(node, at) => {
-                    if node != self.shares.me() && self.shares.members().contains_key(&node) {
+                PoolEvent::Leave(node, w, at) => {
+                    if node != self.shares.me() && self.shares.members().get(&node) == Some(&w) {
                         tracing::info!(member = %node, "pool member left");
                         self.shares.leave(&node);
                         changed = Some(at);

@@ -66,6 +66,10 @@ pub struct Weights {
     final_seeds: Vec<u64>,
     #[arg(long, default_value = "results/weights")]
     out: PathBuf,
+    /// Stop after the searches (their result files and the cache written): no full trainings,
+    /// no report.
+    #[arg(long)]
+    search_only: bool,
     /// Send the fitness evaluations to the workers of training farm NAME
     /// (`wakeline-trainer worker --pool NAME`) instead of child processes here; results are
     /// kept by job hash under OUT/jobs and shared with runs without the farm.
@@ -263,6 +267,9 @@ impl Weights {
                 wakeline_model::metrics::mean_std(&g).0,
                 wakeline_model::metrics::mean_std(&t).0,
             ));
+        }
+        if self.search_only {
+            return Ok(());
         }
         let seeds = or_seed(&self.final_seeds, self.seed);
         finals.push(("equal (1, 1, 1)".into(), [1.0, 1.0, 1.0]));
