@@ -151,3 +151,13 @@ fn training_is_deterministic_and_nearly_the_same_on_one_thread_or_two() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_search_of_no_agents_or_no_iterations_is_refused() {
+    // Before the check, `weights --iterations 0` evaluated nothing and reported λ = (0, 0, 0).
+    for flag in ["--agents", "--iterations"] {
+        let (code, err) = trainer(&["weights", flag, "0", "--search-only"]);
+        assert_eq!(code, 2, "{err}");
+        assert!(err.contains(flag) && err.contains("0"), "{err}");
+    }
+}

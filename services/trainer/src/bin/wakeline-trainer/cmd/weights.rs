@@ -32,9 +32,11 @@ pub struct Weights {
     repetitions: u32,
     #[arg(long, default_value_t = 7)]
     data_seed: u64,
-    #[arg(long, default_value_t = 6)]
+    /// Agents per population (at least 1).
+    #[arg(long, default_value_t = 6, value_parser = at_least_one())]
     agents: usize,
-    #[arg(long, default_value_t = 5)]
+    /// Iterations per search (at least 1: each evaluates a population).
+    #[arg(long, default_value_t = 5, value_parser = at_least_one())]
     iterations: usize,
     /// Candidates trained at once (one process each; default: the cores).
     #[arg(long)]
@@ -78,6 +80,10 @@ pub struct Weights {
     /// Zenoh session of the farm's coordinator (with --pool).
     #[command(flatten)]
     zenoh: wakeline_common::ZenohArgs,
+}
+
+fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(1..)
 }
 
 /// Where the fitness evaluations run: child processes here, or a farm's workers.
