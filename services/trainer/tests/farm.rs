@@ -1,7 +1,8 @@
 //! The training farm end to end at a tiny budget: a worker (in this process, running jobs in
 //! child processes of the built `wakeline-trainer`) answers a coordinator's fitness jobs with
 //! the results a run without the farm gives; a restarted coordinator resumes from the results
-//! kept by hash without asking anyone; a forged job is refused and counted.
+//! kept by hash without asking anyone; a forged job is refused and counted. `table1 --pool`
+//! writes the files `table1` writes, and finds them again by hash.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -75,7 +76,7 @@ async fn a_farm_gives_the_one_process_results_and_a_restart_resumes_from_them() 
     let (on_farm, trained) = tokio::task::spawn_blocking(move || {
         let mut e = FarmEval::new(c, "test", spec(), dir.join("jobs"), dir.join("cache.jsonl"))
             .expect("coordinator");
-        (e.evaluate(&pop), e.trained)
+        (e.evaluate(&pop), e.farm.trained)
     })
     .await
     .expect("joins");
@@ -119,7 +120,7 @@ async fn a_farm_gives_the_one_process_results_and_a_restart_resumes_from_them() 
     let (resumed, trained) = tokio::task::spawn_blocking(move || {
         let mut e = FarmEval::new(c, "test", spec(), dir.join("jobs"), dir.join("cache.jsonl"))
             .expect("coordinator");
-        (e.evaluate(&pop), e.trained)
+        (e.evaluate(&pop), e.farm.trained)
     })
     .await
     .expect("joins");
@@ -129,4 +130,131 @@ async fn a_farm_gives_the_one_process_results_and_a_restart_resumes_from_them() 
     }
     let _ = std::fs::remove_dir_all(&local_dir);
     let _ = std::fs::remove_dir_all(&farm_dir);
+}
+
+/// Runs `wakeline-trainer ARGS` to its end; its stdout.
+fn trainer(args: &[&str]) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_wakeline-trainer"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("runs wakeline-trainer");
+    assert!(
+        out.status.success(),
+        "wakeline-trainer {args:?}: {}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A cell's result without its training time (the one thing a run measures).
+fn cell(dir: &std::path::Path, name: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join(name)).expect("a cell's result");
+    let mut v: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    v.as_object_mut().expect("an object").remove("train_s");
+    v
+}
+
+/// What a model file says of its model: normalisation, configuration, and its predictions on
+/// a fixed batch of windows.
+fn model(
+    path: &std::path::Path,
+) -> (
+    Vec<f32>,
+    Vec<f32>,
+    String,
+    Vec<wakeline_model::Prediction>,
+) {
+    let rec = wakeline_model::modelfile::decode(&std::fs::read(path).expect("a model file"))
+        .expect("a model record");
+    let h = rec.header.clone();
+    let dev = wakeline_model::cpu();
+    let m = wakeline_model::modelfile::load(rec, &dev).expect("loads");
+    let n = (h.channels * h.sl) as usize;
+    let inputs: Vec<f32> = (0..8 * n).map(|i| (i as f32 * 0.37).sin()).collect();
+    (h.norm_mean, h.norm_std, h.config_json, m.predict(&inputs, &dev))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_by_hash() {
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_wakeline-trainer"));
+    let (local, on_farm) = (temp("table1-local"), temp("table1-farm"));
+    let budget = [
+        "table1", "--cases", "250", "--seeds", "1", "--repetitions", "3", "--epochs", "1",
+        "--patience", "1", "--stride", "64", "--eval-stride", "8", "--lr", "1e-3",
+    ];
+    let with = |out: &std::path::Path, extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = budget.iter().map(|s| s.to_string()).collect();
+        a.extend(["--out".to_string(), out.display().to_string()]);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let run = |args: Vec<String>| {
+        tokio::task::spawn_blocking(move || {
+            trainer(&args.iter().map(String::as_str).collect::<Vec<_>>())
+        })
+    };
+    run(with(&local, &[])).await.expect("joins");
+
+    let ep = "tcp/127.0.0.1:17792";
+    let worker_session = ZenohArgs::loopback(vec![ep.into()], vec![])
+        .open()
+        .await
+        .expect("listen");
+    let stop = Shutdown::new();
+    let worker = {
+        let (s, stop) = (worker_session.clone(), stop.clone());
+        let cfg = WorkerConfig {
+            farm: "cells".into(),
+            node: "w1".into(),
+            slots: 2,
+            exe,
+        };
+        tokio::spawn(async move { farm::serve(cfg, &s, stop).await })
+    };
+    let zenoh = [
+        "--pool", "cells", "--mode", "peer", "--connect", ep, "--no-multicast-scouting",
+    ];
+    let printed = run(with(&on_farm, &zenoh)).await.expect("joins");
+    assert!(
+        printed.contains("2 full trainings, 2 run by workers"),
+        "{printed}"
+    );
+    // Both cells: the same result, and the same model (its normalisation, configuration and
+    // the predictions of its weights; the file's creation time, burn's parameter ids and so the
+    // content id differ from one process to another).
+    for name in ["y250-roundtrip-seed1", "y250-random-seed1"] {
+        assert_eq!(
+            cell(&local, &format!("{name}.json")),
+            cell(&on_farm, &format!("{name}.json")),
+            "{name}"
+        );
+        assert!(
+            model(&local.join(format!("{name}.wlm"))) == model(&on_farm.join(format!("{name}.wlm"))),
+            "{name}: the models differ"
+        );
+    }
+
+    // The worker gone and the cells' files removed: the coordinator finds both results by
+    // their jobs' hashes and trains nothing.
+    stop.set();
+    let counters = worker.await.expect("joins").expect("worker ran");
+    assert_eq!((counters.done, counters.refused), (2, 0), "{counters:?}");
+    let _ = worker_session.close().await;
+    for name in ["y250-roundtrip-seed1", "y250-random-seed1"] {
+        for ext in ["json", "wlm"] {
+            std::fs::remove_file(on_farm.join(format!("{name}.{ext}"))).expect("a cell's file");
+        }
+    }
+    let printed = run(with(&on_farm, &zenoh)).await.expect("joins");
+    assert!(printed.contains("2 full trainings, 0 run by workers"), "{printed}");
+    assert_eq!(
+        cell(&local, "y250-random-seed1.json"),
+        cell(&on_farm, "y250-random-seed1.json")
+    );
+    for d in [local, on_farm] {
+        let _ = std::fs::remove_file(d.with_extension("md"));
+        let _ = std::fs::remove_dir_all(&d);
+    }
 }

@@ -35,8 +35,11 @@ enum Cmd {
     Fitness(cmd::fitness::Fitness),
     /// Task weights by WOA, GA and PSO, then full trainings against random weights.
     Weights(cmd::weights::Weights),
-    /// A training farm's worker: runs the jobs a coordinator (`weights --pool`) sends.
+    /// A training farm's worker: runs the jobs a coordinator (`--pool`) sends.
     Worker(cmd::worker::Worker),
+    /// One full training of a farm job (a worker runs it in a child process).
+    #[command(hide = true)]
+    TrainJob(cmd::train_job::TrainJob),
     /// The paper profile's trainings, their measured cost here, and the wall time on a farm.
     Plan(cmd::plan::Plan),
     /// Baselines beside the CNN-BiLSTM: a plain 1-D CNN and an STFT + 2-D CNN.
@@ -77,6 +80,7 @@ fn main() {
             Cmd::Fitness(c) => c.run(),
             Cmd::Weights(c) => c.run(),
             Cmd::Worker(c) => c.run().await,
+            Cmd::TrainJob(c) => c.run(),
             Cmd::Plan(c) => c.run(),
             Cmd::Baselines(c) => c.run(),
             Cmd::Seqlen(c) => c.run(),

@@ -2,10 +2,11 @@
 //! and budget.
 
 use wakeline_trainer::report::svg;
-use wakeline_trainer::score::experiment::{paper_case, RunResult};
+use wakeline_trainer::score::experiment::RunResult;
+use wakeline_trainer::score::full::{FullSpec, NetKind};
 
 use super::common::{fresh_of, Metric};
-use super::study::{Row, StudyArgs};
+use super::study::{Data, Row, StudyArgs};
 
 /// Baselines beside the CNN-BiLSTM (same splits, heads and budget): a plain 1-D CNN and an
 /// STFT + 2-D CNN; markdown report.
@@ -18,25 +19,30 @@ pub struct Baselines {
 impl Baselines {
     pub fn run(self) -> anyhow::Result<()> {
         let study = &self.study;
-        use wakeline_model::baselines::{Cnn1dNet, StftNet};
-        use wakeline_model::model::WakeNet;
-        let ds = paper_case(study.y, study.data_seed, study.repetitions, 64)?;
-        let fresh = study.fresh(64)?;
-        let mut rows: Vec<Row> = vec![
-            ("CNN-BiLSTM".into(), vec![]),
-            ("1-D CNN".into(), vec![]),
-            ("STFT + 2-D CNN".into(), vec![]),
+        let models = [
+            ("CNN-BiLSTM", "cnn-bilstm-sl64", NetKind::CnnBilstm),
+            ("1-D CNN", "cnn1d", NetKind::Cnn1d),
+            ("STFT + 2-D CNN", "stft2d", NetKind::Stft2d),
         ];
-        for &seed in &study.seeds {
-            rows[0]
-                .1
-                .push(study.run::<WakeNet>("cnn-bilstm-sl64", &ds, &fresh, seed)?);
-            rows[1]
-                .1
-                .push(study.run::<Cnn1dNet>("cnn1d", &ds, &fresh, seed)?);
-            rows[2]
-                .1
-                .push(study.run::<StftNet>("stft2d", &ds, &fresh, seed)?);
+        let specs: Vec<Vec<FullSpec>> = models
+            .iter()
+            .map(|(_, name, net)| {
+                study
+                    .seeds
+                    .iter()
+                    .map(|&seed| study.spec(name, *net, 64, seed))
+                    .collect()
+            })
+            .collect();
+        study.farm(&specs.concat())?;
+        let mut data: Data = None;
+        let mut rows: Vec<Row> = Vec::new();
+        for ((title, _, _), specs) in models.iter().zip(&specs) {
+            let mut rs = Vec::new();
+            for s in specs {
+                rs.push(study.run(s, &mut data)?);
+            }
+            rows.push(((*title).into(), rs));
         }
         let mean = |rs: &[RunResult], f: &Metric<'_>| {
             rs.iter().map(f).sum::<f64>() / rs.len().max(1) as f64

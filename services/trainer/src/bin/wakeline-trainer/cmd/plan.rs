@@ -24,14 +24,16 @@ pub struct Plan {
     cost: Vec<f64>,
 }
 
-/// One line of the plan: a step of the profile.
+/// One line of the plan: a step of the profile. Every step's jobs go to the farm, `batch` at a
+/// time (a population of the search, or every training one command asks for), and a batch waits
+/// for its last job.
 struct Step {
     name: &'static str,
     jobs: f64,
     /// Epochs per job (an upper bound where early stopping may end it sooner).
     epochs: f64,
-    /// Whether its jobs run on the farm (else in the coordinator's process, one after another).
-    farm: bool,
+    /// Jobs sent at once.
+    batch: f64,
 }
 
 /// A fitness evaluation at the paper's budget (lr 1e-4, every window, 10 round trips per speed).
@@ -54,7 +56,7 @@ fn measure(epochs: usize) -> Result<f64> {
         lambda: vec![1.0, 1.0, 1.0],
     };
     let out = Command::new(exe)
-        .args(job.args())
+        .args(job.command().0)
         .env("RAYON_NUM_THREADS", "1")
         .env("RUST_LOG", "warn")
         .output()
@@ -94,31 +96,31 @@ impl Plan {
                 name: "weight search: fitness evaluations (20 epochs)",
                 jobs: cases * 3.0 * 5.0 * 30.0 * 10.0,
                 epochs: 20.0,
-                farm: true,
+                batch: 30.0,
             },
             Step {
                 name: "weight search: full trainings (4 × 10 seeds + 10 controls)",
                 jobs: cases * 50.0,
                 epochs: 200.0,
-                farm: false,
+                batch: 50.0,
             },
             Step {
                 name: "Table I (2 cases × 2 splits × 3 seeds)",
                 jobs: 12.0,
                 epochs: 200.0,
-                farm: false,
+                batch: 12.0,
             },
             Step {
-                name: "baselines (2 models × 3 seeds)",
-                jobs: cases * 6.0,
+                name: "baselines (3 models × 3 seeds)",
+                jobs: cases * 9.0,
                 epochs: 200.0,
-                farm: false,
+                batch: 9.0,
             },
             Step {
-                name: "sequence length (4 lengths × 3 seeds)",
-                jobs: cases * 12.0,
+                name: "sequence length (3 more lengths × 3 seeds; sl 64 is the baselines')",
+                jobs: cases * 9.0,
                 epochs: 200.0,
-                farm: false,
+                batch: 9.0,
             },
         ];
         println!(
@@ -126,55 +128,39 @@ impl Plan {
             human_s(fixed),
             human_s(per_epoch)
         );
-        println!(
-            "| step | jobs | epochs each (at most) | one job | all of them, one core | where |"
-        );
+        println!("| step | jobs | epochs each (at most) | sent at once | one job | all of them, one core |");
         println!("|---|---|---|---|---|---|");
-        // The optimisers evaluate a population of 30 at a time and wait for all of it: the
-        // farm's part runs in rounds of `ceil(30 / workers)` jobs per worker.
-        let population = 30.0;
-        let (mut farm_job, mut farm_jobs, mut serial) = (0.0, 0.0, 0.0);
         for s in &steps {
             let one = fixed + s.epochs * per_epoch;
-            let all = s.jobs * one;
-            if s.farm {
-                farm_job = one;
-                farm_jobs += s.jobs;
-            } else {
-                serial += all;
-            }
             println!(
                 "| {} | {} | {} | {} | {} | {} |",
                 s.name,
                 s.jobs,
                 s.epochs,
+                s.batch,
                 human_s(one),
-                human_s(all),
-                if s.farm {
-                    "farm"
-                } else {
-                    "coordinator (one after another)"
-                }
+                human_s(s.jobs * one)
             );
         }
         println!(
-            "\nThe other trainings are not farm jobs yet: they run in the coordinator's process, \
-             one after another (each on every core the coordinator has; counted here at one core)."
+            "\nEvery step runs on the farm (`--pool`), one job per worker slot, counted here at one \
+             core per job; the commands run one after another, and each batch (a population of \
+             the search, or every training one command asks for) waits for its last job: \
+             ceil(batch / workers) rounds per batch."
         );
-        println!(
-            "\nThe farm's part: populations of {population} evaluated at once, each in rounds of \
-             ceil({population} / workers) jobs per worker."
-        );
-        println!("\n| workers | the farm's part | the coordinator's part | wall time |");
+        println!("\n| workers | weight search: fitness | full trainings | wall time |");
         println!("|---|---|---|---|");
         for &w in &self.workers {
-            let rounds = (farm_jobs / population) * (population / w as f64).ceil();
-            let f = rounds * farm_job;
+            let wall = |s: &Step| {
+                (s.jobs / s.batch) * (s.batch / w as f64).ceil() * (fixed + s.epochs * per_epoch)
+            };
+            let fitness = wall(&steps[0]);
+            let full: f64 = steps[1..].iter().map(wall).sum();
             println!(
                 "| {w} | {} | {} | {} |",
-                human_s(f),
-                human_s(serial),
-                human_s(f + serial)
+                human_s(fitness),
+                human_s(full),
+                human_s(fitness + full)
             );
         }
         Ok(())

@@ -1,9 +1,10 @@
 //! `seqlen`: the CNN-BiLSTM at several window lengths.
 
 use wakeline_trainer::report::svg;
-use wakeline_trainer::score::experiment::{paper_case, RunResult};
+use wakeline_trainer::score::experiment::RunResult;
+use wakeline_trainer::score::full::{FullSpec, NetKind};
 
-use super::study::{Row, StudyArgs};
+use super::study::{Data, Row, StudyArgs};
 
 /// Sequence-length study: the CNN-BiLSTM at sl ∈ {32, 48, 64, 80}; markdown report + SVG.
 #[derive(clap::Args, Debug)]
@@ -17,15 +18,24 @@ pub struct Seqlen {
 impl Seqlen {
     pub fn run(self) -> anyhow::Result<()> {
         let (study, sls) = (&self.study, self.sls.as_slice());
-        use wakeline_model::model::WakeNet;
+        // The same name as the baselines' CNN-BiLSTM: sl 64 is trained once for both.
+        let specs: Vec<Vec<FullSpec>> = sls
+            .iter()
+            .map(|&sl| {
+                study
+                    .seeds
+                    .iter()
+                    .map(|&seed| study.spec(&format!("cnn-bilstm-sl{sl}"), NetKind::CnnBilstm, sl, seed))
+                    .collect()
+            })
+            .collect();
+        study.farm(&specs.concat())?;
         let mut rows: Vec<Row> = Vec::new();
-        for &sl in sls {
-            let ds = paper_case(study.y, study.data_seed, study.repetitions, sl)?;
-            let fresh = study.fresh(sl)?;
+        for (&sl, specs) in sls.iter().zip(&specs) {
+            let mut data: Data = None;
             let mut rs = Vec::new();
-            for &seed in &study.seeds {
-                // The same name as the baselines' CNN-BiLSTM: sl 64 is trained once for both.
-                rs.push(study.run::<WakeNet>(&format!("cnn-bilstm-sl{sl}"), &ds, &fresh, seed)?);
+            for s in specs {
+                rs.push(study.run(s, &mut data)?);
             }
             rows.push((format!("sl = {sl}"), rs));
         }

@@ -1,18 +1,16 @@
 //! What the studies of a model family share (`baselines`, `seqlen`): their data and budget, a
-//! training reused when its JSON exists, and their tables.
+//! training reused when its JSON exists (or trained on a farm with `--pool`), and their tables.
 
 use std::path::PathBuf;
 
-use wakeline_estimate::FusionConfig;
-use wakeline_model::model::ModelConfig;
 use wakeline_trainer::fit::train::human_s;
-use wakeline_trainer::score::experiment::{
-    paper_case, score_fresh, train_and_score, RunResult, FRESH_SEED,
-};
+use wakeline_trainer::score::experiment::{RunResult, FRESH_SEED};
+use wakeline_trainer::score::full::{self, FullSpec, NetKind};
 use wakeline_trainer::Dataset;
 
 use super::args::Budget;
 use super::common::{fresh_of, pm, Metric};
+use super::pool::PoolArgs;
 
 /// Budget and data of a study (the Table I budget by default).
 #[derive(clap::Args, Debug, Clone)]
@@ -29,45 +27,82 @@ pub struct StudyArgs {
     pub budget: Budget,
     #[arg(long, default_value = "results/studies")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub pool: PoolArgs,
 }
 
 pub type Row = (String, Vec<RunResult>);
 
+/// A study's datasets of one window length (the case and its fresh trials), built when first
+/// needed.
+pub type Data = Option<(Dataset, Dataset)>;
+
 impl StudyArgs {
-    pub fn fresh(&self, sl: usize) -> anyhow::Result<Dataset> {
-        Ok(paper_case(self.y, FRESH_SEED, 2, sl)?)
+    /// The training of model `name` (a `net` on windows of `sl`) with `seed`.
+    pub fn spec(&self, name: &str, net: NetKind, sl: usize, seed: u64) -> FullSpec {
+        FullSpec {
+            label: name.to_owned(),
+            net,
+            y_mm: self.y,
+            repetitions: self.repetitions,
+            data_seed: self.data_seed,
+            sl,
+            fresh_seed: FRESH_SEED,
+            fresh_repetitions: 2,
+            train: self.budget.train_config(seed),
+            threads: self.pool.threads(),
+            model_name: None,
+        }
     }
 
-    /// Trains (or reuses a finished run's JSON) and scores on the test split and fresh trials.
-    pub fn run<N: wakeline_model::model::Net>(
-        &self,
-        name: &str,
-        ds: &Dataset,
-        fresh: &Dataset,
-        seed: u64,
-    ) -> anyhow::Result<RunResult> {
-        std::fs::create_dir_all(&self.out)?;
-        let path = self.out.join(format!("{name}-y{}-seed{seed}.json", self.y));
-        if let Some(r) = std::fs::read_to_string(&path)
+    fn path(&self, spec: &FullSpec) -> PathBuf {
+        self.out
+            .join(format!("{}-y{}-seed{}.json", spec.label, self.y, spec.train.seed))
+    }
+
+    fn finished(&self, spec: &FullSpec) -> Option<RunResult> {
+        std::fs::read_to_string(self.path(spec))
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
-        {
-            tracing::info!(file = %path.display(), "reusing a finished run");
+    }
+
+    fn keep(&self, spec: &FullSpec, r: &RunResult) -> anyhow::Result<()> {
+        let path = self.path(spec);
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(r)?)?;
+        std::fs::rename(&tmp, &path)?;
+        Ok(())
+    }
+
+    /// With --pool, trains every one of `specs` not finished on the farm first.
+    pub fn farm(&self, specs: &[FullSpec]) -> anyhow::Result<()> {
+        std::fs::create_dir_all(&self.out)?;
+        let todo: Vec<FullSpec> = specs
+            .iter()
+            .filter(|s| self.finished(s).is_none())
+            .cloned()
+            .collect();
+        self.pool
+            .train(&self.out, &todo, &mut |s, o| self.keep(s, &o.run))
+    }
+
+    /// Trains (or reuses a finished run's JSON) and scores on the test split and fresh trials;
+    /// `data` holds the datasets of the spec's window length once built.
+    pub fn run(&self, spec: &FullSpec, data: &mut Data) -> anyhow::Result<RunResult> {
+        std::fs::create_dir_all(&self.out)?;
+        if let Some(r) = self.finished(spec) {
+            tracing::info!(file = %self.path(spec).display(), "reusing a finished run");
             return Ok(r);
         }
-        let cfg = ModelConfig::reference(ds.channels, ds.sl, 5, 2);
-        tracing::info!(name, seed, sl = ds.sl, "training");
-        let (trained, mut r) = train_and_score::<N>(
-            name,
-            ds,
-            &cfg,
-            &self.budget.train_config(seed),
-            &FusionConfig::default(),
-            None,
-            &mut |l| tracing::info!("{}", l.line()),
-        )?;
-        r.fresh = Some(score_fresh(&trained, fresh, &FusionConfig::default()));
-        std::fs::write(&path, serde_json::to_string_pretty(&r)?)?;
+        if data.is_none() {
+            *data = Some((spec.dataset()?, spec.fresh()?));
+        }
+        let Some((ds, fresh)) = data.as_ref() else {
+            unreachable!()
+        };
+        tracing::info!(name = %spec.label, seed = spec.train.seed, sl = spec.sl, "training");
+        let r = full::run_on(spec, ds, fresh)?.run;
+        self.keep(spec, &r)?;
         Ok(r)
     }
 

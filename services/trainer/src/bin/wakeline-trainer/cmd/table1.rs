@@ -1,23 +1,20 @@
 //! `table1`: the paper's Table I on simulated data, both cases, both splits, several seeds;
-//! resumable (finished runs are reused).
+//! resumable (finished runs are reused); `--pool NAME` trains the cells on a training farm.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use wakeline_estimate::FusionConfig;
 use wakeline_model::metrics::mean_std;
-use wakeline_model::model::ModelConfig;
 use wakeline_model::modelfile;
 use wakeline_trainer::fit::train::human_s;
-use wakeline_trainer::score::experiment::FRESH_SEED;
-use wakeline_trainer::score::experiment::{
-    paper_case, score_fresh, train_and_score, Grid, RunResult,
-};
+use wakeline_trainer::score::experiment::{RunResult, FRESH_SEED};
+use wakeline_trainer::score::full::{self, FullOutcome, FullSpec, NetKind};
 use wakeline_trainer::{Dataset, SplitKind};
 
 use super::args::TrainArgs;
 use super::common::print_run;
+use super::pool::PoolArgs;
 
 /// The paper's Table I on simulated data: both cases, both splits, several seeds.
 #[derive(Args, Debug)]
@@ -39,6 +36,8 @@ pub struct Table1 {
     /// Directory for per-run results (finished runs are reused: resumable).
     #[arg(long, default_value = "results/table1")]
     out: PathBuf,
+    #[command(flatten)]
+    pool: PoolArgs,
 }
 
 impl Table1 {
@@ -51,10 +50,33 @@ impl Table1 {
             self.data_seed,
             self.fresh_seed,
             &self.out,
+            &self.pool,
         )
     }
 }
 
+/// Where a cell's result is kept (its model beside it, `.wlm`).
+fn cell_path(out: &Path, y: f64, split: SplitKind, seed: u64) -> PathBuf {
+    out.join(format!("y{y}-{split:?}-seed{seed}.json").to_lowercase())
+}
+
+fn finished(path: &Path) -> Option<RunResult> {
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str::<RunResult>(&text).ok()
+}
+
+/// Writes a cell's model, then its result (the result is what marks it finished).
+fn keep_cell(path: &Path, o: &FullOutcome) -> Result<()> {
+    if let Some(rec) = &o.model {
+        modelfile::write(&path.with_extension("wlm"), rec)?;
+    }
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&o.run)?)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+#[allow(clippy::too_many_arguments)]
 fn table1(
     train: &TrainArgs,
     seeds: &[u64],
@@ -63,53 +85,67 @@ fn table1(
     data_seed: u64,
     fresh_seed: u64,
     out: &Path,
+    pool: &PoolArgs,
 ) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let threads = pool.threads();
+    let spec = |y: f64, split: SplitKind, seed: u64| -> Result<FullSpec> {
+        let mut tc = train.config()?;
+        tc.seed = seed;
+        tc.split = split;
+        Ok(FullSpec {
+            label: format!("y={y}"),
+            net: NetKind::CnnBilstm,
+            y_mm: y,
+            repetitions,
+            data_seed,
+            sl: 64,
+            fresh_seed,
+            fresh_repetitions: 2,
+            train: tc,
+            threads,
+            model_name: Some("table1".into()),
+        })
+    };
+    let splits = [SplitKind::RoundTrip, SplitKind::Random];
+    // With --pool, every cell not finished goes to the farm first.
+    let mut todo = Vec::new();
+    for &y in cases {
+        for split in splits {
+            for &seed in seeds {
+                if finished(&cell_path(out, y, split, seed)).is_none() {
+                    todo.push(spec(y, split, seed)?);
+                }
+            }
+        }
+    }
+    pool.train(out, &todo, &mut |s, o| {
+        keep_cell(&cell_path(out, s.y_mm, s.train.split, s.train.seed), &o)
+    })?;
     let mut rows = Vec::new();
     for &y in cases {
-        let mut ds: Option<Dataset> = None;
-        let mut fresh: Option<Dataset> = None;
-        for split in [SplitKind::RoundTrip, SplitKind::Random] {
+        let mut data: Option<(Dataset, Dataset)> = None;
+        for split in splits {
             let mut results = Vec::new();
             for &seed in seeds {
-                let path = out.join(format!("y{y}-{split:?}-seed{seed}.json").to_lowercase());
-                if let Ok(text) = std::fs::read_to_string(&path) {
-                    if let Ok(r) = serde_json::from_str::<RunResult>(&text) {
-                        tracing::info!(file = %path.display(), "reusing a finished run");
-                        results.push(r);
-                        continue;
-                    }
+                let path = cell_path(out, y, split, seed);
+                if let Some(r) = finished(&path) {
+                    tracing::info!(file = %path.display(), "reusing a finished run");
+                    results.push(r);
+                    continue;
                 }
-                if ds.is_none() {
-                    ds = Some(paper_case(y, data_seed, repetitions, 64)?);
-                    fresh = Some(paper_case(y, fresh_seed, 2, 64)?);
+                let s = spec(y, split, seed)?;
+                if data.is_none() {
+                    data = Some((s.dataset()?, s.fresh()?));
                 }
-                let (Some(d), Some(fd)) = (ds.as_ref(), fresh.as_ref()) else {
+                let Some((d, fd)) = data.as_ref() else {
                     unreachable!()
                 };
-                let mut tc = train.config()?;
-                tc.seed = seed;
-                tc.split = split;
-                let cfg = ModelConfig::reference(d.channels, 64, 5, 2);
-                let label = format!("y={y}");
                 tracing::info!(case = y, ?split, seed, "training");
-                let (trained, mut r) = train_and_score(
-                    &label,
-                    d,
-                    &cfg,
-                    &tc,
-                    &FusionConfig::default(),
-                    None,
-                    &mut |l| tracing::info!("{}", l.line()),
-                )?;
-                r.fresh = Some(score_fresh(&trained, fd, &FusionConfig::default()));
-                let mut grid = Grid::paper(y, data_seed);
-                grid.repetitions = repetitions;
-                let rec = trained.record("table1", &d.spec, &grid.describe())?;
-                modelfile::write(&path.with_extension("wlm"), &rec)?;
-                print_run(&r);
-                std::fs::write(&path, serde_json::to_string_pretty(&r)?)?;
-                results.push(r);
+                let o = full::run_on(&s, d, fd)?;
+                print_run(&o.run);
+                keep_cell(&path, &o)?;
+                results.push(o.run);
             }
             rows.push((y, split, results));
         }

@@ -4,20 +4,18 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use wakeline_estimate::FusionConfig;
-use wakeline_model::model::ModelConfig;
 use wakeline_trainer::farm::FarmEval;
 use wakeline_trainer::fit::optim::{minimize, Evaluate, Method, OptConfig};
 use wakeline_trainer::fit::task_weights::{FitnessSpec, SubprocessEval};
 use wakeline_trainer::fit::train::{human_s, TrainConfig};
 use wakeline_trainer::report::svg;
-use wakeline_trainer::score::experiment::{
-    paper_case, score_fresh, train_and_score, RunResult, FRESH_SEED,
-};
-use zenoh::Wait;
+use wakeline_trainer::score::experiment::{RunResult, FRESH_SEED};
+use wakeline_trainer::score::full::{self, FullSpec, NetKind};
+use wakeline_trainer::Dataset;
 
 use super::args::Budget;
 use super::common::{fresh_of, or_seed, over, pm};
+use super::pool::{off_runtime, PoolArgs};
 
 /// Task weights by WOA, GA and PSO (same evaluation budget), then full trainings with each
 /// best weight vector and with random weights (the control); writes a markdown report with
@@ -72,14 +70,10 @@ pub struct Weights {
     /// no report.
     #[arg(long)]
     search_only: bool,
-    /// Send the fitness evaluations to the workers of training farm NAME
-    /// (`wakeline-trainer worker --pool NAME`) instead of child processes here; results are
-    /// kept by job hash under OUT/jobs and shared with runs without the farm.
-    #[arg(long)]
-    pool: Option<String>,
-    /// Zenoh session of the farm's coordinator (with --pool).
+    /// The fitness evaluations and the full trainings on a training farm (`--pool NAME`);
+    /// fitness results are also shared with runs without the farm through the search's cache.
     #[command(flatten)]
-    zenoh: wakeline_common::ZenohArgs,
+    pool: PoolArgs,
 }
 
 fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
@@ -119,17 +113,9 @@ impl Eval {
     fn trained(&self) -> usize {
         match self {
             Eval::Local(e) => e.trained,
-            Eval::Farm(e) => e.trained,
+            Eval::Farm(e) => e.farm.trained,
         }
     }
-}
-
-/// Runs `f` on a thread of its own, outside the async runtime (zenoh's blocking calls).
-fn off_runtime<T: Send>(f: impl FnOnce() -> T + Send) -> T {
-    std::thread::scope(|s| match s.spawn(f).join() {
-        Ok(v) => v,
-        Err(p) => std::panic::resume_unwind(p),
-    })
 }
 
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
@@ -157,17 +143,7 @@ impl Weights {
             lr: self.budget.lr,
         };
         let tag = format!("y{}", self.y);
-        let session = match &self.pool {
-            Some(name) => {
-                wakeline_schema::keys::farm_workers(name).context("--pool")?;
-                let c = self.zenoh.config()?;
-                let s = off_runtime(|| zenoh::open(c).wait())
-                    .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
-                tracing::info!(farm = %name, "sending the fitness evaluations to the farm");
-                Some(s)
-            }
-            None => None,
-        };
+        let session = self.pool.session()?;
         let mut rows = Vec::new();
         // (method, best validation g, its candidates' training time in minutes): the paper's
         // figure comparing the optimisers.
@@ -180,14 +156,14 @@ impl Weights {
             let mut searches: Vec<(f64, f64)> = Vec::new();
             for (k, &search_seed) in search_seeds.iter().enumerate() {
                 let cache = self.out.join(spec.cache_name());
-                let mut eval = match (&self.pool, &session) {
-                    (Some(name), Some(s)) => {
+                let mut eval = match &session {
+                    Some((name, s)) => {
                         let (s, spec, dir) = (s.clone(), spec.clone(), self.out.join("jobs"));
                         Eval::Farm(Box::new(off_runtime(|| {
                             FarmEval::new(s, name, spec, dir, cache)
                         })?))
                     }
-                    _ => Eval::Local(SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache)),
+                    None => Eval::Local(SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache)),
                 };
                 let cached = eval.cached();
                 let cfg = OptConfig {
@@ -293,33 +269,71 @@ impl Weights {
             runs.push((format!("random {}", k + 1), l, seeds[k % seeds.len()]));
         }
         // Full trainings, scored on the test round trips and on fresh trials.
-        let ds = paper_case(self.y, self.data_seed, self.repetitions, 64)?;
-        let fresh = paper_case(self.y, FRESH_SEED, self.fresh_repetitions.max(1), 64)?;
-        let cfg = ModelConfig::reference(ds.channels, 64, 5, 2);
-        let mut done: Vec<FinalRow> = Vec::new();
-        for (i, (name, lambda, seed)) in runs.iter().enumerate() {
-            let path = self.out.join(format!(
+        let threads = self.pool.threads();
+        let spec = |name: &str, lambda: [f64; 3], seed: u64| FullSpec {
+            label: name.to_owned(),
+            net: NetKind::CnnBilstm,
+            y_mm: self.y,
+            repetitions: self.repetitions,
+            data_seed: self.data_seed,
+            sl: 64,
+            fresh_seed: FRESH_SEED,
+            fresh_repetitions: self.fresh_repetitions.max(1),
+            train: TrainConfig {
+                lambda,
+                ..self.budget.train_config(seed)
+            },
+            threads,
+            model_name: None,
+        };
+        let path = |name: &str, seed: u64| {
+            self.out.join(format!(
                 "final-{tag}-{}-seed{seed}.json",
                 name.replace([' ', '(', ')', ','], "")
-            ));
-            let cached: Option<FinalRow> = std::fs::read_to_string(&path)
-                .ok()
-                .and_then(|t| serde_json::from_str(&t).ok());
-            let row = match cached {
-                // JSON need not give a float back to the last bit: compare with a tolerance.
-                Some(r)
-                    if r.result.seed == *seed
-                        && r.lambda
-                            .iter()
-                            .zip(lambda)
-                            .all(|(a, b)| (a - b).abs() <= 1e-9 * b.abs().max(1.0)) =>
-                {
-                    r
-                }
-                _ => {
-                    let tc = TrainConfig {
-                        lambda: *lambda,
-                        ..self.budget.train_config(*seed)
+            ))
+        };
+        let finished = |name: &str, lambda: &[f64; 3], seed: u64| -> Option<FinalRow> {
+            let r: FinalRow = serde_json::from_str(&std::fs::read_to_string(path(name, seed)).ok()?).ok()?;
+            // JSON need not give a float back to the last bit: compare with a tolerance.
+            (r.result.seed == seed
+                && r.lambda
+                    .iter()
+                    .zip(lambda)
+                    .all(|(a, b)| (a - b).abs() <= 1e-9 * b.abs().max(1.0)))
+            .then_some(r)
+        };
+        let keep = |s: &FullSpec, result: RunResult| -> anyhow::Result<FinalRow> {
+            let row = FinalRow {
+                name: s.label.clone(),
+                lambda: s.train.lambda,
+                result,
+            };
+            let p = path(&s.label, s.train.seed);
+            let tmp = p.with_extension("json.tmp");
+            std::fs::write(&tmp, serde_json::to_string_pretty(&row)?)?;
+            std::fs::rename(&tmp, &p)?;
+            Ok(row)
+        };
+        drop(session);
+        let todo: Vec<FullSpec> = runs
+            .iter()
+            .filter(|(n, l, s)| finished(n, l, *s).is_none())
+            .map(|(n, l, s)| spec(n, *l, *s))
+            .collect();
+        self.pool
+            .train(&self.out, &todo, &mut |s, o| keep(s, o.run).map(|_| ()))?;
+        let mut data: Option<(Dataset, Dataset)> = None;
+        let mut done: Vec<FinalRow> = Vec::new();
+        for (i, (name, lambda, seed)) in runs.iter().enumerate() {
+            let row = match finished(name, lambda, *seed) {
+                Some(r) => r,
+                None => {
+                    let s = spec(name, *lambda, *seed);
+                    if data.is_none() {
+                        data = Some((s.dataset()?, s.fresh()?));
+                    }
+                    let Some((ds, fresh)) = data.as_ref() else {
+                        unreachable!()
                     };
                     tracing::info!(
                         name,
@@ -329,23 +343,7 @@ impl Weights {
                         of = runs.len(),
                         "full training"
                     );
-                    let (trained, mut result) = train_and_score::<wakeline_model::model::WakeNet>(
-                        name,
-                        &ds,
-                        &cfg,
-                        &tc,
-                        &FusionConfig::default(),
-                        None,
-                        &mut |l| tracing::info!("{}", l.line()),
-                    )?;
-                    result.fresh = Some(score_fresh(&trained, &fresh, &FusionConfig::default()));
-                    let row = FinalRow {
-                        name: name.clone(),
-                        lambda: *lambda,
-                        result,
-                    };
-                    std::fs::write(&path, serde_json::to_string_pretty(&row)?)?;
-                    row
+                    keep(&s, full::run_on(&s, ds, fresh)?.run)?
                 }
             };
             done.push(row);
