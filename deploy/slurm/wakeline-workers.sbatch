@@ -1,6 +1,7 @@
 #!/bin/bash
 # Training workers on a Slurm cluster: one worker per task, one job per CPU of the task. The
-# coordinator (`wakeline-trainer weights --pool "$POOL" ...`) runs anywhere that reaches the lab
+# coordinator (`wakeline-trainer weights|table1|baselines|seqlen --pool "$POOL" ...`, or
+# `./run-experiments paper --pool "$POOL"`) runs anywhere that reaches the lab
 # router; the workers end with the allocation (their running jobs are then sent elsewhere).
 #
 #   sbatch --export=ALL,POOL=paper deploy/slurm/wakeline-workers.sbatch
