@@ -69,7 +69,7 @@ pub struct Envelope {
 #[serde(untagged)]
 pub enum Outcome {
     Fitness(FitnessResult),
-    Train(FullWire),
+    Train(Box<FullWire>),
 }
 
 /// A job's outcome, as the worker replies and the coordinator keeps it.
@@ -96,7 +96,7 @@ impl Done {
                 }
                 Ok(())
             }
-            (Job::Train { spec }, Outcome::Train(w)) => FullOutcome::from_wire(spec, w.clone())
+            (Job::Train { spec }, Outcome::Train(w)) => FullOutcome::from_wire(spec, (**w).clone())
                 .map(|_| ())
                 .map_err(|e| e.to_string()),
             _ => Err("the result of another kind of job".into()),
@@ -220,8 +220,12 @@ pub async fn run_job(exe: &Path, job: &Job) -> Result<Outcome, String> {
     let last = text.lines().last().ok_or("the job printed nothing")?;
     let bad = |e: serde_json::Error| format!("the job's output: {e}");
     match job {
-        Job::Fitness { .. } => serde_json::from_str(last).map(Outcome::Fitness).map_err(bad),
-        Job::Train { .. } => serde_json::from_str(last).map(Outcome::Train).map_err(bad),
+        Job::Fitness { .. } => serde_json::from_str(last)
+            .map(Outcome::Fitness)
+            .map_err(bad),
+        Job::Train { .. } => serde_json::from_str(last)
+            .map(|w| Outcome::Train(Box::new(w)))
+            .map_err(bad),
     }
 }
 
@@ -440,7 +444,7 @@ impl Farm {
         let mut jobs = Vec::new();
         let mut give = |d: &Done| {
             if let (Job::Train { spec }, Outcome::Train(w)) = (&d.job, &d.result) {
-                match FullOutcome::from_wire(spec, w.clone()) {
+                match FullOutcome::from_wire(spec, (**w).clone()) {
                     Ok(o) => {
                         got += 1;
                         on_done(spec, o);
@@ -916,7 +920,10 @@ mod tests {
         assert_eq!(Envelope::read(&bytes).map(|e| e.job), Ok(job.clone()));
         // The thread count is part of the recipe: a result depends on it.
         let other = Job::Train {
-            spec: FullSpec { threads: 2, ..spec.clone() },
+            spec: FullSpec {
+                threads: 2,
+                ..spec.clone()
+            },
         };
         assert_ne!(job.hash(), other.hash());
         let mut lr = spec.clone();
@@ -927,7 +934,10 @@ mod tests {
             spec: FullSpec { threads: 0, ..spec },
         };
         let bytes = serde_json::to_vec(&Envelope::new(bad)).expect("encodes");
-        assert!(matches!(Envelope::read(&bytes), Err(JobError::Impossible(_))));
+        assert!(matches!(
+            Envelope::read(&bytes),
+            Err(JobError::Impossible(_))
+        ));
     }
 
     #[test]
@@ -950,7 +960,10 @@ mod tests {
             worker: "w".into(),
         };
         let h = fitness.hash();
-        assert_eq!(done(&fitness, Outcome::Fitness(r.clone())).check(&h), Ok(()));
+        assert_eq!(
+            done(&fitness, Outcome::Fitness(r.clone())).check(&h),
+            Ok(())
+        );
         // Another job's hash, other weights, a training's answer to a fitness job.
         let train = Job::Train { spec: full };
         assert!(done(&fitness, Outcome::Fitness(r.clone()))
@@ -988,16 +1001,16 @@ mod tests {
             },
             model_hex: None,
         };
-        assert!(done(&fitness, Outcome::Train(wire.clone()))
+        assert!(done(&fitness, Outcome::Train(Box::new(wire.clone())))
             .check(&h)
             .is_err());
         // A training's answer without the model its job keeps; another seed's result.
-        assert!(done(&train, Outcome::Train(wire.clone()))
+        assert!(done(&train, Outcome::Train(Box::new(wire.clone())))
             .check(&train.hash())
             .is_err());
         let mut seed = wire;
         seed.run.seed += 1;
-        assert!(done(&train, Outcome::Train(seed))
+        assert!(done(&train, Outcome::Train(Box::new(seed)))
             .check(&train.hash())
             .is_err());
     }

@@ -158,14 +158,7 @@ fn cell(dir: &std::path::Path, name: &str) -> serde_json::Value {
 
 /// What a model file says of its model: normalisation, configuration, and its predictions on
 /// a fixed batch of windows.
-fn model(
-    path: &std::path::Path,
-) -> (
-    Vec<f32>,
-    Vec<f32>,
-    String,
-    Vec<wakeline_model::Prediction>,
-) {
+fn model(path: &std::path::Path) -> (Vec<f32>, Vec<f32>, String, Vec<wakeline_model::Prediction>) {
     let rec = wakeline_model::modelfile::decode(&std::fs::read(path).expect("a model file"))
         .expect("a model record");
     let h = rec.header.clone();
@@ -173,7 +166,12 @@ fn model(
     let m = wakeline_model::modelfile::load(rec, &dev).expect("loads");
     let n = (h.channels * h.sl) as usize;
     let inputs: Vec<f32> = (0..8 * n).map(|i| (i as f32 * 0.37).sin()).collect();
-    (h.norm_mean, h.norm_std, h.config_json, m.predict(&inputs, &dev))
+    (
+        h.norm_mean,
+        h.norm_std,
+        h.config_json,
+        m.predict(&inputs, &dev),
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -181,8 +179,23 @@ async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_b
     let exe = PathBuf::from(env!("CARGO_BIN_EXE_wakeline-trainer"));
     let (local, on_farm) = (temp("table1-local"), temp("table1-farm"));
     let budget = [
-        "table1", "--cases", "250", "--seeds", "1", "--repetitions", "3", "--epochs", "1",
-        "--patience", "1", "--stride", "64", "--eval-stride", "8", "--lr", "1e-3",
+        "table1",
+        "--cases",
+        "250",
+        "--seeds",
+        "1",
+        "--repetitions",
+        "3",
+        "--epochs",
+        "1",
+        "--patience",
+        "1",
+        "--stride",
+        "64",
+        "--eval-stride",
+        "8",
+        "--lr",
+        "1e-3",
     ];
     let with = |out: &std::path::Path, extra: &[&str]| -> Vec<String> {
         let mut a: Vec<String> = budget.iter().map(|s| s.to_string()).collect();
@@ -214,7 +227,13 @@ async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_b
         tokio::spawn(async move { farm::serve(cfg, &s, stop).await })
     };
     let zenoh = [
-        "--pool", "cells", "--mode", "peer", "--connect", ep, "--no-multicast-scouting",
+        "--pool",
+        "cells",
+        "--mode",
+        "peer",
+        "--connect",
+        ep,
+        "--no-multicast-scouting",
     ];
     let printed = run(with(&on_farm, &zenoh)).await.expect("joins");
     assert!(
@@ -231,7 +250,8 @@ async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_b
             "{name}"
         );
         assert!(
-            model(&local.join(format!("{name}.wlm"))) == model(&on_farm.join(format!("{name}.wlm"))),
+            model(&local.join(format!("{name}.wlm")))
+                == model(&on_farm.join(format!("{name}.wlm"))),
             "{name}: the models differ"
         );
     }
@@ -248,7 +268,10 @@ async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_b
         }
     }
     let printed = run(with(&on_farm, &zenoh)).await.expect("joins");
-    assert!(printed.contains("2 full trainings, 0 run by workers"), "{printed}");
+    assert!(
+        printed.contains("2 full trainings, 0 run by workers"),
+        "{printed}"
+    );
     assert_eq!(
         cell(&local, "y250-random-seed1.json"),
         cell(&on_farm, "y250-random-seed1.json")

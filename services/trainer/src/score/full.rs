@@ -12,7 +12,9 @@ use wakeline_schema::ModelRecord;
 
 use crate::data::dataset::Dataset;
 use crate::fit::train::{TrainConfig, TrainEngine};
-use crate::score::experiment::{paper_case, score_fresh, train_and_score, Grid, RunError, RunResult};
+use crate::score::experiment::{
+    paper_case, score_fresh, train_and_score, Grid, RunError, RunResult,
+};
 
 /// The network family a full training builds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -86,7 +88,10 @@ impl FullSpec {
             || self.label.chars().count() > 64
             || self.label.chars().any(char::is_control)
         {
-            return Err(format!("label {:?}: 1 to 64 printable characters", self.label));
+            return Err(format!(
+                "label {:?}: 1 to 64 printable characters",
+                self.label
+            ));
         }
         if !(self.y_mm.is_finite() && (50.0..=2000.0).contains(&self.y_mm)) {
             return Err(format!("y {} mm", self.y_mm));
@@ -118,7 +123,11 @@ impl FullSpec {
                 t.batch, t.max_epochs, t.patience, t.stride, t.eval_stride
             ));
         }
-        if !t.lambda.iter().all(|l| l.is_finite() && (0.0..=100.0).contains(l)) {
+        if !t
+            .lambda
+            .iter()
+            .all(|l| l.is_finite() && (0.0..=100.0).contains(l))
+        {
             return Err(format!("λ {:?}: three weights in [0, 100]", t.lambda));
         }
         if !(t.adam_epsilon.is_finite() && t.adam_epsilon > 0.0 && t.adam_epsilon < 1.0) {
@@ -135,8 +144,7 @@ impl FullSpec {
             (Some(n), NetKind::CnnBilstm)
                 if !n.is_empty()
                     && n.len() <= 32
-                    && n
-                        .bytes()
+                    && n.bytes()
                         .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') => {}
             (Some(n), _) => return Err(format!("model name {n:?} (only a CNN-BiLSTM is kept)")),
         }

@@ -25,7 +25,9 @@ impl Seqlen {
                 study
                     .seeds
                     .iter()
-                    .map(|&seed| study.spec(&format!("cnn-bilstm-sl{sl}"), NetKind::CnnBilstm, sl, seed))
+                    .map(|&seed| {
+                        study.spec(&format!("cnn-bilstm-sl{sl}"), NetKind::CnnBilstm, sl, seed)
+                    })
                     .collect()
             })
             .collect();

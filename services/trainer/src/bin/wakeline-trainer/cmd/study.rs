@@ -56,8 +56,10 @@ impl StudyArgs {
     }
 
     fn path(&self, spec: &FullSpec) -> PathBuf {
-        self.out
-            .join(format!("{}-y{}-seed{}.json", spec.label, self.y, spec.train.seed))
+        self.out.join(format!(
+            "{}-y{}-seed{}.json",
+            spec.label, self.y, spec.train.seed
+        ))
     }
 
     fn finished(&self, spec: &FullSpec) -> Option<RunResult> {

@@ -163,7 +163,9 @@ impl Weights {
                             FarmEval::new(s, name, spec, dir, cache)
                         })?))
                     }
-                    None => Eval::Local(SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache)),
+                    None => {
+                        Eval::Local(SubprocessEval::new(exe.clone(), spec.clone(), jobs, cache))
+                    }
                 };
                 let cached = eval.cached();
                 let cfg = OptConfig {
@@ -293,7 +295,8 @@ impl Weights {
             ))
         };
         let finished = |name: &str, lambda: &[f64; 3], seed: u64| -> Option<FinalRow> {
-            let r: FinalRow = serde_json::from_str(&std::fs::read_to_string(path(name, seed)).ok()?).ok()?;
+            let r: FinalRow =
+                serde_json::from_str(&std::fs::read_to_string(path(name, seed)).ok()?).ok()?;
             // JSON need not give a float back to the last bit: compare with a tolerance.
             (r.result.seed == seed
                 && r.lambda
