@@ -24,8 +24,8 @@ use wakeline_schema::keys;
 use zenoh::Wait;
 
 use crate::fit::optim::Evaluate;
-use crate::fit::task_weights::{key, FitnessResult, FitnessSpec};
-use crate::score::full::{FullOutcome, FullSpec, FullWire};
+use crate::fit::task_weights::{child, key, last_json, FitnessResult, FitnessSpec};
+use crate::score::full::{check_budget, FullOutcome, FullSpec, FullWire};
 
 /// The largest job a worker reads, bytes (a job is a few hundred, a full training's about 1 000).
 pub const MAX_JOB_BYTES: usize = 16 * 1024;
@@ -83,9 +83,17 @@ pub struct Done {
     pub worker: String,
 }
 
+/// A result read as its job's: a fitness, or a training with its model decoded and verified.
+#[derive(Debug, Clone)]
+pub enum Checked {
+    Fitness(FitnessResult),
+    Train(Box<FullOutcome>),
+}
+
 impl Done {
-    /// Whether this is an answer to the job named `hash` and a result such a job can give.
-    pub fn check(&self, hash: &str) -> Result<(), String> {
+    /// The result, if this is an answer to the job named `hash` and a result such a job can
+    /// give (a training's model decoded and its id verified).
+    pub fn check(&self, hash: &str) -> Result<Checked, String> {
         if self.hash != hash || self.job.hash() != hash {
             return Err(format!("an answer to job {} for job {hash}", self.hash));
         }
@@ -94,10 +102,10 @@ impl Done {
                 if key(&r.lambda) != key(lambda) || r.fitness.is_nan() {
                     return Err("a fitness of other weights, or not a number".into());
                 }
-                Ok(())
+                Ok(Checked::Fitness(r.clone()))
             }
-            (Job::Train { spec }, Outcome::Train(w)) => FullOutcome::from_wire(spec, (**w).clone())
-                .map(|_| ())
+            (Job::Train { spec }, Outcome::Train(w)) => FullOutcome::from_wire(spec, w)
+                .map(|o| Checked::Train(Box::new(o)))
                 .map_err(|e| e.to_string()),
             _ => Err("the result of another kind of job".into()),
         }
@@ -137,29 +145,25 @@ impl Job {
                 {
                     return bad(format!("λ {lambda:?}: three weights in (0, 100]"));
                 }
-                if !(spec.y_mm.is_finite() && (50.0..=2000.0).contains(&spec.y_mm)) {
-                    return bad(format!("y {} mm", spec.y_mm));
-                }
-                if !(1..=100).contains(&spec.repetitions) {
-                    return bad(format!("{} repetitions", spec.repetitions));
-                }
-                if !(1..=10_000).contains(&spec.epochs) || !(1..=4096).contains(&spec.stride) {
-                    return bad(format!("{} epochs, stride {}", spec.epochs, spec.stride));
-                }
-                if !(spec.lr.is_finite() && spec.lr > 0.0 && spec.lr < 1.0) {
-                    return bad(format!("lr {}", spec.lr));
-                }
-                Ok(())
+                check_budget(
+                    spec.y_mm,
+                    spec.repetitions,
+                    spec.epochs,
+                    spec.stride,
+                    spec.lr,
+                )
+                .map_err(JobError::Impossible)
             }
             Job::Train { spec } => spec.validate().map_err(JobError::Impossible),
         }
     }
 
-    /// The child process's arguments (`wakeline-trainer …`) and its thread count.
-    pub fn command(&self) -> (Vec<String>, u32) {
+    /// The child process that runs it (`wakeline-trainer …`), on its threads.
+    pub fn process(&self, exe: &Path) -> std::process::Command {
         match self {
-            Job::Fitness { spec, lambda } => (spec.args(lambda), 1),
-            Job::Train { spec } => (
+            Job::Fitness { spec, lambda } => child(exe, spec.args(lambda), 1),
+            Job::Train { spec } => child(
+                exe,
                 vec![
                     "train-job".into(),
                     "--spec".into(),
@@ -201,11 +205,7 @@ impl Envelope {
 /// Runs a job the way a run without the farm does: a child process of `exe`, on the job's
 /// threads.
 pub async fn run_job(exe: &Path, job: &Job) -> Result<Outcome, String> {
-    let (args, threads) = job.command();
-    let out = tokio::process::Command::new(exe)
-        .args(args)
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .env("RUST_LOG", "warn")
+    let out = tokio::process::Command::from(job.process(exe))
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::inherit())
@@ -213,20 +213,10 @@ pub async fn run_job(exe: &Path, job: &Job) -> Result<Outcome, String> {
         .output()
         .await
         .map_err(|e| format!("starting {}: {e}", exe.display()))?;
-    if !out.status.success() {
-        return Err(format!("the job's process failed: {}", out.status));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let last = text.lines().last().ok_or("the job printed nothing")?;
-    let bad = |e: serde_json::Error| format!("the job's output: {e}");
-    match job {
-        Job::Fitness { .. } => serde_json::from_str(last)
-            .map(Outcome::Fitness)
-            .map_err(bad),
-        Job::Train { .. } => serde_json::from_str(last)
-            .map(|w| Outcome::Train(Box::new(w)))
-            .map_err(bad),
-    }
+    Ok(match job {
+        Job::Fitness { .. } => Outcome::Fitness(last_json(&out)?),
+        Job::Train { .. } => Outcome::Train(Box::new(last_json(&out)?)),
+    })
 }
 
 /// A coordinator's view of the workers: node → slots, from their tokens.
@@ -306,32 +296,23 @@ impl Farm {
     }
 
     /// The result kept for this job, from its file, if it is one this job can give.
-    pub fn kept(&self, hash: &str) -> Option<Done> {
+    pub fn kept(&self, hash: &str) -> Option<Checked> {
         let text = std::fs::read_to_string(self.dir.join(format!("{hash}.json"))).ok()?;
-        let d: Done = serde_json::from_str(&text).ok()?;
-        d.check(hash).is_ok().then_some(d)
+        serde_json::from_str::<Done>(&text).ok()?.check(hash).ok()
     }
 
     fn keep(&self, d: &Done) {
-        let path = self.dir.join(format!("{}.json", d.hash));
-        match serde_json::to_string_pretty(d) {
-            Ok(text) => {
-                // Written whole, then renamed: a kill mid-write leaves no half file.
-                let tmp = path.with_extension("json.tmp");
-                if let Err(e) =
-                    std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, &path))
-                {
-                    tracing::error!(error = %e, path = %path.display(), "cannot keep a result");
-                }
-            }
-            Err(e) => tracing::error!(error = %e, "cannot encode a result"),
+        // Written whole, then renamed: a kill mid-write leaves no half file.
+        if let Err(e) = wakeline_common::state::write(&self.dir.join(format!("{}.json", d.hash)), d)
+        {
+            tracing::error!(error = %e, "cannot keep a result");
         }
     }
 
     /// Runs `jobs` on the farm until each has a result (or failed on a worker), sending a job
     /// again when its worker leaves or it outlives `job_timeout`. Each result is kept, then
-    /// given to `on_done`, as it comes.
-    pub fn run_all(&mut self, jobs: Vec<Job>, on_done: &mut dyn FnMut(&Done)) {
+    /// given to `on_done` with its job, as it comes.
+    pub fn run_all(&mut self, jobs: Vec<Job>, on_done: &mut dyn FnMut(&Job, Checked)) {
         type Answer = (String, String, Result<Done, String>);
         let (tx, rx) = std::sync::mpsc::channel::<Answer>();
         let mut todo: VecDeque<Job> = jobs.into();
@@ -398,14 +379,14 @@ impl Farm {
                     // Only the answer of the worker the job is with now counts (a job sent again
                     // may be answered twice; both answers are the same job's).
                     let current = inflight.get(&hash).is_some_and(|(w, _, _)| *w == node);
-                    match out.and_then(|d| d.check(&hash).map(|_| d)) {
-                        Ok(d) => {
+                    match out.and_then(|d| d.check(&hash).map(|c| (d, c))) {
+                        Ok((d, c)) => {
                             if inflight.remove(&hash).is_some() || !finished.contains(&hash) {
                                 finished.insert(hash.clone());
                                 self.trained += 1;
                                 tracing::info!(job = %hash, worker = %node, "job done");
                                 self.keep(&d);
-                                on_done(&d);
+                                on_done(&d.job, c);
                             }
                         }
                         Err(why) if current => {
@@ -441,22 +422,17 @@ impl Farm {
         on_done: &mut dyn FnMut(&FullSpec, FullOutcome),
     ) -> usize {
         let mut got = 0;
-        let mut jobs = Vec::new();
-        let mut give = |d: &Done| {
-            if let (Job::Train { spec }, Outcome::Train(w)) = (&d.job, &d.result) {
-                match FullOutcome::from_wire(spec, (**w).clone()) {
-                    Ok(o) => {
-                        got += 1;
-                        on_done(spec, o);
-                    }
-                    Err(e) => tracing::error!(error = %e, "a result that is not its training's"),
-                }
+        let mut give = |job: &Job, c: Checked| {
+            if let (Job::Train { spec }, Checked::Train(o)) = (job, c) {
+                got += 1;
+                on_done(spec, *o);
             }
         };
+        let mut jobs = Vec::new();
         for spec in specs {
             let job = Job::Train { spec: spec.clone() };
             match self.kept(&job.hash()) {
-                Some(d) => give(&d),
+                Some(c) => give(&job, c),
                 None if !jobs.contains(&job) => jobs.push(job),
                 None => {}
             }
@@ -571,11 +547,7 @@ impl Evaluate for FarmEval {
                 lambda: l.clone(),
             };
             // A run that stopped before it reached the search's cache file kept it by hash.
-            if let Some(Done {
-                result: Outcome::Fitness(r),
-                ..
-            }) = self.farm.kept(&job.hash())
-            {
+            if let Some(Checked::Fitness(r)) = self.farm.kept(&job.hash()) {
                 self.cache.insert(key(l), r);
                 continue;
             }
@@ -585,10 +557,10 @@ impl Evaluate for FarmEval {
         }
         if !jobs.is_empty() {
             let (cache, path) = (&mut self.cache, &self.cache_path);
-            self.farm.run_all(jobs, &mut |d| {
-                if let Outcome::Fitness(r) = &d.result {
-                    tracing::info!(job = %d.hash, g = r.fitness, secs = r.seconds, "fitness");
-                    remember(cache, path, r);
+            self.farm.run_all(jobs, &mut |_, c| {
+                if let Checked::Fitness(r) = c {
+                    tracing::info!(g = r.fitness, secs = r.seconds, "fitness evaluated");
+                    remember(cache, path, &r);
                 }
             });
         }
@@ -757,7 +729,7 @@ pub async fn serve(
                     };
                     // What the child printed is checked as a coordinator will check it.
                     match d.check(&hash) {
-                        Ok(()) => (serde_json::to_vec(&d).map_err(|e| e.to_string()), true),
+                        Ok(_) => (serde_json::to_vec(&d).map_err(|e| e.to_string()), true),
                         Err(e) => (Err(format!("the job's output: {e}")), false),
                     }
                 }
@@ -960,10 +932,10 @@ mod tests {
             worker: "w".into(),
         };
         let h = fitness.hash();
-        assert_eq!(
+        assert!(matches!(
             done(&fitness, Outcome::Fitness(r.clone())).check(&h),
-            Ok(())
-        );
+            Ok(Checked::Fitness(_))
+        ));
         // Another job's hash, other weights, a training's answer to a fitness job.
         let train = Job::Train { spec: full };
         assert!(done(&fitness, Outcome::Fitness(r.clone()))

@@ -24,6 +24,29 @@ fn spec() -> FitnessSpec {
     }
 }
 
+/// Worker w1 of `farm` (two jobs at once, each a child process of the built binary) on
+/// `session`, until the returned signal is set.
+fn spawn_worker(
+    session: &zenoh::Session,
+    farm: &str,
+) -> (
+    Shutdown,
+    tokio::task::JoinHandle<anyhow::Result<farm::WorkerCounters>>,
+) {
+    let stop = Shutdown::new();
+    let cfg = WorkerConfig {
+        farm: farm.into(),
+        node: "w1".into(),
+        slots: 2,
+        exe: PathBuf::from(env!("CARGO_BIN_EXE_wakeline-trainer")),
+    };
+    let (s, f) = (session.clone(), stop.clone());
+    (
+        stop,
+        tokio::spawn(async move { farm::serve(cfg, &s, f).await }),
+    )
+}
+
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("wakeline-farm-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -60,17 +83,7 @@ async fn a_farm_gives_the_one_process_results_and_a_restart_resumes_from_them() 
         .open_connected()
         .await
         .expect("connect");
-    let stop = Shutdown::new();
-    let worker = {
-        let (s, stop) = (worker_session.clone(), stop.clone());
-        let cfg = WorkerConfig {
-            farm: "test".into(),
-            node: "w1".into(),
-            slots: 2,
-            exe: exe.clone(),
-        };
-        tokio::spawn(async move { farm::serve(cfg, &s, stop).await })
-    };
+    let (stop, worker) = spawn_worker(&worker_session, "test");
     let farm_dir = temp("farm");
     let (c, pop, dir) = (coordinator.clone(), population.clone(), farm_dir.clone());
     let (on_farm, trained) = tokio::task::spawn_blocking(move || {
@@ -176,7 +189,6 @@ fn model(path: &std::path::Path) -> (Vec<f32>, Vec<f32>, String, Vec<wakeline_mo
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_by_hash() {
-    let exe = PathBuf::from(env!("CARGO_BIN_EXE_wakeline-trainer"));
     let (local, on_farm) = (temp("table1-local"), temp("table1-farm"));
     let budget = [
         "table1",
@@ -215,17 +227,7 @@ async fn table1_on_a_farm_writes_the_files_a_run_without_it_writes_and_resumes_b
         .open()
         .await
         .expect("listen");
-    let stop = Shutdown::new();
-    let worker = {
-        let (s, stop) = (worker_session.clone(), stop.clone());
-        let cfg = WorkerConfig {
-            farm: "cells".into(),
-            node: "w1".into(),
-            slots: 2,
-            exe,
-        };
-        tokio::spawn(async move { farm::serve(cfg, &s, stop).await })
-    };
+    let (stop, worker) = spawn_worker(&worker_session, "cells");
     let zenoh = [
         "--pool",
         "cells",

@@ -6,13 +6,33 @@
 
 use std::collections::HashMap;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use serde::{Deserialize, Serialize};
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use wakeline_model::metrics::Metrics;
 
 use crate::fit::optim::Evaluate;
+
+/// A child process of `exe` (this binary) running `args` on `threads` threads: how the search
+/// and a farm's worker run a job, and how `plan` measures one.
+pub fn child(exe: &Path, args: Vec<String>, threads: u32) -> Command {
+    let mut c = Command::new(exe);
+    c.args(args)
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .env("RUST_LOG", "warn");
+    c
+}
+
+/// What a child printed as its last line, as JSON, if it succeeded.
+pub fn last_json<T: DeserializeOwned>(out: &std::process::Output) -> Result<T, String> {
+    if !out.status.success() {
+        return Err(format!("the job's process failed: {}", out.status));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.lines().last().ok_or("the job printed nothing")?;
+    serde_json::from_str(last).map_err(|e| format!("the job's output: {e}"))
+}
 
 /// What one fitness evaluation trains on and for how long.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -129,10 +149,7 @@ impl SubprocessEval {
         let children: Vec<_> = todo
             .iter()
             .map(|l| {
-                Command::new(&self.exe)
-                    .args(self.spec.args(l))
-                    .env("RAYON_NUM_THREADS", "1")
-                    .env("RUST_LOG", "warn")
+                child(&self.exe, self.spec.args(l), 1)
                     .stdout(Stdio::piped())
                     .stderr(Stdio::inherit())
                     .spawn()
@@ -140,14 +157,7 @@ impl SubprocessEval {
             .collect();
         children
             .into_iter()
-            .map(|c| {
-                let out = c.ok()?.wait_with_output().ok()?;
-                if !out.status.success() {
-                    return None;
-                }
-                let text = String::from_utf8_lossy(&out.stdout);
-                serde_json::from_str::<FitnessResult>(text.lines().last()?).ok()
-            })
+            .map(|c| last_json(&c.ok()?.wait_with_output().ok()?).ok())
             .collect()
     }
 }

@@ -77,6 +77,31 @@ pub enum FullError {
     Impossible(String),
 }
 
+/// What any training job of this project must have, a fitness evaluation's or a full
+/// training's: a paper case at a possible distance, 1–100 round trips, 1–10 000 epochs, a
+/// training window every 1–4 096 samples, a learning rate in (0, 1).
+pub fn check_budget(
+    y_mm: f64,
+    repetitions: u32,
+    epochs: usize,
+    stride: usize,
+    lr: f64,
+) -> Result<(), String> {
+    if !(y_mm.is_finite() && (50.0..=2000.0).contains(&y_mm)) {
+        return Err(format!("y {y_mm} mm"));
+    }
+    if !(1..=100).contains(&repetitions) {
+        return Err(format!("{repetitions} repetitions"));
+    }
+    if !(1..=10_000).contains(&epochs) || !(1..=4096).contains(&stride) {
+        return Err(format!("{epochs} epochs, stride {stride}"));
+    }
+    if !(lr.is_finite() && lr > 0.0 && lr < 1.0) {
+        return Err(format!("lr {lr}"));
+    }
+    Ok(())
+}
+
 /// The most threads a job may ask for.
 pub const MAX_THREADS: u32 = 256;
 
@@ -93,14 +118,9 @@ impl FullSpec {
                 self.label
             ));
         }
-        if !(self.y_mm.is_finite() && (50.0..=2000.0).contains(&self.y_mm)) {
-            return Err(format!("y {} mm", self.y_mm));
-        }
-        if !(1..=100).contains(&self.repetitions) || !(1..=20).contains(&self.fresh_repetitions) {
-            return Err(format!(
-                "{} repetitions, {} fresh repetitions",
-                self.repetitions, self.fresh_repetitions
-            ));
+        check_budget(self.y_mm, self.repetitions, t.max_epochs, t.stride, t.lr)?;
+        if !(1..=20).contains(&self.fresh_repetitions) {
+            return Err(format!("{} fresh repetitions", self.fresh_repetitions));
         }
         if !(8..=512).contains(&self.sl) {
             return Err(format!("window of {} samples", self.sl));
@@ -108,19 +128,14 @@ impl FullSpec {
         if !(1..=MAX_THREADS).contains(&self.threads) {
             return Err(format!("{} threads", self.threads));
         }
-        if !(t.lr.is_finite() && t.lr > 0.0 && t.lr < 1.0) {
-            return Err(format!("lr {}", t.lr));
-        }
         if !(2..=4096).contains(&t.batch)
-            || !(1..=10_000).contains(&t.max_epochs)
             || !(1..=10_000).contains(&t.patience)
-            || !(1..=4096).contains(&t.stride)
             || !(1..=4096).contains(&t.eval_stride)
             || t.max_windows_per_epoch == Some(0)
         {
             return Err(format!(
-                "batch {}, {} epochs (patience {}), stride {}, eval stride {}",
-                t.batch, t.max_epochs, t.patience, t.stride, t.eval_stride
+                "batch {}, patience {}, eval stride {}",
+                t.batch, t.patience, t.eval_stride
             ));
         }
         if !t
@@ -228,7 +243,7 @@ impl FullOutcome {
 
     /// Reads what a worker sent as hostile: the model must decode and verify as a model file,
     /// be there exactly when the spec keeps one, and the result must be the spec's run.
-    pub fn from_wire(spec: &FullSpec, w: FullWire) -> Result<Self, FullError> {
+    pub fn from_wire(spec: &FullSpec, w: &FullWire) -> Result<Self, FullError> {
         let bad = |s: String| Err(FullError::Impossible(s));
         if w.run.seed != spec.train.seed
             || w.run.split != spec.train.split
@@ -240,7 +255,7 @@ impl FullOutcome {
         if !w.run.train_s.is_finite() || w.run.train_s < 0.0 {
             return bad(format!("training time {}", w.run.train_s));
         }
-        let model = match (&spec.model_name, w.model_hex) {
+        let model = match (&spec.model_name, &w.model_hex) {
             (Some(_), Some(h)) => {
                 let bytes = hex::decode(h).map_err(|e| FullError::Model(e.to_string()))?;
                 let rec = wakeline_model::modelfile::decode(&bytes)
@@ -253,7 +268,10 @@ impl FullOutcome {
             (Some(_), None) => return bad("the model is missing".into()),
             (None, Some(_)) => return bad("a model that was not asked for".into()),
         };
-        Ok(Self { run: w.run, model })
+        Ok(Self {
+            run: w.run.clone(),
+            model,
+        })
     }
 }
 

@@ -4,12 +4,10 @@
 //! child process, one thread) give the fixed cost (simulating the trials, building the windows,
 //! validating) and the cost of one more epoch.
 
-use std::process::Command;
-
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use wakeline_trainer::farm::Job;
-use wakeline_trainer::fit::task_weights::{FitnessResult, FitnessSpec};
+use wakeline_trainer::fit::task_weights::{last_json, FitnessResult, FitnessSpec};
 use wakeline_trainer::fit::train::human_s;
 
 /// The paper profile's trainings, their cost measured here, and the wall time on a farm.
@@ -55,18 +53,12 @@ fn measure(epochs: usize) -> Result<f64> {
         spec: paper_spec(epochs),
         lambda: vec![1.0, 1.0, 1.0],
     };
-    let out = Command::new(exe)
-        .args(job.command().0)
-        .env("RAYON_NUM_THREADS", "1")
-        .env("RUST_LOG", "warn")
+    let out = job
+        .process(&exe)
         .output()
         .context("running a fitness evaluation")?;
-    if !out.status.success() {
-        bail!("the fitness evaluation failed: {}", out.status);
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let r: FitnessResult = serde_json::from_str(text.lines().last().unwrap_or(""))
-        .context("reading the fitness evaluation's result")?;
+    let r: FitnessResult = last_json(&out)
+        .map_err(|e| anyhow::anyhow!("the fitness evaluation at the paper's budget: {e}"))?;
     Ok(r.seconds)
 }
 

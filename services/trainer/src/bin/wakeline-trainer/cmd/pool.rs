@@ -40,43 +40,60 @@ impl PoolArgs {
             .unwrap_or_else(|| rayon::current_num_threads().min(256) as u32)
     }
 
-    /// The coordinator's session, with --pool.
-    pub fn session(&self) -> Result<Option<(String, zenoh::Session)>> {
+    /// The coordinator's session on the farm, with --pool.
+    pub fn coordinator(&self) -> Result<Option<Coordinator>> {
         let Some(name) = &self.pool else {
             return Ok(None);
         };
         wakeline_schema::keys::farm_workers(name).context("--pool")?;
         let c = self.zenoh.config()?;
-        let s = off_runtime(|| zenoh::open(c).wait())
+        let session = off_runtime(|| zenoh::open(c).wait())
             .map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
         tracing::info!(farm = %name, "sending the trainings to the farm");
-        Ok(Some((name.clone(), s)))
+        Ok(Some(Coordinator {
+            name: name.clone(),
+            session,
+        }))
     }
 
-    /// With --pool, trains `specs` on the farm, each outcome to `keep` as it comes (the
-    /// command then finds every run finished); without, nothing (the command trains as it goes).
-    /// An error when a job failed: a run on the farm never trains here instead.
-    pub fn train(
-        &self,
-        out: &Path,
-        specs: &[FullSpec],
-        keep: &mut (dyn FnMut(&FullSpec, FullOutcome) -> Result<()> + Send),
-    ) -> Result<()> {
+    /// With --pool, trains `specs` on the farm (see [`Coordinator::train`]); without, nothing
+    /// (the command trains as it goes).
+    pub fn train(&self, out: &Path, specs: &[FullSpec], keep: &mut Keep<'_>) -> Result<()> {
         if specs.is_empty() {
             return Ok(());
         }
-        if self.pool.is_none() {
+        let Some(c) = self.coordinator()? else {
+            return Ok(());
+        };
+        let r = c.train(out, specs, keep);
+        c.close();
+        r
+    }
+}
+
+/// What a command does with a training's outcome: writes it where it writes its own.
+pub type Keep<'a> = dyn FnMut(&FullSpec, FullOutcome) -> Result<()> + Send + 'a;
+
+/// A coordinator on farm `name`.
+pub struct Coordinator {
+    pub name: String,
+    pub session: zenoh::Session,
+}
+
+impl Coordinator {
+    /// Trains `specs` on the farm, each outcome to `keep` as it comes (the command then finds
+    /// every run finished). An error when a job failed: a run on the farm never trains here
+    /// instead.
+    pub fn train(&self, out: &Path, specs: &[FullSpec], keep: &mut Keep<'_>) -> Result<()> {
+        if specs.is_empty() {
             return Ok(());
         }
         for s in specs {
             s.validate()
                 .map_err(|e| anyhow::anyhow!("{} cannot be a farm job: {e}", s.label))?;
         }
-        let Some((name, session)) = self.session()? else {
-            return Ok(());
-        };
-        let dir = out.join("jobs");
-        let mut farm = off_runtime(|| Farm::join(session.clone(), &name, dir))?;
+        let mut farm =
+            off_runtime(|| Farm::join(self.session.clone(), &self.name, out.join("jobs")))?;
         let mut failed_keep: Option<anyhow::Error> = None;
         let missing = off_runtime(|| {
             farm.train(specs, &mut |spec, o| {
@@ -87,13 +104,12 @@ impl PoolArgs {
             })
         });
         println!(
-            "farm {name}: {} full trainings, {} run by workers for this run, {} sent again after their worker left",
+            "farm {}: {} full trainings, {} run by workers for this run, {} sent again after their worker left",
+            self.name,
             specs.len(),
             farm.trained,
             farm.resent
         );
-        drop(farm);
-        let _ = off_runtime(|| session.close().wait());
         if let Some(e) = failed_keep {
             return Err(e);
         }
@@ -101,5 +117,9 @@ impl PoolArgs {
             bail!("{missing} of {} trainings failed on the farm", specs.len());
         }
         Ok(())
+    }
+
+    pub fn close(self) {
+        let _ = off_runtime(|| self.session.close().wait());
     }
 }

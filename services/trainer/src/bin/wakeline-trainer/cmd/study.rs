@@ -69,11 +69,7 @@ impl StudyArgs {
     }
 
     fn keep(&self, spec: &FullSpec, r: &RunResult) -> anyhow::Result<()> {
-        let path = self.path(spec);
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(r)?)?;
-        std::fs::rename(&tmp, &path)?;
-        Ok(())
+        Ok(wakeline_common::state::write(&self.path(spec), r)?)
     }
 
     /// With --pool, trains every one of `specs` not finished on the farm first.

@@ -40,21 +40,6 @@ pub struct Table1 {
     pool: PoolArgs,
 }
 
-impl Table1 {
-    pub fn run(self) -> Result<()> {
-        table1(
-            &self.train,
-            &self.seeds,
-            &self.cases,
-            self.repetitions,
-            self.data_seed,
-            self.fresh_seed,
-            &self.out,
-            &self.pool,
-        )
-    }
-}
-
 /// Where a cell's result is kept (its model beside it, `.wlm`).
 fn cell_path(out: &Path, y: f64, split: SplitKind, seed: u64) -> PathBuf {
     out.join(format!("y{y}-{split:?}-seed{seed}.json").to_lowercase())
@@ -70,138 +55,138 @@ fn keep_cell(path: &Path, o: &FullOutcome) -> Result<()> {
     if let Some(rec) = &o.model {
         modelfile::write(&path.with_extension("wlm"), rec)?;
     }
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&o.run)?)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .with_context(|| format!("writing {}", path.display()))
+    Ok(wakeline_common::state::write(path, &o.run)?)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn table1(
-    train: &TrainArgs,
-    seeds: &[u64],
-    cases: &[f64],
-    repetitions: u32,
-    data_seed: u64,
-    fresh_seed: u64,
-    out: &Path,
-    pool: &PoolArgs,
-) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let threads = pool.threads();
-    let spec = |y: f64, split: SplitKind, seed: u64| -> Result<FullSpec> {
-        let mut tc = train.config()?;
-        tc.seed = seed;
-        tc.split = split;
-        Ok(FullSpec {
-            label: format!("y={y}"),
-            net: NetKind::CnnBilstm,
-            y_mm: y,
+impl Table1 {
+    pub fn run(self) -> Result<()> {
+        let Self {
+            train,
+            seeds,
+            cases,
             repetitions,
             data_seed,
-            sl: 64,
             fresh_seed,
-            fresh_repetitions: 2,
-            train: tc,
-            threads,
-            model_name: Some("table1".into()),
-        })
-    };
-    let splits = [SplitKind::RoundTrip, SplitKind::Random];
-    // With --pool, every cell not finished goes to the farm first.
-    let mut todo = Vec::new();
-    for &y in cases {
-        for split in splits {
-            for &seed in seeds {
-                if finished(&cell_path(out, y, split, seed)).is_none() {
-                    todo.push(spec(y, split, seed)?);
+            out,
+            pool,
+        } = &self;
+        let (repetitions, data_seed, fresh_seed, out) =
+            (*repetitions, *data_seed, *fresh_seed, out.as_path());
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let threads = pool.threads();
+        let spec = |y: f64, split: SplitKind, seed: u64| -> Result<FullSpec> {
+            let mut tc = train.config()?;
+            tc.seed = seed;
+            tc.split = split;
+            Ok(FullSpec {
+                label: format!("y={y}"),
+                net: NetKind::CnnBilstm,
+                y_mm: y,
+                repetitions,
+                data_seed,
+                sl: 64,
+                fresh_seed,
+                fresh_repetitions: 2,
+                train: tc,
+                threads,
+                model_name: Some("table1".into()),
+            })
+        };
+        let splits = [SplitKind::RoundTrip, SplitKind::Random];
+        // With --pool, every cell not finished goes to the farm first.
+        let mut todo = Vec::new();
+        for &y in cases {
+            for split in splits {
+                for &seed in seeds {
+                    if finished(&cell_path(out, y, split, seed)).is_none() {
+                        todo.push(spec(y, split, seed)?);
+                    }
                 }
             }
         }
-    }
-    pool.train(out, &todo, &mut |s, o| {
-        keep_cell(&cell_path(out, s.y_mm, s.train.split, s.train.seed), &o)
-    })?;
-    let mut rows = Vec::new();
-    for &y in cases {
-        let mut data: Option<(Dataset, Dataset)> = None;
-        for split in splits {
-            let mut results = Vec::new();
-            for &seed in seeds {
-                let path = cell_path(out, y, split, seed);
-                if let Some(r) = finished(&path) {
-                    tracing::info!(file = %path.display(), "reusing a finished run");
-                    results.push(r);
-                    continue;
+        pool.train(out, &todo, &mut |s, o| {
+            keep_cell(&cell_path(out, s.y_mm, s.train.split, s.train.seed), &o)
+        })?;
+        let mut rows = Vec::new();
+        for &y in cases {
+            let mut data: Option<(Dataset, Dataset)> = None;
+            for split in splits {
+                let mut results = Vec::new();
+                for &seed in seeds {
+                    let path = cell_path(out, y, split, seed);
+                    if let Some(r) = finished(&path) {
+                        tracing::info!(file = %path.display(), "reusing a finished run");
+                        results.push(r);
+                        continue;
+                    }
+                    let s = spec(y, split, seed)?;
+                    if data.is_none() {
+                        data = Some((s.dataset()?, s.fresh()?));
+                    }
+                    let Some((d, fd)) = data.as_ref() else {
+                        unreachable!()
+                    };
+                    tracing::info!(case = y, ?split, seed, "training");
+                    let o = full::run_on(&s, d, fd)?;
+                    print_run(&o.run);
+                    keep_cell(&path, &o)?;
+                    results.push(o.run);
                 }
-                let s = spec(y, split, seed)?;
-                if data.is_none() {
-                    data = Some((s.dataset()?, s.fresh()?));
-                }
-                let Some((d, fd)) = data.as_ref() else {
-                    unreachable!()
-                };
-                tracing::info!(case = y, ?split, seed, "training");
-                let o = full::run_on(&s, d, fd)?;
-                print_run(&o.run);
-                keep_cell(&path, &o)?;
-                results.push(o.run);
+                rows.push((y, split, results));
             }
-            rows.push((y, split, results));
         }
-    }
-    let mut table = String::from(
+        let mut table = String::from(
         "| case | split | estimate | RMSE x̂ | ACC₁ (speed) | ACC₂ (direction) | g |\n|---|---|---|---|---|---|---|\n",
     );
-    for (y, split, rs) in &rows {
-        for (name, pick) in [
-            ("single window", 0),
-            ("fused", 1),
-            ("single, fresh trials", 2),
-            ("fused, fresh trials", 3),
-        ] {
-            let m = |f: &dyn Fn(&RunResult) -> f64| {
-                let v: Vec<f64> = rs.iter().map(f).collect();
-                let (m, s) = mean_std(&v);
-                if v.len() > 1 {
-                    format!("{m:.4} ± {s:.4}")
-                } else {
-                    format!("{m:.4}")
-                }
-            };
-            let get = move |r: &RunResult| match (pick, &r.fresh) {
-                (0, _) => r.test.single.clone(),
-                (1, _) => r.test.fused.clone(),
-                (2, Some(f)) => f.single.clone(),
-                (3, Some(f)) => f.fused.clone(),
-                _ => wakeline_model::metrics::Metrics::compute(&[], 5, 2),
-            };
-            table.push_str(&format!(
-                "| y = {y} mm | {} | {name} | {} | {} | {} | {} |\n",
-                match split {
-                    SplitKind::RoundTrip => "by round trip",
-                    SplitKind::Trial => "by trial",
-                    SplitKind::Random => "random 9:1 (paper)",
-                    SplitKind::TrainVal => "training and validation only",
-                },
-                m(&|r| get(r).rmse),
-                m(&|r| get(r).acc_speed),
-                m(&|r| get(r).acc_dir),
-                m(&|r| get(r).fitness),
-            ));
+        for (y, split, rs) in &rows {
+            for (name, pick) in [
+                ("single window", 0),
+                ("fused", 1),
+                ("single, fresh trials", 2),
+                ("fused, fresh trials", 3),
+            ] {
+                let m = |f: &dyn Fn(&RunResult) -> f64| {
+                    let v: Vec<f64> = rs.iter().map(f).collect();
+                    let (m, s) = mean_std(&v);
+                    if v.len() > 1 {
+                        format!("{m:.4} ± {s:.4}")
+                    } else {
+                        format!("{m:.4}")
+                    }
+                };
+                let get = move |r: &RunResult| match (pick, &r.fresh) {
+                    (0, _) => r.test.single.clone(),
+                    (1, _) => r.test.fused.clone(),
+                    (2, Some(f)) => f.single.clone(),
+                    (3, Some(f)) => f.fused.clone(),
+                    _ => wakeline_model::metrics::Metrics::compute(&[], 5, 2),
+                };
+                table.push_str(&format!(
+                    "| y = {y} mm | {} | {name} | {} | {} | {} | {} |\n",
+                    match split {
+                        SplitKind::RoundTrip => "by round trip",
+                        SplitKind::Trial => "by trial",
+                        SplitKind::Random => "random 9:1 (paper)",
+                        SplitKind::TrainVal => "training and validation only",
+                    },
+                    m(&|r| get(r).rmse),
+                    m(&|r| get(r).acc_speed),
+                    m(&|r| get(r).acc_dir),
+                    m(&|r| get(r).fitness),
+                ));
+            }
         }
-    }
-    let total: f64 = rows
-        .iter()
-        .flat_map(|r| r.2.iter())
-        .map(|r| r.train_s)
-        .sum();
-    let epochs: Vec<String> = rows
-        .iter()
-        .flat_map(|r| r.2.iter())
-        .map(|r| r.epochs.to_string())
-        .collect();
-    table.push_str(&format!(
+        let total: f64 = rows
+            .iter()
+            .flat_map(|r| r.2.iter())
+            .map(|r| r.train_s)
+            .sum();
+        let epochs: Vec<String> = rows
+            .iter()
+            .flat_map(|r| r.2.iter())
+            .map(|r| r.epochs.to_string())
+            .collect();
+        table.push_str(&format!(
         "\n{} trainings, {} of training in all; epochs run: {}; seeds {:?}; λ = {:?}; budget: lr {}, up to {} epochs (patience {}), a training window every {} samples\n",
         rows.iter().map(|r| r.2.len()).sum::<usize>(),
         human_s(total),
@@ -213,8 +198,9 @@ fn table1(
         train.patience,
         train.stride
     ));
-    let path = out.with_extension("md");
-    std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
-    println!("\n{table}\ntable: {}", path.display());
-    Ok(())
+        let path = out.with_extension("md");
+        std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
+        println!("\n{table}\ntable: {}", path.display());
+        Ok(())
+    }
 }

@@ -143,7 +143,7 @@ impl Weights {
             lr: self.budget.lr,
         };
         let tag = format!("y{}", self.y);
-        let session = self.pool.session()?;
+        let coordinator = self.pool.coordinator()?;
         let mut rows = Vec::new();
         // (method, best validation g, its candidates' training time in minutes): the paper's
         // figure comparing the optimisers.
@@ -156,11 +156,12 @@ impl Weights {
             let mut searches: Vec<(f64, f64)> = Vec::new();
             for (k, &search_seed) in search_seeds.iter().enumerate() {
                 let cache = self.out.join(spec.cache_name());
-                let mut eval = match &session {
-                    Some((name, s)) => {
-                        let (s, spec, dir) = (s.clone(), spec.clone(), self.out.join("jobs"));
+                let mut eval = match &coordinator {
+                    Some(c) => {
+                        let (s, spec, dir) =
+                            (c.session.clone(), spec.clone(), self.out.join("jobs"));
                         Eval::Farm(Box::new(off_runtime(|| {
-                            FarmEval::new(s, name, spec, dir, cache)
+                            FarmEval::new(s, &c.name, spec, dir, cache)
                         })?))
                     }
                     None => {
@@ -311,20 +312,19 @@ impl Weights {
                 lambda: s.train.lambda,
                 result,
             };
-            let p = path(&s.label, s.train.seed);
-            let tmp = p.with_extension("json.tmp");
-            std::fs::write(&tmp, serde_json::to_string_pretty(&row)?)?;
-            std::fs::rename(&tmp, &p)?;
+            wakeline_common::state::write(&path(&s.label, s.train.seed), &row)?;
             Ok(row)
         };
-        drop(session);
-        let todo: Vec<FullSpec> = runs
-            .iter()
-            .filter(|(n, l, s)| finished(n, l, *s).is_none())
-            .map(|(n, l, s)| spec(n, *l, *s))
-            .collect();
-        self.pool
-            .train(&self.out, &todo, &mut |s, o| keep(s, o.run).map(|_| ()))?;
+        if let Some(c) = coordinator {
+            let todo: Vec<FullSpec> = runs
+                .iter()
+                .filter(|(n, l, s)| finished(n, l, *s).is_none())
+                .map(|(n, l, s)| spec(n, *l, *s))
+                .collect();
+            let r = c.train(&self.out, &todo, &mut |s, o| keep(s, o.run).map(|_| ()));
+            c.close();
+            r?;
+        }
         let mut data: Option<(Dataset, Dataset)> = None;
         let mut done: Vec<FinalRow> = Vec::new();
         for (i, (name, lambda, seed)) in runs.iter().enumerate() {
