@@ -29,8 +29,9 @@ pub struct FormationArgs {
     /// How long the leader moves, s.
     #[arg(long, default_value_t = 60.0)]
     duration: f64,
-    /// The leader's script: sweep (the paper's ±x passes) or random.
-    #[arg(long, default_value = "sweep", value_parser = ["sweep", "random"])]
+    /// The leader's script: sweep (the paper's ±x passes), stop (the sweep holding 10 s
+    /// mid-pass) or random.
+    #[arg(long, default_value = "sweep", value_parser = ["sweep", "stop", "random"])]
     script: String,
     /// Sweep amplitude, mm.
     #[arg(long, default_value_t = 100.0)]
@@ -509,6 +510,33 @@ fn summary(
                 t + 3.0 - move_start
             );
         }
+    }
+    // How each link followed once the leader moved, as the formation's state showed it.
+    let mut modes: BTreeMap<&str, ([usize; 3], f32, bool, f32)> = BTreeMap::new();
+    for (_, s) in states.iter().filter(|(t, _)| *t > move_start) {
+        for l in &s.links {
+            let m = modes
+                .entry(l.follower.as_str())
+                .or_insert(([0; 3], 0.0, false, f32::INFINITY));
+            m.0[match l.mode {
+                wakeline_schema::FollowMode::Stale => 0,
+                wakeline_schema::FollowMode::Link => 1,
+                wakeline_schema::FollowMode::Column => 2,
+            }] += 1;
+            (m.1, m.2) = (l.lag_ms, l.lag_learned);
+            m.3 = m.3.min(l.clock_offset_ms);
+        }
+    }
+    for (f, (n, lag, learned, clock)) in &modes {
+        let total = n.iter().sum::<usize>().max(1) as f64;
+        let pct = |i: usize| 100.0 * n[i] as f64 / total;
+        println!(
+            "  {f}: column mode {:.0}% of the states, link {:.0}%, stale {:.0}%; lag {lag:.0} ms ({}); least sample -> formation {clock:.1} ms",
+            pct(2),
+            pct(1),
+            pct(0),
+            if *learned { "learned" } else { "shared or prior" }
+        );
     }
     // Stale spells as the formation's state showed them.
     let mut stale_from: BTreeMap<&str, f64> = BTreeMap::new();

@@ -543,6 +543,30 @@ pub struct LinkState {
     pub stale: bool,
     /// The velocity last commanded, mm/s (0 while stale).
     pub command_mm_s: f32,
+    /// How the link follows.
+    pub mode: FollowMode,
+    /// The lag behind its sample the link dates each measurement of the leader by (the wake's
+    /// transport and the network's window), ms, and whether the link learned it (else the
+    /// formation's learned lag or the configured prior).
+    pub lag_ms: f32,
+    pub lag_learned: bool,
+    /// The least (arrival at the formation service − the estimate's sample time) over the last
+    /// 10 s, ms: the chain's least latency plus how far the edge host's clock is behind the
+    /// formation host's (negative: a clock ahead). Infinite before the first estimate.
+    pub clock_offset_ms: f32,
+}
+
+/// How a link follows (`docs/method.md`, Formations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "jsonschema", derive(schemars::JsonSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum FollowMode {
+    /// No fresh estimate: no command, the follower holds.
+    Stale,
+    /// On the follower's own estimates of its leader.
+    Link,
+    /// Leader-plus-predecessor: the leader's model and command, and the head's line.
+    Column,
 }
 
 /// A robot's place in the column, chained from the links' estimates.
@@ -570,5 +594,6 @@ pub struct FormationState {
 
 impl Message for FormationState {
     const NAME: &'static str = "FormationState";
-    const VERSION: u32 = 1;
+    /// v2: `LinkState::mode`, `lag_ms`, `lag_learned`, `clock_offset_ms`.
+    const VERSION: u32 = 2;
 }

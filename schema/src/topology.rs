@@ -160,7 +160,8 @@ pub const FORMATION_STATE: Key = Key {
     pattern: "wakeline/formation/<name>/state",
     payload: Payload::of::<FormationState>(),
     about:
-        "10 Hz: per link offset, σ, leader velocity, estimate age, liveness, stale, command; per \
+        "10 Hz: per link offset, σ, leader velocity, estimate age, liveness, stale, command, mode, lag, \
+         clock offset; per \
             robot the offset from the head",
 };
 pub const FORMATION_STATUS: Key = Key {

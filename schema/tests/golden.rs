@@ -302,6 +302,10 @@ fn examples() -> Vec<(String, Vec<u8>, serde_json::Value)> {
                     estimator_alive: true,
                     stale: false,
                     command_mm_s: -12.5,
+                    mode: FollowMode::Column,
+                    lag_ms: 312.5,
+                    lag_learned: true,
+                    clock_offset_ms: 1.25,
                 }],
                 robots: vec![
                     RobotPlace {

@@ -17,7 +17,7 @@ fn manifest_dir() -> std::ffi::OsString {
     std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }
 use wakeline_schema::{
-    Direction, Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, Message,
+    Direction, Estimate, FollowMode, FormationSpec, FormationState, LateralCommand, LateralTarget, Message,
     ModelRecord, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
     TrialSource,
 };
@@ -55,6 +55,7 @@ fn registry() -> BTreeMap<String, ContainerFormat> {
     t.trace_simple_type::<TrialEventKind>().expect("traces");
     t.trace_simple_type::<TrialSource>().expect("traces");
     t.trace_simple_type::<Direction>().expect("traces");
+    t.trace_simple_type::<FollowMode>().expect("traces");
     t.trace_simple_type::<LateralTarget>().expect("traces");
     t.trace_simple_type::<PressureSample>().expect("traces");
     t.trace_simple_type::<RangeSample>().expect("traces");

@@ -10,7 +10,7 @@ The package's version is the wire schema's (``schema/SCHEMA.md``): it reads exac
 versions in :data:`wakeline.schema.VERSIONS`.
 """
 
-__version__ = "0.1.15"
+__version__ = "0.1.16"
 
 from . import keys, schema  # noqa: E402
 from .schema import DecodeError, decode, decode_sample  # noqa: E402

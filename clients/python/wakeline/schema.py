@@ -367,6 +367,13 @@ class FormationSpec(_Wire):
     links: list[FormationLink]
 
 
+class FollowMode(enum.Enum):
+    """How a link follows (tags in this order)."""
+    STALE = "stale"
+    LINK = "link"
+    COLUMN = "column"
+
+
 @dataclass(frozen=True)
 class LinkState(_Wire):
     follower: str
@@ -381,6 +388,10 @@ class LinkState(_Wire):
     estimator_alive: bool
     stale: bool
     command_mm_s: F32
+    mode: FollowMode
+    lag_ms: F32
+    lag_learned: bool
+    clock_offset_ms: F32
 
 
 @dataclass(frozen=True)
@@ -393,7 +404,7 @@ class RobotPlace(_Wire):
 @dataclass(frozen=True)
 class FormationState(_Wire):
     NAME: ClassVar[str] = "FormationState"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     name: str
     host_time_ns: U64
     closed_loop: bool
@@ -414,7 +425,7 @@ TYPES: dict[str, Any] = {
     "Counter": Counter, "ModelRecord": ModelRecord, "ModelHeader": ModelHeader, "LabelSpec": LabelSpec,
     "LateralCommand": LateralCommand, "LateralTarget": LateralTarget, "FormationSpec": FormationSpec,
     "FormationLink": FormationLink, "FormationState": FormationState, "LinkState": LinkState,
-    "RobotPlace": RobotPlace,
+    "FollowMode": FollowMode, "RobotPlace": RobotPlace,
 }
 #: Message name -> the version this package reads.
 VERSIONS: dict[str, int] = {n: m.VERSION for n, m in MESSAGES.items()}

@@ -1,22 +1,52 @@
 //! One link's controller: keep the follower behind its leader from the follower's estimates of
-//! the leader's lateral offset.
+//! the leader's lateral offset, and, down a column, from what the links ahead share.
 //!
 //! The estimate `x̂` is the leader's offset from the follower (leader − follower) at the
 //! estimate's sample time. The controller keeps a model of its own follower's lateral motion,
 //! driven by the commands it sends through the actuator's published dynamics (lag, rate and
 //! acceleration limits), and turns each `x̂` into a measurement of the leader's position in
-//! that model's frame, `ℓ = x̂ + x_model(t_sample)`. A constant-velocity Kalman filter on `ℓ`
-//! gives the leader's position and lateral velocity; the command is
+//! that model's frame, `ℓ = x̂ + x_model(t_sample)`. The wake at the sensors left the leader's
+//! propeller a transport delay earlier and the network sees it through a window, so `ℓ` is where
+//! the leader was a lag `τ` before the sample (the testbed's transport delay alone is ≈ 0.3 s at
+//! 250 mm); steering on it unshifted leaves every link `v·τ` behind, and down a column those
+//! lags add up link by link.
 //!
-//! `v = v̂_leader + k · (ℓ̂(now) − x_model(now))`,
+//! **Link mode** (every link can run it; the first follower, whose leader is the head, always
+//! does): a constant-velocity Kalman filter on `ℓ` dated `t_sample − τ` gives the leader's
+//! position and lateral velocity now; the command is
+//!
+//! `v = ff · v̂_leader + k · (ℓ̂(now) − x_model(now))`,
 //!
 //! feed-forward of the leader's velocity plus a proportional pull onto the predicted offset,
-//! clamped to the actuator's rate and slewed at its acceleration. Error in the model (the
-//! real lag, a disturbance) shows up in `ℓ` as a slowly varying offset and is pulled out by the
-//! `k` term: that is the only feedback path, a standard delayed loop
-//! `L(s) = k·e^{−sT} / (s·(1 + τ_a·s))`; at the defaults (k = 0.8 /s, τ_a = 0.3 s, T ≤ 0.4 s
-//! from sample to actuator) its crossover is ≈ 0.78 rad/s and its phase margin ≈ 59°
-//! (`docs/method.md`, Formations).
+//! clamped to the actuator's rate and slewed at its acceleration. A follower whose leader is
+//! itself commanded by this service feeds forward that leader's velocity as its model has it
+//! (`predecessor_feed_forward`).
+//!
+//! **Column mode** (a follower whose leader is a follower of this formation, with that leader's
+//! link fresh): the leader's motion is known, it is the leader's own model, so the estimates need
+//! only say where that model's frame sits in this follower's: `ℓ = x_leader_model(t − τ) + c`,
+//! with the offset `c` (drift, the real robots against their models, the network's bias) a slow
+//! random walk and the lag `τ` a constant, both estimated by an extended Kalman filter (`τ` is
+//! observable whenever the leader moves). The command is leader-plus-predecessor following, as in
+//! cooperative adaptive cruise control:
+//!
+//! `v = u_leader + k · ê + k_h · Ê`,
+//!
+//! the leader's own command of this tick fed forward (both robots run their commands through the
+//! same actuator, so the follower moves as its leader does, with no actuator lag added per link),
+//! `ê = x_leader_model(now) + ĉ − x_model(now)` the offset from the leader, and `Ê` the offset
+//! from the head of the column (the links' offsets summed along the chain, shared by the service).
+//! Without the `k_h` term each link's error is independent of the one ahead and the column's
+//! error from the head grows as the square root of its length; with it every follower also pulls
+//! toward the head's line. The transfer from one follower's error from the head to the next's is
+//! `G(s) = (s + k·A·D)/(s + (k + k_h)·A·D)`, `A = 1/(1 + τ_a·s)` the actuator, `D = e^{−sT}` the
+//! loop delay; `|G(jω)| ≤ 1` at every frequency is string stability (`docs/method.md`,
+//! Formations; `tests::the_column_is_string_stable_at_every_frequency`). The learned `τ` of the
+//! column's links is shared with the first follower, whose leader's motion is unknown.
+//!
+//! Link mode's only feedback path is the `k` term pulling out the model's error: a standard
+//! delayed loop `L(s) = k·e^{−sT} / (s·(1 + τ_a·s))`; at the defaults (k = 0.8 /s, τ_a = 0.3 s,
+//! T ≤ 0.4 s from sample to actuator) its crossover is ≈ 0.78 rad/s and its phase margin ≈ 59°.
 //!
 //! The single-window x̂ is the measurement (its noise is correlated over the window, so its
 //! variance is inflated by `window_correlation`); outside the model's reliable range it counts
@@ -28,14 +58,33 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ControlConfig {
-    /// Proportional gain on the predicted offset, 1/s.
+    /// Proportional gain on the predicted offset from the leader, 1/s.
     pub k_per_s: f64,
-    /// Weight of the leader's velocity feed-forward (1: all of it, 0: pure proportional).
+    /// Weight of the leader's velocity feed-forward in link mode (1: all of it, 0: pure
+    /// proportional).
     pub feed_forward: f64,
-    /// When the leader is itself a follower of this formation, feed forward its velocity as
-    /// this service commands it (its actuator model) instead of the filter's: exact where the
-    /// filter's is noisy, so errors do not grow down the column as fast.
+    /// In link mode, when the leader is itself a follower of this formation, feed forward its
+    /// velocity as this service commands it (its actuator model) instead of the filter's.
     pub predecessor_feed_forward: bool,
+    /// Column mode (leader-plus-predecessor following) where the leader is a follower of this
+    /// formation with a fresh link; false: every link in link mode.
+    pub column: bool,
+    /// Column mode's gain on the estimated offset from the head, 1/s.
+    pub head_gain_per_s: f64,
+    /// Date each measurement of the leader a lag `τ` before its sample (the wake's transport
+    /// and the network's window); false: at its sample time.
+    pub lag_compensation: bool,
+    /// The lag before any is learned, s, and its prior standard deviation.
+    pub lag_prior_s: f64,
+    pub lag_prior_sd_s: f64,
+    /// A learned lag is used (by its link in link mode, and shared with the column's first
+    /// follower) once its standard deviation is below this, s.
+    pub lag_confident_sd_s: f64,
+    /// Column mode: the frame offset's random-walk spectral density, mm²/s, and the lag's, s²/s.
+    pub frame_psd: f64,
+    pub lag_psd: f64,
+    /// Column mode needs this many estimates in its filter first.
+    pub column_after: u32,
     /// The follower actuator's limits and lag (what the robot publishes; the testbed's defaults).
     pub max_speed_mm_s: f64,
     pub max_accel_mm_s2: f64,
@@ -63,6 +112,15 @@ impl Default for ControlConfig {
             k_per_s: 0.8,
             feed_forward: 0.5,
             predecessor_feed_forward: true,
+            column: true,
+            head_gain_per_s: 0.0,
+            lag_compensation: true,
+            lag_prior_s: 0.3,
+            lag_prior_sd_s: 0.3,
+            lag_confident_sd_s: 0.1,
+            frame_psd: 0.2,
+            lag_psd: 1e-5,
+            column_after: 50,
             max_speed_mm_s: 20.0,
             max_accel_mm_s2: 20.0,
             actuator_lag_s: 0.3,
@@ -78,7 +136,20 @@ impl Default for ControlConfig {
     }
 }
 
+/// The most lag a link may learn, s.
+pub const MAX_LAG_S: f64 = 3.0;
+
 impl ControlConfig {
+    /// The configuration of the controller before column mode and lag compensation: every link
+    /// in link mode, each measurement dated at its sample.
+    pub fn link_only() -> Self {
+        Self {
+            column: false,
+            lag_compensation: false,
+            ..Self::default()
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         let pos = |v: f64| v.is_finite() && v > 0.0;
         let checks = [
@@ -87,6 +158,19 @@ impl ControlConfig {
                 "feed_forward",
                 self.feed_forward.is_finite() && (0.0..=1.5).contains(&self.feed_forward),
             ),
+            (
+                "head_gain_per_s",
+                self.head_gain_per_s.is_finite() && (0.0..=10.0).contains(&self.head_gain_per_s),
+            ),
+            (
+                "lag_prior_s",
+                self.lag_prior_s.is_finite() && (0.0..=MAX_LAG_S).contains(&self.lag_prior_s),
+            ),
+            ("lag_prior_sd_s", pos(self.lag_prior_sd_s)),
+            ("lag_confident_sd_s", pos(self.lag_confident_sd_s)),
+            ("frame_psd", pos(self.frame_psd)),
+            ("lag_psd", pos(self.lag_psd)),
+            ("column_after", self.column_after <= 100_000),
             ("max_speed_mm_s", pos(self.max_speed_mm_s)),
             ("max_accel_mm_s2", pos(self.max_accel_mm_s2)),
             ("actuator_lag_s", pos(self.actuator_lag_s)),
@@ -108,19 +192,31 @@ impl ControlConfig {
             None => Ok(()),
         }
     }
+
+    /// One measurement's variance, mm².
+    fn measurement_variance(&self, reliable: bool) -> f64 {
+        self.x_noise_mm.powi(2)
+            * self.window_correlation
+            * if reliable {
+                1.0
+            } else {
+                self.unreliable_factor
+            }
+    }
 }
 
-/// The controller's model of its follower: the actuator driven by the commands sent.
+/// The controller's model of its follower: the actuator driven by the commands sent. Shared
+/// with the link behind, whose column mode follows it.
 #[derive(Debug, Clone, Default)]
-struct Model {
+pub struct FollowerModel {
     t: f64,
     x: f64,
     v: f64,
-    /// (t, x) history, for the position at an estimate's sample time.
-    hist: std::collections::VecDeque<(f64, f64)>,
+    /// (t, x, v) history, for the position and velocity at an estimate's sample time.
+    hist: std::collections::VecDeque<(f64, f64, f64)>,
 }
 
-impl Model {
+impl FollowerModel {
     fn advance(&mut self, c: &ControlConfig, to: f64, target: f64) {
         let target = target.clamp(-c.max_speed_mm_s, c.max_speed_mm_s);
         let mut left = (to - self.t).clamp(0.0, 5.0);
@@ -134,23 +230,37 @@ impl Model {
             left -= dt;
         }
         self.t = self.t.max(to);
-        self.hist.push_back((self.t, self.x));
+        self.hist.push_back((self.t, self.x, self.v));
         while self.hist.front().is_some_and(|h| h.0 < self.t - 10.0) {
             self.hist.pop_front();
         }
     }
 
-    fn x_at(&self, t: f64) -> f64 {
+    /// Position and velocity at `t` (interpolated; before the history its oldest, after it the
+    /// newest).
+    pub fn at(&self, t: f64) -> (f64, f64) {
         let i = self.hist.partition_point(|h| h.0 <= t);
         match (
             i.checked_sub(1).and_then(|j| self.hist.get(j)),
             self.hist.get(i),
         ) {
-            (Some(a), Some(b)) if b.0 > a.0 => a.1 + (b.1 - a.1) * (t - a.0) / (b.0 - a.0),
-            (Some(a), _) => a.1 + self.v * (t - a.0).min(0.0),
-            (None, Some(b)) => b.1,
-            (None, None) => self.x,
+            (Some(a), Some(b)) if b.0 > a.0 => {
+                let u = (t - a.0) / (b.0 - a.0);
+                (a.1 + (b.1 - a.1) * u, a.2 + (b.2 - a.2) * u)
+            }
+            (Some(a), _) => (a.1, a.2),
+            (None, Some(b)) => (b.1, b.2),
+            (None, None) => (self.x, self.v),
         }
+    }
+
+    pub fn x_at(&self, t: f64) -> f64 {
+        self.at(t).0
+    }
+
+    /// The velocity now, mm/s.
+    pub fn velocity(&self) -> f64 {
+        self.v
     }
 }
 
@@ -158,6 +268,8 @@ impl Model {
 #[derive(Debug, Clone)]
 struct Leader {
     t: f64,
+    /// The newest measurement's sample time (before any lag): an older one is refused.
+    raw: f64,
     l: f64,
     v: f64,
     p: [f64; 3],
@@ -178,10 +290,14 @@ impl Leader {
         )
     }
 
-    fn update(&mut self, q: f64, t: f64, z: f64, r: f64) {
-        if t < self.t {
+    /// A measurement `z` of the leader at `t`, sampled at `raw` (`t` = `raw` − the lag).
+    fn update(&mut self, q: f64, raw: f64, t: f64, z: f64, r: f64) {
+        if raw < self.raw {
             return; // out of order: never rewind
         }
+        self.raw = raw;
+        // A lag that grew since the last measurement never dates one before it.
+        let t = t.max(self.t);
         let (l, v, [pll, plv, pvv]) = self.predict(q, t);
         let s = pll + r;
         let (kl, kv) = (pll / s, plv / s);
@@ -190,6 +306,61 @@ impl Leader {
         self.l = l + kl * y;
         self.v = v + kv * y;
         self.p = [(1.0 - kl) * pll, (1.0 - kl) * plv, pvv - kv * plv];
+    }
+}
+
+/// Column mode's filter: where the leader's model frame sits in this follower's (`c`, mm) and
+/// the lag of the measurements behind their sample (`τ`, s), from `ℓ = x_leader_model(t − τ) + c`
+/// (an extended Kalman filter, linearised at the current `τ`).
+#[derive(Debug, Clone)]
+struct Frame {
+    t: f64,
+    c: f64,
+    tau: f64,
+    /// Covariance [cc, cτ, ττ].
+    p: [f64; 3],
+    n: u32,
+}
+
+impl Frame {
+    fn new(cfg: &ControlConfig, t: f64, ell: f64, r: f64, lead: &FollowerModel) -> Self {
+        let tau = cfg.lag_prior_s;
+        Self {
+            t,
+            c: ell - lead.x_at(t - tau),
+            tau,
+            p: [r, 0.0, cfg.lag_prior_sd_s.powi(2)],
+            n: 1,
+        }
+    }
+
+    fn update(&mut self, cfg: &ControlConfig, t: f64, ell: f64, r: f64, lead: &FollowerModel) {
+        if t < self.t {
+            return; // out of order
+        }
+        let dt = t - self.t;
+        self.t = t;
+        let [mut pcc, pct, mut ptt] = self.p;
+        pcc += cfg.frame_psd * dt;
+        ptt += cfg.lag_psd * dt;
+        let (x, v) = lead.at(t - self.tau);
+        // h = x(t − τ) + c; ∂h/∂c = 1, ∂h/∂τ = −v.
+        let s = pcc - 2.0 * v * pct + v * v * ptt + r;
+        let (kc, kt) = ((pcc - v * pct) / s, (pct - v * ptt) / s);
+        let y = ell - (x + self.c);
+        self.c += kc * y;
+        self.tau = (self.tau + kt * y).clamp(0.0, MAX_LAG_S);
+        // P ← (I − K·H)·P with H = [1, −v].
+        let (hc, ht) = (1.0, -v);
+        let ncc = pcc - kc * (hc * pcc + ht * pct);
+        let nct = pct - kc * (hc * pct + ht * ptt);
+        let ntt = ptt - kt * (hc * pct + ht * ptt);
+        self.p = [ncc.max(0.0), nct, ntt.max(1e-12)];
+        self.n = self.n.saturating_add(1);
+    }
+
+    fn tau_sd(&self) -> f64 {
+        self.p[2].max(0.0).sqrt()
     }
 }
 
@@ -203,12 +374,51 @@ pub struct Measurement {
     pub reliable: bool,
 }
 
+/// How a link is following.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Mode {
+    /// No fresh estimate: no command, the follower holds.
+    #[default]
+    Stale,
+    /// On its own estimates of its leader.
+    Link,
+    /// Leader-plus-predecessor: its leader's model and command, and the head's line.
+    Column,
+}
+
+/// What the link ahead shares, for a follower whose leader is a follower of this formation.
+#[derive(Debug, Clone, Copy)]
+pub struct Ahead<'a> {
+    /// The leader's model (its commands through its actuator).
+    pub model: &'a FollowerModel,
+    /// The leader's command of this tick, `None` while its link is stale.
+    pub command: Option<f64>,
+    /// The head's offset from the leader (head − leader), mm, `None` where a link up the chain
+    /// is stale.
+    pub from_head: Option<f64>,
+}
+
+/// The controller's view of the link now.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Offset {
+    /// Leader − follower, mm, and its standard deviation.
+    pub mm: f64,
+    pub sigma_mm: f64,
+    /// The leader's velocity, mm/s.
+    pub leader_velocity_mm_s: f64,
+    /// Head − follower, mm, where the mode knows it (column mode).
+    pub from_head_mm: Option<f64>,
+}
+
 /// One link's controller.
 #[derive(Debug, Clone)]
 pub struct LinkController {
     cfg: ControlConfig,
-    model: Model,
+    model: FollowerModel,
     leader: Option<Leader>,
+    frame: Option<Frame>,
+    /// The lag learned by other links of the formation, s.
+    shared_lag: Option<f64>,
     /// Arrival (controller clock) of the newest estimate.
     last_arrival: Option<f64>,
     fresh: u32,
@@ -216,6 +426,8 @@ pub struct LinkController {
     cmd: f64,
     /// The next command starts from the model's velocity (at start and after a stale spell).
     from_rest: bool,
+    mode: Mode,
+    offset: Option<Offset>,
     pub estimates: u64,
     pub gaps: u64,
 }
@@ -223,47 +435,78 @@ pub struct LinkController {
 impl LinkController {
     pub fn new(cfg: ControlConfig, now: f64) -> Self {
         Self {
-            model: Model {
+            model: FollowerModel {
                 t: now,
-                ..Model::default()
+                ..FollowerModel::default()
             },
             cfg,
             leader: None,
+            frame: None,
+            shared_lag: None,
             last_arrival: None,
             fresh: 0,
             stale: true,
             cmd: 0.0,
             from_rest: true,
+            mode: Mode::Stale,
+            offset: None,
             estimates: 0,
             gaps: 0,
         }
     }
 
-    /// Takes an estimate that arrived at `now`.
-    pub fn observe(&mut self, m: Measurement, now: f64) {
+    /// The lag this link learned, s, once it is confident of it.
+    pub fn learned_lag(&self) -> Option<f64> {
+        self.frame
+            .as_ref()
+            .filter(|f| f.tau_sd() < self.cfg.lag_confident_sd_s)
+            .map(|f| f.tau)
+    }
+
+    /// The lag learned by the formation's other links (their mean), for a link that cannot learn
+    /// its own.
+    pub fn share_lag(&mut self, lag: Option<f64>) {
+        self.shared_lag = lag.filter(|l| l.is_finite() && (0.0..=MAX_LAG_S).contains(l));
+    }
+
+    /// The lag link mode dates measurements by, s: its own once learned, else the formation's,
+    /// else the prior (0 without lag compensation).
+    pub fn lag(&self) -> f64 {
+        if !self.cfg.lag_compensation {
+            return 0.0;
+        }
+        self.learned_lag()
+            .or(self.shared_lag)
+            .unwrap_or(self.cfg.lag_prior_s)
+    }
+
+    /// Takes an estimate that arrived at `now`; `ahead`: the leader's model where the leader is a
+    /// follower of this formation.
+    pub fn observe(&mut self, m: Measurement, now: f64, ahead: Option<&FollowerModel>) {
         self.estimates += 1;
         if self.stale {
             self.fresh += 1;
         }
         self.last_arrival = Some(now);
-        let r = self.cfg.x_noise_mm.powi(2)
-            * self.cfg.window_correlation
-            * if m.reliable {
-                1.0
-            } else {
-                self.cfg.unreliable_factor
-            };
-        let z = m.x_mm + self.model.x_at(m.t);
+        let r = self.cfg.measurement_variance(m.reliable);
+        let ell = m.x_mm + self.model.x_at(m.t);
+        let dated = m.t - self.lag();
         match &mut self.leader {
-            Some(l) => l.update(self.cfg.accel_psd, m.t, z, r),
+            Some(l) => l.update(self.cfg.accel_psd, m.t, dated, ell, r),
             None => {
                 self.leader = Some(Leader {
-                    t: m.t,
-                    l: z,
+                    t: dated,
+                    raw: m.t,
+                    l: ell,
                     v: 0.0,
                     p: [r, 0.0, 100.0],
                 })
             }
+        }
+        match (ahead, &mut self.frame) {
+            (Some(lead), Some(f)) => f.update(&self.cfg, m.t, ell, r, lead),
+            (Some(lead), None) => self.frame = Some(Frame::new(&self.cfg, m.t, ell, r, lead)),
+            (None, _) => self.frame = None,
         }
     }
 
@@ -279,8 +522,9 @@ impl LinkController {
             self.stale = false;
         }
         if silent {
-            // A fresh start when estimates return: no old track, no old velocity.
+            // A fresh start when estimates return: no old track, no old velocity, no old frame.
             self.leader = None;
+            self.frame = None;
             self.fresh = 0;
         }
         self.stale
@@ -290,10 +534,16 @@ impl LinkController {
         self.stale
     }
 
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
     /// The command at `now` (mm/s), or `None` while stale: the follower then holds once the last
     /// command expires, and the model assumes so. `applied`: whether the command is sent (open
-    /// loop: it is not, and the model stays where the follower stays).
-    pub fn command(&mut self, now: f64, applied: bool, predecessor_v: Option<f64>) -> Option<f64> {
+    /// loop: it is not, and the model stays where the follower stays). `ahead`: what the link
+    /// ahead shares where the leader is a follower of this formation (`None`: the leader is the
+    /// head).
+    pub fn command(&mut self, now: f64, applied: bool, ahead: Option<Ahead<'_>>) -> Option<f64> {
         let stale = self.check_stale(now);
         let c = &self.cfg;
         let horizon = f64::from(self.cfg.horizon_ms) * 1e-3;
@@ -305,18 +555,56 @@ impl LinkController {
             self.model.advance(&self.cfg, now, 0.0);
             self.cmd = 0.0;
             self.from_rest = true;
+            self.mode = Mode::Stale;
+            self.offset = None;
             return None;
         }
+        // The model to now under the command in force (the robot runs each from when it is sent).
+        let in_force = if self.from_rest { 0.0 } else { self.cmd };
+        self.model.advance(&self.cfg, now, in_force);
         let Some(l) = &self.leader else {
+            self.mode = Mode::Stale;
+            self.offset = None;
             return None;
         };
-        let (lp, v, _) = l.predict(c.accel_psd, now);
-        let ff = match predecessor_v {
-            Some(vp) if c.predecessor_feed_forward => vp,
-            _ => c.feed_forward * v,
-        };
-        let want = (ff + c.k_per_s * (lp - self.model.x_at(now)))
-            .clamp(-c.max_speed_mm_s, c.max_speed_mm_s);
+        let me = self.model.x_at(now);
+        let column = ahead.and_then(|a| {
+            let f = self.frame.as_ref().filter(|f| f.n >= c.column_after)?;
+            Some((a.command?, a.from_head?, a.model, f))
+        });
+        let want = match column.filter(|_| c.column) {
+            Some((u, from_head, lead, f)) => {
+                let (xl, vl) = lead.at(now);
+                let off = xl + f.c - me;
+                let from_head = from_head + off;
+                self.mode = Mode::Column;
+                self.offset = Some(Offset {
+                    mm: off,
+                    sigma_mm: f.p[0].max(0.0).sqrt(),
+                    leader_velocity_mm_s: vl,
+                    from_head_mm: Some(from_head),
+                });
+                u + c.k_per_s * off + c.head_gain_per_s * from_head
+            }
+            None => {
+                let (lp, v, p) = l.predict(c.accel_psd, now);
+                let ff = match ahead {
+                    Some(a) if c.predecessor_feed_forward && a.command.is_some() => {
+                        a.model.velocity()
+                    }
+                    _ => c.feed_forward * v,
+                };
+                self.mode = Mode::Link;
+                self.offset = Some(Offset {
+                    mm: lp - me,
+                    sigma_mm: p[0].max(0.0).sqrt(),
+                    leader_velocity_mm_s: v,
+                    from_head_mm: None,
+                });
+                ff + c.k_per_s * (lp - me)
+            }
+        }
+        .clamp(-c.max_speed_mm_s, c.max_speed_mm_s);
         // Slew at the actuator's acceleration: a resumed link starts from rest, not a step.
         let dt = 1.0 / c.rate_hz;
         let step = c.max_accel_mm_s2 * dt;
@@ -327,22 +615,17 @@ impl LinkController {
         };
         self.from_rest = false;
         self.cmd = want.clamp(start - step, start + step);
-        if applied {
-            self.model.advance(&self.cfg, now, self.cmd);
-        } else {
+        if !applied {
+            // Open loop: nothing is sent, the follower stays, and so does the model.
             self.cmd = 0.0;
             self.from_rest = true;
-            self.model.advance(&self.cfg, now, 0.0);
         }
         Some(self.cmd)
     }
 
-    /// The leader's offset from the follower now (mm), its standard deviation and the
-    /// leader's velocity, from the filter.
-    pub fn offset(&self, now: f64) -> Option<(f64, f64, f64)> {
-        let l = self.leader.as_ref()?;
-        let (lp, v, p) = l.predict(self.cfg.accel_psd, now);
-        Some((lp - self.model.x_at(now), p[0].max(0.0).sqrt(), v))
+    /// The link as the last command saw it (`None` while stale or before any estimate).
+    pub fn offset(&self) -> Option<Offset> {
+        self.offset
     }
 
     pub fn last_arrival(&self) -> Option<f64> {
@@ -353,10 +636,9 @@ impl LinkController {
         self.cmd
     }
 
-    /// The follower's velocity as this controller's model has it (what it was commanded, through
-    /// the actuator's lag and limits), mm/s.
-    pub fn model_velocity(&self) -> f64 {
-        self.model.v
+    /// The follower's model (what it was commanded, through the actuator's lag and limits).
+    pub fn model(&self) -> &FollowerModel {
+        &self.model
     }
 }
 
@@ -418,9 +700,6 @@ mod tests {
     struct Noise(u64);
 
     impl Noise {
-        fn new(seed: u64) -> Self {
-            Self(seed)
-        }
         fn uniform(&mut self) -> f64 {
             self.0 ^= self.0 << 13;
             self.0 ^= self.0 >> 7;
@@ -438,71 +717,59 @@ mod tests {
         }
     }
 
-    /// The loop in discrete time: estimates at 50 Hz of the true offset `delay` old, with AR(1)
-    /// noise of `sigma` mm correlated over a window (1.28 s); returns the RMS true offset.
-    fn closed_loop(
-        cfg: &ControlConfig,
-        speed: f64,
-        delay: f64,
+    /// How the synthetic column senses: each follower's ALL sees `x_ahead(t − wake_lag) −
+    /// x_self(t)` (the testbed's physics), plus AR(1) noise of `sigma` mm; the estimate of the
+    /// sample at `t` reaches the controller `latency` later. 50 estimates and 20 commands a second.
+    #[derive(Clone, Copy)]
+    struct Sensing {
+        wake_lag: f64,
+        latency: f64,
         sigma: f64,
-        stop_at: Option<(f64, f64)>,
-    ) -> (f64, Vec<(f64, f64, f64)>) {
-        let mut ctl = LinkController::new(cfg.clone(), 0.0);
-        let (mut x, mut v) = (0.0, 0.0);
-        let dt = 0.001;
-        let mut hist: std::collections::VecDeque<(f64, f64)> = Default::default();
-        let mut noise = 0.0;
-        let mut src = Noise::new(12345);
-        let (mut target, mut last_cmd) = (0.0, 0.0);
-        let (mut s2, mut n) = (0.0, 0);
-        let mut trace = Vec::new();
-        let mut sweep = Sweep::new();
-        for k in 0..120_000 {
-            let t = k as f64 * dt;
-            let xl = sweep.step(speed, dt);
-            hist.push_back((t, xl - x));
-            if k % 20 == 0 {
-                noise = src.ar1(noise, sigma);
-                let silent = stop_at.is_some_and(|(a, b)| t >= a && t < b);
-                if !silent && t > delay {
-                    while hist.front().is_some_and(|h| h.0 < t - delay) {
-                        hist.pop_front();
-                    }
-                    let (ts, e) = hist.front().copied().unwrap_or((t, 0.0));
-                    ctl.observe(
-                        Measurement {
-                            t: ts,
-                            x_mm: e + noise,
-                            reliable: true,
-                        },
-                        t,
-                    );
-                }
-            }
-            if k % 50 == 0 {
-                match ctl.command(t, true, None) {
-                    Some(c) => {
-                        target = c;
-                        last_cmd = t;
-                    }
-                    // The robot runs the last command to its horizon, then holds.
-                    None if t - last_cmd >= f64::from(cfg.horizon_ms) * 1e-3 => target = 0.0,
-                    None => {}
-                }
-                trace.push((t, xl - x, ctl.last_command()));
-            }
-            actuate(cfg, &mut x, &mut v, target, dt);
-            if t > 20.0 {
-                s2 += (xl - x).powi(2);
-                n += 1;
-            }
-        }
-        ((s2 / n as f64).sqrt(), trace)
     }
 
-    /// A column of `n` followers behind the sweep, each with its own noisy, late estimates of
-    /// the robot ahead: RMS offset of each follower from the head after 20 s.
-    fn chain(cfg: &ControlConfig, n: usize, speed: f64, delay: f64, sigma: f64) -> Vec<f64> {
+    const SENSING: Sensing = Sensing {
+        wake_lag: 0.45,
+        latency: 0.04,
+        sigma: 10.0,
+    };
+
+    /// What a run of the synthetic column gives.
+    struct Run {
+        /// Per follower: RMS true offset from the robot ahead, and from the head, after 20 s.
+        link_rms: Vec<f64>,
+        head_rms: Vec<f64>,
+        /// Per 50 ms tick: (t, the true offset of the first follower, its command, every mode).
+        trace: Vec<(f64, f64, f64, Vec<Mode>)>,
+        /// The lag each follower's column filter learned.
+        lags: Vec<Option<f64>>,
+        /// Per link, the amplitude of its error at the pushed frequency, and of each follower's
+        /// error from the head.
+        pushed: Vec<f64>,
+        pushed_head: Vec<f64>,
+    }
+
+    /// A column of `n` followers behind the sweep at `speed`, 120 s; `silent`: link `i`'s
+    /// estimates stop from `a` to `b` s.
+    fn column(
+        cfg: &ControlConfig,
+        n: usize,
+        speed: f64,
+        s: Sensing,
+        silent: Option<(usize, f64, f64)>,
+    ) -> Run {
+        column_disturbed(cfg, n, speed, s, silent, None)
+    }
+
+    /// `column`, with a lateral current pushing follower `j` at `a·sin(ω·t)` mm/s (what its
+    /// model does not know).
+    fn column_disturbed(
+        cfg: &ControlConfig,
+        n: usize,
+        speed: f64,
+        s: Sensing,
+        silent: Option<(usize, f64, f64)>,
+        push: Option<(usize, f64, f64)>,
+    ) -> Run {
         let dt = 0.001;
         let mut ctl: Vec<LinkController> = (0..n)
             .map(|_| LinkController::new(cfg.clone(), 0.0))
@@ -510,132 +777,176 @@ mod tests {
         let mut x = vec![0.0; n + 1];
         let mut v = vec![0.0; n + 1];
         let mut target = vec![0.0; n];
-        let mut hist: Vec<std::collections::VecDeque<(f64, f64)>> = vec![Default::default(); n];
+        let mut last_cmd = vec![0.0; n];
+        // Every robot's position history, and the estimates on their way.
+        let mut hist: Vec<std::collections::VecDeque<(f64, f64)>> = vec![Default::default(); n + 1];
+        let mut flight: std::collections::VecDeque<(f64, usize, Measurement)> = Default::default();
         let mut noise = vec![0.0; n];
-        let mut src = Noise::new(987654321);
+        let mut src = Noise(987654321);
         let mut sweep = Sweep::new();
-        let mut s2 = vec![0.0; n];
+        let (mut s_link, mut s_head) = (vec![0.0; n], vec![0.0; n]);
         let mut count = 0usize;
+        let mut trace = Vec::new();
+        let horizon = f64::from(cfg.horizon_ms) * 1e-3;
+        // Σ e_i(t)·e^{−iωt} over the last 60 s, per link (the pushed frequency's component).
+        let mut phasor = vec![(0.0, 0.0); n];
+        let mut phasor_head = vec![(0.0, 0.0); n];
         for k in 0..120_000 {
             let t = k as f64 * dt;
             x[0] = sweep.step(speed, dt);
-            for i in 0..n {
-                hist[i].push_back((t, x[i] - x[i + 1]));
+            for (h, xi) in hist.iter_mut().zip(&x) {
+                h.push_back((t, *xi));
+                while h.len() > 3000 {
+                    h.pop_front();
+                }
             }
             if k % 20 == 0 {
                 for i in 0..n {
-                    noise[i] = src.ar1(noise[i], sigma);
-                    while hist[i].front().is_some_and(|h| h.0 < t - delay) {
-                        hist[i].pop_front();
-                    }
-                    if t > delay {
-                        let (ts, e) = hist[i].front().copied().unwrap_or((t, 0.0));
-                        ctl[i].observe(
-                            Measurement {
-                                t: ts,
-                                x_mm: e + noise[i],
-                                reliable: true,
-                            },
+                    noise[i] = src.ar1(noise[i], s.sigma);
+                    let then = t - s.wake_lag;
+                    let ahead = hist[i]
+                        .iter()
+                        .find(|h| h.0 >= then)
+                        .map_or(x[i], |h| h.1);
+                    let quiet = silent.is_some_and(|(j, a, b)| j == i && t >= a && t < b);
+                    if !quiet && t > s.wake_lag {
+                        let m = Measurement {
                             t,
-                        );
+                            x_mm: ahead - x[i + 1] + noise[i],
+                            reliable: true,
+                        };
+                        flight.push_back((t + s.latency, i, m));
                     }
                 }
             }
+            while flight.front().is_some_and(|f| f.0 <= t) {
+                let Some((_, i, m)) = flight.pop_front() else {
+                    break;
+                };
+                let (before, rest) = ctl.split_at_mut(i);
+                rest[0].observe(m, t, before.last().map(|c| c.model()));
+            }
             if k % 50 == 0 {
+                let mut from_head: Option<f64> = Some(0.0);
+                let learned: Vec<f64> = ctl.iter().filter_map(|c| c.learned_lag()).collect();
+                let shared = (!learned.is_empty())
+                    .then(|| learned.iter().sum::<f64>() / learned.len() as f64);
                 for i in 0..n {
-                    let pred = (i > 0).then(|| ctl[i - 1].model_velocity());
-                    if let Some(c) = ctl[i].command(t, true, pred) {
-                        target[i] = c;
+                    let (before, rest) = ctl.split_at_mut(i);
+                    let ahead = before.last().map(|p| Ahead {
+                        model: p.model(),
+                        command: (!p.stale()).then(|| p.last_command()),
+                        from_head,
+                    });
+                    rest[0].share_lag(shared);
+                    match rest[0].command(t, true, ahead) {
+                        Some(c) => {
+                            target[i] = c;
+                            last_cmd[i] = t;
+                        }
+                        // The robot runs the last command to its horizon, then holds.
+                        None if t - last_cmd[i] >= horizon => target[i] = 0.0,
+                        None => {}
                     }
+                    from_head = match (from_head, rest[0].offset()) {
+                        (Some(h), Some(o)) => Some(h + o.mm),
+                        _ => None,
+                    };
                 }
+                trace.push((
+                    t,
+                    x[0] - x[1],
+                    ctl[0].last_command(),
+                    ctl.iter().map(|c| c.mode()).collect(),
+                ));
             }
             for i in 0..n {
                 let (mut xi, mut vi) = (x[i + 1], v[i + 1]);
                 actuate(cfg, &mut xi, &mut vi, target[i], dt);
+                if let Some((j, a, w)) = push.filter(|p| p.0 == i) {
+                    let _ = j;
+                    xi += a * (w * t).sin() * dt;
+                }
                 x[i + 1] = xi;
                 v[i + 1] = vi;
             }
+            if let Some((_, _, w)) = push.filter(|_| t >= 60.0) {
+                for i in 0..n {
+                    for (p, e) in [
+                        (&mut phasor[i], x[i] - x[i + 1]),
+                        (&mut phasor_head[i], x[0] - x[i + 1]),
+                    ] {
+                        p.0 += e * (w * t).cos();
+                        p.1 -= e * (w * t).sin();
+                    }
+                }
+            }
             if t > 20.0 {
                 for i in 0..n {
-                    s2[i] += (x[0] - x[i + 1]).powi(2);
+                    s_link[i] += (x[i] - x[i + 1]).powi(2);
+                    s_head[i] += (x[0] - x[i + 1]).powi(2);
                 }
                 count += 1;
             }
         }
-        s2.iter().map(|s| (s / count as f64).sqrt()).collect()
-    }
-
-    #[test]
-    fn feeding_the_predecessors_commanded_velocity_forward_slows_the_growth_down_the_column() {
-        let with = ControlConfig::default();
-        let without = ControlConfig {
-            predecessor_feed_forward: false,
-            ..ControlConfig::default()
-        };
-        let a = chain(&with, 7, 600.0 / 60.0, 0.35, 10.0);
-        let b = chain(&without, 7, 600.0 / 60.0, 0.35, 10.0);
-        eprintln!("from the head, with: {a:.1?}\nwithout: {b:.1?}");
-        assert_eq!(
-            a[0], b[0],
-            "the first follower's leader is the head: nothing to feed forward"
-        );
-        assert!(
-            a[6] < b[6],
-            "last follower: {:.1} with, {:.1} without",
-            a[6],
-            b[6]
-        );
-        // Errors still grow down the column (each link adds its own estimate noise).
-        assert!(a[6] > a[0]);
-    }
-
-    #[test]
-    #[ignore]
-    fn grid() {
-        for k in [0.4, 0.6, 0.8, 1.0, 1.5] {
-            for ff in [0.0, 0.5, 1.0] {
-                for q in [10.0, 60.0, 300.0] {
-                    let cfg = ControlConfig {
-                        k_per_s: k,
-                        feed_forward: ff,
-                        accel_psd: q,
-                        ..ControlConfig::default()
-                    };
-                    let r: Vec<String> = [400.0, 800.0]
-                        .iter()
-                        .map(|s| format!("{:.1}", closed_loop(&cfg, s / 60.0, 0.35, 10.0, None).0))
-                        .collect();
-                    let r0: Vec<String> = [400.0, 800.0]
-                        .iter()
-                        .map(|s| format!("{:.1}", closed_loop(&cfg, s / 60.0, 0.35, 0.0, None).0))
-                        .collect();
-                    eprintln!("k {k} ff {ff} q {q}: noisy {r:?} clean {r0:?}");
-                }
-            }
+        let rms = |s: Vec<f64>| s.iter().map(|s| (s / count as f64).sqrt()).collect();
+        Run {
+            link_rms: rms(s_link),
+            head_rms: rms(s_head),
+            trace,
+            lags: ctl
+                .iter()
+                .map(|c| c.frame.as_ref().map(|f| f.tau))
+                .collect(),
+            pushed: phasor.iter().map(|p| p.0.hypot(p.1)).collect(),
+            pushed_head: phasor_head.iter().map(|p| p.0.hypot(p.1)).collect(),
         }
     }
 
     #[test]
     fn the_loop_tracks_a_sweep_within_its_target_and_is_stable() {
-        let cfg = ControlConfig::default();
-        for speed in [400.0 / 60.0, 800.0 / 60.0] {
-            let (rms, _) = closed_loop(&cfg, speed, 0.35, 10.0, None);
-            // Standing still the offset would be the sweep itself, ≈ 60 mm RMS.
-            assert!(rms < 20.0, "speed {speed:.1} mm/s: RMS {rms:.1} mm");
+        for cfg in [ControlConfig::default(), ControlConfig::link_only()] {
+            for speed in [400.0 / 60.0, 800.0 / 60.0] {
+                let r = column(&cfg, 1, speed, SENSING, None);
+                // Standing still the offset would be the sweep itself, ≈ 60 mm RMS.
+                assert!(
+                    r.link_rms[0] < 20.0,
+                    "speed {speed:.1} mm/s: RMS {:.1} mm",
+                    r.link_rms[0]
+                );
+            }
+            // Twice the lag and latency still converges (margin), though worse.
+            let late = Sensing {
+                wake_lag: 0.9,
+                latency: 0.08,
+                ..SENSING
+            };
+            let r = column(&cfg, 1, 800.0 / 60.0, late, None);
+            assert!(r.link_rms[0] < 30.0, "doubled delay: RMS {:.1} mm", r.link_rms[0]);
         }
-        // Twice the delay still converges (margin), though worse.
-        let (rms, _) = closed_loop(&cfg, 800.0 / 60.0, 0.8, 10.0, None);
-        assert!(rms < 30.0, "doubled delay: RMS {rms:.1} mm");
+    }
+
+    #[test]
+    fn dating_the_measurements_by_the_lag_brings_the_first_follower_closer() {
+        let lagged = ControlConfig {
+            column: false,
+            ..ControlConfig::default()
+        };
+        let a = column(&lagged, 1, 600.0 / 60.0, SENSING, None).link_rms[0];
+        let b = column(&ControlConfig::link_only(), 1, 600.0 / 60.0, SENSING, None).link_rms[0];
+        eprintln!("first follower RMS: lag {} s: {a:.1} mm, none: {b:.1} mm", lagged.lag_prior_s);
+        assert!(a < b, "with the prior lag {a:.1} mm, without {b:.1} mm");
     }
 
     #[test]
     fn a_silent_link_goes_stale_holds_and_resumes_without_a_jump() {
         let cfg = ControlConfig::default();
-        let (_, trace) = closed_loop(&cfg, 600.0 / 60.0, 0.35, 10.0, Some((40.0, 50.0)));
-        // Within the stale limit plus one tick no command is made.
-        let during: Vec<_> = trace.iter().filter(|p| p.0 > 40.6 && p.0 < 50.0).collect();
+        let r = column(&cfg, 1, 600.0 / 60.0, SENSING, Some((0, 40.0, 50.0)));
+        let trace = r.trace;
+        // Within the stale limit plus the latency and one tick no command is made.
+        let during: Vec<_> = trace.iter().filter(|p| p.0 > 40.7 && p.0 < 50.0).collect();
         assert!(
-            !during.is_empty() && during.iter().all(|p| p.2 == 0.0),
+            !during.is_empty() && during.iter().all(|p| p.2 == 0.0 && p.3[0] == Mode::Stale),
             "commands while stale"
         );
         // After resuming, successive commands never step by more than the slew limit.
@@ -650,5 +961,136 @@ mod tests {
             );
         }
         assert!(after.iter().any(|p| p.2 != 0.0), "never resumed");
+    }
+
+    /// The ratio of the error a push on follower 2 leaves between followers 2 and 3 to the one
+    /// it leaves between 1 and 2, at the push's frequency (clean, undelayed estimates but for
+    /// the wake's lag; the head still).
+    fn passed_on(cfg: &ControlConfig, w: f64) -> (f64, f64) {
+        let clean = Sensing {
+            sigma: 0.0,
+            ..SENSING
+        };
+        let r = column_disturbed(cfg, 4, 0.0, clean, None, Some((1, 2.0, w)));
+        (r.pushed[2] / r.pushed[1], r.pushed_head[2] / r.pushed_head[1])
+    }
+
+    #[test]
+    fn the_column_is_string_stable_at_every_frequency() {
+        let freqs = [0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0];
+        let run = |cfg: &ControlConfig| -> Vec<(f64, f64)> {
+            freqs.iter().map(|w| passed_on(cfg, *w)).collect()
+        };
+        let col = run(&ControlConfig::default());
+        let link = run(&ControlConfig::link_only());
+        eprintln!(
+            "ω {freqs:?}\n(next link's error / pushed link's, next follower's error from the head / \
+             pushed follower's):\ncolumn {col:.3?}\nlink only {link:.3?}"
+        );
+        for (w, g) in freqs.iter().zip(&col) {
+            assert!(
+                g.1 <= 1.0,
+                "column mode: f3 ends {:.3} as far from the head as the pushed f2 at {w} rad/s",
+                g.1
+            );
+        }
+        let worst = |r: &[(f64, f64)]| r.iter().map(|g| g.1).fold(0.0, f64::max);
+        assert!(worst(&col) < worst(&link), "{col:?} against {link:?}");
+    }
+
+    #[test]
+    fn a_column_of_eight_holds_the_heads_line_where_link_following_drifts() {
+        let speed = 600.0 / 60.0;
+        let col = column(&ControlConfig::default(), 7, speed, SENSING, None);
+        let link = column(&ControlConfig::link_only(), 7, speed, SENSING, None);
+        eprintln!(
+            "from the head, column: {:.1?}\nlink only: {:.1?}\nfrom the robot ahead, column: {:.1?}\nlink only: {:.1?}\nlags learned: {:.3?}",
+            col.head_rms, link.head_rms, col.link_rms, link.link_rms, col.lags
+        );
+        let last = |r: &Run| r.head_rms[6];
+        assert!(
+            last(&col) < last(&link),
+            "seventh follower from the head: column {:.1}, link only {:.1}",
+            last(&col),
+            last(&link)
+        );
+        // Link following adds each link's lag: the error from the head grows link by link; in
+        // column mode it grows by less than half as much from the first follower to the seventh.
+        let growth = |r: &Run| r.head_rms[6] - r.head_rms[0];
+        assert!(
+            growth(&col) < 0.5 * growth(&link),
+            "growth from f1 to f7: column {:.1} mm, link only {:.1} mm",
+            growth(&col),
+            growth(&link)
+        );
+        // Every link behind the first is closer to the robot ahead than link following keeps it.
+        for i in 1..7 {
+            assert!(col.link_rms[i] < link.link_rms[i], "link {}", i + 1);
+        }
+        // Every follower but the first runs in column mode by the end.
+        let modes = &col.trace.last().expect("a trace").3;
+        assert_eq!(modes[0], Mode::Link);
+        assert!(modes[1..].iter().all(|m| *m == Mode::Column), "{modes:?}");
+    }
+
+    /// The search the column's defaults came from (`cargo test -p wakeline-formation grid --
+    /// --ignored --nocapture`): the synthetic column of eight at 600 mm/min.
+    #[test]
+    #[ignore]
+    fn grid() {
+        for (sd, lag) in [(1e-4, 0.45), (1e-4, 0.3), (1e-4, 0.6), (0.3, 0.3)] {
+            for fq in [0.05, 0.2] {
+                let cfg = ControlConfig {
+                    frame_psd: fq,
+                    lag_prior_s: lag,
+                    lag_prior_sd_s: sd,
+                    ..ControlConfig::default()
+                };
+                let r = column(&cfg, 7, 600.0 / 60.0, SENSING, None);
+                eprintln!(
+                    "lag {lag} sd {sd} frame {fq}: head {:.1?} link {:.1?} lags {:.2?}",
+                    r.head_rms, r.link_rms, r.lags
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_column_learns_the_wake_lag() {
+        let prior = ControlConfig::default().lag_prior_s;
+        for wake_lag in [0.6, 0.9] {
+            let s = Sensing {
+                wake_lag,
+                ..SENSING
+            };
+            let r = column(&ControlConfig::default(), 7, 600.0 / 60.0, s, None);
+            // Each link's lag is weakly observable (only the turnarounds tell it from the frame
+            // offset); the formation shares their mean.
+            let lags: Vec<f64> = r.lags[1..].iter().map(|l| l.expect("a column filter")).collect();
+            let mean = lags.iter().sum::<f64>() / lags.len() as f64;
+            eprintln!("wake lag {wake_lag} s: learned {lags:.3?}, mean {mean:.3}");
+            // From a prior far off, the learned lag goes at least half the way to the wake's.
+            assert!(
+                (mean - wake_lag).abs() < 0.5 * (prior - wake_lag).abs(),
+                "learned {mean:.3} s on average, the wake's {wake_lag} s, the prior {prior} s"
+            );
+        }
+    }
+
+    #[test]
+    fn a_stale_link_ahead_drops_the_follower_behind_to_link_mode_and_back() {
+        let r = column(&ControlConfig::default(), 3, 600.0 / 60.0, SENSING, Some((1, 40.0, 50.0)));
+        let at = |t: f64| {
+            r.trace
+                .iter()
+                .find(|p| p.0 >= t)
+                .map(|p| p.3.clone())
+                .expect("traced")
+        };
+        assert_eq!(at(39.0), vec![Mode::Link, Mode::Column, Mode::Column]);
+        // f2's link is stale; f3 follows f2 on its own estimates meanwhile.
+        assert_eq!(at(45.0), vec![Mode::Link, Mode::Stale, Mode::Link]);
+        // Back in column mode once f2's link is fresh and its new filter has its estimates.
+        assert_eq!(at(58.0), vec![Mode::Link, Mode::Column, Mode::Column]);
     }
 }

@@ -10,10 +10,10 @@ use wakeline_common::unix_ns;
 use wakeline_schema::keys::{self, parse_robot_key, RobotTopic};
 use wakeline_schema::{
     Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, LinkState, RobotId,
-    RobotPlace,
+    FollowMode, RobotPlace,
 };
 
-use crate::control::{ControlConfig, LinkController, Measurement};
+use crate::control::{Ahead, ControlConfig, LinkController, Measurement, Mode};
 use crate::spec::Formation;
 
 /// How the service runs.
@@ -41,9 +41,16 @@ pub struct FormationReport {
     pub sample_to_command_ms: BTreeMap<String, Vec<f64>>,
 }
 
+/// How long the lower envelope of (arrival − sample time) looks back, s.
+const CLOCK_WINDOW_S: f64 = 10.0;
+
 struct Link {
     robot: RobotId,
+    /// The robot it follows.
+    leader: String,
     ctl: LinkController,
+    /// (arrival, arrival − sample time) of the last `CLOCK_WINDOW_S`, s.
+    delays: std::collections::VecDeque<(f64, f64)>,
     /// Host time of the newest estimate's sample, ns.
     last_sample_ns: u64,
     last_seq: wakeline_common::SeqGuard,
@@ -98,10 +105,15 @@ impl Inner {
         let mut links = BTreeMap::new();
         for l in f.links() {
             let link = match self.links.remove(&l.follower) {
-                Some(old) => old,
+                Some(old) => Link {
+                    leader: l.leader.clone(),
+                    ..old
+                },
                 None => Link {
                     robot: RobotId::new(&l.follower)?,
+                    leader: l.leader.clone(),
                     ctl: LinkController::new(control.clone(), now),
+                    delays: Default::default(),
                     last_sample_ns: 0,
                     last_seq: wakeline_common::SeqGuard::new(MAX_SEQ_JUMP),
                     seq: 0,
@@ -152,10 +164,16 @@ impl Inner {
             self.bump("estimates_refused_invalid");
             return;
         }
-        let Some(link) = self.links.get_mut(robot.as_str()) else {
+        let Some(mut link) = self.links.remove(robot.as_str()) else {
             self.bump("estimates_other_robot");
             return;
         };
+        self.take(&mut link, &e, now_ns);
+        self.links.insert(robot.as_str().to_owned(), link);
+    }
+
+    /// A valid estimate for `link` (out of the map, so that its leader's link can be read).
+    fn take(&mut self, link: &mut Link, e: &Estimate, now_ns: u64) {
         // Never go back in time; an older estimate (reordered, replayed) is refused, and so is one
         // whose number jumps far until the next confirms it (a forged number never wedges a link).
         match link.last_seq.check(e.epoch, e.seq) {
@@ -170,23 +188,34 @@ impl Inner {
             _ => {}
         }
         link.last_sample_ns = e.host_time_ns;
+        let (arrival, sample) = (secs(now_ns), secs(e.host_time_ns));
+        link.delays.push_back((arrival, arrival - sample));
+        while link
+            .delays
+            .front()
+            .is_some_and(|d| d.0 < arrival - CLOCK_WINDOW_S)
+        {
+            link.delays.pop_front();
+        }
         self.est_lat
             .entry(e.robot.clone())
             .or_default()
             .push(now_ns.saturating_sub(e.host_time_ns) as f64 * 1e-6);
+        let ahead = self.links.get(&link.leader).map(|l| l.ctl.model());
         link.ctl.observe(
             Measurement {
-                t: secs(e.host_time_ns),
-                x_mm: f64::from(x),
+                t: sample,
+                x_mm: f64::from(e.single.x_mm),
                 reliable: e.x_reliable,
             },
-            secs(now_ns),
+            arrival,
+            ahead,
         );
         self.bump("estimates_used");
     }
 
     /// One control tick: the commands to send. Links run head first, so a link whose leader is
-    /// itself a follower sees that leader's command of this tick.
+    /// itself a follower sees that leader's command of this tick and its offset from the head.
     fn tick(
         &mut self,
         now_ns: u64,
@@ -197,17 +226,43 @@ impl Inner {
         let now = secs(now_ns);
         let mut out = Vec::new();
         let mut stale_events = 0;
-        for (follower, leader) in &self.order {
-            let predecessor = self
-                .links
-                .get(leader.as_str())
-                .filter(|l| !l.ctl.stale())
-                .map(|l| l.ctl.model_velocity());
-            let Some(link) = self.links.get_mut(follower.as_str()) else {
+        // The lag the column's links learned, for those that cannot learn their own.
+        let learned: Vec<f64> = self
+            .links
+            .values()
+            .filter_map(|l| l.ctl.learned_lag())
+            .collect();
+        let shared = (!learned.is_empty()).then(|| learned.iter().sum::<f64>() / learned.len() as f64);
+        // Head − robot, as the links say this tick (a head: 0; `None` past a stale link).
+        let mut from_head: BTreeMap<String, Option<f64>> = BTreeMap::new();
+        let order = std::mem::take(&mut self.order);
+        for (follower, leader) in &order {
+            let Some(mut link) = self.links.remove(follower.as_str()) else {
                 continue;
             };
+            let leader_from_head = match self.links.get(leader.as_str()) {
+                Some(_) => from_head.get(leader.as_str()).copied().flatten(),
+                None => Some(0.0),
+            };
+            let ahead = self.links.get(leader.as_str()).map(|l| Ahead {
+                model: l.ctl.model(),
+                command: (!l.ctl.stale()).then(|| l.ctl.last_command()),
+                from_head: leader_from_head,
+            });
+            link.ctl.share_lag(shared);
             let was = link.ctl.stale();
-            let cmd = link.ctl.command(now, closed_loop, predecessor);
+            let cmd = link.ctl.command(now, closed_loop, ahead);
+            from_head.insert(
+                follower.clone(),
+                leader_from_head
+                    .zip(link.ctl.offset())
+                    .map(|(h, o)| h + o.mm),
+            );
+            let robot = link.robot.clone();
+            let (seq, based_on_ns) = (link.seq + 1, link.last_sample_ns);
+            if cmd.is_some() && closed_loop {
+                link.seq = seq;
+            }
             if link.ctl.stale() && !was {
                 stale_events += 1;
                 tracing::warn!(
@@ -217,19 +272,19 @@ impl Inner {
             } else if !link.ctl.stale() && was {
                 tracing::info!(follower, "link fresh: control resumes");
             }
+            self.links.insert(follower.clone(), link);
             let Some(v) = cmd else { continue };
             if !closed_loop {
                 continue;
             }
-            link.seq += 1;
             out.push((
-                link.robot.cmd_lateral(),
+                robot.cmd_lateral(),
                 LateralCommand {
                     robot: follower.clone(),
                     source: name.to_owned(),
-                    seq: link.seq,
+                    seq,
                     host_time_ns: now_ns,
-                    based_on_ns: link.last_sample_ns,
+                    based_on_ns,
                     horizon_ms,
                     target: LateralTarget::Velocity { mm_s: v as f32 },
                 },
@@ -237,8 +292,9 @@ impl Inner {
             self.lat
                 .entry(follower.clone())
                 .or_default()
-                .push(now_ns.saturating_sub(link.last_sample_ns) as f64 * 1e-6);
+                .push(now_ns.saturating_sub(based_on_ns) as f64 * 1e-6);
         }
+        self.order = order;
         for _ in 0..stale_events {
             self.bump("stale_events");
         }
@@ -255,7 +311,12 @@ impl Inner {
                 continue;
             };
             let stale = link.ctl.stale();
-            let (off, sd, vel) = link.ctl.offset(now).unwrap_or((0.0, f64::INFINITY, 0.0));
+            let (off, sd, vel) = link
+                .ctl
+                .offset()
+                .map_or((0.0, f64::INFINITY, 0.0), |o| {
+                    (o.mm, o.sigma_mm, o.leader_velocity_mm_s)
+                });
             per.insert(l.follower.as_str(), (off, sd, stale));
             let age = link.ctl.last_arrival().map_or(u32::MAX, |t| {
                 ((now - t).max(0.0) * 1e3).min(f64::from(u32::MAX - 1)) as u32
@@ -275,6 +336,19 @@ impl Inner {
                 estimator_alive,
                 stale,
                 command_mm_s: link.ctl.last_command() as f32,
+                mode: match link.ctl.mode() {
+                    Mode::Stale => FollowMode::Stale,
+                    Mode::Link => FollowMode::Link,
+                    Mode::Column => FollowMode::Column,
+                },
+                lag_ms: (link.ctl.lag() * 1e3) as f32,
+                lag_learned: link.ctl.learned_lag().is_some(),
+                clock_offset_ms: link
+                    .delays
+                    .iter()
+                    .map(|d| d.1)
+                    .reduce(f64::min)
+                    .map_or(f32::INFINITY, |d| (d * 1e3) as f32),
             });
         }
         let robots = self

@@ -148,6 +148,14 @@ pub enum LeaderScript {
         speeds_mm_min: Vec<f64>,
         dwell_s: f64,
     },
+    /// The sweep, but every pass after the first stops at the middle (x = 0) and holds there
+    /// for `hold_s` before going on: a leader that stops mid-pass.
+    Stop {
+        amplitude_mm: f64,
+        speeds_mm_min: Vec<f64>,
+        dwell_s: f64,
+        hold_s: f64,
+    },
     /// A seeded random sequence of constant-speed moves to targets within ±amplitude, at
     /// speeds drawn from `speeds_mm_min`, with dwells of 0–`max_dwell_s`.
     Random {
@@ -166,6 +174,17 @@ impl LeaderScript {
                 speeds_mm_min,
                 dwell_s,
             } => (*amplitude_mm, speeds_mm_min, *dwell_s),
+            Self::Stop {
+                amplitude_mm,
+                speeds_mm_min,
+                dwell_s,
+                hold_s,
+            } => {
+                if !(hold_s.is_finite() && *hold_s >= 0.0 && *hold_s <= 600.0) {
+                    return Err(format!("hold {hold_s} s: must be in [0, 600]"));
+                }
+                (*amplitude_mm, speeds_mm_min, *dwell_s)
+            }
             Self::Random {
                 amplitude_mm,
                 speeds_mm_min,
@@ -208,7 +227,7 @@ impl LeaderPlan {
         let mut k = 0usize;
         let mut rng = match script {
             LeaderScript::Random { seed, .. } => Some(Rng::fork(*seed, 77)),
-            LeaderScript::Sweep { .. } => None,
+            LeaderScript::Sweep { .. } | LeaderScript::Stop { .. } => None,
         };
         while t < end_s && k < 100_000 {
             let (x1, v, dwell) = match script {
@@ -224,6 +243,29 @@ impl LeaderPlan {
                         -*amplitude_mm
                     };
                     (x1, speeds_mm_min[k % speeds_mm_min.len()] / 60.0, *dwell_s)
+                }
+                LeaderScript::Stop {
+                    amplitude_mm,
+                    speeds_mm_min,
+                    dwell_s,
+                    hold_s,
+                } => {
+                    // Move 0: from 0 to +A. Then pass p = (k + 1) / 2 in two halves: to the
+                    // middle and a hold (k odd), on to its end and the dwell (k even).
+                    let p = k.div_ceil(2);
+                    let v = speeds_mm_min[p % speeds_mm_min.len()] / 60.0;
+                    let end = if p % 2 == 0 {
+                        *amplitude_mm
+                    } else {
+                        -*amplitude_mm
+                    };
+                    if k == 0 {
+                        (*amplitude_mm, v, *dwell_s)
+                    } else if k % 2 == 1 {
+                        (0.0, v, *hold_s)
+                    } else {
+                        (end, v, *dwell_s)
+                    }
                 }
                 LeaderScript::Random {
                     amplitude_mm,
@@ -635,6 +677,34 @@ mod tests {
         }
         assert!((hi - 100.0).abs() < 1e-6 && (lo + 100.0).abs() < 1e-6);
         assert!((vmax - 10.0).abs() < 1e-6, "{vmax}");
+    }
+
+    #[test]
+    fn the_stop_script_holds_mid_pass_and_goes_on() {
+        let s = LeaderScript::Stop {
+            amplitude_mm: 100.0,
+            speeds_mm_min: vec![600.0],
+            dwell_s: 2.0,
+            hold_s: 10.0,
+        };
+        s.validate().expect("valid");
+        let plan = LeaderPlan::new(&s, 0.0, 200.0, 20.0);
+        // 0 → 100 (10.5 s at 10 mm/s and 20 mm/s² ramps), dwell 2 s, 100 → 0 (5.5 s), hold.
+        let first = 100.0 / 10.0 + 10.0 / 20.0;
+        let to_middle = first + 2.0 + 100.0 / 10.0 + 10.0 / 20.0;
+        for t in [to_middle + 0.1, to_middle + 5.0, to_middle + 9.9] {
+            let (x, v) = plan.at(t);
+            assert!(x.abs() < 1e-9 && v == 0.0, "t = {t}: x {x}, v {v}");
+        }
+        let (x, v) = plan.at(to_middle + 10.0 + 3.0);
+        assert!(x < -1.0 && v < 0.0, "on to −A after the hold: x {x}, v {v}");
+        let bad = LeaderScript::Stop {
+            amplitude_mm: 100.0,
+            speeds_mm_min: vec![600.0],
+            dwell_s: 2.0,
+            hold_s: f64::NAN,
+        };
+        assert!(bad.validate().is_err());
     }
 
     #[test]

@@ -84,6 +84,9 @@ struct ColumnArgs {
     /// Seed of the random script.
     #[arg(long, default_value_t = 1)]
     script_seed: u64,
+    /// The stop script's hold mid-pass, s.
+    #[arg(long, default_value_t = 10.0)]
+    hold: f64,
     /// How long the leader moves, s (after still water and spin-up).
     #[arg(long, default_value_t = 60.0)]
     duration: f64,
@@ -124,6 +127,8 @@ struct ColumnArgs {
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum ScriptKind {
     Sweep,
+    /// The sweep, holding --hold s at the middle of every pass after the first.
+    Stop,
     Random,
 }
 
@@ -506,6 +511,12 @@ fn column(a: ColumnArgs) -> Result<()> {
             amplitude_mm: a.amplitude,
             speeds_mm_min: a.speeds.clone(),
             dwell_s: a.dwell,
+        },
+        ScriptKind::Stop => LeaderScript::Stop {
+            amplitude_mm: a.amplitude,
+            speeds_mm_min: a.speeds.clone(),
+            dwell_s: a.dwell,
+            hold_s: a.hold,
         },
         ScriptKind::Random => LeaderScript::Random {
             seed: a.script_seed,
