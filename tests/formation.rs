@@ -46,6 +46,7 @@ fn spawn_formation(
                 control: ControlConfig::default(),
                 closed_loop: true,
                 follow_spec_key: false,
+                delay_estimates: Default::default(),
             },
             &s,
             shutdown,
@@ -67,6 +68,7 @@ async fn a_three_robot_column_converges_in_closed_loop() {
     params.trial.spinup_s = 2.0;
     let cfg = ColumnConfig {
         robots: robots.clone(),
+        leaders: vec![],
         y_mm: vec![250.0, 250.0],
         params,
         seed: 3,

@@ -26,6 +26,16 @@ pub struct FormationArgs {
     /// Distance per link, mm (the shipped model knows 250 and 300).
     #[arg(long, default_value_t = 250.0)]
     y: f64,
+    /// Take this follower's estimates late in the formation service (a slow link)...
+    #[arg(long)]
+    delay_link: Option<String>,
+    /// ...by this many ms.
+    #[arg(long, default_value_t = 300)]
+    delay_ms: u64,
+    /// A formation spec (JSON or JSON5, `wakeline-formation check FILE`) in place of the column
+    /// of --robots: any tree under one head, each follower in its own leader's wake.
+    #[arg(long)]
+    spec: Option<std::path::PathBuf>,
     /// How long the leader moves, s.
     #[arg(long, default_value_t = 60.0)]
     duration: f64,
@@ -99,9 +109,41 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     if !(1..=8).contains(&a.estimators) {
         bail!("--estimators {}: 1 to 8", a.estimators);
     }
-    let names: Vec<String> = std::iter::once("lead".to_string())
-        .chain((1..a.robots).map(|i| format!("f{i}")))
-        .collect();
+    // The robots head first, each follower after its leader, and each follower's leader and y.
+    let spec = a
+        .spec
+        .as_ref()
+        .map(|p| wakeline_formation::spec::Formation::read(p))
+        .transpose()?;
+    let (names, leaders, ys): (Vec<String>, Vec<String>, Vec<f32>) = match &spec {
+        Some(f) => {
+            let names = f.robots();
+            let heads = names.iter().filter(|r| f.chain(r).is_ok_and(|c| c.is_empty())).count();
+            if heads != 1 {
+                bail!("--spec: the testbed scripts one head; this spec has {heads}");
+            }
+            if !(2..=16).contains(&names.len()) {
+                bail!("--spec: {} robots; the testbed runs 2 to 16", names.len());
+            }
+            let link = |r: &str| f.links().iter().find(|l| l.follower == r);
+            let (leaders, ys) = names[1..]
+                .iter()
+                .filter_map(|r| link(r).map(|l| (l.leader.clone(), l.y_mm)))
+                .unzip();
+            (names, leaders, ys)
+        }
+        None => {
+            let names: Vec<String> = std::iter::once("lead".to_string())
+                .chain((1..a.robots).map(|i| format!("f{i}")))
+                .collect();
+            let leaders = names[..names.len() - 1].to_vec();
+            let ys = vec![a.y as f32; names.len() - 1];
+            (names, leaders, ys)
+        }
+    };
+    let formation_name = spec
+        .as_ref()
+        .map_or_else(|| "column".to_string(), |f| f.spec.name.clone());
     let robots: Vec<RobotId> = names
         .iter()
         .map(|n| RobotId::new(n))
@@ -115,9 +157,14 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let (still, spinup) = (5.0, 3.0);
     println!(
         "wakeline formation: {} robots ({}), y = {} mm, leader {} ±{} mm at {} mm/min for {} s, seed {}, {}",
-        a.robots,
-        names.join(" <- "),
-        a.y,
+        names.len(),
+        names[1..]
+            .iter()
+            .zip(&leaders)
+            .map(|(f, l)| format!("{l} <- {f}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        ys.iter().map(|y| y.to_string()).collect::<Vec<_>>().join(","),
         a.script,
         a.amplitude,
         a.speeds,
@@ -131,8 +178,10 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         "column".into(),
         "--robots".into(),
         names.join(","),
+        "--leaders".into(),
+        leaders.join(","),
         "--y".into(),
-        a.y.to_string(),
+        ys.iter().map(|y| y.to_string()).collect::<Vec<_>>().join(","),
         "--script".into(),
         a.script.clone(),
         "--amplitude".into(),
@@ -241,18 +290,27 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     };
     let mut victim: Option<usize> = None;
     services.extend(a.record.spawn("formation", &connect)?);
-    let mut fm_args = vec![
-        "run".to_string(),
-        "--column".into(),
-        names.join(","),
-        "--y".into(),
-        a.y.to_string(),
-    ];
+    let mut fm_args = vec!["run".to_string()];
+    match &a.spec {
+        Some(p) => fm_args.extend(["--spec".into(), p.display().to_string()]),
+        None => fm_args.extend([
+            "--column".into(),
+            names.join(","),
+            "--y".into(),
+            a.y.to_string(),
+        ]),
+    }
     if a.open_loop {
         fm_args.push("--observe".into());
     }
     if let Some(c) = &a.control {
         fm_args.extend(["--control".into(), c.display().to_string()]);
+    }
+    if let Some(r) = &a.delay_link {
+        if !names[1..].contains(r) {
+            bail!("--delay-link {r}: not a follower ({})", names[1..].join(", "));
+        }
+        fm_args.extend(["--delay-estimates".into(), format!("{r}={}", a.delay_ms)]);
     }
     let formation_json = dir.join("formation.json");
     fm_args.extend(["--report".into(), formation_json.display().to_string()]);
@@ -288,7 +346,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("subscribing to range: {e}"))?;
     let s2 = seen.clone();
     let _state = session
-        .declare_subscriber(keys::formation_state("column")?)
+        .declare_subscriber(keys::formation_state(&formation_name)?)
         .callback(move |s| {
             if let Ok(m) = decode_with_encoding::<FormationState>(
                 &s.encoding().to_string(),
@@ -581,9 +639,12 @@ fn fault(
         .last()
         .map(|s| s.1.links.iter().map(|l| l.follower.clone()).collect())
         .unwrap_or_default();
+    // The leader's end (testbed time plus its 3 s start delay): the links go stale after it.
+    let end = column["end_s"].as_f64().map_or(f64::INFINITY, |e| e + 3.0);
     for f in &links {
         let stale = states
             .iter()
+            .filter(|(t, _)| *t < end)
             .find(|(t, s)| *t >= killed && s.links.iter().any(|l| &l.follower == f && l.stale))
             .map(|x| x.0);
         let fresh = restarted.and_then(|r| {

@@ -394,7 +394,8 @@ pub struct Ahead<'a> {
     /// The leader's command of this tick, `None` while its link is stale.
     pub command: Option<f64>,
     /// The head's offset from the leader (head − leader), mm, `None` where a link up the chain
-    /// is stale.
+    /// is stale (column mode then goes on without the head term, which it needs only with
+    /// `head_gain_per_s` > 0).
     pub from_head: Option<f64>,
 }
 
@@ -568,23 +569,30 @@ impl LinkController {
             return None;
         };
         let me = self.model.x_at(now);
+        // Column mode needs the leader's command and this link's frame filter, and the head's
+        // offset only where the head term steers on it.
         let column = ahead.and_then(|a| {
             let f = self.frame.as_ref().filter(|f| f.n >= c.column_after)?;
-            Some((a.command?, a.from_head?, a.model, f))
+            let from_head = match a.from_head {
+                Some(h) => Some(h),
+                None if c.head_gain_per_s == 0.0 => None,
+                None => return None,
+            };
+            Some((a.command?, from_head, a.model, f))
         });
         let want = match column.filter(|_| c.column) {
             Some((u, from_head, lead, f)) => {
                 let (xl, vl) = lead.at(now);
                 let off = xl + f.c - me;
-                let from_head = from_head + off;
+                let from_head = from_head.map(|h| h + off);
                 self.mode = Mode::Column;
                 self.offset = Some(Offset {
                     mm: off,
                     sigma_mm: f.p[0].max(0.0).sqrt(),
                     leader_velocity_mm_s: vl,
-                    from_head_mm: Some(from_head),
+                    from_head_mm: from_head,
                 });
-                u + c.k_per_s * off + c.head_gain_per_s * from_head
+                u + c.k_per_s * off + c.head_gain_per_s * from_head.unwrap_or(0.0)
             }
             None => {
                 let (lp, v, p) = l.predict(c.accel_psd, now);
@@ -1079,7 +1087,7 @@ mod tests {
 
     #[test]
     fn a_stale_link_ahead_drops_the_follower_behind_to_link_mode_and_back() {
-        let r = column(&ControlConfig::default(), 3, 600.0 / 60.0, SENSING, Some((1, 40.0, 50.0)));
+        let r = column(&ControlConfig::default(), 4, 600.0 / 60.0, SENSING, Some((1, 40.0, 50.0)));
         let at = |t: f64| {
             r.trace
                 .iter()
@@ -1087,10 +1095,13 @@ mod tests {
                 .map(|p| p.3.clone())
                 .expect("traced")
         };
-        assert_eq!(at(39.0), vec![Mode::Link, Mode::Column, Mode::Column]);
-        // f2's link is stale; f3 follows f2 on its own estimates meanwhile.
-        assert_eq!(at(45.0), vec![Mode::Link, Mode::Stale, Mode::Link]);
+        use Mode::{Column, Link, Stale};
+        assert_eq!(at(39.0), vec![Link, Column, Column, Column]);
+        // f2's link is stale: f3 follows f2 on its own estimates meanwhile, and f4 goes on
+        // following f3's commands (the head's line past a stale link is unknown, but column
+        // mode without the head term does not need it).
+        assert_eq!(at(45.0), vec![Link, Stale, Link, Column]);
         // Back in column mode once f2's link is fresh and its new filter has its estimates.
-        assert_eq!(at(58.0), vec![Mode::Link, Mode::Column, Mode::Column]);
+        assert_eq!(at(58.0), vec![Link, Column, Column, Column]);
     }
 }

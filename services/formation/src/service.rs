@@ -29,6 +29,9 @@ pub struct FormationConfig {
     pub closed_loop: bool,
     /// Accept a new spec published on `wakeline/formation/<name>/spec` by others.
     pub follow_spec_key: bool,
+    /// Fault injection for testbed runs: hold each estimate of these robots this long before
+    /// taking it, as a slow link would (its sample time unchanged).
+    pub delay_estimates: BTreeMap<String, Duration>,
 }
 
 /// What the service did.
@@ -406,14 +409,30 @@ pub async fn run(
     let state_key = keys::formation_state(&name)?;
 
     let i2 = inner.clone();
+    let delays = cfg.delay_estimates.clone();
+    for (r, d) in &delays {
+        tracing::warn!(robot = r, delay_ms = d.as_millis() as u64, "fault injection: estimates held");
+    }
+    let runtime = tokio::runtime::Handle::current();
     let _est = session
         .declare_subscriber(keys::ALL_ESTIMATES)
         .callback(move |s| {
-            let now = unix_ns();
             let key = s.key_expr().as_str().to_owned();
             let enc = s.encoding().to_string();
-            let bytes = s.payload().to_bytes();
-            lock(&i2).estimate(&key, &enc, &bytes, now);
+            let bytes = s.payload().to_bytes().into_owned();
+            let held = parse_robot_key(&key)
+                .ok()
+                .and_then(|(r, _)| delays.get(r.as_str()).copied());
+            match held {
+                Some(d) => {
+                    let i = i2.clone();
+                    runtime.spawn(async move {
+                        tokio::time::sleep(d).await;
+                        lock(&i).estimate(&key, &enc, &bytes, unix_ns());
+                    });
+                }
+                None => lock(&i2).estimate(&key, &enc, &bytes, unix_ns()),
+            }
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to estimates: {e}"))?;

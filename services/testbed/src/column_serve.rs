@@ -3,7 +3,8 @@
 //! followers' actuators driven by lateral commands on `wakeline/<robot>/cmd/lateral`, and each
 //! actuator's status on `wakeline/<robot>/status/actuator`.
 //!
-//! Robot 0 is the head (the leader, scripted); robot i + 1 follows robot i, `y_mm[i]` behind it.
+//! Robot 0 is the head (the leader, scripted); robot i + 1 follows robot `leaders[i]` (by default
+//! robot i: a column; any earlier robot: a tree), `y_mm[i]` behind it, in that robot's wake.
 
 use std::io::{Read, Write};
 
@@ -28,8 +29,11 @@ use crate::{Emulator, FaultPlan, Firmware, Simulator, TestbedParams};
 /// One column run.
 #[derive(Debug, Clone)]
 pub struct ColumnConfig {
-    /// Head first, then each follower behind the one before it.
+    /// Head first, then the followers, each after the robot it follows.
     pub robots: Vec<RobotId>,
+    /// Per follower (robots − 1 of them), the index in `robots` of the robot it follows, which
+    /// comes before it (empty: each follows the one before it, a column).
+    pub leaders: Vec<usize>,
     /// Leader's propeller to follower's cylinder, per link (robots − 1 of them), mm.
     pub y_mm: Vec<f64>,
     /// The trial's parameters (still water, spin-up, sensors, jet); `trial.y_mm` is set per link.
@@ -60,6 +64,23 @@ impl ColumnConfig {
                 self.robots.len() - 1
             ));
         }
+        if !self.leaders.is_empty() {
+            if self.leaders.len() != self.robots.len() - 1 {
+                return Err(format!(
+                    "{} leaders for {} followers",
+                    self.leaders.len(),
+                    self.robots.len() - 1
+                ));
+            }
+            for (i, l) in self.leaders.iter().enumerate() {
+                if *l > i {
+                    return Err(format!(
+                        "{} follows robot {l}: a follower's leader comes before it",
+                        self.robots[i + 1]
+                    ));
+                }
+            }
+        }
         for y in &self.y_mm {
             if !(y.is_finite() && (150.0..=600.0).contains(y)) {
                 return Err(format!("y = {y} mm: must be in [150, 600]"));
@@ -85,6 +106,11 @@ impl ColumnConfig {
     /// The link of the pty robot `r` reads.
     pub fn link(&self, r: &RobotId) -> PathBuf {
         link_path(&self.dir, r)
+    }
+
+    /// The index of the robot follower `i` (≥ 1) follows.
+    pub fn leader_of(&self, i: usize) -> usize {
+        self.leaders.get(i - 1).copied().unwrap_or(i - 1)
     }
 
     /// When the leader starts moving, s.
@@ -118,6 +144,8 @@ pub struct FollowerReport {
 #[derive(Debug)]
 pub struct ColumnReport {
     pub track: ColumnTrack,
+    /// (follower, leader) by robot index, one per follower.
+    pub links: Vec<(usize, usize)>,
     pub followers: Vec<FollowerReport>,
     pub move_start_s: f64,
     pub end_s: f64,
@@ -129,10 +157,9 @@ impl ColumnReport {
     /// RMS of each follower's true offset from the robot ahead from `settle_s` after the
     /// leader starts to the end.
     pub fn scores(&self, settle_s: f64) -> Vec<LinkScore> {
-        let links: Vec<(usize, usize)> = (1..self.track.robots()).map(|i| (i, i - 1)).collect();
         score(
             &self.track,
-            &links,
+            &self.links,
             self.move_start_s + settle_s,
             self.end_s,
         )
@@ -200,7 +227,7 @@ pub fn serve_column(
         p.trial.y_mm = cfg.y_mm[i - 1];
         let view = ColumnView {
             track: track.clone(),
-            leader: i - 1,
+            leader: cfg.leader_of(i),
             me: i,
             end_s,
         };
@@ -394,6 +421,7 @@ pub fn serve_column(
         .collect();
     Ok(ColumnReport {
         track,
+        links: (1..n).map(|i| (i, cfg.leader_of(i))).collect(),
         followers,
         move_start_s: move_start,
         end_s,

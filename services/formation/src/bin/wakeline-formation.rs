@@ -60,8 +60,26 @@ struct RunArgs {
     /// and sample to command, ms).
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Fault injection for testbed runs: take each estimate of ROBOT MS late (`f2=300`),
+    /// as over a slow link. Repeatable.
+    #[arg(long = "delay-estimates", value_parser = parse_delay)]
+    delay_estimates: Vec<(String, std::time::Duration)>,
     #[command(flatten)]
     zenoh: ZenohArgs,
+}
+
+/// `ROBOT=MS`, MS in 0–5000.
+fn parse_delay(s: &str) -> Result<(String, std::time::Duration), String> {
+    let (r, ms) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?}: expected ROBOT=MS"))?;
+    let r = wakeline_schema::RobotId::new(r).map_err(|e| e.to_string())?;
+    let ms: u64 = ms
+        .parse()
+        .ok()
+        .filter(|m| *m <= 5000)
+        .ok_or_else(|| format!("{ms:?}: milliseconds 0-5000"))?;
+    Ok((r.to_string(), std::time::Duration::from_millis(ms)))
 }
 
 async fn run(cli: Cli) -> Result<()> {
@@ -119,6 +137,7 @@ async fn run(cli: Cli) -> Result<()> {
                     control,
                     closed_loop: !a.observe,
                     follow_spec_key: a.follow_spec_key,
+                    delay_estimates: a.delay_estimates.iter().cloned().collect(),
                 },
                 &session,
                 wakeline_common::Shutdown::on_signal(),

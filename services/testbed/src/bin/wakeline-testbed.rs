@@ -66,6 +66,10 @@ struct ColumnArgs {
     /// Robots in the column when --robots is not given.
     #[arg(long, default_value_t = 3)]
     count: usize,
+    /// The robot each follower follows, in --robots order after the head (default: the one
+    /// before it, a column; any robot before it: a tree), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    leaders: Vec<String>,
     /// Leader's propeller to follower's cylinder, mm: one value for every link, or one per link.
     #[arg(long, value_delimiter = ',', default_value = "250")]
     y: Vec<f64>,
@@ -526,8 +530,19 @@ fn column(a: ColumnArgs) -> Result<()> {
         },
     };
     std::fs::create_dir_all(&a.dir).with_context(|| format!("creating {}", a.dir.display()))?;
+    let leaders = a
+        .leaders
+        .iter()
+        .map(|l| {
+            robots
+                .iter()
+                .position(|r| r.as_str() == l)
+                .ok_or_else(|| anyhow::anyhow!("--leaders: {l} is not one of --robots"))
+        })
+        .collect::<Result<Vec<usize>>>()?;
     let cfg = ColumnConfig {
         robots: robots.clone(),
+        leaders,
         y_mm,
         params,
         seed: a.seed,
