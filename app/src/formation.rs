@@ -86,7 +86,8 @@ pub struct FormationArgs {
     /// The SVG to write.
     #[arg(long, default_value = "formation.svg")]
     svg: PathBuf,
-    /// The run's report (JSON: the testbed's scores and latencies, the formation's states).
+    /// The run's report (JSON: the testbed's scores and latencies, the formation's states), and
+    /// the simulator's truth beside it (REPORT.truth.csv: t_s, then each robot's x, mm).
     #[arg(long)]
     report: Option<PathBuf>,
     /// Print nothing live (the summary only).
@@ -118,7 +119,10 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     let (names, leaders, ys): (Vec<String>, Vec<String>, Vec<f32>) = match &spec {
         Some(f) => {
             let names = f.robots();
-            let heads = names.iter().filter(|r| f.chain(r).is_ok_and(|c| c.is_empty())).count();
+            let heads = names
+                .iter()
+                .filter(|r| f.chain(r).is_ok_and(|c| c.is_empty()))
+                .count();
             if heads != 1 {
                 bail!("--spec: the testbed scripts one head; this spec has {heads}");
             }
@@ -181,7 +185,10 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         "--leaders".into(),
         leaders.join(","),
         "--y".into(),
-        ys.iter().map(|y| y.to_string()).collect::<Vec<_>>().join(","),
+        ys.iter()
+            .map(|y| y.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
         "--script".into(),
         a.script.clone(),
         "--amplitude".into(),
@@ -308,7 +315,10 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     }
     if let Some(r) = &a.delay_link {
         if !names[1..].contains(r) {
-            bail!("--delay-link {r}: not a follower ({})", names[1..].join(", "));
+            bail!(
+                "--delay-link {r}: not a follower ({})",
+                names[1..].join(", ")
+            );
         }
         fm_args.extend(["--delay-estimates".into(), format!("{r}={}", a.delay_ms)]);
     }
@@ -503,6 +513,7 @@ pub async fn run(a: FormationArgs) -> Result<()> {
                     "links": s.links.iter().map(|l| serde_json::json!({
                         "follower": l.follower, "offset_mm": l.offset_mm, "stale": l.stale,
                         "age_ms": l.estimate_age_ms, "command_mm_s": l.command_mm_s,
+                        "mode": l.mode, "lag_ms": l.lag_ms, "clock_offset_ms": l.clock_offset_ms,
                     })).collect::<Vec<_>>(),
                 })
             })
@@ -511,6 +522,11 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         std::fs::write(p, serde_json::to_string_pretty(&out)?)
             .with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
+        // The simulator's truth beside it (t_s, then every robot's lateral position, mm).
+        let mut csv = p.as_os_str().to_owned();
+        csv.push(".truth.csv");
+        std::fs::write(&csv, &truth)
+            .with_context(|| format!("writing {}", std::path::Path::new(&csv).display()))?;
     }
     let _ = std::fs::remove_dir_all(&dir);
     wakeline_common::close(session).await

@@ -17,8 +17,8 @@ fn manifest_dir() -> std::ffi::OsString {
     std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }
 use wakeline_schema::{
-    Direction, Estimate, FollowMode, FormationSpec, FormationState, LateralCommand, LateralTarget, Message,
-    ModelRecord, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
+    Direction, Estimate, FollowMode, FormationSpec, FormationState, LateralCommand, LateralTarget,
+    Message, ModelRecord, PressureSample, RangeSample, ServiceStatus, TrialEvent, TrialEventKind,
     TrialSource,
 };
 

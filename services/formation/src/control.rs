@@ -27,22 +27,20 @@
 //! only say where that model's frame sits in this follower's: `ℓ = x_leader_model(t − τ) + c`,
 //! with the offset `c` (drift, the real robots against their models, the network's bias) a slow
 //! random walk and the lag `τ` a constant, both estimated by an extended Kalman filter (`τ` is
-//! observable whenever the leader moves). The command is leader-plus-predecessor following, as in
-//! cooperative adaptive cruise control:
+//! observable only while the leader accelerates). The command is leader-plus-predecessor
+//! following, as in cooperative adaptive cruise control:
 //!
-//! `v = u_leader + k · ê + k_h · Ê`,
+//! `v = u_leader + k · ê`,
 //!
 //! the leader's own command of this tick fed forward (both robots run their commands through the
-//! same actuator, so the follower moves as its leader does, with no actuator lag added per link),
-//! `ê = x_leader_model(now) + ĉ − x_model(now)` the offset from the leader, and `Ê` the offset
-//! from the head of the column (the links' offsets summed along the chain, shared by the service).
-//! Without the `k_h` term each link's error is independent of the one ahead and the column's
-//! error from the head grows as the square root of its length; with it every follower also pulls
-//! toward the head's line. The transfer from one follower's error from the head to the next's is
-//! `G(s) = (s + k·A·D)/(s + (k + k_h)·A·D)`, `A = 1/(1 + τ_a·s)` the actuator, `D = e^{−sT}` the
-//! loop delay; `|G(jω)| ≤ 1` at every frequency is string stability (`docs/method.md`,
-//! Formations; `tests::the_column_is_string_stable_at_every_frequency`). The learned `τ` of the
-//! column's links is shared with the first follower, whose leader's motion is unknown.
+//! same actuator, so the follower moves as its leader does, with no actuator lag added per link;
+//! the head's motion, in the first follower's command, reaches every follower in one tick) and
+//! `ê = x_leader_model(now) + ĉ − x_model(now)` the offset from the leader. A term on the offset
+//! from the head, `k_h · Ê` (`head_gain_per_s`), is there for experiments and off: with the
+//! actuator's lag it makes the transfer from one follower's error from the head to the next's
+//! `G(s) = (s + k·A·D)/(s + (k + k_h)·A·D)` exceed 1 above a few rad/s, and it cannot bring a
+//! follower nearer the head than the sum of the links' estimate errors (`docs/method.md`,
+//! Formations; the string-stability test pushes a follower and reads what passes down).
 //!
 //! Link mode's only feedback path is the `k` term pulling out the model's error: a standard
 //! delayed loop `L(s) = k·e^{−sT} / (s·(1 + τ_a·s))`; at the defaults (k = 0.8 /s, τ_a = 0.3 s,
@@ -77,9 +75,14 @@ pub struct ControlConfig {
     /// The lag before any is learned, s, and its prior standard deviation.
     pub lag_prior_s: f64,
     pub lag_prior_sd_s: f64,
-    /// A learned lag is used (by its link in link mode, and shared with the column's first
-    /// follower) once its standard deviation is below this, s.
+    /// A learned lag is used (by its link in link mode) once its standard deviation is below
+    /// this, s.
     pub lag_confident_sd_s: f64,
+    /// Share the mean of the links' learned lags with the links that cannot learn theirs (the
+    /// first follower). Off: a link in column mode moves with its leader, so the network's own
+    /// window lag cancels in what it learns (≈ the wake's transport alone), while the first
+    /// follower trails its leader and sees both (docs/method.md, Formations).
+    pub share_learned_lag: bool,
     /// Column mode: the frame offset's random-walk spectral density, mm²/s, and the lag's, s²/s.
     pub frame_psd: f64,
     pub lag_psd: f64,
@@ -115,9 +118,10 @@ impl Default for ControlConfig {
             column: true,
             head_gain_per_s: 0.0,
             lag_compensation: true,
-            lag_prior_s: 0.3,
+            lag_prior_s: 0.5,
             lag_prior_sd_s: 0.3,
             lag_confident_sd_s: 0.1,
+            share_learned_lag: false,
             frame_psd: 0.2,
             lag_psd: 1e-5,
             column_after: 50,
@@ -467,11 +471,13 @@ impl LinkController {
     /// The lag learned by the formation's other links (their mean), for a link that cannot learn
     /// its own.
     pub fn share_lag(&mut self, lag: Option<f64>) {
-        self.shared_lag = lag.filter(|l| l.is_finite() && (0.0..=MAX_LAG_S).contains(l));
+        self.shared_lag = lag
+            .filter(|_| self.cfg.share_learned_lag)
+            .filter(|l| l.is_finite() && (0.0..=MAX_LAG_S).contains(l));
     }
 
-    /// The lag link mode dates measurements by, s: its own once learned, else the formation's,
-    /// else the prior (0 without lag compensation).
+    /// The lag link mode dates measurements by, s: its own once learned, else the formation's
+    /// (with `share_learned_lag`), else the prior (0 without lag compensation).
     pub fn lag(&self) -> f64 {
         if !self.cfg.lag_compensation {
             return 0.0;
@@ -812,10 +818,7 @@ mod tests {
                 for i in 0..n {
                     noise[i] = src.ar1(noise[i], s.sigma);
                     let then = t - s.wake_lag;
-                    let ahead = hist[i]
-                        .iter()
-                        .find(|h| h.0 >= then)
-                        .map_or(x[i], |h| h.1);
+                    let ahead = hist[i].iter().find(|h| h.0 >= then).map_or(x[i], |h| h.1);
                     let quiet = silent.is_some_and(|(j, a, b)| j == i && t >= a && t < b);
                     if !quiet && t > s.wake_lag {
                         let m = Measurement {
@@ -930,7 +933,11 @@ mod tests {
                 ..SENSING
             };
             let r = column(&cfg, 1, 800.0 / 60.0, late, None);
-            assert!(r.link_rms[0] < 30.0, "doubled delay: RMS {:.1} mm", r.link_rms[0]);
+            assert!(
+                r.link_rms[0] < 30.0,
+                "doubled delay: RMS {:.1} mm",
+                r.link_rms[0]
+            );
         }
     }
 
@@ -942,7 +949,10 @@ mod tests {
         };
         let a = column(&lagged, 1, 600.0 / 60.0, SENSING, None).link_rms[0];
         let b = column(&ControlConfig::link_only(), 1, 600.0 / 60.0, SENSING, None).link_rms[0];
-        eprintln!("first follower RMS: lag {} s: {a:.1} mm, none: {b:.1} mm", lagged.lag_prior_s);
+        eprintln!(
+            "first follower RMS: lag {} s: {a:.1} mm, none: {b:.1} mm",
+            lagged.lag_prior_s
+        );
         assert!(a < b, "with the prior lag {a:.1} mm, without {b:.1} mm");
     }
 
@@ -980,7 +990,10 @@ mod tests {
             ..SENSING
         };
         let r = column_disturbed(cfg, 4, 0.0, clean, None, Some((1, 2.0, w)));
-        (r.pushed[2] / r.pushed[1], r.pushed_head[2] / r.pushed_head[1])
+        (
+            r.pushed[2] / r.pushed[1],
+            r.pushed_head[2] / r.pushed_head[1],
+        )
     }
 
     #[test]
@@ -1046,19 +1059,21 @@ mod tests {
     #[test]
     #[ignore]
     fn grid() {
-        for (sd, lag) in [(1e-4, 0.45), (1e-4, 0.3), (1e-4, 0.6), (0.3, 0.3)] {
-            for fq in [0.05, 0.2] {
-                let cfg = ControlConfig {
-                    frame_psd: fq,
-                    lag_prior_s: lag,
-                    lag_prior_sd_s: sd,
-                    ..ControlConfig::default()
-                };
-                let r = column(&cfg, 7, 600.0 / 60.0, SENSING, None);
-                eprintln!(
-                    "lag {lag} sd {sd} frame {fq}: head {:.1?} link {:.1?} lags {:.2?}",
-                    r.head_rms, r.link_rms, r.lags
-                );
+        for ff in [0.5, 0.75, 1.0] {
+            for lag in [0.3, 0.45, 0.6] {
+                for k in [0.8, 1.2] {
+                    let cfg = ControlConfig {
+                        feed_forward: ff,
+                        lag_prior_s: lag,
+                        k_per_s: k,
+                        ..ControlConfig::default()
+                    };
+                    let r = column(&cfg, 1, 600.0 / 60.0, SENSING, None);
+                    eprintln!(
+                        "ff {ff} lag {lag} k {k}: first follower {:.1} mm",
+                        r.link_rms[0]
+                    );
+                }
             }
         }
     }
@@ -1066,7 +1081,7 @@ mod tests {
     #[test]
     fn the_column_learns_the_wake_lag() {
         let prior = ControlConfig::default().lag_prior_s;
-        for wake_lag in [0.6, 0.9] {
+        for wake_lag in [0.15, 1.0] {
             let s = Sensing {
                 wake_lag,
                 ..SENSING
@@ -1074,7 +1089,10 @@ mod tests {
             let r = column(&ControlConfig::default(), 7, 600.0 / 60.0, s, None);
             // Each link's lag is weakly observable (only the turnarounds tell it from the frame
             // offset); the formation shares their mean.
-            let lags: Vec<f64> = r.lags[1..].iter().map(|l| l.expect("a column filter")).collect();
+            let lags: Vec<f64> = r.lags[1..]
+                .iter()
+                .map(|l| l.expect("a column filter"))
+                .collect();
             let mean = lags.iter().sum::<f64>() / lags.len() as f64;
             eprintln!("wake lag {wake_lag} s: learned {lags:.3?}, mean {mean:.3}");
             // From a prior far off, the learned lag goes at least half the way to the wake's.
@@ -1087,7 +1105,13 @@ mod tests {
 
     #[test]
     fn a_stale_link_ahead_drops_the_follower_behind_to_link_mode_and_back() {
-        let r = column(&ControlConfig::default(), 4, 600.0 / 60.0, SENSING, Some((1, 40.0, 50.0)));
+        let r = column(
+            &ControlConfig::default(),
+            4,
+            600.0 / 60.0,
+            SENSING,
+            Some((1, 40.0, 50.0)),
+        );
         let at = |t: f64| {
             r.trace
                 .iter()

@@ -9,8 +9,8 @@ use anyhow::Result;
 use wakeline_common::unix_ns;
 use wakeline_schema::keys::{self, parse_robot_key, RobotTopic};
 use wakeline_schema::{
-    Estimate, FormationSpec, FormationState, LateralCommand, LateralTarget, LinkState, RobotId,
-    FollowMode, RobotPlace,
+    Estimate, FollowMode, FormationSpec, FormationState, LateralCommand, LateralTarget, LinkState,
+    RobotId, RobotPlace,
 };
 
 use crate::control::{Ahead, ControlConfig, LinkController, Measurement, Mode};
@@ -235,7 +235,8 @@ impl Inner {
             .values()
             .filter_map(|l| l.ctl.learned_lag())
             .collect();
-        let shared = (!learned.is_empty()).then(|| learned.iter().sum::<f64>() / learned.len() as f64);
+        let shared =
+            (!learned.is_empty()).then(|| learned.iter().sum::<f64>() / learned.len() as f64);
         // Head − robot, as the links say this tick (a head: 0; `None` past a stale link).
         let mut from_head: BTreeMap<String, Option<f64>> = BTreeMap::new();
         let order = std::mem::take(&mut self.order);
@@ -314,12 +315,9 @@ impl Inner {
                 continue;
             };
             let stale = link.ctl.stale();
-            let (off, sd, vel) = link
-                .ctl
-                .offset()
-                .map_or((0.0, f64::INFINITY, 0.0), |o| {
-                    (o.mm, o.sigma_mm, o.leader_velocity_mm_s)
-                });
+            let (off, sd, vel) = link.ctl.offset().map_or((0.0, f64::INFINITY, 0.0), |o| {
+                (o.mm, o.sigma_mm, o.leader_velocity_mm_s)
+            });
             per.insert(l.follower.as_str(), (off, sd, stale));
             let age = link.ctl.last_arrival().map_or(u32::MAX, |t| {
                 ((now - t).max(0.0) * 1e3).min(f64::from(u32::MAX - 1)) as u32
@@ -411,7 +409,11 @@ pub async fn run(
     let i2 = inner.clone();
     let delays = cfg.delay_estimates.clone();
     for (r, d) in &delays {
-        tracing::warn!(robot = r, delay_ms = d.as_millis() as u64, "fault injection: estimates held");
+        tracing::warn!(
+            robot = r,
+            delay_ms = d.as_millis() as u64,
+            "fault injection: estimates held"
+        );
     }
     let runtime = tokio::runtime::Handle::current();
     let _est = session
