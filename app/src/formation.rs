@@ -90,7 +90,8 @@ pub struct FormationArgs {
     /// the simulator's truth beside it (REPORT.truth.csv: t_s, then each robot's x, mm).
     #[arg(long)]
     report: Option<PathBuf>,
-    /// Print nothing live (the summary only).
+    /// Print nothing live (the summary only), and the services' warnings and errors only
+    /// (unless RUST_LOG is set).
     #[arg(long)]
     quiet: bool,
 }
@@ -109,6 +110,9 @@ pub async fn run(a: FormationArgs) -> Result<()> {
     }
     if !(1..=8).contains(&a.estimators) {
         bail!("--estimators {}: 1 to 8", a.estimators);
+    }
+    if a.quiet {
+        Service::quiet_from_now();
     }
     // The robots head first, each follower after its leader, and each follower's leader and y.
     let spec = a

@@ -303,9 +303,23 @@ struct Service {
     child: Child,
 }
 
+/// Services started from now on log warnings and errors only (unless `RUST_LOG` says otherwise):
+/// `wakeline formation --quiet`.
+static QUIET_SERVICES: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 impl Service {
+    fn quiet_from_now() {
+        QUIET_SERVICES.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+
     fn spawn(name: &'static str, bin: &Path, args: &[String]) -> Result<Self> {
-        let child = Command::new(bin)
+        let mut cmd = Command::new(bin);
+        if QUIET_SERVICES.load(std::sync::atomic::Ordering::Relaxed)
+            && std::env::var_os("RUST_LOG").is_none()
+        {
+            cmd.env("RUST_LOG", "warn");
+        }
+        let child = cmd
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
