@@ -429,3 +429,52 @@ pub fn serve_column(
         samples_dropped: dropped,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(robots: &[&str], leaders: Vec<usize>) -> ColumnConfig {
+        ColumnConfig {
+            robots: robots
+                .iter()
+                .map(|r| RobotId::new(r).expect("id"))
+                .collect(),
+            leaders,
+            y_mm: vec![250.0; robots.len() - 1],
+            params: TestbedParams::default(),
+            seed: 1,
+            script: LeaderScript::Sweep {
+                amplitude_mm: 100.0,
+                speeds_mm_min: vec![600.0],
+                dwell_s: 2.0,
+            },
+            actuator: ActuatorParams::default(),
+            duration_s: 10.0,
+            dir: std::env::temp_dir(),
+            start_delay: Duration::ZERO,
+        }
+    }
+
+    #[test]
+    fn a_tree_follows_its_leaders_and_a_bad_one_is_refused() {
+        let robots = ["lead", "left", "right", "left2", "right2"];
+        let tree = config(&robots, vec![0, 0, 1, 2]);
+        tree.validate().expect("a tree under one head");
+        assert_eq!(
+            (1..5).map(|i| tree.leader_of(i)).collect::<Vec<_>>(),
+            [0, 0, 1, 2]
+        );
+        // The default is a column.
+        let column = config(&robots, vec![]);
+        column.validate().expect("a column");
+        assert_eq!(
+            (1..5).map(|i| column.leader_of(i)).collect::<Vec<_>>(),
+            [0, 1, 2, 3]
+        );
+        // A leader after its follower (or itself), or one leader too few, is refused.
+        assert!(config(&robots, vec![0, 3, 1, 2]).validate().is_err());
+        assert!(config(&robots, vec![0, 2, 1, 2]).validate().is_err());
+        assert!(config(&robots, vec![0, 0, 1]).validate().is_err());
+    }
+}

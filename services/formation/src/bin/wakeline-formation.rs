@@ -166,3 +166,19 @@ async fn run(cli: Cli) -> Result<()> {
 fn main() {
     wakeline_common::run_main("wakeline-formation", run(Cli::parse()));
 }
+
+#[cfg(test)]
+mod tests {
+    use super::parse_delay;
+
+    #[test]
+    fn a_delay_names_a_robot_and_milliseconds_within_bounds() {
+        assert_eq!(
+            parse_delay("f2=300").expect("valid"),
+            ("f2".to_string(), std::time::Duration::from_millis(300))
+        );
+        for bad in ["f2", "f2=", "f2=-1", "f2=5001", "f2=1e3", "=300", "a/b=300"] {
+            assert!(parse_delay(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+}
