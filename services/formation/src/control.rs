@@ -411,8 +411,6 @@ pub struct Offset {
     pub sigma_mm: f64,
     /// The leader's velocity, mm/s.
     pub leader_velocity_mm_s: f64,
-    /// Head − follower, mm, where the mode knows it (column mode).
-    pub from_head_mm: Option<f64>,
 }
 
 /// One link's controller.
@@ -590,15 +588,15 @@ impl LinkController {
             Some((u, from_head, lead, f)) => {
                 let (xl, vl) = lead.at(now);
                 let off = xl + f.c - me;
-                let from_head = from_head.map(|h| h + off);
                 self.mode = Mode::Column;
                 self.offset = Some(Offset {
                     mm: off,
                     sigma_mm: f.p[0].max(0.0).sqrt(),
                     leader_velocity_mm_s: vl,
-                    from_head_mm: from_head,
                 });
-                u + c.k_per_s * off + c.head_gain_per_s * from_head.unwrap_or(0.0)
+                // Head − this follower: the head's offset from the leader plus the leader's.
+                let from_head = from_head.map_or(0.0, |h| h + off);
+                u + c.k_per_s * off + c.head_gain_per_s * from_head
             }
             None => {
                 let (lp, v, p) = l.predict(c.accel_psd, now);
@@ -613,7 +611,6 @@ impl LinkController {
                     mm: lp - me,
                     sigma_mm: p[0].max(0.0).sqrt(),
                     leader_velocity_mm_s: v,
-                    from_head_mm: None,
                 });
                 ff + c.k_per_s * (lp - me)
             }

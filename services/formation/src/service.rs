@@ -53,7 +53,7 @@ struct Link {
     leader: String,
     ctl: LinkController,
     /// (arrival, arrival − sample time) of the last `CLOCK_WINDOW_S`, s.
-    delays: std::collections::VecDeque<(f64, f64)>,
+    sample_ages: std::collections::VecDeque<(f64, f64)>,
     /// Host time of the newest estimate's sample, ns.
     last_sample_ns: u64,
     last_seq: wakeline_common::SeqGuard,
@@ -116,7 +116,7 @@ impl Inner {
                     robot: RobotId::new(&l.follower)?,
                     leader: l.leader.clone(),
                     ctl: LinkController::new(control.clone(), now),
-                    delays: Default::default(),
+                    sample_ages: Default::default(),
                     last_sample_ns: 0,
                     last_seq: wakeline_common::SeqGuard::new(MAX_SEQ_JUMP),
                     seq: 0,
@@ -167,12 +167,12 @@ impl Inner {
             self.bump("estimates_refused_invalid");
             return;
         }
-        let Some(mut link) = self.links.remove(robot.as_str()) else {
+        let Some((name, mut link)) = self.links.remove_entry(robot.as_str()) else {
             self.bump("estimates_other_robot");
             return;
         };
         self.take(&mut link, &e, now_ns);
-        self.links.insert(robot.as_str().to_owned(), link);
+        self.links.insert(name, link);
     }
 
     /// A valid estimate for `link` (out of the map, so that its leader's link can be read).
@@ -192,13 +192,13 @@ impl Inner {
         }
         link.last_sample_ns = e.host_time_ns;
         let (arrival, sample) = (secs(now_ns), secs(e.host_time_ns));
-        link.delays.push_back((arrival, arrival - sample));
+        link.sample_ages.push_back((arrival, arrival - sample));
         while link
-            .delays
+            .sample_ages
             .front()
             .is_some_and(|d| d.0 < arrival - CLOCK_WINDOW_S)
         {
-            link.delays.pop_front();
+            link.sample_ages.pop_front();
         }
         self.est_lat
             .entry(e.robot.clone())
@@ -238,10 +238,10 @@ impl Inner {
         let shared =
             (!learned.is_empty()).then(|| learned.iter().sum::<f64>() / learned.len() as f64);
         // Head − robot, as the links say this tick (a head: 0; `None` past a stale link).
-        let mut from_head: BTreeMap<String, Option<f64>> = BTreeMap::new();
+        let mut from_head: BTreeMap<&str, Option<f64>> = BTreeMap::new();
         let order = std::mem::take(&mut self.order);
         for (follower, leader) in &order {
-            let Some(mut link) = self.links.remove(follower.as_str()) else {
+            let Some((key, mut link)) = self.links.remove_entry(follower.as_str()) else {
                 continue;
             };
             let leader_from_head = match self.links.get(leader.as_str()) {
@@ -257,16 +257,11 @@ impl Inner {
             let was = link.ctl.stale();
             let cmd = link.ctl.command(now, closed_loop, ahead);
             from_head.insert(
-                follower.clone(),
+                follower.as_str(),
                 leader_from_head
                     .zip(link.ctl.offset())
                     .map(|(h, o)| h + o.mm),
             );
-            let robot = link.robot.clone();
-            let (seq, based_on_ns) = (link.seq + 1, link.last_sample_ns);
-            if cmd.is_some() && closed_loop {
-                link.seq = seq;
-            }
             if link.ctl.stale() && !was {
                 stale_events += 1;
                 tracing::warn!(
@@ -276,27 +271,26 @@ impl Inner {
             } else if !link.ctl.stale() && was {
                 tracing::info!(follower, "link fresh: control resumes");
             }
-            self.links.insert(follower.clone(), link);
-            let Some(v) = cmd else { continue };
-            if !closed_loop {
-                continue;
+            if let Some(v) = cmd.filter(|_| closed_loop) {
+                link.seq += 1;
+                out.push((
+                    link.robot.cmd_lateral(),
+                    LateralCommand {
+                        robot: follower.clone(),
+                        source: name.to_owned(),
+                        seq: link.seq,
+                        host_time_ns: now_ns,
+                        based_on_ns: link.last_sample_ns,
+                        horizon_ms,
+                        target: LateralTarget::Velocity { mm_s: v as f32 },
+                    },
+                ));
+                self.lat
+                    .entry(follower.clone())
+                    .or_default()
+                    .push(now_ns.saturating_sub(link.last_sample_ns) as f64 * 1e-6);
             }
-            out.push((
-                robot.cmd_lateral(),
-                LateralCommand {
-                    robot: follower.clone(),
-                    source: name.to_owned(),
-                    seq,
-                    host_time_ns: now_ns,
-                    based_on_ns,
-                    horizon_ms,
-                    target: LateralTarget::Velocity { mm_s: v as f32 },
-                },
-            ));
-            self.lat
-                .entry(follower.clone())
-                .or_default()
-                .push(now_ns.saturating_sub(based_on_ns) as f64 * 1e-6);
+            self.links.insert(key, link);
         }
         self.order = order;
         for _ in 0..stale_events {
@@ -345,7 +339,7 @@ impl Inner {
                 lag_ms: (link.ctl.lag() * 1e3) as f32,
                 lag_learned: link.ctl.learned_lag().is_some(),
                 clock_offset_ms: link
-                    .delays
+                    .sample_ages
                     .iter()
                     .map(|d| d.1)
                     .reduce(f64::min)
