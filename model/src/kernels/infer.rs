@@ -32,12 +32,20 @@ pub(super) struct InferBufs {
     y: Vec<f32>,
     /// Each block's pooled output (the last one time-major, the LSTM's input).
     pooled: Vec<Vec<f32>>,
+    /// The LSTM's, per direction (the two run on two threads for a single window).
+    dirs: [DirBufs; 2],
+    z: Vec<f32>,
+    a: Vec<f32>,
+}
+
+/// One LSTM direction's buffers: every step's gates, and the current tanh(cell), hidden state
+/// and cell.
+#[derive(Debug, Default)]
+struct DirBufs {
     gates: Vec<f32>,
     tc: Vec<f32>,
     h: Vec<f32>,
     c: Vec<f32>,
-    z: Vec<f32>,
-    a: Vec<f32>,
 }
 
 /// The three heads' raw outputs of `b` windows: x̂ (after tanh), speed and direction logits.
@@ -141,36 +149,29 @@ impl FusedNet {
             l = lh;
         }
         bufs.input = first;
-        // The BiLSTM, one direction after the other (a large batch is already split in two
-        // halves, one per core, by `predict`): final states [b, 2h], forward then backward.
+        // The BiLSTM: final states [b, 2h], forward then backward. A batch of two or more is
+        // already split in two halves, one per core, by `predict`; a single window runs its
+        // two directions on two threads.
         let (t_steps, d, h) = (l, c_in, cfg.hidden);
-        let g4 = 4 * h;
         let seq = &pooled[nb - 1];
-        let rows = t_steps * b;
+        let [mut d0, mut d1] = std::mem::take(&mut bufs.dirs);
+        if threads > 1 && b == 1 {
+            rayon::join(
+                || self.lstm_infer(seq, b, t_steps, d, 0, &mut d0),
+                || self.lstm_infer(seq, b, t_steps, d, 1, &mut d1),
+            );
+        } else {
+            self.lstm_infer(seq, b, t_steps, d, 0, &mut d0);
+            self.lstm_infer(seq, b, t_steps, d, 1, &mut d1);
+        }
         let mut z = sized(&mut bufs.z, b * 2 * h);
-        let mut gates = sized(&mut bufs.gates, rows * g4);
-        let mut tc = sized(&mut bufs.tc, b * h);
-        let mut hcur = sized(&mut bufs.h, b * h);
-        let mut ccur = sized(&mut bufs.c, b * h);
-        for dir in 0..2 {
-            self.lstm_project(seq, rows, d, dir, &mut gates, threads);
-            hcur.fill(0.0);
-            ccur.fill(0.0);
-            for s in 0..t_steps {
-                let t = if dir == 0 { s } else { t_steps - 1 - s };
-                let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-                self.lstm_recur(dir, &hcur, b, g, threads);
-                simd::lstm_step(g, h, &mut ccur, &mut tc, &mut hcur);
-            }
+        for (dir, db) in [&d0, &d1].into_iter().enumerate() {
             for bi in 0..b {
                 z[bi * 2 * h + dir * h..bi * 2 * h + (dir + 1) * h]
-                    .copy_from_slice(&hcur[bi * h..(bi + 1) * h]);
+                    .copy_from_slice(&db.h[bi * h..(bi + 1) * h]);
             }
         }
-        bufs.gates = gates;
-        bufs.tc = tc;
-        bufs.h = hcur;
-        bufs.c = ccur;
+        bufs.dirs = [d0, d1];
         // Dropout is the identity here; the trunk, then the heads.
         let mut ua = sized(&mut bufs.a, b * cfg.trunk);
         let heads = self.trunk_and_heads(&z, b, &mut ua, threads);
@@ -178,5 +179,40 @@ impl FusedNet {
         bufs.a = ua;
         bufs.pooled = pooled;
         heads
+    }
+
+    /// One LSTM direction over the time-major sequence `[t·b, d]`, on one thread: its final
+    /// hidden state is left in `db.h` `[b, h]`.
+    fn lstm_infer(
+        &self,
+        seq: &[f32],
+        b: usize,
+        t_steps: usize,
+        d: usize,
+        dir: usize,
+        db: &mut DirBufs,
+    ) {
+        let h = self.cfg.hidden;
+        let g4 = 4 * h;
+        let rows = t_steps * b;
+        let mut gates = sized(&mut db.gates, rows * g4);
+        let mut tc = sized(&mut db.tc, b * h);
+        let mut hcur = sized(&mut db.h, b * h);
+        let mut ccur = sized(&mut db.c, b * h);
+        self.lstm_project(seq, rows, d, dir, &mut gates, 1);
+        hcur.fill(0.0);
+        ccur.fill(0.0);
+        for s in 0..t_steps {
+            let t = if dir == 0 { s } else { t_steps - 1 - s };
+            let g = &mut gates[t * b * g4..(t + 1) * b * g4];
+            self.lstm_recur(dir, &hcur, b, g, 1);
+            simd::lstm_step(g, h, &mut ccur, &mut tc, &mut hcur);
+        }
+        *db = DirBufs {
+            gates,
+            tc,
+            h: hcur,
+            c: ccur,
+        };
     }
 }

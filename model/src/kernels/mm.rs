@@ -79,12 +79,23 @@ fn parallelism(macs: usize, threads: usize) -> Parallelism {
     }
 }
 
+/// The most rows a product takes the small-batch kernel for ([`small`]); above it, `gemm`'s
+/// packed kernels win (`benches/batch_sweep.rs`).
+pub const SMALL_ROWS: usize = 16;
+
 /// `dst = a·b` (or `dst += a·b` with `acc`), split over up to `threads` rayon threads when the
 /// product is large enough to gain from it.
 pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
     assert_eq!(a.c, b.r, "inner dimensions");
     assert_eq!((dst.r, dst.c), (a.r, b.c), "destination shape");
     if dst.r == 0 || dst.c == 0 {
+        return;
+    }
+    // A batch's own rows (the LSTM's recurrent product, the trunk and heads of a small batch):
+    // `gemm` packs the right operand on every call, which at a few rows costs more than the
+    // products (45 % of a batch-1 pass); this kernel reads both operands where they lie.
+    if dst.r <= SMALL_ROWS && a.cs == 1 && b.cs == 1 && a.c > 0 {
+        small::product(dst, a, b, acc);
         return;
     }
     if a.c == 0 {
@@ -124,6 +135,121 @@ pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
             false,
             par,
         );
+    }
+}
+
+/// The small-batch product: rows in blocks of up to four, columns in blocks of 16–64 (the
+/// accumulator, eight AVX2 registers, held over the inner dimension), both operands read in
+/// place (row-major rows, any row stride). Compiled for the
+/// baseline target (multiply, then add) and, picked at run time, for AVX2 + FMA; aarch64's
+/// baseline has NEON and the fused multiply-add, so its build is the vector one.
+pub(super) mod small {
+    use super::{Mm, M};
+
+    const NR: usize = 16;
+    const MR: usize = 4;
+
+    pub fn product(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above: the only requirement
+            // of a `target_feature` function.
+            unsafe { product_avx2(dst, a, b, acc) };
+            return;
+        }
+        body::<{ cfg!(target_arch = "aarch64") }>(dst, a, b, acc);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn product_avx2(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        body::<true>(dst, a, b, acc);
+    }
+
+    /// `x·y + z`, fused where the target has the instruction.
+    #[inline(always)]
+    fn madd<const FMA: bool>(x: f32, y: f32, z: f32) -> f32 {
+        if FMA {
+            x.mul_add(y, z)
+        } else {
+            x * y + z
+        }
+    }
+
+    #[inline(always)]
+    fn body<const FMA: bool>(mut dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        let (m, k, n) = (dst.r, a.c, dst.c);
+        let mut i = 0;
+        while i < m {
+            let rows = (m - i).min(MR);
+            // Eight or more independent accumulators, so that the fused multiply-adds of one
+            // inner step do not wait on the last step's (a latency of 4–5 cycles): one row
+            // takes 64 columns at a time, two or three rows 32, four rows 16.
+            let wide = match rows {
+                1 => 64,
+                2 | 3 => 32,
+                _ => NR,
+            };
+            let mut j = 0;
+            while j + NR <= n {
+                let w = if j + wide <= n { wide } else { NR };
+                match (rows, w) {
+                    (4, _) => block::<4, NR, FMA>(&mut dst, a, b, i, j, acc),
+                    (3, 32) => block::<3, 32, FMA>(&mut dst, a, b, i, j, acc),
+                    (3, _) => block::<3, NR, FMA>(&mut dst, a, b, i, j, acc),
+                    (2, 32) => block::<2, 32, FMA>(&mut dst, a, b, i, j, acc),
+                    (2, _) => block::<2, NR, FMA>(&mut dst, a, b, i, j, acc),
+                    (_, 64) => block::<1, 64, FMA>(&mut dst, a, b, i, j, acc),
+                    _ => block::<1, NR, FMA>(&mut dst, a, b, i, j, acc),
+                }
+                j += w;
+            }
+            // The last columns (the heads' one, five and two), one at a time.
+            for r in i..i + rows {
+                let ar = &a.d[r * a.rs..r * a.rs + k];
+                for jj in j..n {
+                    let mut s = 0.0f32;
+                    for (kk, av) in ar.iter().enumerate() {
+                        s = madd::<FMA>(*av, b.d[kk * b.rs + jj], s);
+                    }
+                    let o = &mut dst.d[r * dst.rs + jj];
+                    *o = if acc { *o + s } else { s };
+                }
+            }
+            i += rows;
+        }
+    }
+
+    /// Rows `i..i + R`, columns `j..j + W`.
+    #[inline(always)]
+    fn block<const R: usize, const W: usize, const FMA: bool>(
+        dst: &mut Mm<'_>,
+        a: M<'_>,
+        b: M<'_>,
+        i: usize,
+        j: usize,
+        acc: bool,
+    ) {
+        let k = a.c;
+        let mut c = [[0.0f32; W]; R];
+        let arows: [&[f32]; R] = std::array::from_fn(|r| &a.d[(i + r) * a.rs..(i + r) * a.rs + k]);
+        for kk in 0..k {
+            let bv: &[f32; W] = b.d[kk * b.rs + j..kk * b.rs + j + W]
+                .try_into()
+                .expect("a block's columns");
+            for (cr, ar) in c.iter_mut().zip(&arows) {
+                let av = ar[kk];
+                for (cv, bx) in cr.iter_mut().zip(bv) {
+                    *cv = madd::<FMA>(av, *bx, *cv);
+                }
+            }
+        }
+        for (r, cr) in c.iter().enumerate() {
+            let row = (i + r) * dst.rs + j;
+            for (o, cv) in dst.d[row..row + W].iter_mut().zip(cr) {
+                *o = if acc { *o + cv } else { *cv };
+            }
+        }
     }
 }
 
@@ -177,6 +303,46 @@ mod tests {
         for i in 0..r {
             for j in 0..c {
                 assert!((t[j * r + i] - 2.0 * want[i * c + j]).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn the_small_batch_kernel_matches_the_definition_at_every_shape_it_takes() {
+        // Every row count it takes (1–16: blocks of 4, 3, 2, 1), column counts that end on a
+        // 64-, 32- or 16-wide block, on the single-column tail or on both, and operands whose
+        // rows are strided (a view into a wider matrix), accumulated or not.
+        for r in 1..=SMALL_ROWS {
+            for c in [1, 5, 16, 17, 48, 64, 80, 100, 256] {
+                for k in [1, 7, 64] {
+                    let (ars, brs) = (k + 3, c + 2);
+                    let a: Vec<f32> = (0..r * ars).map(|i| (i as f32 * 0.37).sin()).collect();
+                    let b: Vec<f32> = (0..k * brs).map(|i| (i as f32 * 0.11).cos()).collect();
+                    let dense = |m: &[f32], rows: usize, cols: usize, rs: usize| -> Vec<f32> {
+                        (0..rows)
+                            .flat_map(|i| m[i * rs..i * rs + cols].to_vec())
+                            .collect()
+                    };
+                    let want = naive(&dense(&a, r, k, ars), &dense(&b, k, c, brs), r, k, c);
+                    for acc in [false, true] {
+                        let base: Vec<f32> = (0..r * c).map(|i| i as f32 * 0.5).collect();
+                        let mut got = base.clone();
+                        mm(
+                            Mm::new(&mut got, r, c),
+                            M::strided(&a, r, k, ars, 1),
+                            M::strided(&b, k, c, brs, 1),
+                            acc,
+                            1,
+                        );
+                        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                            let w = if acc { w + base[i] } else { *w };
+                            assert!(
+                                (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                                "{r}×{k}·{k}×{c} acc {acc}: element {i} {g} against {w}"
+                            );
+                        }
+                    }
+                }
             }
         }
     }

@@ -1281,9 +1281,11 @@ impl FusedNet {
                 self.cfg.direction_classes,
             )
         };
-        // A large batch in two halves, one per thread (inference has no batch statistics, so
-        // the halves are independent): every stage runs on both cores, not only the products.
-        if self.threads > 1 && b >= 32 {
+        // Any batch of two or more in two halves, one per thread (inference has no batch
+        // statistics, so the halves are independent): every stage runs on both cores, not only
+        // the products, and each half's products run on one thread (splitting a product of a
+        // small batch over rayon cost more than it saved: `benches/batch_sweep.rs`).
+        if self.threads > 1 && b >= 2 {
             let half = b / 2;
             let (xa, xb) = inputs[..b * per].split_at(half * per);
             let t = self.threads;

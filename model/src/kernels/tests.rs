@@ -101,18 +101,21 @@ fn inference_matches_burn() {
     let _ = net.forward(burn_input(&x, 16, &cfg, &dev));
     net = net.clone();
     let valid = net.valid();
-    let e = FusedNet::from_net(&valid, &cfg);
-    // Each size twice in a row on other windows: the second pass runs on the first one's
-    // buffers, stale values and all.
-    for (k, b) in [1, 7, 7, 40, 40, 1].into_iter().enumerate() {
-        let (x, _) = batch(b, &cfg, 10 + k as u64);
-        let want = predict_burn(&valid, &x, &cfg, &Device::flex());
-        let got = e.predict(&x);
-        assert_eq!(got.len(), b);
-        for (g, w) in got.iter().zip(&want) {
-            close("x̂", &[g.x_norm], &[w.x_norm], 1e-5);
-            close("speed", &g.speed_probs, &w.speed_probs, 1e-5);
-            close("direction", &g.direction_probs, &w.direction_probs, 1e-5);
+    // On one thread, and on two (a batch split in halves, a single window's two LSTM
+    // directions on two threads). Each size twice in a row on other windows: the second pass
+    // runs on the first one's buffers, stale values and all.
+    for threads in [1, 2] {
+        let e = FusedNet::from_net(&valid, &cfg).with_threads(threads);
+        for (k, b) in [1, 7, 7, 40, 40, 1, 2, 3].into_iter().enumerate() {
+            let (x, _) = batch(b, &cfg, 10 + k as u64);
+            let want = predict_burn(&valid, &x, &cfg, &Device::flex());
+            let got = e.predict(&x);
+            assert_eq!(got.len(), b);
+            for (g, w) in got.iter().zip(&want) {
+                close("x̂", &[g.x_norm], &[w.x_norm], 1e-5);
+                close("speed", &g.speed_probs, &w.speed_probs, 1e-5);
+                close("direction", &g.direction_probs, &w.direction_probs, 1e-5);
+            }
         }
     }
 }

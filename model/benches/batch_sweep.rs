@@ -1,0 +1,111 @@
+//! The fused engine's inference cost per window against the batch size, on one thread: the
+//! estimator's worker batches what arrived together (25–50 windows at 1 000 robots), so a small
+//! batch should cost per window what a large one does.
+//!
+//!     cargo bench -p wakeline-model --bench batch_sweep -- [--rounds 3] [--threads 1]
+//!         [--sizes 1,25,256]   # only these batch sizes (the last is the ratios' base)
+//!
+//! For each batch size, the median over the rounds of each round's mean µs per window (enough
+//! calls for about 1 500 windows after 5 untimed calls; the sizes interleaved within a round),
+//! and its ratio to batch 256's. Inputs are standard normal, prepared before the timers start.
+
+use std::time::Instant;
+
+use burn::tensor::Device;
+use wakeline_model::kernels::FusedNet;
+use wakeline_model::model::{ModelConfig, WakeNet};
+
+const SIZES: [usize; 11] = [1, 2, 4, 8, 16, 25, 32, 50, 64, 128, 256];
+const MAX: usize = 4096;
+
+fn normal(seed: u64, n: usize) -> Vec<f32> {
+    let mut s = seed;
+    let mut next = || {
+        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = s;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    (0..n)
+        .map(|_| {
+            let (u, v) = (next().max(1e-12), next());
+            ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+        })
+        .collect()
+}
+
+fn usage() -> ! {
+    eprintln!("usage: batch_sweep [--rounds N] [--threads N] [--sizes B,B,...] (1 ≤ B ≤ {MAX})");
+    std::process::exit(2)
+}
+
+fn main() {
+    let (mut rounds, mut threads) = (3usize, 1usize);
+    let mut sizes = SIZES.to_vec();
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut num = || {
+            args.next()
+                .and_then(|v| v.parse::<usize>().ok())
+                .filter(|&n| n > 0)
+                .unwrap_or_else(|| usage())
+        };
+        match a.as_str() {
+            "--rounds" => rounds = num(),
+            "--threads" => threads = num(),
+            "--sizes" => {
+                sizes = args
+                    .next()
+                    .map(|v| {
+                        v.split(',')
+                            .map(|b| b.trim().parse::<usize>().ok())
+                            .collect()
+                    })
+                    .and_then(|v: Option<Vec<usize>>| v)
+                    .filter(|v| !v.is_empty() && v.iter().all(|&b| (1..=MAX).contains(&b)))
+                    .unwrap_or_else(|| usage())
+            }
+            "--bench" => {}
+            _ => usage(),
+        }
+    }
+    let cfg = ModelConfig::reference(3, 64, 5, 2);
+    let dev = Device::flex();
+    dev.seed(1);
+    let e = FusedNet::from_net(&WakeNet::new(&cfg, &dev), &cfg).with_threads(threads);
+    let per = cfg.channels * cfg.sl;
+    let x = normal(7, sizes.iter().max().copied().unwrap_or(1) * per);
+    println!("reference model, fused inference, {threads} thread(s), {rounds} rounds");
+    let mut us: Vec<Vec<f64>> = vec![Vec::new(); sizes.len()];
+    for _ in 0..rounds {
+        for (i, &b) in sizes.iter().enumerate() {
+            let input = &x[..b * per];
+            for _ in 0..5 {
+                let _ = e.predict(input);
+            }
+            let calls = (1500 / b).max(20);
+            let t = Instant::now();
+            for _ in 0..calls {
+                let _ = e.predict(input);
+            }
+            us[i].push(t.elapsed().as_secs_f64() * 1e6 / (calls * b) as f64);
+        }
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let meds: Vec<f64> = us.iter_mut().map(med).collect();
+    let base = meds[sizes.len() - 1];
+    let last = sizes[sizes.len() - 1];
+    println!(
+        "{:>6} {:>12} {:>10}",
+        "batch",
+        "µs/window",
+        format!("÷ b{last}")
+    );
+    for (b, m) in sizes.iter().zip(&meds) {
+        println!("{b:>6} {m:>12.1} {:>10.2}", m / base);
+    }
+}
