@@ -1,6 +1,6 @@
 //! The fused engine: [`WakeNet`]'s forward pass, its backward pass and the Adam step written out
-//! by hand over flat `f32` buffers, with every matrix product on the `gemm` kernels burn's flex
-//! backend uses. It is the same network, not an approximation: the same weights (read from and
+//! by hand over flat `f32` buffers, with the matrix products on the `gemm` kernels burn's flex
+//! backend uses (and a small-batch kernel of its own, `mm::small`, for products of a few rows). It is the same network, not an approximation: the same weights (read from and
 //! written back to the burn module, so the model file is unchanged), the same layer arithmetic
 //! (conv "same" padding, BatchNorm with batch statistics and burn's running-statistic update,
 //! ReLU, max-pool by pairs, the BiLSTM with gate order i, f, o, g, dropout, the trunk and the
@@ -441,6 +441,71 @@ pub struct FusedNet {
     /// The second half of a large inference batch.
     #[serde(skip)]
     arena2: Arena,
+}
+
+/// What [`check_this_cpu`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CpuCheck {
+    /// The LSTM step's path on this CPU: `avx2+fma`, `neon` or `scalar`.
+    pub path: &'static str,
+    /// Values of the LSTM step compared bit for bit with the scalar path.
+    pub lstm_values: usize,
+    /// The small-batch product's largest error against the definition (in f64), relative to
+    /// the sum of the terms' magnitudes.
+    pub product_rel_err: f64,
+}
+
+/// Checks that this CPU's vector paths compute what the scalar code does: the LSTM step bit for
+/// bit, the small-batch product (rows 1–16, the recurrent shape `[r × 64]·[64 × 256]`, and a
+/// column tail) to 1e-6 of the terms' magnitudes (it fuses multiply and add where the CPU can,
+/// so it is not bitwise the scalar order). For a target the tests do not run on (the Pi's
+/// aarch64, under qemu or on the robot): `wakeline-estimator check`.
+pub fn check_this_cpu() -> Result<CpuCheck, String> {
+    let lstm_values = simd::check(97, 64, 0x5eed)?;
+    let mut worst = 0.0f64;
+    for (r, c) in (1..=mm::SMALL_ROWS)
+        .map(|r| (r, 256))
+        .chain([(5, 80), (3, 5)])
+    {
+        let k = 64;
+        let a: Vec<f32> = (0..r * k)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
+            .collect();
+        let b: Vec<f32> = (0..k * c)
+            .map(|i| ((i * 53 % 97) as f32 - 48.0) * 0.021)
+            .collect();
+        let mut got = vec![0.0; r * c];
+        mm(
+            Mm::new(&mut got, r, c),
+            M::new(&a, r, k),
+            M::new(&b, k, c),
+            false,
+            1,
+        );
+        for i in 0..r {
+            for j in 0..c {
+                let (mut want, mut mag) = (0.0f64, 0.0f64);
+                for q in 0..k {
+                    let t = f64::from(a[i * k + q]) * f64::from(b[q * c + j]);
+                    want += t;
+                    mag += t.abs();
+                }
+                let err = (f64::from(got[i * c + j]) - want).abs() / mag.max(f64::MIN_POSITIVE);
+                if !(err <= 1e-6) {
+                    return Err(format!(
+                        "the small-batch product [{r} × {k}]·[{k} × {c}] at ({i}, {j}) is {} against {want} (relative error {err:e})",
+                        got[i * c + j]
+                    ));
+                }
+                worst = worst.max(err);
+            }
+        }
+    }
+    Ok(CpuCheck {
+        path: simd::path(),
+        lstm_values,
+        product_rel_err: worst,
+    })
 }
 
 fn pool_threads() -> usize {

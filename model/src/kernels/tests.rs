@@ -314,3 +314,13 @@ fn the_exponential_and_its_activations_are_accurate() {
     assert_eq!(exp(-1000.0), (-87f32).exp().max(exp(-87.0)));
     assert!(exp(1000.0).is_finite() && tanh(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
 }
+
+#[test]
+fn this_cpus_vector_paths_compute_what_the_scalar_code_does() {
+    // On x86-64 with AVX2 the LSTM step's vector build against its scalar build, bit for bit
+    // (on aarch64 the NEON intrinsics, which `wakeline-estimator check` runs under qemu), and
+    // the small-batch product against the definition.
+    let c = check_this_cpu().expect("the vector paths agree with the scalar one");
+    assert_eq!(c.lstm_values, 97 * 64 * 7, "{c:?}");
+    assert!(c.product_rel_err < 1e-6, "{c:?}");
+}

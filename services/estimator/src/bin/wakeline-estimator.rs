@@ -86,6 +86,18 @@ enum Cmd {
         #[arg(long)]
         model: Option<PathBuf>,
     },
+    /// Check that this CPU computes what the reference does: the LSTM step's vector path
+    /// (AVX2 or NEON) against the scalar one bit for bit, the small-batch product against its
+    /// definition, and the fused engine against burn on the model; then time a batch of one.
+    /// Exits non-zero on any difference (run it on a new robot, or under qemu).
+    Check {
+        /// Model file (default: the model shipped with the repository).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Batch-of-one calls timed.
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+        calls: u32,
+    },
 }
 
 #[derive(Args, Debug, Clone)]
@@ -199,6 +211,7 @@ fn main() {
                 wakeline_common::close(session).await
             }
             Cmd::Inspect { model } => inspect(model.as_deref()),
+            Cmd::Check { model, calls } => check(model.as_deref(), calls as usize),
         }
     });
 }
@@ -227,6 +240,84 @@ fn load_model(
     let m = admitted.model;
     tracing::info!(model = %m.id(), sl = m.cfg().sl, data = %m.meta.data, "model loaded");
     Ok(m)
+}
+
+fn check(path: Option<&Path>, calls: usize) -> Result<()> {
+    let c = wakeline_model::kernels::check_this_cpu()
+        .map_err(anyhow::Error::msg)
+        .context("this CPU's vector paths differ from the scalar code")?;
+    println!(
+        "lstm step: {} path, {} values equal to the scalar path bit for bit",
+        c.path, c.lstm_values
+    );
+    println!(
+        "small-batch product: largest relative error {:.1e} against the definition",
+        c.product_rel_err
+    );
+    let rec = modelfile::record_at(path).with_context(|| which(path))?;
+    let dev = cpu();
+    let m = modelfile::load(rec, &dev).with_context(|| which(path))?;
+    let cfg = m.cfg();
+    let per = cfg.channels * cfg.sl;
+    // Normalised windows (zero mean, unit spread) of a fixed pseudo-random stream, for batch
+    // sizes through the engine's every path: one window, halves, small-batch products.
+    let mut s = 0x5eed_u32;
+    let mut value = move || {
+        s ^= s << 13;
+        s ^= s >> 17;
+        s ^= s << 5;
+        (s as f32 / u32::MAX as f32 - 0.5) * 3.4
+    };
+    let mut worst = 0.0f32;
+    for b in [1, 2, 7, 40] {
+        let x: Vec<f32> = (0..b * per).map(|_| value()).collect();
+        let fused = m.engine.predict(&x);
+        let burn = wakeline_model::model::predict_burn(&m.net, &x, cfg, &dev);
+        for (f, r) in fused.iter().zip(&burn) {
+            let d = std::iter::once((f.x_norm - r.x_norm).abs())
+                .chain(
+                    f.speed_probs
+                        .iter()
+                        .zip(&r.speed_probs)
+                        .map(|(a, b)| (a - b).abs()),
+                )
+                .chain(
+                    f.direction_probs
+                        .iter()
+                        .zip(&r.direction_probs)
+                        .map(|(a, b)| (a - b).abs()),
+                )
+                .fold(0.0f32, f32::max);
+            if !(d <= 1e-4) {
+                bail!(
+                    "the fused engine differs from burn by {d:e} at batch {b} on model {}",
+                    m.id()
+                );
+            }
+            worst = worst.max(d);
+        }
+    }
+    println!(
+        "fused engine against burn on model {}: largest difference {worst:.1e} over batches of 1, 2, 7 and 40",
+        m.id()
+    );
+    let x: Vec<f32> = (0..per).map(|_| value()).collect();
+    let mut us: Vec<f64> = (0..calls + 10)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            let _ = m.engine.predict(&x);
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .skip(10)
+        .collect();
+    us.sort_by(f64::total_cmp);
+    println!(
+        "batch of one: p50 {:.0} µs, p99 {:.0} µs over {calls} calls ({} threads)",
+        us[us.len() / 2],
+        us[(us.len() - 1) * 99 / 100],
+        rayon::current_num_threads()
+    );
+    Ok(())
 }
 
 fn inspect(path: Option<&Path>) -> Result<()> {
