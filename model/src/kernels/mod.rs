@@ -491,7 +491,7 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
                     mag += t.abs();
                 }
                 let err = (f64::from(got[i * c + j]) - want).abs() / mag.max(f64::MIN_POSITIVE);
-                if !(err <= 1e-6) {
+                if err.is_nan() || err > 1e-6 {
                     return Err(format!(
                         "the small-batch product [{r} × {k}]·[{k} × {c}] at ({i}, {j}) is {} against {want} (relative error {err:e})",
                         got[i * c + j]

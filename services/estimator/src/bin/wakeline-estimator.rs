@@ -288,7 +288,7 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
                         .map(|(a, b)| (a - b).abs()),
                 )
                 .fold(0.0f32, f32::max);
-            if !(d <= 1e-4) {
+            if d.is_nan() || d > 1e-4 {
                 bail!(
                     "the fused engine differs from burn by {d:e} at batch {b} on model {}",
                     m.id()
