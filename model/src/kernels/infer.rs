@@ -6,7 +6,7 @@
 
 #![allow(unsafe_code)]
 
-use super::mm::{mm, Mm, M};
+use super::mm::{Kernel, Mm, M};
 use super::{channel_last, im2col, pooled_at, simd, FusedNet};
 
 /// `slot`'s vector holding `n` values for the caller to overwrite every one of: kept as it is
@@ -25,7 +25,7 @@ fn sized(slot: &mut Vec<f32>, n: usize) -> Vec<f32> {
 pub(super) struct InferBufs {
     input: Vec<f32>,
     /// Per block: the im2col of its input (its padding taps stay zero between calls of one
-    /// batch size), its folded weights and bias.
+    /// batch size), its folded weights (transposed) and bias.
     cols: Vec<Vec<f32>>,
     ws: Vec<Vec<f32>>,
     biases: Vec<Vec<f32>>,
@@ -107,22 +107,22 @@ impl FusedNet {
             let (mean, var) = &self.running[j];
             let (gamma, beta) = (self.p(self.lay.bn_g[j]), self.p(self.lay.bn_b[j]));
             let (w, cb) = (self.p(self.lay.conv_w[j]), self.p(self.lay.conv_b[j]));
-            let mut wf = sized(&mut bufs.ws[j], c_out * ck);
+            // Transposed, `[c_in·k, c_out]`, for the rows kernel's row-major operand.
+            let mut wf = sized(&mut bufs.ws[j], ck * c_out);
             let mut bf = sized(&mut bufs.biases[j], c_out);
             for c in 0..c_out {
                 let s = gamma[c] / (var[c] + self.bn_eps).sqrt();
-                for (o, v) in wf[c * ck..(c + 1) * ck].iter_mut().zip(&w[c * ck..]) {
-                    *o = v * s;
+                for (q, v) in w[c * ck..(c + 1) * ck].iter().enumerate() {
+                    wf[q * c_out + c] = v * s;
                 }
                 bf[c] = (cb[c] - mean[c]) * s + beta[c];
             }
             let mut y = sized(&mut bufs.y, n * c_out);
-            mm(
+            Kernel::Rows.mm(
                 Mm::new(&mut y, n, c_out),
                 M::new(&col, n, ck),
-                M::new(&wf, c_out, ck).t(),
+                M::new(&wf, ck, c_out),
                 false,
-                threads,
             );
             bufs.cols[j] = col;
             bufs.ws[j] = wf;
@@ -174,7 +174,7 @@ impl FusedNet {
         bufs.dirs = [d0, d1];
         // Dropout is the identity here; the trunk, then the heads.
         let mut ua = sized(&mut bufs.a, b * cfg.trunk);
-        let heads = self.trunk_and_heads(&z, b, &mut ua, threads);
+        let heads = self.trunk_and_heads(&z, b, &mut ua, Kernel::Rows);
         bufs.z = z;
         bufs.a = ua;
         bufs.pooled = pooled;
@@ -199,13 +199,13 @@ impl FusedNet {
         let mut tc = sized(&mut db.tc, b * h);
         let mut hcur = sized(&mut db.h, b * h);
         let mut ccur = sized(&mut db.c, b * h);
-        self.lstm_project(seq, rows, d, dir, &mut gates, 1);
+        self.lstm_project(seq, rows, d, dir, &mut gates, Kernel::Rows);
         hcur.fill(0.0);
         ccur.fill(0.0);
         for s in 0..t_steps {
             let t = if dir == 0 { s } else { t_steps - 1 - s };
             let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-            self.lstm_recur(dir, &hcur, b, g, 1);
+            self.lstm_recur(dir, &hcur, b, g, Kernel::Rows);
             simd::lstm_step(g, h, &mut ccur, &mut tc, &mut hcur);
         }
         *db = DirBufs {

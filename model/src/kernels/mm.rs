@@ -79,9 +79,47 @@ fn parallelism(macs: usize, threads: usize) -> Parallelism {
     }
 }
 
-/// The most rows a product takes the small-batch kernel for ([`small`]); above it, `gemm`'s
-/// packed kernels win (`benches/batch_sweep.rs`).
-pub const SMALL_ROWS: usize = 16;
+/// How a product is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// `gemm`'s packed kernels over up to this many rayon threads (training: its products are
+    /// large, and no result is compared across batches).
+    Packed(usize),
+    /// The rows kernel ([`rows`]), one thread: every output element is the same sequence of
+    /// multiply-adds over the inner dimension whatever the rows around it, so a window's
+    /// inference gives the same bits in any batch (the live estimator and the offline chain
+    /// batch differently). `gemm` does not promise that (its batch-1 path differed in the last
+    /// bit from its batch-2 one), and packs the right operand on every call, which at a few
+    /// rows cost more than the products (45 % of a batch-1 pass).
+    Rows,
+}
+
+impl Kernel {
+    /// `dst = a·b`, or `dst += a·b` with `acc`. `Rows` needs row-major operands (unit column
+    /// stride; any row stride).
+    pub fn mm(self, dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        match self {
+            Kernel::Packed(threads) => mm(dst, a, b, acc, threads),
+            Kernel::Rows => {
+                assert_eq!(a.c, b.r, "inner dimensions");
+                assert_eq!((dst.r, dst.c), (a.r, b.c), "destination shape");
+                assert!(
+                    a.cs == 1 && b.cs == 1,
+                    "the rows kernel reads row-major operands"
+                );
+                rows::product(dst, a, b, acc);
+            }
+        }
+    }
+
+    /// The kernel for a product too small to split: `Packed` on one thread, or `Rows`.
+    pub fn single(self) -> Self {
+        match self {
+            Kernel::Packed(_) => Kernel::Packed(1),
+            Kernel::Rows => Kernel::Rows,
+        }
+    }
+}
 
 /// `dst = a·b` (or `dst += a·b` with `acc`), split over up to `threads` rayon threads when the
 /// product is large enough to gain from it.
@@ -89,13 +127,6 @@ pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
     assert_eq!(a.c, b.r, "inner dimensions");
     assert_eq!((dst.r, dst.c), (a.r, b.c), "destination shape");
     if dst.r == 0 || dst.c == 0 {
-        return;
-    }
-    // A batch's own rows (the LSTM's recurrent product, the trunk and heads of a small batch):
-    // `gemm` packs the right operand on every call, which at a few rows costs more than the
-    // products (45 % of a batch-1 pass); this kernel reads both operands where they lie.
-    if dst.r <= SMALL_ROWS && a.cs == 1 && b.cs == 1 && a.c > 0 {
-        small::product(dst, a, b, acc);
         return;
     }
     if a.c == 0 {
@@ -138,16 +169,19 @@ pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
     }
 }
 
-/// The small-batch product: rows in blocks of up to four, columns in blocks of 16–64 (the
-/// accumulator, eight AVX2 registers, held over the inner dimension), both operands read in
-/// place (row-major rows, any row stride). Compiled for the
-/// baseline target (multiply, then add) and, picked at run time, for AVX2 + FMA; aarch64's
-/// baseline has NEON and the fused multiply-add, so its build is the vector one.
-pub(super) mod small {
+/// The rows kernel: rows in blocks of up to six, columns in blocks of 16–64 (the accumulator,
+/// eight to twelve AVX2 registers, held over the inner dimension), both operands read in place (row-major
+/// rows, any row stride). Every element, in a block or in the column tail, is
+/// `((0 + a₀b₀) + a₁b₁) + …` in the order of the inner index, then added to the destination
+/// with `acc`: nothing depends on the rows around it. Compiled for the baseline target
+/// (multiply, then add) and, picked at run time, for AVX2 + FMA (fused); aarch64's baseline has
+/// NEON and the fused multiply-add, so its build is the vector one.
+pub(super) mod rows {
     use super::{Mm, M};
 
     const NR: usize = 16;
     const MR: usize = 4;
+    const CHUNK: usize = 48;
 
     pub fn product(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
         #[cfg(target_arch = "x86_64")]
@@ -157,13 +191,60 @@ pub(super) mod small {
             unsafe { product_avx2(dst, a, b, acc) };
             return;
         }
-        body::<{ cfg!(target_arch = "aarch64") }>(dst, a, b, acc);
+        body::<{ cfg!(target_arch = "aarch64") }, false>(dst, a, b, acc);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn product_avx2(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
-        body::<true>(dst, a, b, acc);
+        body::<true, true>(dst, a, b, acc);
+    }
+
+    /// Rows `i..i + 6`, columns `j..j + 16` in AVX2 intrinsics: twelve accumulators, each
+    /// element `fma(a, b, acc)` over the inner index in order, as `block` computes it (the
+    /// generic block at six rows did not keep its accumulators in registers).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn block6_avx2(dst: &mut Mm<'_>, a: M<'_>, b: M<'_>, i: usize, j: usize, acc: bool) {
+        use std::arch::x86_64::*;
+        let k = a.c;
+        assert!(
+            k > 0 && (i + 5) * a.rs + k <= a.d.len(),
+            "left operand rows"
+        );
+        assert!(
+            (k - 1) * b.rs + j + 16 <= b.d.len(),
+            "right operand columns"
+        );
+        assert!((i + 5) * dst.rs + j + 16 <= dst.d.len(), "destination rows");
+        let (ap, bp) = (a.d.as_ptr(), b.d.as_ptr());
+        // SAFETY: AVX2 and FMA are enabled for this function, which only `product_avx2` calls
+        // (after checking the CPU); every pointer read or written lies inside its slice, by
+        // the three bounds checked above (rows i..i+6, inner index < k, columns j..j+16).
+        unsafe {
+            let mut c = [_mm256_setzero_ps(); 12];
+            for kk in 0..k {
+                let b0 = _mm256_loadu_ps(bp.add(kk * b.rs + j));
+                let b1 = _mm256_loadu_ps(bp.add(kk * b.rs + j + 8));
+                for r in 0..6 {
+                    let av = _mm256_set1_ps(*ap.add((i + r) * a.rs + kk));
+                    c[2 * r] = _mm256_fmadd_ps(av, b0, c[2 * r]);
+                    c[2 * r + 1] = _mm256_fmadd_ps(av, b1, c[2 * r + 1]);
+                }
+            }
+            let dp = dst.d.as_mut_ptr();
+            for r in 0..6 {
+                for h in 0..2 {
+                    let o = dp.add((i + r) * dst.rs + j + 8 * h);
+                    let v = if acc {
+                        _mm256_add_ps(_mm256_loadu_ps(o), c[2 * r + h])
+                    } else {
+                        c[2 * r + h]
+                    };
+                    _mm256_storeu_ps(o, v);
+                }
+            }
+        }
     }
 
     /// `x·y + z`, fused where the target has the instruction.
@@ -177,46 +258,87 @@ pub(super) mod small {
     }
 
     #[inline(always)]
-    fn body<const FMA: bool>(mut dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
-        let (m, k, n) = (dst.r, a.c, dst.c);
+    fn body<const FMA: bool, const AVX2: bool>(mut dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        let m = dst.r;
+        let mr = if AVX2 { 6 } else { MR };
         let mut i = 0;
-        while i < m {
-            let rows = (m - i).min(MR);
-            // Eight or more independent accumulators, so that the fused multiply-adds of one
-            // inner step do not wait on the last step's (a latency of 4–5 cycles): one row
-            // takes 64 columns at a time, two or three rows 32, four rows 16.
-            let wide = match rows {
-                1 => 64,
-                2 | 3 => 32,
-                _ => NR,
-            };
+        // Chunks of CHUNK rows in blocks of six with AVX2 (twelve accumulators), else four
+        // (eight), the column panels
+        // outside the blocks, so that a panel of the right operand (inner dimension × 16,
+        // 4–8 KB) stays in L1 over the chunk's blocks, and the chunk's rows (12–24 KB) over
+        // the panels.
+        while i + mr <= m && a.c > 0 {
+            let end = (i + CHUNK).min(m - (m - i) % mr);
             let mut j = 0;
-            while j + NR <= n {
-                let w = if j + wide <= n { wide } else { NR };
-                match (rows, w) {
-                    (4, _) => block::<4, NR, FMA>(&mut dst, a, b, i, j, acc),
-                    (3, 32) => block::<3, 32, FMA>(&mut dst, a, b, i, j, acc),
-                    (3, _) => block::<3, NR, FMA>(&mut dst, a, b, i, j, acc),
-                    (2, 32) => block::<2, 32, FMA>(&mut dst, a, b, i, j, acc),
-                    (2, _) => block::<2, NR, FMA>(&mut dst, a, b, i, j, acc),
-                    (_, 64) => block::<1, 64, FMA>(&mut dst, a, b, i, j, acc),
-                    _ => block::<1, NR, FMA>(&mut dst, a, b, i, j, acc),
-                }
-                j += w;
-            }
-            // The last columns (the heads' one, five and two), one at a time.
-            for r in i..i + rows {
-                let ar = &a.d[r * a.rs..r * a.rs + k];
-                for jj in j..n {
-                    let mut s = 0.0f32;
-                    for (kk, av) in ar.iter().enumerate() {
-                        s = madd::<FMA>(*av, b.d[kk * b.rs + jj], s);
+            while j + NR <= dst.c {
+                for r in (i..end).step_by(mr) {
+                    #[cfg(target_arch = "x86_64")]
+                    if AVX2 {
+                        // SAFETY: `AVX2` is set only by `product_avx2`, which runs after the
+                        // CPU's AVX2 and FMA were checked.
+                        unsafe { block6_avx2(&mut dst, a, b, r, j, acc) };
+                        continue;
                     }
-                    let o = &mut dst.d[r * dst.rs + jj];
-                    *o = if acc { *o + s } else { s };
+                    block::<MR, NR, FMA>(&mut dst, a, b, r, j, acc);
                 }
+                j += NR;
             }
-            i += rows;
+            tail::<FMA>(&mut dst, a, b, i..end, j, acc);
+            i = end;
+        }
+        // The last rows (fewer than a block: a small batch's all), each block as wide as eight
+        // or more accumulators allow: one row takes 64 columns at a time, two or three 32,
+        // four or five 16 (the fused multiply-adds of one inner step must not wait on the
+        // last step's, a latency of 4–5 cycles).
+        let rows = m - i;
+        if rows == 0 {
+            return;
+        }
+        let wide = match rows {
+            1 => 64,
+            2 | 3 => 32,
+            _ => NR,
+        };
+        let mut j = 0;
+        while j + NR <= dst.c {
+            let w = if j + wide <= dst.c { wide } else { NR };
+            match (rows, w) {
+                (5, _) => block::<5, NR, FMA>(&mut dst, a, b, i, j, acc),
+                (4, _) => block::<4, NR, FMA>(&mut dst, a, b, i, j, acc),
+                (3, 32) => block::<3, 32, FMA>(&mut dst, a, b, i, j, acc),
+                (3, _) => block::<3, NR, FMA>(&mut dst, a, b, i, j, acc),
+                (2, 32) => block::<2, 32, FMA>(&mut dst, a, b, i, j, acc),
+                (2, _) => block::<2, NR, FMA>(&mut dst, a, b, i, j, acc),
+                (_, 64) => block::<1, 64, FMA>(&mut dst, a, b, i, j, acc),
+                _ => block::<1, NR, FMA>(&mut dst, a, b, i, j, acc),
+            }
+            j += w;
+        }
+        tail::<FMA>(&mut dst, a, b, i..m, j, acc);
+    }
+
+    /// The columns from `j` on (fewer than 16: the heads' one, five and two) of `rows`, one
+    /// element at a time.
+    #[inline(always)]
+    fn tail<const FMA: bool>(
+        dst: &mut Mm<'_>,
+        a: M<'_>,
+        b: M<'_>,
+        rows: std::ops::Range<usize>,
+        j: usize,
+        acc: bool,
+    ) {
+        let k = a.c;
+        for r in rows {
+            let ar = &a.d[r * a.rs..r * a.rs + k];
+            for jj in j..dst.c {
+                let mut s = 0.0f32;
+                for (kk, av) in ar.iter().enumerate() {
+                    s = madd::<FMA>(*av, b.d[kk * b.rs + jj], s);
+                }
+                let o = &mut dst.d[r * dst.rs + jj];
+                *o = if acc { *o + s } else { s };
+            }
         }
     }
 
@@ -308,11 +430,11 @@ mod tests {
     }
 
     #[test]
-    fn the_small_batch_kernel_matches_the_definition_at_every_shape_it_takes() {
-        // Every row count it takes (1–16: blocks of 4, 3, 2, 1), column counts that end on a
-        // 64-, 32- or 16-wide block, on the single-column tail or on both, and operands whose
-        // rows are strided (a view into a wider matrix), accumulated or not.
-        for r in 1..=SMALL_ROWS {
+    fn the_rows_kernel_matches_the_definition_at_every_shape() {
+        // Row counts through blocks of 4, 3, 2 and 1, column counts that end on a 64-, 32- or
+        // 16-wide block, on the single-column tail or on both, and operands whose rows are
+        // strided (a view into a wider matrix), accumulated or not.
+        for r in (1..=17).chain([40]) {
             for c in [1, 5, 16, 17, 48, 64, 80, 100, 256] {
                 for k in [1, 7, 64] {
                     let (ars, brs) = (k + 3, c + 2);
@@ -327,12 +449,11 @@ mod tests {
                     for acc in [false, true] {
                         let base: Vec<f32> = (0..r * c).map(|i| i as f32 * 0.5).collect();
                         let mut got = base.clone();
-                        mm(
+                        Kernel::Rows.mm(
                             Mm::new(&mut got, r, c),
                             M::strided(&a, r, k, ars, 1),
                             M::strided(&b, k, c, brs, 1),
                             acc,
-                            1,
                         );
                         for (i, (g, w)) in got.iter().zip(&want).enumerate() {
                             let w = if acc { w + base[i] } else { *w };

@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::labels::Label;
 use crate::model::{to_vec, ModelConfig, Prediction, WakeNet};
-use mm::{mm, Mm, M};
+use mm::{mm, Kernel, Mm, M};
 
 /// Where one parameter tensor lies in the flat parameter vector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -463,9 +463,9 @@ pub struct CpuCheck {
 pub fn check_this_cpu() -> Result<CpuCheck, String> {
     let lstm_values = simd::check(97, 64, 0x5eed)?;
     let mut worst = 0.0f64;
-    for (r, c) in (1..=mm::SMALL_ROWS)
+    for (r, c) in (1..=17)
         .map(|r| (r, 256))
-        .chain([(5, 80), (3, 5)])
+        .chain([(5, 80), (3, 5), (64, 32)])
     {
         let k = 64;
         let a: Vec<f32> = (0..r * k)
@@ -475,12 +475,11 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
             .map(|i| ((i * 53 % 97) as f32 - 48.0) * 0.021)
             .collect();
         let mut got = vec![0.0; r * c];
-        mm(
+        Kernel::Rows.mm(
             Mm::new(&mut got, r, c),
             M::new(&a, r, k),
             M::new(&b, k, c),
             false,
-            1,
         );
         for i in 0..r {
             for j in 0..c {
@@ -837,7 +836,7 @@ impl FusedNet {
             *o = z * m;
         }
         let mut ua = reuse(&mut old.a, b * cfg.trunk);
-        let heads = self.trunk_and_heads(&z1, b, &mut ua, threads);
+        let heads = self.trunk_and_heads(&z1, b, &mut ua, Kernel::Packed(threads));
         tape.x = heads.x;
         tape.speed = heads.speed;
         tape.dir = heads.dir;
@@ -850,14 +849,13 @@ impl FusedNet {
 
     /// The trunk (ReLU, into `ua` `[b, trunk]`) and the three heads on the LSTM's final states
     /// `z` `[b, 2h]` (after dropout, in training).
-    fn trunk_and_heads(&self, z: &[f32], b: usize, ua: &mut [f32], threads: usize) -> infer::Heads {
+    fn trunk_and_heads(&self, z: &[f32], b: usize, ua: &mut [f32], kernel: Kernel) -> infer::Heads {
         let (h2, tr) = (2 * self.cfg.hidden, self.cfg.trunk);
-        mm(
+        kernel.mm(
             Mm::new(ua, b, tr),
             M::new(z, b, h2),
             M::new(self.p(self.lay.tw), h2, tr),
             false,
-            threads,
         );
         add_bias(ua, self.p(self.lay.tb));
         for v in ua.iter_mut() {
@@ -865,12 +863,11 @@ impl FusedNet {
         }
         let head = |ws: Span, bs: Span, n: usize| {
             let mut o = vec![0.0; b * n];
-            mm(
+            kernel.single().mm(
                 Mm::new(&mut o, b, n),
                 M::new(ua, b, tr),
                 M::new(self.p(ws), tr, n),
                 false,
-                1,
             );
             add_bias(&mut o, self.p(bs));
             o
@@ -895,31 +892,29 @@ impl FusedNet {
         d: usize,
         dir: usize,
         gates: &mut [f32],
-        threads: usize,
+        kernel: Kernel,
     ) {
         let g4 = 4 * self.cfg.hidden;
         let wi = &self.p(self.lay.wi)[dir * d * g4..(dir + 1) * d * g4];
-        mm(
+        kernel.mm(
             Mm::new(gates, rows, g4),
             M::new(seq, rows, d),
             M::new(wi, d, g4),
             false,
-            threads,
         );
         add_bias(gates, &self.p(self.lay.lb)[dir * g4..(dir + 1) * g4]);
     }
 
     /// One step's recurrent product: `g` `[b, 4h]` += `hcur` `[b, h]` · W_r.
-    fn lstm_recur(&self, dir: usize, hcur: &[f32], b: usize, g: &mut [f32], threads: usize) {
+    fn lstm_recur(&self, dir: usize, hcur: &[f32], b: usize, g: &mut [f32], kernel: Kernel) {
         let h = self.cfg.hidden;
         let g4 = 4 * h;
         let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
-        mm(
+        kernel.mm(
             Mm::new(g, b, g4),
             M::new(hcur, b, h),
             M::new(wr, h, g4),
             true,
-            threads,
         );
     }
 
@@ -938,7 +933,7 @@ impl FusedNet {
         let g4 = 4 * h;
         let rows = t_steps * b;
         let mut gates = reuse(&mut old.gates, rows * g4);
-        self.lstm_project(seq, rows, d, dir, &mut gates, threads);
+        self.lstm_project(seq, rows, d, dir, &mut gates, Kernel::Packed(threads));
         let mut tc = reuse(&mut old.tc, rows * h);
         let mut cprev = reuse(&mut old.cprev, rows * h);
         let mut hprev = reuse(&mut old.hprev, rows * h);
@@ -947,7 +942,7 @@ impl FusedNet {
         for s in 0..t_steps {
             let t = if dir == 0 { s } else { t_steps - 1 - s };
             let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-            self.lstm_recur(dir, &hcur, b, g, threads);
+            self.lstm_recur(dir, &hcur, b, g, Kernel::Packed(threads));
             hprev[t * b * h..(t + 1) * b * h].copy_from_slice(&hcur);
             cprev[t * b * h..(t + 1) * b * h].copy_from_slice(&ccur);
             let tct = &mut tc[t * b * h..(t + 1) * b * h];

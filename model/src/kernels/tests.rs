@@ -324,3 +324,51 @@ fn this_cpus_vector_paths_compute_what_the_scalar_code_does() {
     assert_eq!(c.lstm_values, 97 * 64 * 7, "{c:?}");
     assert!(c.product_rel_err < 1e-6, "{c:?}");
 }
+
+#[test]
+fn a_window_gets_the_same_bits_in_any_batch() {
+    // The live estimator batches whatever arrived together and the offline chain batches a
+    // trial's windows: both must say the same of every window, bit for bit, so a window's
+    // prediction may not depend on the batch it is in (its size, its position in it, the split
+    // into halves over two threads).
+    let mut reference = ModelConfig::reference(3, 64, 5, 2);
+    reference.dropout = 0.0;
+    for cfg in [cfg(), reference] {
+        let dev = Device::flex().autodiff();
+        dev.seed(9);
+        let net = WakeNet::new(&cfg, &dev);
+        let (x, _) = batch(16, &cfg, 3);
+        let _ = net.forward(burn_input(&x, 16, &cfg, &dev));
+        let valid = net.valid();
+        let per = cfg.channels * cfg.sl;
+        let n = 70;
+        let (all, _) = batch(n, &cfg, 4);
+        for threads in [1, 2] {
+            let e = FusedNet::from_net(&valid, &cfg).with_threads(threads);
+            let alone: Vec<Prediction> = (0..n)
+                .flat_map(|i| e.predict(&all[i * per..(i + 1) * per]))
+                .collect();
+            for size in [2, 3, 5, 16, 17, 33, 70] {
+                let mut got = Vec::new();
+                for chunk in all.chunks(size * per) {
+                    got.extend(e.predict(chunk));
+                }
+                for (i, (g, w)) in got.iter().zip(&alone).enumerate() {
+                    let bits = |p: &Prediction| {
+                        std::iter::once(p.x_norm)
+                            .chain(p.speed_probs.iter().copied())
+                            .chain(p.direction_probs.iter().copied())
+                            .map(f32::to_bits)
+                            .collect::<Vec<_>>()
+                    };
+                    assert_eq!(
+                        bits(g),
+                        bits(w),
+                        "hidden {}: window {i} in batches of {size} on {threads} thread(s)",
+                        cfg.hidden
+                    );
+                }
+            }
+        }
+    }
+}
