@@ -1,7 +1,8 @@
 //! The fused engine: [`WakeNet`]'s forward pass, its backward pass and the Adam step written out
 //! by hand over flat `f32` buffers, with the matrix products on the `gemm` kernels burn's flex
-//! backend uses (and a small-batch kernel of its own, `mm::small`, for products of a few rows). It is the same network, not an approximation: the same weights (read from and
-//! written back to the burn module, so the model file is unchanged), the same layer arithmetic
+//! backend uses for training, and on a kernel of its own for inference (`mm::rows`: a window's
+//! result the same bits in any batch). It is the same network, not an approximation: the same
+//! weights (read from and written back to the burn module, so the model file is unchanged), the same layer arithmetic
 //! (conv "same" padding, BatchNorm with batch statistics and burn's running-statistic update,
 //! ReLU, max-pool by pairs, the BiLSTM with gate order i, f, o, g, dropout, the trunk and the
 //! three heads), the same loss and burn's Adam. `tests::*_match_burn` compare its outputs, loss,
@@ -450,14 +451,14 @@ pub struct CpuCheck {
     pub path: &'static str,
     /// Values of the LSTM step compared bit for bit with the scalar path.
     pub lstm_values: usize,
-    /// The small-batch product's largest error against the definition (in f64), relative to
+    /// The rows kernel's largest error against the definition (in f64), relative to
     /// the sum of the terms' magnitudes.
     pub product_rel_err: f64,
 }
 
 /// Checks that this CPU's vector paths compute what the scalar code does: the LSTM step bit for
-/// bit, the small-batch product (rows 1–16, the recurrent shape `[r × 64]·[64 × 256]`, and a
-/// column tail) to 1e-6 of the terms' magnitudes (it fuses multiply and add where the CPU can,
+/// bit, the rows kernel (rows 1–17 and 64, the recurrent shape `[r × 64]·[64 × 256]`, column
+/// tails) to 1e-6 of the terms' magnitudes (it fuses multiply and add where the CPU can,
 /// so it is not bitwise the scalar order). For a target the tests do not run on (the Pi's
 /// aarch64, under qemu or on the robot): `wakeline-estimator check`.
 pub fn check_this_cpu() -> Result<CpuCheck, String> {
@@ -492,7 +493,7 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
                 let err = (f64::from(got[i * c + j]) - want).abs() / mag.max(f64::MIN_POSITIVE);
                 if err.is_nan() || err > 1e-6 {
                     return Err(format!(
-                        "the small-batch product [{r} × {k}]·[{k} × {c}] at ({i}, {j}) is {} against {want} (relative error {err:e})",
+                        "the rows kernel's product [{r} × {k}]·[{k} × {c}] at ({i}, {j}) is {} against {want} (relative error {err:e})",
                         got[i * c + j]
                     ));
                 }

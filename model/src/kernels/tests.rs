@@ -319,7 +319,7 @@ fn the_exponential_and_its_activations_are_accurate() {
 fn this_cpus_vector_paths_compute_what_the_scalar_code_does() {
     // On x86-64 with AVX2 the LSTM step's vector build against its scalar build, bit for bit
     // (on aarch64 the NEON intrinsics, which `wakeline-estimator check` runs under qemu), and
-    // the small-batch product against the definition.
+    // the rows kernel against the definition.
     let c = check_this_cpu().expect("the vector paths agree with the scalar one");
     assert_eq!(c.lstm_values, 97 * 64 * 7, "{c:?}");
     assert!(c.product_rel_err < 1e-6, "{c:?}");

@@ -87,7 +87,7 @@ enum Cmd {
         model: Option<PathBuf>,
     },
     /// Check that this CPU computes what the reference does: the LSTM step's vector path
-    /// (AVX2 or NEON) against the scalar one bit for bit, the small-batch product against its
+    /// (AVX2 or NEON) against the scalar one bit for bit, the rows kernel's product against its
     /// definition, and the fused engine against burn on the model; then time a batch of one.
     /// Exits non-zero on any difference (run it on a new robot, or under qemu).
     Check {
@@ -251,7 +251,7 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
         c.path, c.lstm_values
     );
     println!(
-        "small-batch product: largest relative error {:.1e} against the definition",
+        "rows kernel: largest relative error {:.1e} against the definition",
         c.product_rel_err
     );
     let rec = modelfile::record_at(path).with_context(|| which(path))?;
@@ -260,7 +260,7 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
     let cfg = m.cfg();
     let per = cfg.channels * cfg.sl;
     // Normalised windows (zero mean, unit spread) of a fixed pseudo-random stream, for batch
-    // sizes through the engine's every path: one window, halves, small-batch products.
+    // sizes through the engine's every path: one window, halves, blocks of every height.
     let mut s = 0x5eed_u32;
     let mut value = move || {
         s ^= s << 13;
