@@ -62,6 +62,30 @@ def test_estimates_whose_laser_sample_never_comes_are_counted_unpaired():
     assert next(iter(r.awaiting)) == (0, 5), "the oldest are let go first"
 
 
+def test_the_csv_row_of_an_estimate_before_its_laser_sample_waits_for_it_in_order():
+    import csv
+    import io
+    out = io.StringIO()
+    fleet = monitor.Fleet(csv_writer=csv.writer(out))
+    feed = [("trial", _pass_start(), 0.0), ("all/range", _range(1, 50.0), 0.0),
+            ("estimate", _estimate(1, 60.0), 0.0),    # its laser first
+            ("estimate", _estimate(2, 34.0), 0.1),    # before its laser: waits
+            ("estimate", _estimate(3, 0.0), 0.1),     # written after 2, whatever comes
+            ("all/range", _range(2, 30.0), 0.2),      # 2 takes x 30; 3 still waits for its own
+            ("estimate", _estimate(4, 1.0), 0.3),
+            ("all/range", _range(5, 9.0), 0.4),       # 3's and 4's samples were lost
+            ("estimate", _estimate(6, 2.0), 0.5),     # waits for 6, then 2.5 s pass
+            ("estimate", _estimate(7, 3.0), 0.5 + monitor.CSV_WAIT_S + 0.1)]
+    for key, msg, t in feed:
+        fleet.take(f"wakeline/{ROBOT}/{key}", msg, t)
+    rows = list(csv.reader(io.StringIO(out.getvalue())))
+    assert [(r[3], r[13]) for r in rows] == [("1", "50.00"), ("2", "30.00"), ("3", ""), ("4", ""), ("6", "")]
+    with fleet.lock:
+        fleet.close_csv()  # 7 waited for nothing long: written at the close
+    rows = list(csv.reader(io.StringIO(out.getvalue())))
+    assert [r[3] for r in rows] == ["1", "2", "3", "4", "6", "7"]
+
+
 # -- the pairing rule's shared cases (tests/golden/monitor_pairing.json; the Rust monitor's tests
 #    read the same file) -------------------------------------------------------------------------
 

@@ -35,6 +35,9 @@ TRUTH_HISTORY = 8192
 #: Estimates held per robot until the laser sample they were made at arrives: an estimate can
 #: overtake its own laser sample (they come from different publishers), most often under load.
 AWAIT_TRUTH = 1024
+#: Seconds a CSV row may wait for its laser sample (an estimate that came first) before it is
+#: written without it.
+CSV_WAIT_S = 2.0
 #: Estimates are scored where the laser's |x| is within the labels' range.
 SCORE_RANGE_MM = 120.0
 
@@ -121,6 +124,10 @@ class Fleet:
         self.last_error = ""
         self.started = time.monotonic()
         self.csv = csv_writer
+        #: CSV rows in arrival order, each [row, robot, (epoch, seq), waiting for its laser
+        #: sample, monotonic time]; written from the front as soon as the front's laser x is
+        #: known, or known lost, or CSV_WAIT_S passed (rows stay in estimate order).
+        self._csv_rows: collections.deque = collections.deque()
         self.history_for = history_for
 
     def robot(self, name: str) -> Robot:
@@ -189,6 +196,7 @@ class Fleet:
                 early = r.awaiting.pop((msg.epoch, msg.seq), None)
                 if early is not None:
                     self._score(r, early, truth)
+                self._csv_truth(r.name, (msg.epoch, msg.seq), msg.x_mm, now)
             elif isinstance(msg, schema.TrialEvent):
                 self._event(r, msg)
             elif isinstance(msg, schema.Estimate):
@@ -226,19 +234,48 @@ class Fleet:
         elif truth is None:
             r.awaiting[(e.epoch, e.seq)] = e
             while len(r.awaiting) > AWAIT_TRUTH:
-                r.awaiting.popitem(last=False)
+                lost, _ = r.awaiting.popitem(last=False)
                 r.unpaired += 1
+                self._csv_truth(r.name, lost, None, now)
         else:
             self._score(r, e, truth)
         if self.csv is not None:
             classes = e.speed_classes_mm_min or [float("nan")]
-            self.csv.writerow([
+            row = [
                 f"{time.time():.3f}", r.name, e.epoch, e.seq, e.model_id,
                 f"{e.fused.x_mm:.2f}", f"{classes[schema.argmax(e.fused.speed_probs)]:.0f}",
                 f"{e.fused.direction_probs[0]:.4f}", e.pass_.index,
                 f"{classes[schema.argmax(e.pass_.speed_probs)]:.0f}", f"{max(e.pass_.speed_probs, default=0):.4f}",
                 f"{e.pass_.direction_probs[0]:.4f}", int(e.x_reliable),
-                "" if truth is None else f"{truth[0]:.2f}", e.latency_us])
+                "" if truth is None else f"{truth[0]:.2f}", e.latency_us]
+            waiting = truth is None and (e.epoch, e.seq) in r.awaiting
+            self._csv_rows.append([row, r.name, (e.epoch, e.seq), waiting, now])
+            self._csv_write(now)
+
+    def _csv_truth(self, robot: str, key: tuple, x_mm: float | None, now: float) -> None:
+        """A laser sample of `robot` at `key` came (x_mm), or was given up (None): the rows
+        waiting for it take its x; rows of that robot waiting for an earlier one lost theirs
+        (samples come in order)."""
+        if self.csv is None or not self._csv_rows:
+            return
+        for entry in self._csv_rows:
+            if entry[3] and entry[1] == robot and entry[2] <= key:
+                if entry[2] == key and x_mm is not None:
+                    entry[0][13] = f"{x_mm:.2f}"
+                entry[3] = False
+        self._csv_write(now)
+
+    def _csv_write(self, now: float, everything: bool = False) -> None:
+        """Writes the rows from the front that wait for nothing (or waited CSV_WAIT_S)."""
+        q = self._csv_rows
+        while q and (everything or not q[0][3] or now - q[0][4] > CSV_WAIT_S):
+            self.csv.writerow(q.popleft()[0])
+
+    def close_csv(self) -> None:
+        """Writes every row still held and stops logging (call under the lock)."""
+        if self.csv is not None:
+            self._csv_write(time.monotonic(), everything=True)
+        self.csv = None
 
     @staticmethod
     def _score(r: Robot, e: schema.Estimate, truth: tuple) -> None:
@@ -411,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
     ap.add_argument("--duration", type=float, help="exit after this many seconds")
     ap.add_argument("--plot", metavar="ROBOT", help="a live matplotlib window of one robot")
-    ap.add_argument("--csv", metavar="FILE", help="log every estimate (with the laser's x at its sample, where that came first)")
+    ap.add_argument("--csv", metavar="FILE", help="log every estimate (with the laser's x at its sample; a row waits up to 2 s for it)")
     ap.add_argument("--summary-json", metavar="FILE", help="on exit, write counts and scores as JSON")
     ap.add_argument("--plain", action="store_true", help="append tables instead of refreshing in place")
     ap.add_argument("--version", action="version", version=f"wakeline {__version__}")
@@ -472,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     for sub in subs:
         sub.undeclare()
     with fleet.lock:  # no callback is writing the CSV now, nor will one
-        fleet.csv = None
+        fleet.close_csv()
         if csv_file:
             csv_file.close()
     if a.summary_json:

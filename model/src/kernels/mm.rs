@@ -170,8 +170,8 @@ pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
 }
 
 /// The rows kernel: rows in blocks of up to six, columns in blocks of 16–64 (the accumulator,
-/// eight to twelve AVX2 registers, held over the inner dimension), both operands read in place (row-major
-/// rows, any row stride). Every element, in a block or in the column tail, is
+/// eight to twelve AVX2 registers, held over the inner dimension), both operands read in place
+/// (row-major rows, any row stride). Every element, in a block or in the column tail, is
 /// `((0 + a₀b₀) + a₁b₁) + …` in the order of the inner index, then added to the destination
 /// with `acc`: nothing depends on the rows around it. Compiled for the baseline target
 /// (multiply, then add) and, picked at run time, for AVX2 + FMA (fused); aarch64's baseline has
@@ -263,10 +263,9 @@ pub(super) mod rows {
         let mr = if AVX2 { 6 } else { MR };
         let mut i = 0;
         // Chunks of CHUNK rows in blocks of six with AVX2 (twelve accumulators), else four
-        // (eight), the column panels
-        // outside the blocks, so that a panel of the right operand (inner dimension × 16,
-        // 4–8 KB) stays in L1 over the chunk's blocks, and the chunk's rows (12–24 KB) over
-        // the panels.
+        // (eight), the column panels outside the blocks, so that a panel of the right operand
+        // (inner dimension × 16, 4–8 KB) stays in L1 over the chunk's blocks, and the chunk's
+        // rows (12–24 KB) over the panels.
         while i + mr <= m && a.c > 0 {
             let end = (i + CHUNK).min(m - (m - i) % mr);
             let mut j = 0;
@@ -431,8 +430,8 @@ mod tests {
 
     #[test]
     fn the_rows_kernel_matches_the_definition_at_every_shape() {
-        // Row counts through blocks of 4, 3, 2 and 1, column counts that end on a 64-, 32- or
-        // 16-wide block, on the single-column tail or on both, and operands whose rows are
+        // Row counts through chunks of six- (AVX2) or four-row blocks and a last block of 1–5
+        // rows, column counts that end on a 64-, 32- or 16-wide block, on the single-column tail or on both, and operands whose rows are
         // strided (a view into a wider matrix), accumulated or not.
         for r in (1..=17).chain([40]) {
             for c in [1, 5, 16, 17, 48, 64, 80, 100, 256] {
