@@ -18,23 +18,6 @@ use wakeline_model::model::{ModelConfig, WakeNet};
 const SIZES: [usize; 11] = [1, 2, 4, 8, 16, 25, 32, 50, 64, 128, 256];
 const MAX: usize = 4096;
 
-fn normal(seed: u64, n: usize) -> Vec<f32> {
-    let mut s = seed;
-    let mut next = || {
-        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    };
-    (0..n)
-        .map(|_| {
-            let (u, v) = (next().max(1e-12), next());
-            ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
-        })
-        .collect()
-}
-
 fn usage() -> ! {
     eprintln!("usage: batch_sweep [--rounds N] [--threads N] [--sizes B,B,...] (1 ≤ B ≤ {MAX})");
     std::process::exit(2)
@@ -75,7 +58,10 @@ fn main() {
     dev.seed(1);
     let e = FusedNet::from_net(&WakeNet::new(&cfg, &dev), &cfg).with_threads(threads);
     let per = cfg.channels * cfg.sl;
-    let x = normal(7, sizes.iter().max().copied().unwrap_or(1) * per);
+    let mut rng = wakeline_rng::Rng::new(7);
+    let x: Vec<f32> = (0..sizes.iter().max().copied().unwrap_or(1) * per)
+        .map(|_| rng.normal() as f32)
+        .collect();
     println!("reference model, fused inference, {threads} thread(s), {rounds} rounds");
     let mut us: Vec<Vec<f64>> = vec![Vec::new(); sizes.len()];
     for _ in 0..rounds {

@@ -169,13 +169,7 @@ mod neon {
     }
 
     pub fn lstm_step(g: &mut [f32], h: usize, c: &mut [f32], tc: &mut [f32], hout: &mut [f32]) {
-        let g4 = 4 * h;
-        for (((gr, cc), tr), hr) in g
-            .chunks_exact_mut(g4)
-            .zip(c.chunks_exact_mut(h))
-            .zip(tc.chunks_exact_mut(h))
-            .zip(hout.chunks_exact_mut(h))
-        {
+        for (gr, cc, tr, hr) in super::rows(g, h, c, tc, hout) {
             let (sig, cand) = gr.split_at_mut(3 * h);
             map(sig, sigmoid4, sigmoid);
             map(cand, tanh4, tanh);
@@ -216,6 +210,22 @@ fn lstm_step_avx2(g: &mut [f32], h: usize, c: &mut [f32], tc: &mut [f32], hout: 
     lstm_step_body(g, h, c, tc, hout);
 }
 
+/// Each row's gates `[4h]`, cell, tanh(cell) and hidden state `[h]`.
+#[inline(always)]
+fn rows<'a>(
+    g: &'a mut [f32],
+    h: usize,
+    c: &'a mut [f32],
+    tc: &'a mut [f32],
+    hout: &'a mut [f32],
+) -> impl Iterator<Item = (&'a mut [f32], &'a mut [f32], &'a mut [f32], &'a mut [f32])> {
+    g.chunks_exact_mut(4 * h)
+        .zip(c.chunks_exact_mut(h))
+        .zip(tc.chunks_exact_mut(h))
+        .zip(hout.chunks_exact_mut(h))
+        .map(|(((g, c), t), o)| (g, c, t, o))
+}
+
 #[inline(always)]
 pub(super) fn lstm_step_body(
     g: &mut [f32],
@@ -224,13 +234,7 @@ pub(super) fn lstm_step_body(
     tc: &mut [f32],
     hout: &mut [f32],
 ) {
-    let g4 = 4 * h;
-    for (((gr, cc), tr), hr) in g
-        .chunks_exact_mut(g4)
-        .zip(c.chunks_exact_mut(h))
-        .zip(tc.chunks_exact_mut(h))
-        .zip(hout.chunks_exact_mut(h))
-    {
+    for (gr, cc, tr, hr) in rows(g, h, c, tc, hout) {
         let (sig, cand) = gr.split_at_mut(3 * h);
         for v in sig.iter_mut() {
             *v = sigmoid(*v);
