@@ -5,8 +5,8 @@
 //! weights (read from and written back to the burn module, so the model file is unchanged), the
 //! same layer arithmetic (conv "same" padding, BatchNorm with batch statistics and burn's
 //! running-statistic update, ReLU, max-pool by pairs, the BiLSTM with gate order i, f, o, g,
-//! dropout, the trunk and the three heads), the same loss and burn's Adam. `tests::*_match_burn` compare its outputs, loss,
-//! gradients and Adam update with burn's autodiff to 1e-5.
+//! dropout, the trunk and the three heads), the same loss and burn's Adam. `tests::*_match_burn`
+//! compare its outputs, loss, gradients and Adam update with burn's autodiff to 1e-5.
 //!
 //! Why: burn 0.22 runs this network as ≈ 400 small tensor ops per training step (the LSTM alone
 //! is ≈ 20 per time step and direction, each allocating, most on one core). Here a step is a

@@ -88,6 +88,37 @@ fn inspect_describes_the_shipped_model_and_refuses_junk() {
     assert!(err.contains("not a wakeline model"), "{err}");
 }
 
+#[test]
+fn check_finds_this_cpus_engine_equal_to_the_scalar_code_and_burn_and_refuses_bad_input() {
+    let out = Command::new(env!("CARGO_BIN_EXE_wakeline-estimator"))
+        .args(["check", "--calls", "5"])
+        .output()
+        .expect("run check");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("values equal to the scalar path bit for bit"),
+        "{text}"
+    );
+    assert!(
+        text.contains("fused engine against burn on model paper-grid-"),
+        "{text}"
+    );
+    assert!(text.contains("batch of one: p50"), "{text}");
+    let (code, err) = estimator(&["check", "--calls", "0"]);
+    assert_eq!(code, 2, "{err}");
+    let junk = std::env::temp_dir().join(format!("wakeline-junk-check-{}.wlm", std::process::id()));
+    std::fs::write(&junk, b"not a model").expect("write");
+    let (code, err) = estimator(&["check", "--model", junk.to_str().expect("utf8")]);
+    let _ = std::fs::remove_file(&junk);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("not a wakeline model"), "{err}");
+}
+
 /// With `--trust`, a start-up model file must carry a trusted signature and an id that matches
 /// its content; `inspect` says who signed a file.
 #[test]

@@ -259,8 +259,9 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
     let m = modelfile::load(rec, &dev).with_context(|| which(path))?;
     let cfg = m.cfg();
     let per = cfg.channels * cfg.sl;
-    // Normalised windows (zero mean, unit spread) of a fixed pseudo-random stream, for batch
-    // sizes through the engine's every path: one window, halves, blocks of every height.
+    // Windows on the normalised scale (uniform on ±1.7: zero mean, unit spread) of a fixed
+    // stream, in batch sizes through every path of the engine: one window, halves, blocks of
+    // every height.
     let mut s = 0x5eed_u32;
     let mut value = move || {
         s ^= s << 13;
@@ -273,6 +274,13 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
         let x: Vec<f32> = (0..b * per).map(|_| value()).collect();
         let fused = m.engine.predict(&x);
         let burn = wakeline_model::model::predict_burn(&m.net, &x, cfg, &dev);
+        if fused.len() != b || burn.len() != b {
+            bail!(
+                "batch {b}: the fused engine gave {} predictions and burn {}",
+                fused.len(),
+                burn.len()
+            );
+        }
         for (f, r) in fused.iter().zip(&burn) {
             let d = std::iter::once((f.x_norm - r.x_norm).abs())
                 .chain(
