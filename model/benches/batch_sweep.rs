@@ -1,13 +1,14 @@
-//! The fused engine's inference cost per window against the batch size, on one thread: the
-//! estimator's worker batches what arrived together (25–50 windows at 1 000 robots), so a small
-//! batch should cost per window what a large one does.
+//! The fused engine's inference cost per window against the batch size (one thread unless
+//! `--threads` says more): the estimator's worker batches what arrived together (25–50 windows
+//! at 1 000 robots), so a small batch should cost per window what a large one does.
 //!
 //!     cargo bench -p wakeline-model --bench batch_sweep -- [--rounds 3] [--threads 1]
 //!         [--sizes 1,25,256]   # only these batch sizes (the last is the ratios' base)
 //!
 //! For each batch size, the median over the rounds of each round's mean µs per window (enough
 //! calls for about 1 500 windows after 5 untimed calls; the sizes interleaved within a round),
-//! and its ratio to batch 256's. Inputs are standard normal, prepared before the timers start.
+//! and its ratio to the last size's (batch 256 by default). Inputs are standard normal (the
+//! house generator), prepared before the timers start.
 
 use std::time::Instant;
 
