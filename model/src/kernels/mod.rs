@@ -119,7 +119,7 @@ impl Layout {
     }
 }
 
-/// A small seeded generator for the dropout masks (splitmix64).
+/// A small seeded generator for the dropout masks (splitmix64), and for the engine's checks.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DropoutRng(u64);
 
@@ -137,7 +137,7 @@ impl DropoutRng {
     }
 
     /// Uniform in [0, 1).
-    fn uniform(&mut self) -> f32 {
+    pub fn uniform(&mut self) -> f32 {
         (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
     }
 }

@@ -27,14 +27,8 @@ pub fn path() -> &'static str {
 /// gate pre-activations and cells (over the range the exponential clamps, its edges and
 /// beyond, zeros of both signs): the number of values compared, or the first that differs.
 pub fn check(rows: usize, h: usize, seed: u64) -> Result<usize, String> {
-    let mut s = seed;
-    let mut next = move || {
-        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    };
+    let mut rng = super::DropoutRng::new(seed);
+    let mut next = move || rng.next_u64();
     const EDGES: [f32; 10] = [
         0.0, -0.0, 87.0, -87.0, 43.5, -43.6, 200.0, -200.0, 1e-30, -1e-30,
     ];

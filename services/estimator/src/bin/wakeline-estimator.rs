@@ -262,13 +262,8 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
     // Windows on the normalised scale (uniform on ±1.7: zero mean, unit spread) of a fixed
     // stream, in batch sizes through every path of the engine: one window, halves, blocks of
     // every height.
-    let mut s = 0x5eed_u32;
-    let mut value = move || {
-        s ^= s << 13;
-        s ^= s >> 17;
-        s ^= s << 5;
-        (s as f32 / u32::MAX as f32 - 0.5) * 3.4
-    };
+    let mut rng = wakeline_model::kernels::DropoutRng::new(0x5eed);
+    let mut value = move || (rng.uniform() - 0.5) * 3.4;
     let mut worst = 0.0f32;
     for b in [1, 2, 7, 40] {
         let x: Vec<f32> = (0..b * per).map(|_| value()).collect();
