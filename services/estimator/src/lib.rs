@@ -5,4 +5,5 @@
 pub mod engine;
 pub mod gate;
 pub mod pool;
+pub mod routes;
 pub mod service;

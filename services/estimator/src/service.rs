@@ -11,14 +11,14 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use wakeline_common::{Presence, Shutdown};
-use wakeline_schema::{encode, keys, AnyModelRecord, Estimate, RobotId, ServiceStatus};
+use wakeline_schema::{keys, AnyModelRecord, Estimate, RobotId, ServiceStatus};
 use wakeline_trust::TrustSet;
-use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use crate::engine::{Delivery, Engine, EngineCounters};
 use crate::gate::ModelGate;
 use crate::pool::Shares;
+use crate::routes::{Route, RobotKeys};
 use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::modelfile::LoadedModel;
 
@@ -341,30 +341,18 @@ pub async fn run(
     Ok(report)
 }
 
-/// The estimate publishers the declarer thread has declared, by robot, for the publisher thread
-/// to take at each robot's first estimate (a robot a pool member keeps warm has its publisher
-/// ready before it inherits the robot, so a takeover declares nothing).
-type Declared = Arc<std::sync::Mutex<HashMap<String, zenoh::pubsub::Publisher<'static>>>>;
-
-/// Declares an estimate publisher as the publisher thread puts on it.
-fn estimate_publisher(
-    session: &zenoh::Session,
-    ke: zenoh::key_expr::KeyExpr<'static>,
-) -> zenoh::Result<zenoh::pubsub::Publisher<'static>> {
-    session
-        .declare_publisher(ke)
-        .encoding(wakeline_common::encoding::<Estimate>())
-        .congestion_control(CongestionControl::Block)
-        .wait()
-}
+/// The routes the declarer thread has declared, by robot, for the publisher thread to take at
+/// the robot's next estimate: `None` for a robot whose estimate key could not be declared (its
+/// estimates go by name for good). A robot a pool member keeps warm has its keys declared
+/// before it inherits the robot, so a takeover declares nothing.
+type Declared = Arc<std::sync::Mutex<HashMap<String, Option<Route>>>>;
 
 /// Declares to the session the pressure key and the estimate key of every robot the worker has
-/// begun to track, for zenoh's cached routes (see [`wakeline_common::KnownKeys`]), and its
-/// estimate publisher, while the robot's window fills. Each declaration takes zenoh's routing
-/// tables for a time that grows with the keys they hold, so it runs on its own thread: with a
-/// thousand robots starting together, declaring from the worker held the worker for 0.4–1 s
-/// while samples queued. Ends when the worker drops its sender, or at `shutdown` (what is left
-/// undeclared is only a cache).
+/// begun to track, for zenoh's cached routes (see [`crate::routes`]), while the robot's window
+/// fills. Each declaration takes zenoh's routing tables for a time that grows with the keys
+/// they hold, so it runs on its own thread: with a thousand robots starting together, declaring
+/// from the worker held the worker for 0.4–1 s while samples queued. Ends when the worker drops
+/// its sender, or at `shutdown` (what is left undeclared is only a cache).
 fn declare_loop(
     session: &zenoh::Session,
     rx: Receiver<Vec<(RobotId, String)>>,
@@ -373,26 +361,16 @@ fn declare_loop(
     done: &AtomicU64,
     shutdown: &Shutdown,
 ) {
-    let mut pressure = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
-    let mut estimate = wakeline_common::KnownKeys::new(MAX_KNOWN_KEYS);
+    let mut keys = RobotKeys::new(MAX_KNOWN_KEYS, false);
     for robots in rx {
         let t0 = Instant::now();
         for (robot, key) in robots {
             if shutdown.is_set() {
                 return;
             }
-            let _ = pressure.learn(session, &key);
-            if let Some(ke) = estimate.learn(session, &robot.estimate()) {
-                match estimate_publisher(session, ke) {
-                    Ok(p) => {
-                        if let Ok(mut d) = declared.lock() {
-                            d.insert(robot.as_str().to_owned(), p);
-                        }
-                    }
-                    Err(e) => {
-                        tracing::warn!(error = %e, robot = %robot, "cannot declare estimate publisher")
-                    }
-                }
+            let (route, _) = keys.declare(session, &robot, &key);
+            if let Ok(mut d) = declared.lock() {
+                d.insert(robot.as_str().to_owned(), route);
             }
             done.fetch_add(1, Ordering::Relaxed);
         }
@@ -400,9 +378,9 @@ fn declare_loop(
     }
 }
 
-/// Encodes and puts every batch of estimates the worker hands over, declaring a publisher per
-/// robot at its first estimate (on the key expression the declarer declared, when it has);
-/// ends when the worker drops its sender (after the last batch is out).
+/// Encodes and puts every batch of estimates the worker hands over, on the key expression the
+/// declarer declared for the robot or, until it has, by name; ends when the worker drops its
+/// sender (after the last batch is out).
 fn publish_loop(
     session: &zenoh::Session,
     rx: Receiver<Vec<(RobotId, Estimate)>>,
@@ -410,38 +388,42 @@ fn publish_loop(
     errors: &AtomicU64,
     busy_us: &AtomicU64,
 ) {
-    let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
+    let encoding = wakeline_common::encoding::<Estimate>();
+    // Each robot's route, and whether it is for good (the declarer's), or by name meanwhile.
+    let mut routes: HashMap<String, (Route, bool)> = HashMap::new();
     for batch in rx {
         let t0 = Instant::now();
         for (robot, est) in batch {
-            if !publishers.contains_key(robot.as_str()) {
+            let settled = routes.get(robot.as_str()).map(|(_, s)| *s);
+            if settled != Some(true) {
                 let ready = declared
                     .lock()
                     .ok()
                     .and_then(|mut d| d.remove(robot.as_str()));
-                let p = match ready {
-                    Some(p) => Ok(p),
-                    // A robot the declarer has not reached yet: zenoh finds the key's route by
-                    // its name.
-                    None => match zenoh::key_expr::KeyExpr::new(robot.estimate()) {
-                        Ok(ke) => estimate_publisher(session, ke),
-                        Err(e) => Err(e),
-                    },
+                let route = match (ready, settled) {
+                    (Some(Some(route)), _) => Some(Ok((route, true))),
+                    (Some(None), _) => Some(Route::by_name(&robot).map(|r| (r, true))),
+                    (None, None) => Some(Route::by_name(&robot).map(|r| (r, false))),
+                    // Still by name: the declarer has not reached the robot yet.
+                    (None, Some(_)) => None,
                 };
-                match p {
-                    Ok(p) => {
-                        tracing::info!(robot = %robot, "estimating for a new robot");
-                        publishers.insert(robot.as_str().to_owned(), p);
+                match route {
+                    None => {}
+                    Some(Ok(r)) => {
+                        if settled.is_none() {
+                            tracing::info!(robot = %robot, "estimating for a new robot");
+                        }
+                        routes.insert(robot.as_str().to_owned(), r);
                     }
-                    Err(e) => {
+                    Some(Err(e)) => {
                         errors.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(error = %e, robot = %robot, "cannot declare estimate publisher");
+                        tracing::warn!(error = %e, robot = %robot, "no key expression for its estimates");
                         continue;
                     }
                 }
             }
-            if let Some(p) = publishers.get(robot.as_str()) {
-                if let Err(e) = p.put(encode(&est)).wait() {
+            if let Some((route, _)) = routes.get(robot.as_str()) {
+                if let Err(e) = route.put(session, &encoding, &est) {
                     let n = errors.fetch_add(1, Ordering::Relaxed) + 1;
                     if n % 1000 == 1 {
                         tracing::warn!(error = %e, publish_errors = n, "publish failed");
@@ -615,7 +597,7 @@ fn worker(
     let declare_us = Arc::new(AtomicU64::new(0));
     let (new_tx, new_rx) = std::sync::mpsc::channel::<Vec<(RobotId, String)>>();
     // Robots handed to the declarer, and robots it has declared: a pool member declares its
-    // token only once they are equal (a takeover then finds every publisher ready).
+    // token only once they are equal (a takeover then finds every route declared).
     let (mut handed, declared_robots) = (0u64, Arc::new(AtomicU64::new(0)));
     let declarer = {
         let (session, busy, stop) = (session.clone(), declare_us.clone(), shutdown.clone());
