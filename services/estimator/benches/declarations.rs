@@ -125,7 +125,9 @@ async fn main() {
             } else {
                 "key expressions only"
             };
-            println!("round {round}, {name}: µs per robot (pressure key, estimate key, publisher = sum)");
+            println!(
+                "round {round}, {name}: µs per robot (pressure key, estimate key, publisher = sum)"
+            );
             for (i, b) in blocks.iter().enumerate() {
                 let from = i * block;
                 let to = (from + block).min(robots);

@@ -3,7 +3,7 @@
 //! model, CPU, the fused engine).
 //!
 //!     cargo bench -p wakeline-estimator --bench e2e_latency -- [--every N]... [--robots N]...
-//!         [--knee-step 50] [--secs 8] [--staggered]
+//!         [--knee-step 50] [--secs 8] [--staggered] [--tokens]
 //!
 //! For each `--every` (default: 1 and 5) it runs the `--robots` loads (default 1, 100, 500,
 //! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
@@ -18,7 +18,10 @@
 //! process, connected over TCP on 127.0.0.1, so the publisher's and subscriber's work shares the
 //! cores too. By default every robot samples at the same instant of each 20 ms tick, the worst
 //! case for the estimator's queue; `--staggered` spreads them over ten slots of the tick, as
-//! robots on their own clocks would sample.
+//! robots on their own clocks would sample. With `--tokens` each robot also holds the liveliness
+//! token its edge service declares (`wakeline/<robot>/alive/edge`), as in a lab's fleet: every
+//! peer's routing tables then hold a resource per robot, which a sample on an undeclared key is
+//! matched against.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -33,7 +36,7 @@ use wakeline_schema::{encode, Estimate, PressureSample, RobotId, SensorReading};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-/// Estimates per robot counted as its start-up (its first publisher and route declarations).
+/// Estimates per robot counted as its start-up (its keys' first declarations and routes).
 const STARTUP: u32 = 2;
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
@@ -95,8 +98,16 @@ const SLOTS: usize = 10;
 
 /// Publishes `robots` streams at 50 Hz for `secs`, after a warm-up of one window: every robot's
 /// sample of a tick at the same instant, or with `staggered` robot k's in slot k mod `SLOTS` of
-/// the tick (2 ms apart), as robots on their own clocks would sample.
-async fn run(robots: usize, secs: f64, port: u16, every: u64, staggered: bool) -> Outcome {
+/// the tick (2 ms apart), as robots on their own clocks would sample; with `tokens`, each robot
+/// holding its edge service's liveliness token.
+async fn run(
+    robots: usize,
+    secs: f64,
+    port: u16,
+    every: u64,
+    staggered: bool,
+    tokens: bool,
+) -> Outcome {
     let ep = format!("tcp/127.0.0.1:{port}");
     let est_session = ZenohArgs::loopback(vec![ep.clone()], vec![])
         .open()
@@ -157,7 +168,18 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, staggered: bool) -
     };
     tokio::time::sleep(Duration::from_millis(500)).await;
     let mut pubs = Vec::new();
+    // Kept for the run: a dropped token is undeclared.
+    let mut alive = Vec::new();
     for k in 0..robots {
+        if tokens {
+            alive.push(
+                pub_session
+                    .liveliness()
+                    .declare_token(format!("wakeline/r{k}/alive/edge"))
+                    .await
+                    .expect("token"),
+            );
+        }
         pubs.push(
             pub_session
                 .declare_publisher(format!("wakeline/r{k}/all/pressure"))
@@ -302,6 +324,7 @@ async fn main() {
     let mut step = 50usize;
     let mut secs = 8.0f64;
     let mut staggered = false;
+    let mut tokens = false;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut num = |what: &str| -> f64 {
@@ -319,6 +342,7 @@ async fn main() {
             "--knee-step" => step = num("--knee-step") as usize,
             "--secs" => secs = num("--secs"),
             "--staggered" => staggered = true,
+            "--tokens" => tokens = true,
             "--bench" => {}
             other => {
                 eprintln!("unknown argument {other:?}");
@@ -346,12 +370,17 @@ async fn main() {
     }
     for every in everies {
         println!(
-            "— estimating every {every} sample(s) ({} estimates per robot per second), the robots sampling {}",
+            "— estimating every {every} sample(s) ({} estimates per robot per second), the robots sampling {}{}",
             50 / every.max(1),
             if staggered {
                 "staggered over each tick"
             } else {
                 "all at the same instant"
+            },
+            if tokens {
+                ", each holding a liveliness token"
+            } else {
+                ""
             }
         );
         let mut known: Vec<(usize, bool)> = Vec::new();
@@ -361,7 +390,7 @@ async fn main() {
             o.keeps_up()
         };
         for &robots in &loads {
-            let o = run(robots, secs, next_port(), every, staggered).await;
+            let o = run(robots, secs, next_port(), every, staggered, tokens).await;
             known.push((robots, trial(robots, &o)));
         }
         // The knee: the most robots that keep up, by bisection between the largest load that
@@ -375,7 +404,7 @@ async fn main() {
             if mid <= lo || mid >= h {
                 break;
             }
-            let o = run(mid, secs, next_port(), every, staggered).await;
+            let o = run(mid, secs, next_port(), every, staggered, tokens).await;
             if trial(mid, &o) {
                 lo = mid;
             } else {

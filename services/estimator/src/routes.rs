@@ -36,7 +36,12 @@ impl Route {
     }
 
     /// Encodes and puts `est` (blocking when the link is congested: back-pressure, not loss).
-    pub fn put(&self, session: &zenoh::Session, encoding: &Encoding, est: &Estimate) -> zenoh::Result<()> {
+    pub fn put(
+        &self,
+        session: &zenoh::Session,
+        encoding: &Encoding,
+        est: &Estimate,
+    ) -> zenoh::Result<()> {
         let bytes = wakeline_schema::encode(est);
         match self {
             Self::Key(ke) => session

@@ -18,7 +18,7 @@ use zenoh::Wait;
 use crate::engine::{Delivery, Engine, EngineCounters};
 use crate::gate::ModelGate;
 use crate::pool::Shares;
-use crate::routes::{Route, RobotKeys};
+use crate::routes::{RobotKeys, Route};
 use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::modelfile::LoadedModel;
 
