@@ -3,7 +3,7 @@
 //! model, CPU, the fused engine).
 //!
 //!     cargo bench -p wakeline-estimator --bench e2e_latency -- [--every N]... [--robots N]...
-//!         [--knee-step 50] [--secs 8] [--staggered] [--tokens]
+//!         [--knee-step 50] [--secs 8] [--staggered] [--tokens] [--subscriber-declares]
 //!
 //! For each `--every` (default: 1 and 5) it runs the `--robots` loads (default 1, 100, 500,
 //! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
@@ -21,7 +21,8 @@
 //! robots on their own clocks would sample. With `--tokens` each robot also holds the liveliness
 //! token its edge service declares (`wakeline/<robot>/alive/edge`), as in a lab's fleet: every
 //! peer's routing tables then hold a resource per robot, which a sample on an undeclared key is
-//! matched against.
+//! matched against; with `--subscriber-declares` the subscriber's session declares each robot's
+//! estimate key expression before the run, as a consumer that wants cached routes would.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -93,21 +94,29 @@ impl Outcome {
     }
 }
 
+/// How the bench's fleet and subscriber behave (`--staggered`, `--tokens`,
+/// `--subscriber-declares`).
+#[derive(Debug, Clone, Copy, Default)]
+struct Opts {
+    staggered: bool,
+    tokens: bool,
+    subscriber_declares: bool,
+}
+
 /// Slots of a 20 ms tick over which `--staggered` spreads the robots' samples.
 const SLOTS: usize = 10;
 
 /// Publishes `robots` streams at 50 Hz for `secs`, after a warm-up of one window: every robot's
 /// sample of a tick at the same instant, or with `staggered` robot k's in slot k mod `SLOTS` of
 /// the tick (2 ms apart), as robots on their own clocks would sample; with `tokens`, each robot
-/// holding its edge service's liveliness token.
-async fn run(
-    robots: usize,
-    secs: f64,
-    port: u16,
-    every: u64,
-    staggered: bool,
-    tokens: bool,
-) -> Outcome {
+/// holding its edge service's liveliness token; with `subscriber_declares`, the subscriber's
+/// session declaring every robot's estimate key expression first.
+async fn run(robots: usize, secs: f64, port: u16, every: u64, opts: Opts) -> Outcome {
+    let Opts {
+        staggered,
+        tokens,
+        subscriber_declares,
+    } = opts;
     let ep = format!("tcp/127.0.0.1:{port}");
     let est_session = ZenohArgs::loopback(vec![ep.clone()], vec![])
         .open()
@@ -157,6 +166,18 @@ async fn run(
         })
         .await
         .expect("subscribe");
+    // Kept for the run: a dropped key expression is undeclared.
+    let mut sub_keys = Vec::new();
+    if subscriber_declares {
+        for k in 0..robots {
+            sub_keys.push(
+                sub_session
+                    .declare_keyexpr(format!("wakeline/r{k}/estimate"))
+                    .await
+                    .expect("key expression"),
+            );
+        }
+    }
     let model = modelfile::shipped(&cpu()).expect("shipped model");
     let sl = model.cfg().sl as u64;
     let flag = Shutdown::new();
@@ -323,8 +344,7 @@ async fn main() {
     let mut loads: Vec<usize> = Vec::new();
     let mut step = 50usize;
     let mut secs = 8.0f64;
-    let mut staggered = false;
-    let mut tokens = false;
+    let mut opts = Opts::default();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut num = |what: &str| -> f64 {
@@ -341,8 +361,9 @@ async fn main() {
             "--robots" => loads.push(num("--robots") as usize),
             "--knee-step" => step = num("--knee-step") as usize,
             "--secs" => secs = num("--secs"),
-            "--staggered" => staggered = true,
-            "--tokens" => tokens = true,
+            "--staggered" => opts.staggered = true,
+            "--tokens" => opts.tokens = true,
+            "--subscriber-declares" => opts.subscriber_declares = true,
             "--bench" => {}
             other => {
                 eprintln!("unknown argument {other:?}");
@@ -372,15 +393,18 @@ async fn main() {
         println!(
             "— estimating every {every} sample(s) ({} estimates per robot per second), the robots sampling {}{}",
             50 / every.max(1),
-            if staggered {
+            if opts.staggered {
                 "staggered over each tick"
             } else {
                 "all at the same instant"
             },
-            if tokens {
-                ", each holding a liveliness token"
-            } else {
-                ""
+            match (opts.tokens, opts.subscriber_declares) {
+                (false, false) => "",
+                (true, false) => ", each holding a liveliness token",
+                (false, true) => ", the subscriber declaring their estimate keys",
+                (true, true) => {
+                    ", each holding a liveliness token, the subscriber declaring their estimate keys"
+                }
             }
         );
         let mut known: Vec<(usize, bool)> = Vec::new();
@@ -390,7 +414,7 @@ async fn main() {
             o.keeps_up()
         };
         for &robots in &loads {
-            let o = run(robots, secs, next_port(), every, staggered, tokens).await;
+            let o = run(robots, secs, next_port(), every, opts).await;
             known.push((robots, trial(robots, &o)));
         }
         // The knee: the most robots that keep up, by bisection between the largest load that
@@ -404,7 +428,7 @@ async fn main() {
             if mid <= lo || mid >= h {
                 break;
             }
-            let o = run(mid, secs, next_port(), every, staggered, tokens).await;
+            let o = run(mid, secs, next_port(), every, opts).await;
             if trial(mid, &o) {
                 lo = mid;
             } else {
