@@ -120,3 +120,81 @@ impl RobotKeys {
         (route, times)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn estimate(robot: &str) -> Estimate {
+        let p = wakeline_estimate::Prediction {
+            x_norm: 0.0,
+            speed_probs: vec![0.2; 5],
+            direction_probs: vec![0.5; 2],
+        };
+        Estimate {
+            robot: robot.into(),
+            epoch: 0,
+            seq: 1,
+            host_time_ns: 1,
+            fused: wakeline_estimate::single_state(&p, 120.0),
+            single: wakeline_estimate::single_state(&p, 120.0),
+            pass: wakeline_schema::PassEstimate::unknown(5, 2),
+            x_reliable: false,
+            speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
+            model_id: "m".into(),
+            latency_us: 1,
+            node: "estimator".into(),
+        }
+    }
+
+    /// The first robot gets its declared estimate key; the second, past a table of one, gets no
+    /// route, and its estimate put by name arrives all the same, each on its own robot's key.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_robot_past_the_bound_is_put_by_name_and_still_arrives() {
+        let session = wakeline_common::ZenohArgs::loopback(vec![], vec![])
+            .open()
+            .await
+            .expect("session");
+        let (tx, rx) = std::sync::mpsc::channel();
+        let _sub = session
+            .declare_subscriber("wakeline/*/estimate")
+            .callback(move |s| {
+                let est = wakeline_schema::decode::<Estimate>(&s.payload().to_bytes()).ok();
+                let _ = tx.send((s.key_expr().as_str().to_owned(), est.map(|e| e.robot)));
+            })
+            .await
+            .expect("subscribe");
+        let mut keys = RobotKeys::new(1, false);
+        let (a, b) = (
+            RobotId::new("a").expect("id"),
+            RobotId::new("b").expect("id"),
+        );
+        let (ra, _) = keys.declare(&session, &a, &a.pressure());
+        let (rb, _) = keys.declare(&session, &b, &b.pressure());
+        let ra = ra.expect("the first robot's estimate key is declared");
+        assert!(matches!(&ra, Route::Key(k) if k.as_str() == "wakeline/a/estimate"));
+        assert!(
+            rb.is_none(),
+            "a table of one has no room for the second robot"
+        );
+        let rb = Route::by_name(&b).expect("a valid key");
+        let enc = wakeline_common::encoding::<Estimate>();
+        ra.put(&session, &enc, &estimate("a")).expect("put a");
+        rb.put(&session, &enc, &estimate("b")).expect("put b");
+        let mut got: Vec<_> = (0..2)
+            .map(|_| {
+                rx.recv_timeout(std::time::Duration::from_secs(5))
+                    .expect("an estimate arrives")
+            })
+            .collect();
+        got.sort();
+        assert_eq!(
+            got,
+            vec![
+                ("wakeline/a/estimate".to_owned(), Some("a".to_owned())),
+                ("wakeline/b/estimate".to_owned(), Some("b".to_owned())),
+            ]
+        );
+        let _ = session.close().await;
+    }
+}
