@@ -17,35 +17,14 @@ use wakeline_schema::{
     ServiceStatus, TrialEvent, TrialEventKind,
 };
 use wakeline_storage::service::{self as storage, StorageConfig};
-use wakeline_tests::{connector, listener, port, stop_service, wait_alive, wait_until, Collector};
+use wakeline_tests::{
+    an_estimate, connector, listener, port, stop_service, wait_alive, wait_until, Collector,
+};
 use wakeline_trainer::Trial;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use wakeline_model::cpu;
-
-/// An estimate that decodes and is plausible (what an estimator would put).
-fn an_estimate() -> Estimate {
-    let p = wakeline_estimate::Prediction {
-        x_norm: 0.0,
-        speed_probs: vec![0.2; 5],
-        direction_probs: vec![0.5; 2],
-    };
-    Estimate {
-        robot: "r1".into(),
-        epoch: 0,
-        seq: 1,
-        host_time_ns: 1,
-        fused: wakeline_estimate::single_state(&p, 120.0),
-        single: wakeline_estimate::single_state(&p, 120.0),
-        pass: wakeline_schema::PassEstimate::unknown(5, 2),
-        x_reliable: false,
-        speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
-        model_id: "m".into(),
-        latency_us: 1,
-        node: "estimator".into(),
-    }
-}
 
 fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("wakeline-attacks-{name}-{}", std::process::id()));
@@ -447,7 +426,7 @@ async fn row03_one_bad_message_never_stops_training_on_the_others() {
         (p == at.as_slice()).then(|| (encoding_string::<PressureSample>(), nan_bytes.clone()))
     });
     // A second payload type on the pressure key.
-    let est = an_estimate();
+    let est = an_estimate("r1");
     let est_bytes = encode(&est);
     let at = encode(&good.pressure[good.pressure.len() / 2 + 1]);
     push(&good, "t-mixed", &|p| {
@@ -982,7 +961,7 @@ async fn row10_storage_refuses_a_mistyped_status_and_escape_sequences() {
     let st = start_storage(&st_session, &edge, "row10").await;
     let r1 = RobotId::new("r1").expect("id");
     let key = r1.status("edge").expect("key");
-    let est = an_estimate();
+    let est = an_estimate("r1");
     put_msg(&edge, &key, encoding_string::<Estimate>(), encode(&est));
     let status = ServiceStatus {
         service: "edge".into(),

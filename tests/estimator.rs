@@ -12,7 +12,9 @@ use wakeline_model::cpu;
 use wakeline_model::modelfile;
 use wakeline_schema::{Estimate, PressureSample, RobotId, StateEstimate};
 use wakeline_testbed::{FaultPlan, TestbedParams};
-use wakeline_tests::{connector, listener, port, stop_service, wait_alive, wait_until, Collector};
+use wakeline_tests::{
+    an_estimate, connector, listener, port, stop_service, wait_alive, wait_until, Collector,
+};
 use zenoh::Wait;
 
 fn short_trial() -> TestbedParams {
@@ -738,4 +740,53 @@ async fn the_live_estimator_meets_floors_against_the_simulators_truth() {
         shuffled_score.meets_floors().is_err(),
         "a shuffled model meets the floors"
     );
+}
+
+/// The first robot gets its declared estimate key; the second, past a table of one, gets none,
+/// and its estimate put by name arrives all the same, each on its own robot's key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_past_the_bound_is_put_by_name_and_still_arrives() {
+    use wakeline_estimator::routes::{self, RobotKeys};
+    let session = listener(port(13)).await;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _sub = session
+        .declare_subscriber("wakeline/*/estimate")
+        .callback(move |s| {
+            let est = wakeline_schema::decode::<Estimate>(&s.payload().to_bytes()).ok();
+            let _ = tx.send((s.key_expr().as_str().to_owned(), est.map(|e| e.robot)));
+        })
+        .await
+        .expect("subscribe");
+    let mut keys = RobotKeys::new(1);
+    let (a, b) = (
+        RobotId::new("a").expect("id"),
+        RobotId::new("b").expect("id"),
+    );
+    let (ka, _) = keys.declare(&session, &a, &a.pressure());
+    let (kb, _) = keys.declare(&session, &b, &b.pressure());
+    let ka = ka.expect("the first robot's estimate key is declared");
+    assert_eq!(ka.as_str(), "wakeline/a/estimate");
+    assert!(
+        kb.is_none(),
+        "a table of one has no room for the second robot"
+    );
+    let kb = routes::by_name(&b).expect("a valid key");
+    let enc = wakeline_common::encoding::<Estimate>();
+    routes::put(&session, &ka, &enc, &an_estimate("a")).expect("put a");
+    routes::put(&session, &kb, &enc, &an_estimate("b")).expect("put b");
+    let mut got: Vec<_> = (0..2)
+        .map(|_| {
+            rx.recv_timeout(Duration::from_secs(5))
+                .expect("an estimate arrives")
+        })
+        .collect();
+    got.sort();
+    assert_eq!(
+        got,
+        vec![
+            ("wakeline/a/estimate".to_owned(), Some("a".to_owned())),
+            ("wakeline/b/estimate".to_owned(), Some("b".to_owned())),
+        ]
+    );
+    let _ = session.close().await;
 }

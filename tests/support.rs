@@ -185,3 +185,26 @@ pub fn synthetic_pressure(seq: u64, bad: Option<(f32, u8)>) -> Vec<u8> {
         baseline_ready: true,
     })
 }
+
+/// An estimate for `robot` that decodes and is plausible (what an estimator would put).
+pub fn an_estimate(robot: &str) -> wakeline_schema::Estimate {
+    let p = wakeline_estimate::Prediction {
+        x_norm: 0.0,
+        speed_probs: vec![0.2; 5],
+        direction_probs: vec![0.5; 2],
+    };
+    wakeline_schema::Estimate {
+        robot: robot.into(),
+        epoch: 0,
+        seq: 1,
+        host_time_ns: 1,
+        fused: wakeline_estimate::single_state(&p, 120.0),
+        single: wakeline_estimate::single_state(&p, 120.0),
+        pass: wakeline_schema::PassEstimate::unknown(5, 2),
+        x_reliable: false,
+        speed_classes_mm_min: vec![400.0, 500.0, 600.0, 700.0, 800.0],
+        model_id: "m".into(),
+        latency_us: 1,
+        node: "estimator".into(),
+    }
+}

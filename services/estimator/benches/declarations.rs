@@ -9,8 +9,8 @@
 //! the subscriber's to `wakeline/*/estimate`. Robots join one at a time: the robots' session
 //! declares the robot's pressure publisher, then the estimator's session declares what the
 //! declarer thread declares for it ([`wakeline_estimator::routes::RobotKeys`]): its pressure key
-//! expression, its estimate key expression, and in the `publishers` variant (what the service did
-//! before) an estimate publisher. For each block of `--block` robots it prints the mean µs per
+//! expression and its estimate key expression, and in the `publishers` variant (what the service
+//! did before) the bench declares an estimate publisher on the latter. For each block of `--block` robots it prints the mean µs per
 //! robot of each declaration and their sum; the variants run one after the other on fresh
 //! sessions, each twice, interleaved.
 
@@ -18,7 +18,8 @@ use std::time::{Duration, Instant};
 
 use wakeline_common::ZenohArgs;
 use wakeline_estimator::routes::RobotKeys;
-use wakeline_schema::{PressureSample, RobotId};
+use wakeline_schema::{Estimate, PressureSample, RobotId};
+use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 /// Mean µs per robot of each declaration, per block.
@@ -53,9 +54,9 @@ async fn run(robots: usize, block: usize, port: u16, publishers: bool) -> Vec<Bl
         .await
         .expect("subscribe");
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut keys = RobotKeys::new(robots, publishers);
+    let mut keys = RobotKeys::new(robots);
     let mut robot_pubs = Vec::with_capacity(robots);
-    let mut routes = Vec::with_capacity(robots);
+    let mut est_pubs = Vec::with_capacity(robots);
     let mut out = Vec::new();
     let (mut p, mut e, mut q) = (0.0, 0.0, 0.0);
     for k in 0..robots {
@@ -67,12 +68,21 @@ async fn run(robots: usize, block: usize, port: u16, publishers: bool) -> Vec<Bl
                 .wait()
                 .expect("publisher"),
         );
-        let (route, t) = keys.declare(&est, &robot, &robot.pressure());
-        // Kept: a dropped publisher is undeclared.
-        routes.push(route);
+        let (ke, t) = keys.declare(&est, &robot, &robot.pressure());
+        let t0 = Instant::now();
+        if let (Some(ke), true) = (ke, publishers) {
+            // Kept: a dropped publisher is undeclared.
+            est_pubs.push(
+                est.declare_publisher(ke)
+                    .encoding(wakeline_common::encoding::<Estimate>())
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .expect("estimate publisher"),
+            );
+        }
         p += t.pressure.as_secs_f64();
         e += t.estimate.as_secs_f64();
-        q += t.publisher.as_secs_f64();
+        q += t0.elapsed().as_secs_f64();
         if (k + 1) % block == 0 || k + 1 == robots {
             let n = ((k % block) + 1) as f64;
             out.push(Block {
@@ -83,7 +93,7 @@ async fn run(robots: usize, block: usize, port: u16, publishers: bool) -> Vec<Bl
             (p, e, q) = (0.0, 0.0, 0.0);
         }
     }
-    drop((robot_pubs, routes));
+    drop((robot_pubs, est_pubs));
     for s in [est, fleet, sub] {
         let _ = s.close().await;
     }

@@ -13,12 +13,13 @@ use burn::tensor::Device;
 use wakeline_common::{Presence, Shutdown};
 use wakeline_schema::{keys, AnyModelRecord, Estimate, RobotId, ServiceStatus};
 use wakeline_trust::TrustSet;
+use zenoh::key_expr::KeyExpr;
 use zenoh::Wait;
 
 use crate::engine::{Delivery, Engine, EngineCounters};
 use crate::gate::ModelGate;
 use crate::pool::Shares;
-use crate::routes::{RobotKeys, Route};
+use crate::routes::{self, RobotKeys};
 use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::modelfile::LoadedModel;
 
@@ -341,11 +342,11 @@ pub async fn run(
     Ok(report)
 }
 
-/// The routes the declarer thread has declared, by robot, for the publisher thread to take at
-/// the robot's next estimate: `None` for a robot whose estimate key could not be declared (its
-/// estimates go by name for good). A robot a pool member keeps warm has its keys declared
+/// The estimate keys the declarer thread has declared, by robot, for the publisher thread to
+/// take at the robot's next estimate: `None` for a robot whose estimate key could not be
+/// declared (its estimates go by name for good). A robot a pool member keeps warm has its keys declared
 /// before it inherits the robot, so a takeover declares nothing.
-type Declared = Arc<std::sync::Mutex<HashMap<String, Option<Route>>>>;
+type Declared = Arc<std::sync::Mutex<HashMap<String, Option<KeyExpr<'static>>>>>;
 
 /// Declares to the session the pressure key and the estimate key of every robot the worker has
 /// begun to track, for zenoh's cached routes (see [`crate::routes`]), while the robot's window
@@ -361,16 +362,16 @@ fn declare_loop(
     done: &AtomicU64,
     shutdown: &Shutdown,
 ) {
-    let mut keys = RobotKeys::new(MAX_KNOWN_KEYS, false);
+    let mut keys = RobotKeys::new(MAX_KNOWN_KEYS);
     for robots in rx {
         let t0 = Instant::now();
         for (robot, key) in robots {
             if shutdown.is_set() {
                 return;
             }
-            let (route, _) = keys.declare(session, &robot, &key);
+            let (ke, _) = keys.declare(session, &robot, &key);
             if let Ok(mut d) = declared.lock() {
-                d.insert(robot.as_str().to_owned(), route);
+                d.insert(robot.as_str().to_owned(), ke);
             }
             done.fetch_add(1, Ordering::Relaxed);
         }
@@ -389,41 +390,35 @@ fn publish_loop(
     busy_us: &AtomicU64,
 ) {
     let encoding = wakeline_common::encoding::<Estimate>();
-    // Each robot's route, and whether it is for good (the declarer's), or by name meanwhile.
-    let mut routes: HashMap<String, (Route, bool)> = HashMap::new();
+    // Each robot's estimate key, and whether it is for good (the declarer's answer has come),
+    // or by name until it does.
+    let mut keys: HashMap<String, (KeyExpr<'static>, bool)> = HashMap::new();
     for batch in rx {
         let t0 = Instant::now();
         for (robot, est) in batch {
-            let settled = routes.get(robot.as_str()).map(|(_, s)| *s);
-            if settled != Some(true) {
-                let ready = declared
-                    .lock()
-                    .ok()
-                    .and_then(|mut d| d.remove(robot.as_str()));
-                let route = match (ready, settled) {
-                    (Some(Some(route)), _) => Some(Ok((route, true))),
-                    (Some(None), _) => Some(Route::by_name(&robot).map(|r| (r, true))),
-                    (None, None) => Some(Route::by_name(&robot).map(|r| (r, false))),
-                    // Still by name: the declarer has not reached the robot yet.
-                    (None, Some(_)) => None,
-                };
-                match route {
-                    None => {}
-                    Some(Ok(r)) => {
-                        if settled.is_none() {
-                            tracing::info!(robot = %robot, "estimating for a new robot");
+            let name = robot.as_str();
+            if !matches!(keys.get(name), Some((_, true))) {
+                let answer = declared.lock().ok().and_then(|mut d| d.remove(name));
+                let new = !keys.contains_key(name);
+                if new {
+                    tracing::info!(robot = %robot, "estimating for a new robot");
+                }
+                if answer.is_some() || new {
+                    let settled = answer.is_some();
+                    match answer.flatten().map_or_else(|| routes::by_name(&robot), Ok) {
+                        Ok(ke) => {
+                            keys.insert(name.to_owned(), (ke, settled));
                         }
-                        routes.insert(robot.as_str().to_owned(), r);
-                    }
-                    Some(Err(e)) => {
-                        errors.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(error = %e, robot = %robot, "no key expression for its estimates");
-                        continue;
+                        Err(e) => {
+                            errors.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!(error = %e, robot = %robot, "no key expression for its estimates");
+                            continue;
+                        }
                     }
                 }
             }
-            if let Some((route, _)) = routes.get(robot.as_str()) {
-                if let Err(e) = route.put(session, &encoding, &est) {
+            if let Some((ke, _)) = keys.get(name) {
+                if let Err(e) = routes::put(session, ke, &encoding, &est) {
                     let n = errors.fetch_add(1, Ordering::Relaxed) + 1;
                     if n % 1000 == 1 {
                         tracing::warn!(error = %e, publish_errors = n, "publish failed");
