@@ -704,6 +704,7 @@ async fn the_live_estimator_meets_floors_against_the_simulators_truth() {
         x_norm: e.single.x_norm,
         speed_probs: e.single.speed_probs.clone(),
         direction_probs: e.single.direction_probs.clone(),
+        in_range: None,
     };
     // Replayed unchanged, the chain gives the live figures (the control's machinery is sound).
     let same = control(&|_, es| es.iter().map(as_pred).collect());
@@ -719,6 +720,7 @@ async fn the_live_estimator_meets_floors_against_the_simulators_truth() {
         x_norm: all.iter().map(|p| p.x_norm).sum::<f32>() / n,
         speed_probs: mean(&|p| &p.speed_probs, labels.speed_classes_mm_min.len()),
         direction_probs: mean(&|p| &p.direction_probs, labels.direction_classes.len()),
+        in_range: None,
     };
     let constant_score = control(&|_, es| vec![constant.clone(); es.len()]);
     eprintln!("constant: {constant_score:?}");

@@ -192,6 +192,7 @@ pub fn an_estimate(robot: &str) -> wakeline_schema::Estimate {
         x_norm: 0.0,
         speed_probs: vec![0.2; 5],
         direction_probs: vec![0.5; 2],
+        in_range: None,
     };
     wakeline_schema::Estimate {
         robot: robot.into(),

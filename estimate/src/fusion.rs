@@ -271,6 +271,7 @@ mod tests {
             x_norm: x,
             speed_probs: speed.to_vec(),
             direction_probs: dir.to_vec(),
+            in_range: None,
         }
     }
 

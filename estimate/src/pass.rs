@@ -121,6 +121,12 @@ pub struct PassConfig {
     /// / 0.900. The calibrated relative spread falls from 0.050 to 0.043.
     #[serde(default)]
     pub ar_tau_s: f64,
+    /// A window enters the speed's fit only where the network says the leader is inside the
+    /// effective range with at least this probability (a model with the in-range head,
+    /// `Prediction::in_range`; a model without one is never asked): beyond the range the wake
+    /// lingers on the cylinder while x̂ holds near the edge, and those points bend the line.
+    /// 0: every point, as before the head.
+    pub in_range_min: f64,
 }
 
 impl Default for PassConfig {
@@ -147,6 +153,7 @@ impl Default for PassConfig {
             side_memory_s: 60.0,
             side_logodds: 2.0,
             ar_tau_s: 1.0,
+            in_range_min: 0.5,
         }
     }
 }
@@ -177,9 +184,10 @@ impl PassConfig {
             || !(self.side_logodds.is_finite() && self.side_logodds >= 0.0)
             || !(self.return_present_s.is_finite() && self.return_present_s >= 0.0)
             || !(self.ar_tau_s.is_finite() && self.ar_tau_s >= 0.0)
+            || !(0.0..=1.0).contains(&self.in_range_min)
         {
             return Err(
-                "pass: every parameter must be finite and positive (return_present_s, min_span_s, the weights, track_beyond_mm, side_memory_s, side_logodds and ar_tau_s may be 0)"
+                "pass: every parameter must be finite and positive (return_present_s, min_span_s, the weights, track_beyond_mm, side_memory_s, side_logodds and ar_tau_s may be 0; in_range_min is a probability)"
                     .into(),
             );
         }
@@ -477,7 +485,8 @@ impl PassEstimator {
     }
 
     /// One estimate: time (s, the board's clock), single-window x̂ (mm), whether the input stage
-    /// sees a wake, and the window's speed probabilities. Non-finite input leaves the state.
+    /// sees a wake, the window's speed and direction probabilities, and its in-range
+    /// probability where the model has that head. Non-finite input leaves the state.
     pub fn update(
         &mut self,
         t: f64,
@@ -485,25 +494,30 @@ impl PassEstimator {
         wake: bool,
         speed_probs: &[f32],
         direction_probs: &[f32],
+        in_range: Option<f32>,
     ) -> &PassEstimate {
         if !(t.is_finite() && x_mm.is_finite())
             || speed_probs
                 .iter()
                 .chain(direction_probs)
+                .chain(&in_range)
                 .any(|p| !p.is_finite())
         {
             return &self.state;
         }
-        self.step(t, x_mm, wake, speed_probs, direction_probs);
+        let inside = in_range.is_none_or(|p| f64::from(p) >= self.cfg.in_range_min);
+        self.step(t, x_mm, wake, inside, speed_probs, direction_probs);
         self.state.x_mm = self.x_tracked(t, x_mm, wake) as f32;
         &self.state
     }
 
+    /// `inside`: the network does not say the leader is beyond the range.
     fn step(
         &mut self,
         t: f64,
         x_mm: f64,
         wake: bool,
+        inside: bool,
         speed_probs: &[f32],
         direction_probs: &[f32],
     ) {
@@ -575,6 +589,7 @@ impl PassEstimator {
             x_mm
         };
         if wake
+            && inside
             && x_mm.abs() < self.cfg.fit_range_mm
             && t - self.last_point_t >= self.cfg.point_dt_s
         {
@@ -785,6 +800,37 @@ mod tests {
         assert!(PassConfig::default().ar_tau_s > 0.0);
     }
 
+    /// A leader at 700 mm/min (class 3) leaves the range, but the wake lingers on the cylinder
+    /// for 8 s more with x̂ held near the edge: those points bend the line (a slower class),
+    /// unless the in-range head says the leader is beyond the range there.
+    #[test]
+    fn points_the_in_range_head_puts_beyond_the_range_stay_out_of_the_fit() {
+        let run = |head: bool| {
+            let mut p = PassEstimator::new(PassConfig::default(), &paper_labels());
+            let mut rng = Rng::new(11);
+            let v = 700.0 / 60.0;
+            let mut t = 0.0;
+            let mut last = None;
+            for k in 0..(28.0 / 0.02) as usize {
+                let x = -110.0 + v * k as f64 * 0.02;
+                let said = x.min(104.0) + 4.0 * rng.normal();
+                let in_range = head.then_some(if x <= 120.0 { 0.9 } else { 0.1 });
+                last = Some(
+                    p.update(t, said, true, &[0.2; 5], &[0.5, 0.5], in_range)
+                        .clone(),
+                );
+                t += 0.02;
+            }
+            last.and_then(|s| s.speed_class())
+        };
+        assert_eq!(run(true), Some(3), "with the head");
+        assert!(
+            run(false).is_some_and(|c| c < 3),
+            "without: {:?}",
+            run(false)
+        );
+    }
+
     /// Two passes of a leader at 700 mm/min (class 3) with noisy x̂, separated by a turnaround
     /// out of range: the first pass ends on the wake's absence, the second starts afresh, and
     /// both end with the right class and direction.
@@ -800,7 +846,7 @@ mod tests {
             let n = (240.0 / v / 0.02) as usize;
             for k in 0..n {
                 let x = sign * (-120.0 + v * k as f64 * 0.02) + 10.0 * rng.normal();
-                p.update(t, x, true, &[0.2; 5], &[0.5, 0.5]);
+                p.update(t, x, true, &[0.2; 5], &[0.5, 0.5], None);
                 t += 0.02;
             }
             let s = p.state().clone();
@@ -809,7 +855,7 @@ mod tests {
             assert!((s.speed_mm_min - 700.0).abs() < 50.0, "{s:?}");
             assert!(s.since_start_s > 19.0 && s.span_s > 15.0, "{s:?}");
             for _ in 0..400 {
-                p.update(t, 150.0 * sign, false, &[0.2; 5], &[0.5, 0.5]);
+                p.update(t, 150.0 * sign, false, &[0.2; 5], &[0.5, 0.5], None);
                 t += 0.02;
             }
             // The finished pass's estimate stands while out of range.
@@ -820,7 +866,11 @@ mod tests {
             );
         }
         assert_eq!(p.passes, 2);
-        assert!(p.update(t, f64::NAN, true, &[0.2; 5], &[0.5, 0.5]).index == 2);
+        assert!(
+            p.update(t, f64::NAN, true, &[0.2; 5], &[0.5, 0.5], None)
+                .index
+                == 2
+        );
     }
 
     /// The pass's context for x̂: at the edge of an established pass, the line stands for a
@@ -846,7 +896,7 @@ mod tests {
             } else {
                 x + 6.0 * rng.normal()
             };
-            p.update(t, said, true, &[0.2; 5], &[0.5, 0.5]);
+            p.update(t, said, true, &[0.2; 5], &[0.5, 0.5], None);
             if x > 105.0 {
                 let got = f64::from(p.state().x_mm);
                 assert!((got - x).abs() < 10.0, "at x = {x:.1}: {got}");
@@ -859,7 +909,7 @@ mod tests {
         assert_eq!(p.passes, 1);
         // Beyond the range on the +x side: no wake, whatever the window says.
         for _ in 0..600 {
-            p.update(t, -30.0, false, &[0.2; 5], &[0.5, 0.5]);
+            p.update(t, -30.0, false, &[0.2; 5], &[0.5, 0.5], None);
             t += 0.02;
         }
         assert_eq!(p.state().x_mm, 120.0, "{:?}", p.state());
@@ -867,7 +917,7 @@ mod tests {
         // Back from +x, first a lone block of wake (1 s) in the turnaround: the first wake
         // begins the pass and counts it (`return_present_s`); it says N and no speed yet.
         for _ in 0..50 {
-            p.update(t, -112.0, true, &[0.2; 5], &[0.5, 0.5]);
+            p.update(t, -112.0, true, &[0.2; 5], &[0.5, 0.5], None);
             t += 0.02;
             let s = p.state();
             assert_eq!(s.x_mm, 112.0);
@@ -876,7 +926,7 @@ mod tests {
         }
         // The wake leaves again for 6 s: the pass waits for the leader, beyond the range on +x.
         for _ in 0..300 {
-            p.update(t, 40.0, false, &[0.2; 5], &[0.5, 0.5]);
+            p.update(t, 40.0, false, &[0.2; 5], &[0.5, 0.5], None);
             t += 0.02;
         }
         let s = p.state();
@@ -895,6 +945,7 @@ mod tests {
                 true,
                 &[0.2; 5],
                 &[0.5, 0.5],
+                None,
             );
             t += 0.02;
         }
@@ -911,7 +962,7 @@ mod tests {
         assert_eq!(s.speed_class(), Some(2), "{s:?}");
         // A restart forgets the side.
         p.reset();
-        p.update(t, -112.0, false, &[0.2; 5], &[0.5, 0.5]);
+        p.update(t, -112.0, false, &[0.2; 5], &[0.5, 0.5], None);
         assert_eq!(p.state().x_mm, -112.0);
     }
 
@@ -922,7 +973,7 @@ mod tests {
         for k in 0..500 {
             // One second of wake (a detector block) in ten seconds of quiet water.
             let wake = (200..250).contains(&k);
-            p.update(t, 0.0, wake, &[0.2; 5], &[0.5, 0.5]);
+            p.update(t, 0.0, wake, &[0.2; 5], &[0.5, 0.5], None);
             t += 0.02;
         }
         assert_eq!(p.passes, 0);
@@ -936,6 +987,7 @@ mod tests {
                 true,
                 &[0.2; 5],
                 &[0.5, 0.5],
+                None,
             );
             t += 0.02;
         }
@@ -957,7 +1009,7 @@ mod tests {
         let mut run = |p: &mut PassEstimator, secs: f64, x: &dyn Fn(f64) -> f64, wake: bool| {
             let t0 = t;
             while t < t0 + secs {
-                p.update(t, x(t - t0), wake, &[0.2; 5], &[0.5, 0.5]);
+                p.update(t, x(t - t0), wake, &[0.2; 5], &[0.5, 0.5], None);
                 t += 0.02;
             }
         };
@@ -1000,7 +1052,14 @@ mod tests {
         for k in 0..2400 {
             // 18 s towards +x, then back.
             x += if k < 900 { v } else { -v } * 0.02;
-            p.update(t, x + 6.0 * rng.normal(), true, &[0.2; 5], &[0.5, 0.5]);
+            p.update(
+                t,
+                x + 6.0 * rng.normal(),
+                true,
+                &[0.2; 5],
+                &[0.5, 0.5],
+                None,
+            );
             t += 0.02;
             if k == 899 {
                 assert_eq!(p.passes, 1);

@@ -59,7 +59,14 @@ impl Track {
         let x_mm = f64::from(p.x_norm * self.clip_mm);
         let pass = self
             .pass
-            .update(t_s, x_mm, wake, &p.speed_probs, &p.direction_probs)
+            .update(
+                t_s,
+                x_mm,
+                wake,
+                &p.speed_probs,
+                &p.direction_probs,
+                p.in_range,
+            )
             .clone();
         Step {
             fused,
@@ -105,6 +112,7 @@ mod tests {
             x_norm,
             speed_probs,
             direction_probs,
+            in_range: None,
         }
     }
 
@@ -135,7 +143,7 @@ mod tests {
             let x = f64::from(p.x_norm * 120.0);
             assert_eq!(
                 &s.pass,
-                pass.update(t, x, true, &p.speed_probs, &p.direction_probs)
+                pass.update(t, x, true, &p.speed_probs, &p.direction_probs, None)
             );
             assert_eq!(s.x_reliable, pass.x_reliable(x, true));
         }

@@ -22,6 +22,7 @@ pub struct Cnn1dNet {
     head_x: Linear,
     head_speed: Linear,
     head_dir: Linear,
+    head_in: Option<Linear>,
 }
 
 impl Net for Cnn1dNet {
@@ -39,6 +40,9 @@ impl Net for Cnn1dNet {
             head_x: LinearConfig::new(cfg.trunk, 1).init(device),
             head_speed: LinearConfig::new(cfg.trunk, cfg.speed_classes).init(device),
             head_dir: LinearConfig::new(cfg.trunk, cfg.direction_classes).init(device),
+            head_in: cfg
+                .in_range_head
+                .then(|| LinearConfig::new(cfg.trunk, 1).init(device)),
         }
     }
 
@@ -52,7 +56,13 @@ impl Net for Cnn1dNet {
             self.trunk
                 .forward(self.dropout.forward(x.reshape([b, c * l]))),
         );
-        heads(z, &self.head_x, &self.head_speed, &self.head_dir)
+        heads(
+            z,
+            &self.head_x,
+            &self.head_speed,
+            &self.head_dir,
+            self.head_in.as_ref(),
+        )
     }
 }
 
@@ -74,6 +84,7 @@ pub struct StftNet {
     head_x: Linear,
     head_speed: Linear,
     head_dir: Linear,
+    head_in: Option<Linear>,
     frames: usize,
 }
 
@@ -113,6 +124,9 @@ impl Net for StftNet {
             head_x: LinearConfig::new(cfg.trunk, 1).init(device),
             head_speed: LinearConfig::new(cfg.trunk, cfg.speed_classes).init(device),
             head_dir: LinearConfig::new(cfg.trunk, cfg.direction_classes).init(device),
+            head_in: cfg
+                .in_range_head
+                .then(|| LinearConfig::new(cfg.trunk, 1).init(device)),
             frames,
         }
     }
@@ -138,7 +152,13 @@ impl Net for StftNet {
             self.trunk
                 .forward(self.dropout.forward(z.reshape([b, c2 * h * w]))),
         );
-        heads(z, &self.head_x, &self.head_speed, &self.head_dir)
+        heads(
+            z,
+            &self.head_x,
+            &self.head_speed,
+            &self.head_dir,
+            self.head_in.as_ref(),
+        )
     }
 }
 

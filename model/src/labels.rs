@@ -10,6 +10,9 @@ pub struct Label {
     pub speed: u8,
     pub dir: u8,
     pub pass: u32,
+    /// The leader is inside the effective range. A window beyond it (false) trains only the
+    /// in-range head: its x, speed and direction are left out of the other heads' losses.
+    pub in_range: bool,
 }
 
 impl Label {

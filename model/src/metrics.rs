@@ -145,6 +145,7 @@ mod tests {
             speed,
             dir,
             pass: 0,
+            in_range: true,
         }
     }
 

@@ -35,6 +35,10 @@ pub struct ModelConfig {
     pub dropout: f64,
     pub speed_classes: usize,
     pub direction_classes: usize,
+    /// A fourth head: the probability that the leader is inside the effective range, trained
+    /// with the windows beyond it (`Label::in_range`). Absent in files made before it: no head.
+    #[serde(default)]
+    pub in_range_head: bool,
 }
 
 impl ModelConfig {
@@ -54,7 +58,14 @@ impl ModelConfig {
             dropout: 0.2,
             speed_classes,
             direction_classes,
+            in_range_head: false,
         }
+    }
+
+    /// The same network with the in-range head.
+    pub fn with_in_range_head(mut self) -> Self {
+        self.in_range_head = true;
+        self
     }
 
     /// Why this configuration cannot be built, if it cannot.
@@ -202,12 +213,14 @@ impl BiLstm {
     }
 }
 
-/// The network's raw outputs: x̂ ∈ [−1, 1] `[b]`, speed and direction logits.
+/// The network's raw outputs: x̂ ∈ [−1, 1] `[b]`, speed and direction logits, and the
+/// in-range logit `[b]` where the network has that head.
 #[derive(Debug, Clone)]
 pub struct Output {
     pub x: Tensor<1>,
     pub speed: Tensor<2>,
     pub direction: Tensor<2>,
+    pub in_range: Option<Tensor<1>>,
 }
 
 #[derive(Module, Debug)]
@@ -219,6 +232,8 @@ pub struct WakeNet {
     pub(crate) head_x: Linear,
     pub(crate) head_speed: Linear,
     pub(crate) head_dir: Linear,
+    /// The in-range head (`ModelConfig::in_range_head`).
+    pub(crate) head_in: Option<Linear>,
 }
 
 /// A network with the three heads: the paper's CNN-BiLSTM (`WakeNet`) and the baselines
@@ -253,12 +268,19 @@ impl Net for WakeNet {
     }
 }
 
-/// The three heads on a trunk output `[b, trunk]`.
-pub fn heads(z: Tensor<2>, head_x: &Linear, head_speed: &Linear, head_dir: &Linear) -> Output {
+/// The heads on a trunk output `[b, trunk]` (the in-range one where there is one).
+pub fn heads(
+    z: Tensor<2>,
+    head_x: &Linear,
+    head_speed: &Linear,
+    head_dir: &Linear,
+    head_in: Option<&Linear>,
+) -> Output {
     let [b, _] = z.dims();
     Output {
         x: head_x.forward(z.clone()).tanh().reshape([b]),
         speed: head_speed.forward(z.clone()),
+        in_range: head_in.map(|h| h.forward(z.clone()).reshape([b])),
         direction: head_dir.forward(z),
     }
 }
@@ -284,6 +306,9 @@ impl WakeNet {
             head_x: LinearConfig::new(cfg.trunk, 1).init(device),
             head_speed: LinearConfig::new(cfg.trunk, cfg.speed_classes).init(device),
             head_dir: LinearConfig::new(cfg.trunk, cfg.direction_classes).init(device),
+            head_in: cfg
+                .in_range_head
+                .then(|| LinearConfig::new(cfg.trunk, 1).init(device)),
         }
     }
 
@@ -295,25 +320,39 @@ impl WakeNet {
         }
         let z = self.lstm.forward(x);
         let z = relu(self.trunk.forward(self.dropout.forward(z)));
-        heads(z, &self.head_x, &self.head_speed, &self.head_dir)
+        heads(
+            z,
+            &self.head_x,
+            &self.head_speed,
+            &self.head_dir,
+            self.head_in.as_ref(),
+        )
     }
 }
 
-/// Per-task losses and their weighted sum λ1·MSE(x̂) + λ2·CE(speed) + λ3·CE(direction).
+/// Per-task losses and their weighted sum λ1·MSE(x̂) + λ2·CE(speed) + λ3·CE(direction)
+/// (means over the windows inside the effective range) + BCE(in range) (the mean over every
+/// window, weight 1; zero for a network without the head).
 #[derive(Debug, Clone)]
 pub struct Losses {
     pub total: Tensor<1>,
     pub mse: Tensor<1>,
     pub ce_speed: Tensor<1>,
     pub ce_dir: Tensor<1>,
+    pub bce_in: Tensor<1>,
 }
 
-/// Batch targets on a device: x (normalised), one-hot speed and direction.
+/// Batch targets on a device: x (normalised), one-hot speed and direction, and whether each
+/// window is inside the effective range (1) or beyond it (0: only the in-range head learns
+/// from it).
 #[derive(Debug, Clone)]
 pub struct Targets {
     pub x: Tensor<1>,
     pub speed: Tensor<2>,
     pub direction: Tensor<2>,
+    pub in_range: Tensor<1>,
+    /// The number of windows inside the range (at least 1), the other heads' mean's divisor.
+    pub n_in: f32,
 }
 
 impl Targets {
@@ -325,7 +364,20 @@ impl Targets {
         n_dir: usize,
         device: &Device,
     ) -> Self {
+        Self::with_in_range(x, speed, dir, &vec![true; x.len()], n_speed, n_dir, device)
+    }
+
+    pub fn with_in_range(
+        x: &[f32],
+        speed: &[u8],
+        dir: &[u8],
+        in_range: &[bool],
+        n_speed: usize,
+        n_dir: usize,
+        device: &Device,
+    ) -> Self {
         let b = x.len();
+        let m: Vec<f32> = in_range.iter().map(|&i| f32::from(u8::from(i))).collect();
         Self {
             x: Tensor::from_data(TensorData::new(x.to_vec(), [b]), device),
             speed: Tensor::from_data(
@@ -333,6 +385,8 @@ impl Targets {
                 device,
             ),
             direction: Tensor::from_data(TensorData::new(one_hot(dir, n_dir), [b, n_dir]), device),
+            n_in: m.iter().sum::<f32>().max(1.0),
+            in_range: Tensor::from_data(TensorData::new(m, [b]), device),
         }
     }
 }
@@ -345,9 +399,14 @@ fn one_hot(labels: &[u8], n: usize) -> Vec<f32> {
     v
 }
 
-/// Cross-entropy of raw logits against one-hot targets (mean over the batch).
-fn cross_entropy(logits: Tensor<2>, one_hot: Tensor<2>) -> Tensor<1> {
-    (log_softmax(logits, 1) * one_hot).sum_dim(1).mean().neg()
+/// Cross-entropy of raw logits against one-hot targets: the sum over the windows `mask` keeps,
+/// over `n`.
+fn cross_entropy(logits: Tensor<2>, one_hot: Tensor<2>, mask: Tensor<1>, n: f32) -> Tensor<1> {
+    let [b, _] = logits.dims();
+    ((log_softmax(logits, 1) * one_hot).sum_dim(1).reshape([b]) * mask)
+        .sum()
+        .div_scalar(n)
+        .neg()
 }
 
 /// Targets of a batch from its windows' labels.
@@ -355,22 +414,45 @@ pub fn targets(labels: &[Label], ns: usize, nd: usize, dev: &Device) -> Targets 
     let x: Vec<f32> = labels.iter().map(|l| l.x_norm).collect();
     let s: Vec<u8> = labels.iter().map(|l| l.speed).collect();
     let d: Vec<u8> = labels.iter().map(|l| l.dir).collect();
-    Targets::new(&x, &s, &d, ns, nd, dev)
+    let i: Vec<bool> = labels.iter().map(|l| l.in_range).collect();
+    Targets::with_in_range(&x, &s, &d, &i, ns, nd, dev)
 }
 
 pub fn losses(out: &Output, t: &Targets, lambda: [f64; 3]) -> Losses {
     let d = out.x.clone() - t.x.clone();
-    let mse = (d.clone() * d).mean();
-    let ce_speed = cross_entropy(out.speed.clone(), t.speed.clone());
-    let ce_dir = cross_entropy(out.direction.clone(), t.direction.clone());
+    let mse = (d.clone() * d * t.in_range.clone())
+        .sum()
+        .div_scalar(t.n_in);
+    let ce_speed = cross_entropy(
+        out.speed.clone(),
+        t.speed.clone(),
+        t.in_range.clone(),
+        t.n_in,
+    );
+    let ce_dir = cross_entropy(
+        out.direction.clone(),
+        t.direction.clone(),
+        t.in_range.clone(),
+        t.n_in,
+    );
+    // Binary cross-entropy with logits: softplus(z) − y·z = max(z, 0) − y·z + ln(1 + e^−|z|).
+    let bce_in = match &out.in_range {
+        Some(z) => {
+            let z = z.clone();
+            (relu(z.clone()) - z.clone() * t.in_range.clone() + z.abs().neg().exp().log1p()).mean()
+        }
+        None => mse.clone().mul_scalar(0.0),
+    };
     let total = mse.clone().mul_scalar(lambda[0])
         + ce_speed.clone().mul_scalar(lambda[1])
-        + ce_dir.clone().mul_scalar(lambda[2]);
+        + ce_dir.clone().mul_scalar(lambda[2])
+        + bce_in.clone();
     Losses {
         total,
         mse,
         ce_speed,
         ce_dir,
+        bce_in,
     }
 }
 
@@ -416,12 +498,14 @@ pub fn predict_burn<N: Net>(
     let xs = to_vec(out.x);
     let sp = to_vec(softmax(out.speed, 1));
     let dp = to_vec(softmax(out.direction, 1));
+    let ip = out.in_range.map(|z| to_vec(sigmoid(z)));
     let (ns, nd) = (cfg.speed_classes, cfg.direction_classes);
     (0..b)
         .map(|i| Prediction {
             x_norm: xs[i],
             speed_probs: sp[i * ns..(i + 1) * ns].to_vec(),
             direction_probs: dp[i * nd..(i + 1) * nd].to_vec(),
+            in_range: ip.as_ref().map(|p| p[i]),
         })
         .collect()
 }
@@ -480,6 +564,7 @@ mod tests {
                 TensorData::new(vec![2.0f32, 0.0, 0.0, 2.0], [2, 2]),
                 &dev,
             ),
+            in_range: None,
         };
         let t = Targets::new(&[0.0, 0.0], &[1, 3], &[0, 0], 5, 2, &dev);
         let l = losses(&out, &t, [2.0, 1.0, 0.5]);

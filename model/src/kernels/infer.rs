@@ -53,6 +53,8 @@ pub(super) struct Heads {
     pub x: Vec<f32>,
     pub speed: Vec<f32>,
     pub dir: Vec<f32>,
+    /// The in-range logit (empty without the head).
+    pub in_range: Vec<f32>,
 }
 
 impl FusedNet {

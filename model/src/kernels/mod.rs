@@ -66,6 +66,10 @@ struct Layout {
     sb: Span,
     dw: Span,
     db: Span,
+    /// The in-range head `[trunk, 1]` + `[1]`, empty without one (so the layout of a network
+    /// without it is the one before the head).
+    iw: Span,
+    ib: Span,
     total: usize,
 }
 
@@ -98,6 +102,9 @@ impl Layout {
         let sb = take(cfg.speed_classes);
         let dw = take(cfg.trunk * cfg.direction_classes);
         let db = take(cfg.direction_classes);
+        let ni = usize::from(cfg.in_range_head);
+        let iw = take(cfg.trunk * ni);
+        let ib = take(ni);
         Self {
             conv_w,
             conv_b,
@@ -114,6 +121,8 @@ impl Layout {
             sb,
             dw,
             db,
+            iw,
+            ib,
             total: at,
         }
     }
@@ -142,13 +151,15 @@ impl DropoutRng {
     }
 }
 
-/// The per-task losses of one step (means over the batch) and their weighted sum.
+/// The per-task losses of one step (x̂, speed and direction: means over the batch's windows
+/// inside the range; the in-range head's: over the batch, 0 without it) and their weighted sum.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepLoss {
     pub total: f32,
     pub mse: f32,
     pub ce_speed: f32,
     pub ce_dir: f32,
+    pub bce_in: f32,
 }
 
 /// burn's Adam (β1 0.9, β2 0.999, no weight decay) over the flat parameter vector.
@@ -245,10 +256,12 @@ struct Tape {
     z1: Vec<f32>,
     /// Trunk output after ReLU `[b, trunk]`.
     a: Vec<f32>,
-    /// Outputs: x̂ `[b]`, speed and direction logits.
+    /// Outputs: x̂ `[b]`, speed and direction logits, the in-range logit `[b]` (empty without
+    /// the head).
     x: Vec<f32>,
     speed: Vec<f32>,
     dir: Vec<f32>,
+    in_range: Vec<f32>,
     /// Working buffers kept only for their capacity: the channel-last input and each block's
     /// pooled output, the final states `[b, 2h]`.
     input: Vec<f32>,
@@ -546,6 +559,10 @@ impl FusedNet {
         put(lay.sb, bias_vec(&net.head_speed.bias, lay.sb.len));
         put(lay.dw, to_vec(net.head_dir.weight.val()));
         put(lay.db, bias_vec(&net.head_dir.bias, lay.db.len));
+        if let Some(hi) = &net.head_in {
+            put(lay.iw, to_vec(hi.weight.val()));
+            put(lay.ib, bias_vec(&hi.bias, lay.ib.len));
+        }
         Self {
             cfg: cfg.clone(),
             lay,
@@ -627,7 +644,11 @@ impl FusedNet {
                 self.cfg.direction_classes,
             ),
         ];
-        for (lin, ws, bs, d_in, d_out) in heads {
+        let head_in = net
+            .head_in
+            .as_mut()
+            .map(|lin| (lin, self.lay.iw, self.lay.ib, tr, 1));
+        for (lin, ws, bs, d_in, d_out) in heads.into_iter().chain(head_in) {
             lin.weight = set(lin.weight.clone(), t(ws, &[d_in, d_out]), device);
             if let Some(b) = lin.bias.take() {
                 lin.bias = Some(set(b, t(bs, &[d_out]), device));
@@ -841,6 +862,7 @@ impl FusedNet {
         tape.x = heads.x;
         tape.speed = heads.speed;
         tape.dir = heads.dir;
+        tape.in_range = heads.in_range;
         tape.mask = mask;
         tape.z1 = z1;
         tape.a = ua;
@@ -881,6 +903,11 @@ impl FusedNet {
             x,
             speed: head(self.lay.sw, self.lay.sb, self.cfg.speed_classes),
             dir: head(self.lay.dw, self.lay.db, self.cfg.direction_classes),
+            in_range: if self.cfg.in_range_head {
+                head(self.lay.iw, self.lay.ib, 1)
+            } else {
+                Vec::new()
+            },
         }
     }
 
@@ -1067,12 +1094,18 @@ impl FusedNet {
         );
         let lay = &self.lay;
         let mut g = reuse(&mut s.g, lay.total);
-        let bf = b as f32;
+        // x̂, speed and direction learn from the windows inside the range (their mean's
+        // divisor: all of them when every window is, the arithmetic before the in-range head);
+        // the in-range head from every window.
+        let bf = (labels.iter().filter(|l| l.in_range).count().max(1)) as f32;
         let (l0, l1, l2) = (lambda[0] as f32, lambda[1] as f32, lambda[2] as f32);
         // Losses and the heads' output gradients.
         let mut mse = 0.0f32;
         let mut dhx = vec![0.0; b];
         for (i, lab) in labels.iter().enumerate() {
+            if !lab.in_range {
+                continue;
+            }
             let x = tape.x[i];
             let e = x - lab.x_norm;
             mse += e * e;
@@ -1083,6 +1116,9 @@ impl FusedNet {
             let mut loss = 0.0f32;
             let mut d = vec![0.0; b * n];
             for (i, lab) in labels.iter().enumerate() {
+                if !lab.in_range {
+                    continue;
+                }
                 let row = &logits[i * n..(i + 1) * n];
                 let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 let se: f32 = row.iter().map(|v| exp(v - mx)).sum();
@@ -1098,19 +1134,36 @@ impl FusedNet {
         };
         let (ce_s, dls) = ce(&tape.speed, ns, &|l| l.speed, l1);
         let (ce_d, dld) = ce(&tape.dir, nd, &|l| l.dir, l2);
+        // The in-range head: binary cross-entropy with logits, softplus(z) − y·z, mean over the
+        // batch; its gradient σ(z) − y.
+        let mut bce = 0.0f32;
+        let mut dli = vec![0.0; tape.in_range.len()];
+        for ((z, lab), d) in tape.in_range.iter().zip(labels).zip(&mut dli) {
+            let y = f32::from(u8::from(lab.in_range));
+            bce += z.max(0.0) - z * y + (-z.abs()).exp().ln_1p();
+            *d = (sigmoid(*z) - y) / b as f32;
+        }
+        if !dli.is_empty() {
+            bce /= b as f32;
+        }
         let loss = StepLoss {
-            total: l0 * mse + l1 * ce_s + l2 * ce_d,
+            total: l0 * mse + l1 * ce_s + l2 * ce_d + bce,
             mse,
             ce_speed: ce_s,
             ce_dir: ce_d,
+            bce_in: bce,
         };
         // Heads.
         let mut da = vec![0.0; b * tr];
+        let head_in = (!dli.is_empty()).then_some((lay.iw, lay.ib, 1, &dli));
         for (ws, bs, n, dout) in [
             (lay.xw, lay.xb, 1, &dhx),
             (lay.sw, lay.sb, ns, &dls),
             (lay.dw, lay.db, nd, &dld),
-        ] {
+        ]
+        .into_iter()
+        .chain(head_in)
+        {
             mm(
                 Mm::new(&mut g[ws.range()], tr, n),
                 M::new(&tape.a, b, tr).t(),
@@ -1375,6 +1428,7 @@ fn decode(tape: &infer::Heads, b: usize, ns: usize, nd: usize) -> Vec<Prediction
             x_norm: tape.x[i],
             speed_probs: softmax(&tape.speed[i * ns..(i + 1) * ns]),
             direction_probs: softmax(&tape.dir[i * nd..(i + 1) * nd]),
+            in_range: tape.in_range.get(i).map(|&z| sigmoid(z)),
         })
         .collect()
 }

@@ -27,6 +27,7 @@ fn batch(b: usize, cfg: &ModelConfig, seed: u64) -> (Vec<f32>, Vec<Label>) {
             speed: (i % cfg.speed_classes) as u8,
             dir: ((i / 3) % cfg.direction_classes) as u8,
             pass: 0,
+            in_range: true,
         })
         .collect();
     (x, labels)
@@ -64,7 +65,10 @@ fn burn_grads(net: &WakeNet, grads: &burn::tensor::Gradients, lay: &Layout) -> V
         (&net.head_x, lay.xw, lay.xb),
         (&net.head_speed, lay.sw, lay.sb),
         (&net.head_dir, lay.dw, lay.db),
-    ] {
+    ]
+    .into_iter()
+    .chain(net.head_in.as_ref().map(|h| (h, lay.iw, lay.ib)))
+    {
         put(ws, lin.weight.val().grad(grads).map(to_vec));
         put(bs, lin.bias.as_ref().and_then(gr));
     }
@@ -77,22 +81,32 @@ fn burn_input(x: &[f32], b: usize, cfg: &ModelConfig, dev: &Device) -> Tensor<3>
 
 #[test]
 fn weights_survive_the_round_trip_through_burn() {
-    let cfg = cfg();
-    let dev = Device::flex();
-    dev.seed(3);
-    let net = WakeNet::new(&cfg, &dev);
-    let e = FusedNet::from_net(&net, &cfg);
-    let back = FusedNet::from_net(&e.to_net(&dev), &cfg);
-    assert_eq!(e.w, back.w);
-    assert_eq!(e.running, back.running);
-    // burn counts the BatchNorm running statistics among a module's parameters.
-    let running: usize = cfg.conv.iter().map(|c| 2 * c).sum();
-    assert_eq!(e.num_params() + running, net.num_params());
+    for cfg in [cfg(), cfg().with_in_range_head()] {
+        let dev = Device::flex();
+        dev.seed(3);
+        let net = WakeNet::new(&cfg, &dev);
+        let e = FusedNet::from_net(&net, &cfg);
+        let back = FusedNet::from_net(&e.to_net(&dev), &cfg);
+        assert_eq!(e.w, back.w);
+        assert_eq!(e.running, back.running);
+        // burn counts the BatchNorm running statistics among a module's parameters.
+        let running: usize = cfg.conv.iter().map(|c| 2 * c).sum();
+        assert_eq!(e.num_params() + running, net.num_params());
+    }
 }
 
 #[test]
 fn inference_matches_burn() {
-    let cfg = cfg();
+    inference_of(&cfg());
+}
+
+#[test]
+fn inference_of_the_in_range_head_matches_burn() {
+    inference_of(&cfg().with_in_range_head());
+}
+
+fn inference_of(cfg: &ModelConfig) {
+    let cfg = cfg.clone();
     let dev = Device::flex().autodiff();
     dev.seed(5);
     let mut net = WakeNet::new(&cfg, &dev);
@@ -115,6 +129,11 @@ fn inference_matches_burn() {
                 close("x̂", &[g.x_norm], &[w.x_norm], 1e-5);
                 close("speed", &g.speed_probs, &w.speed_probs, 1e-5);
                 close("direction", &g.direction_probs, &w.direction_probs, 1e-5);
+                assert_eq!(g.in_range.is_some(), cfg.in_range_head);
+                assert_eq!(w.in_range.is_some(), cfg.in_range_head);
+                if let (Some(gi), Some(wi)) = (g.in_range, w.in_range) {
+                    close("in range", &[gi], &[wi], 1e-5);
+                }
             }
         }
     }
@@ -122,21 +141,42 @@ fn inference_matches_burn() {
 
 #[test]
 fn training_loss_and_gradients_match_burn() {
-    let cfg = cfg();
+    loss_and_gradients_match_burn(&cfg(), &|_| true);
+}
+
+/// With the in-range head and a third of the windows beyond the range: those train the head
+/// alone (burn's masked losses, `crate::model::losses`, against the engine's).
+#[test]
+fn the_in_range_head_and_windows_beyond_the_range_match_burn() {
+    let cfg = cfg().with_in_range_head();
+    let lay = Layout::new(&cfg);
+    let without = ModelConfig {
+        in_range_head: false,
+        ..cfg.clone()
+    };
+    assert_eq!(lay.total, Layout::new(&without).total + cfg.trunk + 1);
+    loss_and_gradients_match_burn(&cfg, &|i| i % 3 != 1);
+}
+
+fn loss_and_gradients_match_burn(cfg: &ModelConfig, inside: &dyn Fn(usize) -> bool) {
     let dev = Device::flex().autodiff();
     dev.seed(7);
-    let net = WakeNet::new(&cfg, &dev);
-    let e = FusedNet::from_net(&net.valid(), &cfg);
+    let net = WakeNet::new(cfg, &dev);
+    let e = FusedNet::from_net(&net.valid(), cfg);
     let b = 24;
-    let (x, labels) = batch(b, &cfg, 2);
+    let (x, mut labels) = batch(b, cfg, 2);
+    for (i, l) in labels.iter_mut().enumerate() {
+        l.in_range = inside(i);
+    }
     let lambda = [1.5, 1.0, 0.7];
-    let out = net.forward(burn_input(&x, b, &cfg, &dev));
+    let out = net.forward(burn_input(&x, b, cfg, &dev));
     let l = losses(&out, &targets(&labels, 5, 2, &dev), lambda);
     let want_loss = [
         to_vec(l.total.clone().detach())[0],
         to_vec(l.mse.clone().detach())[0],
         to_vec(l.ce_speed.clone().detach())[0],
         to_vec(l.ce_dir.clone().detach())[0],
+        to_vec(l.bce_in.clone().detach())[0],
     ];
     let grads = l.total.backward();
     let want = burn_grads(&net, &grads, &e.lay);
@@ -144,14 +184,28 @@ fn training_loss_and_gradients_match_burn() {
     let got = s.g;
     close(
         "losses",
-        &[loss.total, loss.mse, loss.ce_speed, loss.ce_dir],
+        &[
+            loss.total,
+            loss.mse,
+            loss.ce_speed,
+            loss.ce_dir,
+            loss.bce_in,
+        ],
         &want_loss,
         1e-5,
     );
+    assert_eq!(loss.bce_in > 0.0, cfg.in_range_head);
     let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     assert!(scale > 1e-3, "the gradient is not trivially zero ({scale})");
     for (n, s) in named(&e.lay) {
         close(&n, &got[s.range()], &want[s.range()], 1e-5);
+    }
+    if cfg.in_range_head {
+        let head = &got[e.lay.iw.range()];
+        assert!(
+            head.iter().any(|v| v.abs() > 1e-4),
+            "the head learns: {head:?}"
+        );
     }
 }
 
@@ -176,6 +230,8 @@ fn named(lay: &Layout) -> Vec<(String, Span)> {
         ("head_speed.bias", lay.sb),
         ("head_dir.weight", lay.dw),
         ("head_dir.bias", lay.db),
+        ("head_in.weight", lay.iw),
+        ("head_in.bias", lay.ib),
     ] {
         named.push((n.to_owned(), s));
     }

@@ -55,6 +55,7 @@ pub fn read_series(path: &Path, lf: &LabelFile) -> Result<Series, ImportError> {
             .collect(),
         run_start: vec![0; n],
         labels: vec![None; n],
+        beyond: vec![None; n],
         wake: vec![true; n],
         speed_mm_min: 0.0,
         y_mm: 0.0,
@@ -72,6 +73,7 @@ pub fn read_series(path: &Path, lf: &LabelFile) -> Result<Series, ImportError> {
             dir: m.dir,
             // Twice the sweep: the round-trip split then holds out whole sweeps.
             pass: 2 * m.sweep,
+            in_range: true,
         });
     }
     if s.labels.iter().all(Option::is_none) {

@@ -74,6 +74,10 @@ pub struct Series {
     /// baseline ready) that sample i belongs to.
     pub run_start: Vec<u32>,
     pub labels: Vec<Option<Label>>,
+    /// Samples where the leader is beyond the effective range while the trial runs (from its
+    /// first pass's start to its last pass's end), with the index of the pass under way or
+    /// coming next: the in-range head's negatives (`Dataset::beyond_windows`).
+    pub beyond: Vec<Option<u32>>,
     /// Whether the input stage saw a wake on the cylinder at sample i (its last block).
     pub wake: Vec<bool>,
     pub speed_mm_min: f32,
@@ -139,6 +143,7 @@ impl Series {
             device_s: Vec::with_capacity(n),
             run_start: Vec::with_capacity(n),
             labels: vec![None; n],
+            beyond: vec![None; n],
             wake: Vec::with_capacity(n),
             speed_mm_min: speed,
             y_mm: t.config.y_mm,
@@ -188,6 +193,7 @@ impl Series {
             prev = Some((ps.seq, ps.epoch));
         }
         s.labels.truncate(s.seq.len());
+        s.beyond.truncate(s.seq.len());
         let mut stage = input.start(channels);
         let mut out = vec![0.0; channels];
         for i in 0..s.len() {
@@ -229,6 +235,10 @@ impl Series {
             let Some(&(t0, t1, index, dir)) = passes.get(pi) else {
                 break;
             };
+            let x = s.x_mm[i];
+            if !imported && x.is_finite() && x.abs() > clip && (pi > 0 || t_ns >= t0) {
+                s.beyond[i] = Some(index);
+            }
             if t_ns < t0 || t_ns >= t1 {
                 continue;
             }
@@ -239,6 +249,7 @@ impl Series {
                         speed: speed_class as u8,
                         dir: dir.index() as u8,
                         pass: index,
+                        in_range: true,
                     });
                 }
                 continue;
@@ -267,6 +278,7 @@ impl Series {
                 speed: speed_class as u8,
                 dir: dir.index() as u8,
                 pass: index,
+                in_range: true,
             });
         }
         if s.labels.iter().all(Option::is_none) {
@@ -347,6 +359,10 @@ pub struct Split {
     pub train: Vec<WindowRef>,
     pub val: Vec<WindowRef>,
     pub test: Vec<WindowRef>,
+    /// The training trials' (or round trips') windows beyond the effective range at the
+    /// training stride, for a network with the in-range head (`Dataset::beyond_windows`; none
+    /// in the paper's random split).
+    pub train_beyond: Vec<WindowRef>,
 }
 
 /// Trials as series, with the window length and label specification.
@@ -409,9 +425,40 @@ impl Dataset {
         })
     }
 
+    /// A window's labels: inside the range, or beyond it (`in_range` false; x at the range's
+    /// edge on the leader's side, speed and direction class 0, none of which any loss reads).
     pub fn label(&self, w: WindowRef) -> Label {
-        self.series[w.series as usize].labels[w.end as usize]
-            .expect("windows are built from labelled samples")
+        let s = &self.series[w.series as usize];
+        let i = w.end as usize;
+        match (s.labels[i], s.beyond[i]) {
+            (Some(l), _) => l,
+            (None, Some(pass)) => Label {
+                x_norm: s.x_mm[i].signum(),
+                speed: 0,
+                dir: 0,
+                pass,
+                in_range: false,
+            },
+            (None, None) => panic!("windows are built from labelled samples"),
+        }
+    }
+
+    /// Every contiguous window whose last sample is beyond the effective range while the
+    /// trial runs, at `stride` (as [`Self::windows`] for the labelled ones).
+    pub fn beyond_windows(&self, stride: usize) -> Vec<WindowRef> {
+        let stride = stride.max(1);
+        let mut out = Vec::new();
+        for (si, s) in self.series.iter().enumerate() {
+            for end in (0..s.len()).step_by(stride) {
+                if s.beyond[end].is_some() && s.window_ok(end, self.sl) {
+                    out.push(WindowRef {
+                        series: si as u32,
+                        end: end as u32,
+                    });
+                }
+            }
+        }
+        out
     }
 
     /// Every labelled, contiguous window whose last sample index is a multiple of `stride`.
@@ -546,6 +593,8 @@ impl Dataset {
                         .filter(|w| keep(w, eval_stride))
                         .copied()
                         .collect(),
+                    // The leaky split is for comparison with the paper's three heads only.
+                    train_beyond: Vec::new(),
                 })
             }
         }
@@ -561,6 +610,11 @@ impl Dataset {
         let mut split = Split {
             train: self
                 .windows(stride)
+                .into_iter()
+                .filter(|w| role(w) == 0)
+                .collect(),
+            train_beyond: self
+                .beyond_windows(stride)
                 .into_iter()
                 .filter(|w| role(w) == 0)
                 .collect(),

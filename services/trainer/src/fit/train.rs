@@ -45,6 +45,9 @@ pub struct EpochLog {
     pub loss_mse: f64,
     pub loss_speed: f64,
     pub loss_dir: f64,
+    /// The in-range head's loss (0 without the head).
+    #[serde(default)]
+    pub loss_in: f64,
     pub val: Metrics,
     pub best_epoch: usize,
     pub best_fitness: f64,
@@ -57,8 +60,13 @@ pub struct EpochLog {
 impl EpochLog {
     /// A line that reads well in a terminal and in a log file.
     pub fn line(&self) -> String {
+        let head_in = if self.loss_in > 0.0 {
+            format!(" bce_in {:.4}", self.loss_in)
+        } else {
+            String::new()
+        };
         format!(
-            "epoch {:>3}/{}  loss {:.4} (mse {:.4} ce_v {:.4} ce_d {:.4})  val {}  best g {:.4} @{}  {:.1} s ({:.0} win/s)  ≤ {} left",
+            "epoch {:>3}/{}  loss {:.4} (mse {:.4} ce_v {:.4} ce_d {:.4}{head_in})  val {}  best g {:.4} @{}  {:.1} s ({:.0} win/s)  ≤ {} left",
             self.epoch,
             self.max_epochs,
             self.loss,
@@ -148,7 +156,8 @@ pub struct Checkpointing {
     pub stop_after: Option<usize>,
 }
 
-const CHECKPOINT_FORMAT: u32 = 1;
+/// 2: the model configuration's `in_range_head`, the epochs' in-range loss.
+const CHECKPOINT_FORMAT: u32 = 2;
 
 /// Everything a fused training needs to go on exactly where it stopped.
 #[derive(Debug, Serialize, Deserialize)]
@@ -191,13 +200,15 @@ impl Checkpoint {
             }
         };
         let bad = |why: String| TrainError::Checkpoint(path.display().to_string(), why);
-        let c: Self = bincode::deserialize(&bytes).map_err(|e| bad(format!("unreadable: {e}")))?;
-        if c.format != CHECKPOINT_FORMAT {
+        // The format first: another format's fields would not decode.
+        let format: u32 =
+            bincode::deserialize(&bytes).map_err(|e| bad(format!("unreadable: {e}")))?;
+        if format != CHECKPOINT_FORMAT {
             return Err(bad(format!(
-                "format {} (this trainer writes {CHECKPOINT_FORMAT})",
-                c.format
+                "format {format} (this trainer writes {CHECKPOINT_FORMAT})"
             )));
         }
+        let c: Self = bincode::deserialize(&bytes).map_err(|e| bad(format!("unreadable: {e}")))?;
         c.engine.check().map_err(|e| bad(format!("weights: {e}")))?;
         if let Some((g, _, e, _)) = &c.best {
             e.check().map_err(|e| bad(format!("best weights: {e}")))?;
@@ -265,7 +276,13 @@ pub fn train_resumable<N: Net>(
     });
     let mut rng = Rng::fork(tc.seed, 0x7a11);
     let (ns, nd) = (model_cfg.speed_classes, model_cfg.direction_classes);
-    let mut order = split.train.clone();
+    // A network with the in-range head trains on the windows beyond the range too (only that
+    // head learns from them); the normalisation stays the labelled windows'.
+    let mut train_windows = split.train.clone();
+    if model_cfg.in_range_head {
+        train_windows.extend_from_slice(&split.train_beyond);
+    }
+    let mut order = train_windows.clone();
     let mut inputs = Vec::new();
     let mut best: Option<(f64, usize, N, Metrics)> = None;
     let mut best_engine: Option<FusedNet> = None;
@@ -275,7 +292,7 @@ pub fn train_resumable<N: Net>(
         serde_json::to_string(model_cfg).map_err(|e| TrainError::Config(e.to_string()))?,
         serde_json::to_string(tc).map_err(|e| TrainError::Config(e.to_string()))?,
         [
-            windows_digest(&split.train),
+            windows_digest(&train_windows),
             windows_digest(&split.val),
             windows_digest(&split.test),
         ],
@@ -309,12 +326,12 @@ pub fn train_resumable<N: Net>(
                 if saved.train_cfg != identity.1 {
                     return Err(other("training configuration"));
                 }
-                if saved.split != identity.2 || saved.order.len() != split.train.len() {
+                if saved.split != identity.2 || saved.order.len() != train_windows.len() {
                     return Err(other("data split"));
                 }
                 let mut sorted = saved.order.clone();
                 sorted.sort_unstable();
-                let mut want = split.train.clone();
+                let mut want = train_windows.clone();
                 want.sort_unstable();
                 if sorted != want {
                     return Err(other("training windows"));
@@ -353,8 +370,8 @@ pub fn train_resumable<N: Net>(
             .max_windows_per_epoch
             .unwrap_or(order.len())
             .min(order.len());
-        let (mut sum, mut sum_m, mut sum_s, mut sum_d, mut batches) =
-            (0f64, 0f64, 0f64, 0f64, 0usize);
+        let (mut sum, mut sum_m, mut sum_s, mut sum_d, mut sum_i, mut batches) =
+            (0f64, 0f64, 0f64, 0f64, 0f64, 0usize);
         for chunk in order[..take].chunks(tc.batch) {
             if chunk.len() < 2 {
                 continue; // BatchNorm needs more than one sample
@@ -366,7 +383,7 @@ pub fn train_resumable<N: Net>(
             let labels: Vec<Label> = chunk.iter().map(|w| ds.label(*w)).collect();
             let parts = if let Some((engine, adam, drop)) = fused.as_mut() {
                 let l = engine.train_step(&inputs, &labels, tc.lambda, tc.lr, adam, drop);
-                [l.total, l.mse, l.ce_speed, l.ce_dir]
+                [l.total, l.mse, l.ce_speed, l.ce_dir, l.bce_in]
             } else {
                 let x: Tensor<3> = Tensor::from_data(
                     TensorData::new(std::mem::take(&mut inputs), [chunk.len(), c, sl]),
@@ -383,12 +400,13 @@ pub fn train_resumable<N: Net>(
                         l.mse.detach(),
                         l.ce_speed.detach(),
                         l.ce_dir.detach(),
+                        l.bce_in.detach(),
                     ],
                     0,
                 ));
                 let grads = GradientsParams::from_grads(l.total.backward(), &model);
                 model = optim.step(tc.lr, model, grads);
-                [parts[0], parts[1], parts[2], parts[3]]
+                [parts[0], parts[1], parts[2], parts[3], parts[4]]
             };
             if !parts[0].is_finite() {
                 return Err(TrainError::Diverged(parts[0], epoch));
@@ -397,6 +415,7 @@ pub fn train_resumable<N: Net>(
             sum_m += f64::from(parts[1]);
             sum_s += f64::from(parts[2]);
             sum_d += f64::from(parts[3]);
+            sum_i += f64::from(parts[4]);
             batches += 1;
         }
         let train_s = t0.elapsed().as_secs_f64();
@@ -421,6 +440,7 @@ pub fn train_resumable<N: Net>(
             loss_mse: sum_m / nb,
             loss_speed: sum_s / nb,
             loss_dir: sum_d / nb,
+            loss_in: sum_i / nb,
             val,
             best_epoch,
             best_fitness: best_g,

@@ -718,6 +718,7 @@ mod tests {
                 x_norm: (xi.clamp(-flat_mm, flat_mm) / 120.0).clamp(-1.0, 1.0) as f32,
                 speed_probs: vec![0.2; 5],
                 direction_probs: if back { vec![0.2, 0.8] } else { vec![0.8, 0.2] },
+                in_range: None,
             });
             r.wake
                 .push(xi.abs() < if back { wake_back_mm } else { 140.0 });
@@ -726,6 +727,7 @@ mod tests {
                 speed: 2,
                 dir,
                 pass: u32::from(back),
+                in_range: true,
             }));
         }
         r.restart[0] = true;
@@ -785,7 +787,14 @@ mod tests {
         let mut last_of_1 = None;
         for (i, p) in r.pred.iter().enumerate() {
             let x_mm = f64::from(p.x_norm * ds.spec.x_clip_mm);
-            let ps = pass.update(r.t[i], x_mm, r.wake[i], &p.speed_probs, &p.direction_probs);
+            let ps = pass.update(
+                r.t[i],
+                x_mm,
+                r.wake[i],
+                &p.speed_probs,
+                &p.direction_probs,
+                p.in_range,
+            );
             if ps.index == 1 {
                 last_of_1 = Some(ps.clone());
             }

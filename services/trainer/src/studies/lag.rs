@@ -253,6 +253,7 @@ mod tests {
                 device_s,
                 run_start: vec![0; n],
                 labels: vec![None; n],
+                beyond: vec![None; n],
                 wake: vec![true; n],
                 speed_mm_min: 600.0,
                 y_mm: 250.0,

@@ -39,6 +39,11 @@ pub struct Train {
     data: DataArgs,
     #[command(flatten)]
     train: TrainArgs,
+    /// Give the network a fourth head, the probability that the leader is inside the
+    /// effective range, trained with the windows beyond it too (the per-pass stage leaves the
+    /// windows it puts beyond out of the speed's fit; `PassConfig::in_range_min`).
+    #[arg(long)]
+    in_range: bool,
     /// Model name (in the file and on wakeline/models/<name>).
     #[arg(long, default_value = "paper-grid")]
     name: String,
@@ -182,6 +187,11 @@ impl Train {
             ds.spec.speed_classes_mm_min.len(),
             ds.spec.direction_classes.len(),
         );
+        let model_cfg = if self.in_range {
+            model_cfg.with_in_range_head()
+        } else {
+            model_cfg
+        };
         let (mut trained, r) = train_and_score(
             &self.name,
             &ds,
