@@ -125,7 +125,11 @@ pub struct PassConfig {
     /// effective range with at least this probability (a model with the in-range head,
     /// `Prediction::in_range`; a model without one is never asked): beyond the range the wake
     /// lingers on the cylinder while x̂ holds near the edge, and those points bend the line.
-    /// 0: every point, as before the head.
+    /// 0: every point, as before the head. 0.7 was chosen on tuning trials (seed 9, 16 per
+    /// configuration; `docs/figures.md`, "The in-range head"): with the recipe's seed-1 network
+    /// the speed after the pass at y = 300 mm was 0.875 / 0.912 / 0.916 / 0.928 / 0.931 at 0 /
+    /// 0.3 / 0.5 / 0.7 / 0.9, the end of the pass 0.941 at each, and at y = 250 mm 0.7 cost
+    /// least of the thresholds at the end of the pass (0.959 at 0, 0.947 at 0.7, 0.944 at 0.9).
     pub in_range_min: f64,
 }
 
@@ -153,7 +157,7 @@ impl Default for PassConfig {
             side_memory_s: 60.0,
             side_logodds: 2.0,
             ar_tau_s: 1.0,
-            in_range_min: 0.5,
+            in_range_min: 0.7,
         }
     }
 }
