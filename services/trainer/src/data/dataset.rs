@@ -446,28 +446,25 @@ impl Dataset {
     /// Every contiguous window whose last sample is beyond the effective range while the
     /// trial runs, at `stride` (as [`Self::windows`] for the labelled ones).
     pub fn beyond_windows(&self, stride: usize) -> Vec<WindowRef> {
-        let stride = stride.max(1);
-        let mut out = Vec::new();
-        for (si, s) in self.series.iter().enumerate() {
-            for end in (0..s.len()).step_by(stride) {
-                if s.beyond[end].is_some() && s.window_ok(end, self.sl) {
-                    out.push(WindowRef {
-                        series: si as u32,
-                        end: end as u32,
-                    });
-                }
-            }
-        }
-        out
+        self.windows_where(stride, |s, end| s.beyond[end].is_some())
     }
 
     /// Every labelled, contiguous window whose last sample index is a multiple of `stride`.
     pub fn windows(&self, stride: usize) -> Vec<WindowRef> {
-        let stride = stride.max(1);
+        self.windows_where(stride, |s, end| s.labels[end].is_some())
+    }
+
+    /// Every contiguous window whose last sample index is a multiple of `stride` and keeps
+    /// `keep(series, that index)`.
+    fn windows_where(
+        &self,
+        stride: usize,
+        keep: impl Fn(&Series, usize) -> bool,
+    ) -> Vec<WindowRef> {
         let mut out = Vec::new();
         for (si, s) in self.series.iter().enumerate() {
-            for end in (0..s.len()).step_by(stride) {
-                if s.labels[end].is_some() && s.window_ok(end, self.sl) {
+            for end in (0..s.len()).step_by(stride.max(1)) {
+                if keep(s, end) && s.window_ok(end, self.sl) {
                     out.push(WindowRef {
                         series: si as u32,
                         end: end as u32,
@@ -828,6 +825,39 @@ mod tests {
         };
         d.inputs_augmented(&split.train[..2], &norm, &none, &mut Rng::new(3), &mut y);
         assert_eq!(x, y, "no gain and no offset leave the windows as they are");
+    }
+
+    /// The in-range head's negatives: windows ending beyond ±120 mm while the trial runs, none
+    /// while parked before the first pass, none on a labelled sample, labelled out of range with
+    /// x at the edge on the leader's side; only the training trials' in the trial split.
+    #[test]
+    fn windows_beyond_the_range_are_the_in_range_heads_negatives() {
+        let trials: Vec<Trial> = (0..4).map(|k| short_trial(800.0, 1, 40 + k)).collect();
+        let d = Dataset::new(&trials, paper_labels(), 64).expect("dataset");
+        let beyond = d.beyond_windows(4);
+        assert!(!beyond.is_empty());
+        for w in &beyond {
+            let s = &d.series[w.series as usize];
+            let i = w.end as usize;
+            assert!(s.labels[i].is_none() && s.x_mm[i].abs() > 120.0);
+            // From the first pass's start: the carriage runs 55 mm from the guide's end to the
+            // range, 4.1 s at 800 mm/min, before the first label.
+            let first = s.labels.iter().position(Option::is_some).expect("some");
+            assert!(s.host_ns[i] + 5_000_000_000 > s.host_ns[first]);
+            let l = d.label(*w);
+            assert!(!l.in_range && l.x_norm == s.x_mm[i].signum());
+        }
+        // Parked at −175 mm before the first pass (its first label comes after 15 s): the first
+        // 10 s give not one of them.
+        let s0 = &d.series[0];
+        assert!(!s0.beyond[..50 * 10].iter().any(Option::is_some));
+        assert!(d.windows(4).iter().all(|w| d.label(*w).in_range));
+        let split = d.split(SplitKind::Trial, 4, 2, 1).expect("split");
+        let train: BTreeSet<u32> = split.train.iter().map(|w| w.series).collect();
+        assert!(!split.train_beyond.is_empty());
+        assert!(split.train_beyond.iter().all(|w| train.contains(&w.series)));
+        let random = d.split(SplitKind::Random, 4, 2, 1).expect("split");
+        assert!(random.train_beyond.is_empty());
     }
 
     #[test]
