@@ -623,6 +623,27 @@ mod tests {
         assert_eq!(again.history[0].loss, t.history[0].loss);
     }
 
+    /// A checkpoint of another format is refused by its format, before its fields (which would
+    /// not decode) are read; a missing one is no checkpoint.
+    #[test]
+    fn a_checkpoint_of_another_format_is_refused_by_its_format() {
+        let dir = std::env::temp_dir().join(format!("wakeline-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("old.ckpt");
+        let mut bytes = bincode::serialize(&1u32).expect("encodes");
+        bytes.extend_from_slice(b"fields of the first format");
+        std::fs::write(&path, &bytes).expect("writes");
+        let e = Checkpoint::read(&path).expect_err("format 1");
+        assert!(
+            e.to_string().contains("format 1 (this trainer writes 2)"),
+            "{e}"
+        );
+        assert!(Checkpoint::read(&dir.join("none.ckpt"))
+            .expect("a missing file is no error")
+            .is_none());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn an_interrupted_training_resumes_to_the_same_model() {
         let ds = tiny_dataset();
