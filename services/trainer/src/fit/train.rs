@@ -281,6 +281,11 @@ pub fn train_resumable<N: Net>(
     let mut train_windows = split.train.clone();
     if model_cfg.in_range_head {
         train_windows.extend_from_slice(&split.train_beyond);
+        tracing::info!(
+            inside = split.train.len(),
+            beyond = split.train_beyond.len(),
+            "the in-range head trains on the windows beyond the range too"
+        );
     }
     let mut order = train_windows.clone();
     let mut inputs = Vec::new();
