@@ -28,7 +28,7 @@ for s in $SEEDS; do
   [ -n "$line" ] || { echo "$0: demo seed $s printed no verdict:" >&2; tail -20 "$log" >&2; exit 1; }
   read -r v n d < <(sed -E 's/.*speed right in ([0-9]+) of ([0-9]+) passes and the direction in ([0-9]+).*/\1 \2 \3/' <<<"$line")
   printf 'seed %s: speed right %s of %s, direction %s\n' "$s" "$v" "$n" "$d"
-  grep "end of pass" "$log" | sed 's/^ *//' | sed "s/^/  /" || true
+  grep "end of pass" "$log" | sed 's/^ */  /' || true
   v_total=$((v_total + v)) d_total=$((d_total + d)) n_total=$((n_total + n))
 done
 echo "y $Y mm, $SPEED mm/min, seeds $SEEDS: speed right after $v_total of $n_total passes, direction $d_total of $n_total"

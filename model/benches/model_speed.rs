@@ -79,6 +79,7 @@ impl Data {
                             speed: ((i * 7 + j) % 5) as u8,
                             dir: ((i + j) % 2) as u8,
                             pass: 0,
+                            in_range: true,
                         })
                         .collect()
                 })

@@ -12,7 +12,7 @@ use burn::nn::{
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::model::{heads, ConvBlock, ModelConfig, Net, Output};
+use crate::model::{heads, in_range_head, ConvBlock, ModelConfig, Net, Output};
 
 #[derive(Module, Debug)]
 pub struct Cnn1dNet {
@@ -40,9 +40,7 @@ impl Net for Cnn1dNet {
             head_x: LinearConfig::new(cfg.trunk, 1).init(device),
             head_speed: LinearConfig::new(cfg.trunk, cfg.speed_classes).init(device),
             head_dir: LinearConfig::new(cfg.trunk, cfg.direction_classes).init(device),
-            head_in: cfg
-                .in_range_head
-                .then(|| LinearConfig::new(cfg.trunk, 1).init(device)),
+            head_in: in_range_head(cfg, device),
         }
     }
 
@@ -124,9 +122,7 @@ impl Net for StftNet {
             head_x: LinearConfig::new(cfg.trunk, 1).init(device),
             head_speed: LinearConfig::new(cfg.trunk, cfg.speed_classes).init(device),
             head_dir: LinearConfig::new(cfg.trunk, cfg.direction_classes).init(device),
-            head_in: cfg
-                .in_range_head
-                .then(|| LinearConfig::new(cfg.trunk, 1).init(device)),
+            head_in: in_range_head(cfg, device),
             frames,
         }
     }

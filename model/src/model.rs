@@ -268,6 +268,12 @@ impl Net for WakeNet {
     }
 }
 
+/// The in-range head `trunk → 1` where the configuration has it (`ModelConfig::in_range_head`).
+pub fn in_range_head(cfg: &ModelConfig, device: &Device) -> Option<Linear> {
+    cfg.in_range_head
+        .then(|| LinearConfig::new(cfg.trunk, 1).init(device))
+}
+
 /// The heads on a trunk output `[b, trunk]` (the in-range one where there is one).
 pub fn heads(
     z: Tensor<2>,
@@ -306,9 +312,7 @@ impl WakeNet {
             head_x: LinearConfig::new(cfg.trunk, 1).init(device),
             head_speed: LinearConfig::new(cfg.trunk, cfg.speed_classes).init(device),
             head_dir: LinearConfig::new(cfg.trunk, cfg.direction_classes).init(device),
-            head_in: cfg
-                .in_range_head
-                .then(|| LinearConfig::new(cfg.trunk, 1).init(device)),
+            head_in: in_range_head(cfg, device),
         }
     }
 
@@ -360,17 +364,6 @@ impl Targets {
         x: &[f32],
         speed: &[u8],
         dir: &[u8],
-        n_speed: usize,
-        n_dir: usize,
-        device: &Device,
-    ) -> Self {
-        Self::with_in_range(x, speed, dir, &vec![true; x.len()], n_speed, n_dir, device)
-    }
-
-    pub fn with_in_range(
-        x: &[f32],
-        speed: &[u8],
-        dir: &[u8],
         in_range: &[bool],
         n_speed: usize,
         n_dir: usize,
@@ -415,7 +408,7 @@ pub fn targets(labels: &[Label], ns: usize, nd: usize, dev: &Device) -> Targets 
     let s: Vec<u8> = labels.iter().map(|l| l.speed).collect();
     let d: Vec<u8> = labels.iter().map(|l| l.dir).collect();
     let i: Vec<bool> = labels.iter().map(|l| l.in_range).collect();
-    Targets::with_in_range(&x, &s, &d, &i, ns, nd, dev)
+    Targets::new(&x, &s, &d, &i, ns, nd, dev)
 }
 
 pub fn losses(out: &Output, t: &Targets, lambda: [f64; 3]) -> Losses {
@@ -566,7 +559,7 @@ mod tests {
             ),
             in_range: None,
         };
-        let t = Targets::new(&[0.0, 0.0], &[1, 3], &[0, 0], 5, 2, &dev);
+        let t = Targets::new(&[0.0, 0.0], &[1, 3], &[0, 0], &[true, true], 5, 2, &dev);
         let l = losses(&out, &t, [2.0, 1.0, 0.5]);
         let mse = to_vec(l.mse)[0];
         let ce_s = to_vec(l.ce_speed)[0];

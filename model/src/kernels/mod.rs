@@ -1097,7 +1097,7 @@ impl FusedNet {
         // x̂, speed and direction learn from the windows inside the range (their mean's
         // divisor: all of them when every window is, the arithmetic before the in-range head);
         // the in-range head from every window.
-        let bf = (labels.iter().filter(|l| l.in_range).count().max(1)) as f32;
+        let bf = labels.iter().filter(|l| l.in_range).count().max(1) as f32;
         let (l0, l1, l2) = (lambda[0] as f32, lambda[1] as f32, lambda[2] as f32);
         // Losses and the heads' output gradients.
         let mut mse = 0.0f32;
@@ -1143,9 +1143,7 @@ impl FusedNet {
             bce += z.max(0.0) - z * y + (-z.abs()).exp().ln_1p();
             *d = (sigmoid(*z) - y) / b as f32;
         }
-        if !dli.is_empty() {
-            bce /= b as f32;
-        }
+        bce /= b as f32;
         let loss = StepLoss {
             total: l0 * mse + l1 * ce_s + l2 * ce_d + bce,
             mse,

@@ -106,23 +106,22 @@ fn inference_of_the_in_range_head_matches_burn() {
 }
 
 fn inference_of(cfg: &ModelConfig) {
-    let cfg = cfg.clone();
     let dev = Device::flex().autodiff();
     dev.seed(5);
-    let mut net = WakeNet::new(&cfg, &dev);
+    let mut net = WakeNet::new(cfg, &dev);
     // One training-mode pass so the running statistics are not the initial 0 / 1.
-    let (x, _) = batch(16, &cfg, 1);
-    let _ = net.forward(burn_input(&x, 16, &cfg, &dev));
+    let (x, _) = batch(16, cfg, 1);
+    let _ = net.forward(burn_input(&x, 16, cfg, &dev));
     net = net.clone();
     let valid = net.valid();
     // On one thread, and on two (a batch split in halves, a single window's two LSTM
     // directions on two threads). Each size twice in a row on other windows: the second pass
     // runs on the first one's buffers, stale values and all.
     for threads in [1, 2] {
-        let e = FusedNet::from_net(&valid, &cfg).with_threads(threads);
+        let e = FusedNet::from_net(&valid, cfg).with_threads(threads);
         for (k, b) in [1, 7, 7, 40, 40, 1, 2, 3].into_iter().enumerate() {
-            let (x, _) = batch(b, &cfg, 10 + k as u64);
-            let want = predict_burn(&valid, &x, &cfg, &Device::flex());
+            let (x, _) = batch(b, cfg, 10 + k as u64);
+            let want = predict_burn(&valid, &x, cfg, &Device::flex());
             let got = e.predict(&x);
             assert_eq!(got.len(), b);
             for (g, w) in got.iter().zip(&want) {
