@@ -25,7 +25,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use wakeline_model::kernels::{DropoutRng, FusedNet};
 use wakeline_model::labels::Label;
-use wakeline_model::model::{losses, predict_burn, targets, to_vec, ModelConfig, WakeNet};
+use wakeline_model::model::{losses, predict_burn, to_vec, ModelConfig, Targets, WakeNet};
 
 const B: usize = 64;
 const BATCHES: usize = 50;
@@ -80,6 +80,7 @@ impl Data {
                             dir: ((i + j) % 2) as u8,
                             pass: 0,
                             in_range: true,
+                            motion: true,
                         })
                         .collect()
                 })
@@ -133,7 +134,11 @@ fn burn_round(cfg: &ModelConfig, d: &Data) -> Figures {
         d.x.iter()
             .map(|x| Tensor::from_data(TensorData::new(x.clone(), [B, cfg.channels, cfg.sl]), &dev))
             .collect();
-    let tgts: Vec<_> = d.labels.iter().map(|l| targets(l, 5, 2, &dev)).collect();
+    let tgts: Vec<_> = d
+        .labels
+        .iter()
+        .map(|l| Targets::new(l, 5, 2, &dev))
+        .collect();
     let mut step = |i: usize, model: WakeNet| {
         let out = model.forward(inputs[i % BATCHES].clone());
         let l = losses(&out, &tgts[i % BATCHES], [1.0; 3]);

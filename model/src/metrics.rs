@@ -146,6 +146,7 @@ mod tests {
             dir,
             pass: 0,
             in_range: true,
+            motion: true,
         }
     }
 

@@ -355,31 +355,40 @@ pub struct Targets {
     pub speed: Tensor<2>,
     pub direction: Tensor<2>,
     pub in_range: Tensor<1>,
-    /// The number of windows inside the range (at least 1), the other heads' mean's divisor.
+    /// The number of windows inside the range (at least 1), x̂'s mean's divisor.
     pub n_in: f32,
+    /// 1 where the speed and direction heads learn (inside the range, with a known motion:
+    /// `Label::trains_motion`), 0 elsewhere.
+    pub motion: Tensor<1>,
+    /// The number of those windows (at least 1), the two cross-entropies' divisor.
+    pub n_motion: f32,
 }
 
 impl Targets {
-    pub fn new(
-        x: &[f32],
-        speed: &[u8],
-        dir: &[u8],
-        in_range: &[bool],
-        n_speed: usize,
-        n_dir: usize,
-        device: &Device,
-    ) -> Self {
-        let b = x.len();
-        let m: Vec<f32> = in_range.iter().map(|&i| f32::from(u8::from(i))).collect();
+    /// The targets of a batch from its windows' labels.
+    pub fn new(labels: &[Label], n_speed: usize, n_dir: usize, device: &Device) -> Self {
+        let b = labels.len();
+        let x: Vec<f32> = labels.iter().map(|l| l.x_norm).collect();
+        let speed: Vec<u8> = labels.iter().map(|l| l.speed).collect();
+        let dir: Vec<u8> = labels.iter().map(|l| l.dir).collect();
+        let mask = |keep: fn(&Label) -> bool| -> Vec<f32> {
+            labels
+                .iter()
+                .map(|l| f32::from(u8::from(keep(l))))
+                .collect()
+        };
+        let (m, mm) = (mask(|l| l.in_range), mask(Label::trains_motion));
         Self {
-            x: Tensor::from_data(TensorData::new(x.to_vec(), [b]), device),
+            x: Tensor::from_data(TensorData::new(x, [b]), device),
             speed: Tensor::from_data(
-                TensorData::new(one_hot(speed, n_speed), [b, n_speed]),
+                TensorData::new(one_hot(&speed, n_speed), [b, n_speed]),
                 device,
             ),
-            direction: Tensor::from_data(TensorData::new(one_hot(dir, n_dir), [b, n_dir]), device),
+            direction: Tensor::from_data(TensorData::new(one_hot(&dir, n_dir), [b, n_dir]), device),
             n_in: m.iter().sum::<f32>().max(1.0),
             in_range: Tensor::from_data(TensorData::new(m, [b]), device),
+            n_motion: mm.iter().sum::<f32>().max(1.0),
+            motion: Tensor::from_data(TensorData::new(mm, [b]), device),
         }
     }
 }
@@ -402,15 +411,6 @@ fn cross_entropy(logits: Tensor<2>, one_hot: Tensor<2>, mask: Tensor<1>, n: f32)
         .neg()
 }
 
-/// Targets of a batch from its windows' labels.
-pub fn targets(labels: &[Label], ns: usize, nd: usize, dev: &Device) -> Targets {
-    let x: Vec<f32> = labels.iter().map(|l| l.x_norm).collect();
-    let s: Vec<u8> = labels.iter().map(|l| l.speed).collect();
-    let d: Vec<u8> = labels.iter().map(|l| l.dir).collect();
-    let i: Vec<bool> = labels.iter().map(|l| l.in_range).collect();
-    Targets::new(&x, &s, &d, &i, ns, nd, dev)
-}
-
 pub fn losses(out: &Output, t: &Targets, lambda: [f64; 3]) -> Losses {
     let d = out.x.clone() - t.x.clone();
     let mse = (d.clone() * d * t.in_range.clone())
@@ -419,14 +419,14 @@ pub fn losses(out: &Output, t: &Targets, lambda: [f64; 3]) -> Losses {
     let ce_speed = cross_entropy(
         out.speed.clone(),
         t.speed.clone(),
-        t.in_range.clone(),
-        t.n_in,
+        t.motion.clone(),
+        t.n_motion,
     );
     let ce_dir = cross_entropy(
         out.direction.clone(),
         t.direction.clone(),
-        t.in_range.clone(),
-        t.n_in,
+        t.motion.clone(),
+        t.n_motion,
     );
     // Binary cross-entropy with logits: softplus(z) − y·z = max(z, 0) − y·z + ln(1 + e^−|z|).
     let bce_in = match &out.in_range {
@@ -559,7 +559,15 @@ mod tests {
             ),
             in_range: None,
         };
-        let t = Targets::new(&[0.0, 0.0], &[1, 3], &[0, 0], &[true, true], 5, 2, &dev);
+        let label = |speed, dir| Label {
+            x_norm: 0.0,
+            speed,
+            dir,
+            pass: 0,
+            in_range: true,
+            motion: true,
+        };
+        let t = Targets::new(&[label(1, 0), label(3, 0)], 5, 2, &dev);
         let l = losses(&out, &t, [2.0, 1.0, 0.5]);
         let mse = to_vec(l.mse)[0];
         let ce_s = to_vec(l.ce_speed)[0];

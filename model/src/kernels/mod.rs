@@ -1094,10 +1094,12 @@ impl FusedNet {
         );
         let lay = &self.lay;
         let mut g = reuse(&mut s.g, lay.total);
-        // x̂, speed and direction learn from the windows inside the range (their mean's
-        // divisor: all of them when every window is, the arithmetic before the in-range head);
+        // x̂ learns from the windows inside the range, speed and direction from those of them
+        // with a known motion (`Label::trains_motion`; each mean's divisor is its own count:
+        // all of them when every window qualifies, the arithmetic before the in-range head);
         // the in-range head from every window.
         let bf = labels.iter().filter(|l| l.in_range).count().max(1) as f32;
+        let bm = labels.iter().filter(|l| l.trains_motion()).count().max(1) as f32;
         let (l0, l1, l2) = (lambda[0] as f32, lambda[1] as f32, lambda[2] as f32);
         // Losses and the heads' output gradients.
         let mut mse = 0.0f32;
@@ -1116,7 +1118,7 @@ impl FusedNet {
             let mut loss = 0.0f32;
             let mut d = vec![0.0; b * n];
             for (i, lab) in labels.iter().enumerate() {
-                if !lab.in_range {
+                if !lab.trains_motion() {
                     continue;
                 }
                 let row = &logits[i * n..(i + 1) * n];
@@ -1127,10 +1129,10 @@ impl FusedNet {
                 loss -= row[y] - lse;
                 for c in 0..n {
                     let p = exp(row[c] - lse);
-                    d[i * n + c] = w * (p - if c == y { 1.0 } else { 0.0 }) / bf;
+                    d[i * n + c] = w * (p - if c == y { 1.0 } else { 0.0 }) / bm;
                 }
             }
-            (loss / bf, d)
+            (loss / bm, d)
         };
         let (ce_s, dls) = ce(&tape.speed, ns, &|l| l.speed, l1);
         let (ce_d, dld) = ce(&tape.dir, nd, &|l| l.dir, l2);

@@ -5,7 +5,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::*;
-use crate::model::{losses, predict_burn, targets};
+use crate::model::{losses, predict_burn, Targets};
 
 fn cfg() -> ModelConfig {
     let mut c = ModelConfig::reference(3, 32, 5, 2);
@@ -28,6 +28,7 @@ fn batch(b: usize, cfg: &ModelConfig, seed: u64) -> (Vec<f32>, Vec<Label>) {
             dir: ((i / 3) % cfg.direction_classes) as u8,
             pass: 0,
             in_range: true,
+            motion: true,
         })
         .collect();
     (x, labels)
@@ -140,7 +141,7 @@ fn inference_of(cfg: &ModelConfig) {
 
 #[test]
 fn training_loss_and_gradients_match_burn() {
-    loss_and_gradients_match_burn(&cfg(), &|_| true);
+    loss_and_gradients_match_burn(&cfg(), &|_, _| {});
 }
 
 /// With the in-range head and a third of the windows beyond the range: those train the head
@@ -154,10 +155,37 @@ fn the_in_range_head_and_windows_beyond_the_range_match_burn() {
         ..cfg.clone()
     };
     assert_eq!(lay.total, Layout::new(&without).total + cfg.trunk + 1);
-    loss_and_gradients_match_burn(&cfg, &|i| i % 3 != 1);
+    loss_and_gradients_match_burn(&cfg, &|i, l| l.in_range = i % 3 != 1);
 }
 
-fn loss_and_gradients_match_burn(cfg: &ModelConfig, inside: &dyn Fn(usize) -> bool) {
+/// A batch mixing sweep windows, windows of a closed-loop column (no known motion: x̂ and the
+/// in-range head learn from them, the speed and direction heads do not) and windows beyond the
+/// range. Then a batch of column windows alone: both cross-entropies and every gradient of the
+/// speed and direction heads are zero, and x̂ still learns.
+#[test]
+fn windows_without_a_known_motion_train_x_alone_as_burn_does() {
+    let cfg = cfg().with_in_range_head();
+    loss_and_gradients_match_burn(&cfg, &|i, l| {
+        l.motion = i % 4 != 2;
+        l.in_range = i % 5 != 3;
+    });
+    let dev = Device::flex().autodiff();
+    dev.seed(8);
+    let e = FusedNet::from_net(&WakeNet::new(&cfg, &dev).valid(), &cfg);
+    let (x, mut labels) = batch(16, &cfg, 3);
+    for l in &mut labels {
+        l.motion = false;
+    }
+    let (loss, s) = e.loss_and_grad(&x, &labels, [1.0; 3], None, Scratch::default());
+    assert_eq!((loss.ce_speed, loss.ce_dir), (0.0, 0.0));
+    assert!(loss.mse > 0.0);
+    for span in [e.lay.sw, e.lay.sb, e.lay.dw, e.lay.db] {
+        assert!(s.g[span.range()].iter().all(|&v| v == 0.0));
+    }
+    assert!(s.g[e.lay.xw.range()].iter().any(|v| v.abs() > 1e-6));
+}
+
+fn loss_and_gradients_match_burn(cfg: &ModelConfig, mark: &dyn Fn(usize, &mut Label)) {
     let dev = Device::flex().autodiff();
     dev.seed(7);
     let net = WakeNet::new(cfg, &dev);
@@ -165,11 +193,11 @@ fn loss_and_gradients_match_burn(cfg: &ModelConfig, inside: &dyn Fn(usize) -> bo
     let b = 24;
     let (x, mut labels) = batch(b, cfg, 2);
     for (i, l) in labels.iter_mut().enumerate() {
-        l.in_range = inside(i);
+        mark(i, l);
     }
     let lambda = [1.5, 1.0, 0.7];
     let out = net.forward(burn_input(&x, b, cfg, &dev));
-    let l = losses(&out, &targets(&labels, 5, 2, &dev), lambda);
+    let l = losses(&out, &Targets::new(&labels, 5, 2, &dev), lambda);
     let want_loss = [
         to_vec(l.total.clone().detach())[0],
         to_vec(l.mse.clone().detach())[0],
@@ -252,7 +280,7 @@ fn training_steps_match_burn_with_adam_and_running_statistics() {
     for step in 0..4 {
         let (x, labels) = batch(20, &cfg, 100 + step);
         let out = net.forward(burn_input(&x, 20, &cfg, &dev));
-        let l = losses(&out, &targets(&labels, 5, 2, &dev), lambda);
+        let l = losses(&out, &Targets::new(&labels, 5, 2, &dev), lambda);
         let grads = GradientsParams::from_grads(l.total.backward(), &net);
         net = optim.step(lr, net, grads);
         e.train_step(&x, &labels, lambda, lr, &mut adam, &mut rng);
@@ -345,7 +373,7 @@ fn the_reference_size_matches_burn_too() {
     let b = 32;
     let (x, labels) = batch(b, &c, 3);
     let out = net.forward(burn_input(&x, b, &c, &dev));
-    let l = losses(&out, &targets(&labels, 5, 2, &dev), [1.0; 3]);
+    let l = losses(&out, &Targets::new(&labels, 5, 2, &dev), [1.0; 3]);
     let grads = l.total.backward();
     let want = burn_grads(&net, &grads, &e.lay);
     let (_, s) = e.loss_and_grad(&x, &labels, [1.0; 3], None, Scratch::default());

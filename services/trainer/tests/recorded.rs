@@ -97,3 +97,45 @@ fn a_trial_recorded_in_two_parts_reads_back_as_one() {
     assert!(series.labels.iter().flatten().count() > 1000);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--column-trials DIR`: every trial file under a directory of storage directories is read, in
+/// path order; a session file (what a robot sent outside a trial) is left out and named; a file
+/// that is not MCAP at all is an error that names it, never skipped in silence.
+#[test]
+fn trials_under_a_directory_are_read_and_session_files_left_out() {
+    let mut p = TestbedParams::default();
+    p.trial.repetitions = 1;
+    p.trial.speed_mm_min = 800.0;
+    let sim = Trial::simulate(&p, 23).expect("simulates");
+    let root = std::env::temp_dir().join(format!("wakeline-under-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    for (run, name) in [("run-a", "ca"), ("run-b", "cb")] {
+        let dir = root.join(run);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let robot = RobotId::new(name).expect("id");
+        let mut rec = Recorder::new(&dir);
+        let msgs = sim.wire_messages(&robot);
+        // One sample before the trial begins: the robot's session file.
+        let (t, key, enc, payload) = msgs
+            .iter()
+            .find(|m| m.1 == robot.pressure())
+            .expect("a sample");
+        rec.record(key, enc, payload, t - 1_000_000_000);
+        for (t, key, enc, payload) in &msgs {
+            rec.record(key, enc, payload, *t);
+        }
+        rec.finish_all();
+    }
+    let (trials, left_out) =
+        wakeline_trainer::data::trial::trials_under(&root).expect("reads the trials");
+    assert_eq!(trials.len(), 2);
+    assert!(trials[0].origin.contains("run-a") && trials[1].origin.contains("run-b"));
+    assert_eq!(left_out.len(), 2, "{left_out:?}");
+    assert!(left_out.iter().all(|f| f
+        .file_name()
+        .is_some_and(|n| n.to_string_lossy().starts_with("session-"))));
+    std::fs::write(root.join("run-b").join("broken.mcap"), b"not an mcap file").expect("write");
+    let e = wakeline_trainer::data::trial::trials_under(&root).expect_err("a broken file");
+    assert!(e.to_string().contains("broken.mcap"), "{e}");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -59,6 +59,7 @@ pub fn read_series(path: &Path, lf: &LabelFile) -> Result<Series, ImportError> {
         wake: vec![true; n],
         speed_mm_min: 0.0,
         y_mm: 0.0,
+        column: false,
     };
     for (i, m) in rec.motion(lf).into_iter().enumerate() {
         let (Some(m), Some(class)) = (m, rec.class[i]) else {
@@ -74,6 +75,7 @@ pub fn read_series(path: &Path, lf: &LabelFile) -> Result<Series, ImportError> {
             // Twice the sweep: the round-trip split then holds out whole sweeps.
             pass: 2 * m.sweep,
             in_range: true,
+            motion: true,
         });
     }
     if s.labels.iter().all(Option::is_none) {

@@ -82,6 +82,9 @@ pub struct Series {
     pub wake: Vec<bool>,
     pub speed_mm_min: f32,
     pub y_mm: f32,
+    /// A closed-loop column's trial (`Series::from_column_trial`): its windows train x̂ and
+    /// never validate or test (`Dataset::split`).
+    pub column: bool,
 }
 
 impl Series {
@@ -112,8 +115,7 @@ impl Series {
         Self::from_trial_with(t, spec, &InputStage::recommended())
     }
 
-    /// A trial through `input`: the pressures are the model's inputs, prepared sample by sample
-    /// exactly as the live estimator prepares them (only samples it would window are fed).
+    /// A trial of passes through `input` (`Series::samples`), labelled on its passes.
     pub fn from_trial_with(
         t: &Trial,
         spec: &LabelSpec,
@@ -130,6 +132,97 @@ impl Series {
                 speed,
                 classes: spec.speed_classes_mm_min.clone(),
             })?;
+        let mut s = Self::samples(t, input)?;
+
+        // Passes from the trial events (host time), then constant velocity from the laser.
+        let mut passes: Vec<(u64, u64, u32, Direction)> = Vec::new();
+        for e in &t.events {
+            match e.kind {
+                TrialEventKind::PassStart { index, direction } => {
+                    passes.push((e.host_time_ns, u64::MAX, index, direction))
+                }
+                TrialEventKind::PassEnd { index } => {
+                    if let Some(p) = passes.iter_mut().rev().find(|p| p.2 == index) {
+                        p.1 = p.1.min(e.host_time_ns);
+                    }
+                }
+                _ => {}
+            }
+        }
+        let v_nom = f64::from(speed) / 60.0;
+        let h = CRUISE_FIT_HALF;
+        // An imported recording's passes are the rows that move (its speed is a class, not a
+        // velocity): every sample of a pass is labelled, as the recording's own labelling does.
+        let imported = matches!(t.config.source, TrialSource::Recording { .. });
+        let clip = spec.x_clip_mm;
+        let mut pi = 0usize;
+        for i in 0..s.len() {
+            let t_ns = s.host_ns[i];
+            while pi < passes.len() && passes[pi].1 <= t_ns {
+                pi += 1;
+            }
+            let Some(&(t0, t1, index, dir)) = passes.get(pi) else {
+                break;
+            };
+            let x = s.x_mm[i];
+            if !imported && x.is_finite() && x.abs() > clip && (pi > 0 || t_ns >= t0) {
+                s.beyond[i] = Some(index);
+            }
+            if t_ns < t0 || t_ns >= t1 {
+                continue;
+            }
+            if imported {
+                if s.x_mm[i].is_finite() && s.x_mm[i].abs() <= spec.x_clip_mm {
+                    s.labels[i] = Some(Label {
+                        x_norm: s.x_mm[i] / spec.x_clip_mm,
+                        speed: speed_class as u8,
+                        dir: dir.index() as u8,
+                        pass: index,
+                        in_range: true,
+                        motion: true,
+                    });
+                }
+                continue;
+            }
+            if i < h || i + h >= s.len() {
+                continue;
+            }
+            let (a, b) = (i - h, i + h);
+            if (s.run_start[b] as usize) > a {
+                continue; // the fit would straddle a gap
+            }
+            let Some(v) = slope(&s.device_s[a..=b], &s.x_mm[a..=b]) else {
+                continue;
+            };
+            let sign = if dir == Direction::P { 1.0 } else { -1.0 };
+            if (v - sign * v_nom).abs() > CRUISE_TOLERANCE * v_nom || !s.x_mm[i].is_finite() {
+                continue;
+            }
+            // Only inside the effective range: beyond ±x_clip the wake misses the cylinder, the
+            // pressure carries no sign of x, and a clipped ±1 label could only be guessed.
+            if s.x_mm[i].abs() > clip {
+                continue;
+            }
+            s.labels[i] = Some(Label {
+                x_norm: s.x_mm[i].clamp(-clip, clip) / clip,
+                speed: speed_class as u8,
+                dir: dir.index() as u8,
+                pass: index,
+                in_range: true,
+                motion: true,
+            });
+        }
+        if s.labels.iter().all(Option::is_none) {
+            return Err(DatasetError::NoLabels(s.origin));
+        }
+        Ok(s)
+    }
+
+    /// A trial's samples through `input`, unlabelled: the pressures are the model's inputs,
+    /// prepared sample by sample exactly as the live estimator prepares them (only samples it
+    /// would window are fed).
+    fn samples(t: &Trial, input: &InputStage) -> Result<Self, DatasetError> {
+        let origin = t.origin.clone();
         let channels = t.channels();
         let n = t.pressure.len();
         let mut s = Series {
@@ -145,8 +238,9 @@ impl Series {
             labels: vec![None; n],
             beyond: vec![None; n],
             wake: Vec::with_capacity(n),
-            speed_mm_min: speed,
+            speed_mm_min: t.config.speed_mm_min,
             y_mm: t.config.y_mm,
+            column: false,
         };
         let mut r = 0usize;
         let mut prev: Option<(u64, u32)> = None;
@@ -205,81 +299,44 @@ impl Series {
             s.wake.push(stage.wake());
         }
 
-        // Passes from the trial events (host time), then constant velocity from the laser.
-        let mut passes: Vec<(u64, u64, u32, Direction)> = Vec::new();
-        for e in &t.events {
-            match e.kind {
-                TrialEventKind::PassStart { index, direction } => {
-                    passes.push((e.host_time_ns, u64::MAX, index, direction))
-                }
-                TrialEventKind::PassEnd { index } => {
-                    if let Some(p) = passes.iter_mut().rev().find(|p| p.2 == index) {
-                        p.1 = p.1.min(e.host_time_ns);
-                    }
-                }
-                _ => {}
-            }
-        }
-        let v_nom = f64::from(speed) / 60.0;
-        let h = CRUISE_FIT_HALF;
-        // An imported recording's passes are the rows that move (its speed is a class, not a
-        // velocity): every sample of a pass is labelled, as the recording's own labelling does.
-        let imported = matches!(t.config.source, TrialSource::Recording { .. });
+        Ok(s)
+    }
+
+    /// A closed-loop column's trial (`wakeline formation`, recorded): the follower moves as it is
+    /// commanded, so its ALL sees the wake of the robot ahead from a moving robot. The laser
+    /// reads the true relative offset; every sample from `settle_s` after the propeller is
+    /// commanded on (the spin-up: the wake reaches the cylinder) whose offset is inside the
+    /// effective range is labelled with x alone (`Label::motion` false: a column's relative
+    /// motion has no passes, so no speed class or direction).
+    pub fn from_column_trial(
+        t: &Trial,
+        spec: &LabelSpec,
+        input: &InputStage,
+        settle_s: f64,
+    ) -> Result<Self, DatasetError> {
+        let mut s = Self::samples(t, input)?;
+        s.column = true;
+        let on = t
+            .events
+            .iter()
+            .find(|e| e.kind == TrialEventKind::PropellerOn)
+            .ok_or_else(|| DatasetError::NoLabels(s.origin.clone()))?;
+        let from = on
+            .host_time_ns
+            .saturating_add((settle_s.max(0.0) * 1e9) as u64);
         let clip = spec.x_clip_mm;
-        let mut pi = 0usize;
         for i in 0..s.len() {
-            let t_ns = s.host_ns[i];
-            while pi < passes.len() && passes[pi].1 <= t_ns {
-                pi += 1;
-            }
-            let Some(&(t0, t1, index, dir)) = passes.get(pi) else {
-                break;
-            };
             let x = s.x_mm[i];
-            if !imported && x.is_finite() && x.abs() > clip && (pi > 0 || t_ns >= t0) {
-                s.beyond[i] = Some(index);
+            if s.host_ns[i] >= from && x.is_finite() && x.abs() <= clip {
+                s.labels[i] = Some(Label {
+                    x_norm: x / clip,
+                    speed: 0,
+                    dir: 0,
+                    pass: 0,
+                    in_range: true,
+                    motion: false,
+                });
             }
-            if t_ns < t0 || t_ns >= t1 {
-                continue;
-            }
-            if imported {
-                if s.x_mm[i].is_finite() && s.x_mm[i].abs() <= spec.x_clip_mm {
-                    s.labels[i] = Some(Label {
-                        x_norm: s.x_mm[i] / spec.x_clip_mm,
-                        speed: speed_class as u8,
-                        dir: dir.index() as u8,
-                        pass: index,
-                        in_range: true,
-                    });
-                }
-                continue;
-            }
-            if i < h || i + h >= s.len() {
-                continue;
-            }
-            let (a, b) = (i - h, i + h);
-            if (s.run_start[b] as usize) > a {
-                continue; // the fit would straddle a gap
-            }
-            let Some(v) = slope(&s.device_s[a..=b], &s.x_mm[a..=b]) else {
-                continue;
-            };
-            let sign = if dir == Direction::P { 1.0 } else { -1.0 };
-            if (v - sign * v_nom).abs() > CRUISE_TOLERANCE * v_nom || !s.x_mm[i].is_finite() {
-                continue;
-            }
-            // Only inside the effective range: beyond ±x_clip the wake misses the cylinder, the
-            // pressure carries no sign of x, and a clipped ±1 label could only be guessed.
-            if s.x_mm[i].abs() > clip {
-                continue;
-            }
-            s.labels[i] = Some(Label {
-                x_norm: s.x_mm[i].clamp(-clip, clip) / clip,
-                speed: speed_class as u8,
-                dir: dir.index() as u8,
-                pass: index,
-                in_range: true,
-            });
         }
         if s.labels.iter().all(Option::is_none) {
             return Err(DatasetError::NoLabels(s.origin));
@@ -425,6 +482,45 @@ impl Dataset {
         })
     }
 
+    /// Closed-loop column trials alone, as `model` takes them (to score its x̂ on them).
+    pub fn columns_for_model(
+        trials: &[Trial],
+        model: &wakeline_model::modelfile::LoadedModel,
+        settle_s: f64,
+    ) -> Result<Self, DatasetError> {
+        let first = trials.first().ok_or(DatasetError::Empty)?;
+        let mut d = Self {
+            series: Vec::with_capacity(trials.len()),
+            spec: model.header.labels.clone(),
+            sl: model.cfg().sl,
+            channels: first.channels(),
+            input: model.meta.input.clone(),
+        };
+        d.add_column_trials(trials, settle_s)?;
+        Ok(d)
+    }
+
+    /// Adds closed-loop column trials (`Series::from_column_trial`, through this dataset's input
+    /// stage): training windows for x̂ and the in-range head, never validation or test.
+    pub fn add_column_trials(
+        &mut self,
+        trials: &[Trial],
+        settle_s: f64,
+    ) -> Result<(), DatasetError> {
+        for t in trials {
+            let s = Series::from_column_trial(t, &self.spec, &self.input, settle_s)?;
+            if s.channels != self.channels {
+                return Err(DatasetError::Channels {
+                    origin: s.origin,
+                    found: s.channels,
+                    expected: self.channels,
+                });
+            }
+            self.series.push(s);
+        }
+        Ok(())
+    }
+
     /// A window's labels: inside the range, or beyond it (`in_range` false; x at the range's
     /// edge on the leader's side, speed and direction class 0, none of which any loss reads).
     pub fn label(&self, w: WindowRef) -> Label {
@@ -438,6 +534,7 @@ impl Dataset {
                 dir: 0,
                 pass,
                 in_range: false,
+                motion: false,
             },
             (None, None) => panic!("windows are built from labelled samples"),
         }
@@ -495,6 +592,10 @@ impl Dataset {
                 };
                 let mut role = Vec::with_capacity(self.series.len());
                 for s in &self.series {
+                    if s.column {
+                        role.push(Default::default()); // training only
+                        continue;
+                    }
                     let trips: BTreeSet<u32> =
                         s.labels.iter().flatten().map(Label::round_trip).collect();
                     let mut trips: Vec<u32> = trips.into_iter().collect();
@@ -534,7 +635,7 @@ impl Dataset {
             SplitKind::Trial => {
                 let mut groups: std::collections::BTreeMap<(u32, u32), Vec<u32>> =
                     Default::default();
-                for (i, s) in self.series.iter().enumerate() {
+                for (i, s) in self.series.iter().enumerate().filter(|(_, s)| !s.column) {
                     groups
                         .entry((s.y_mm.to_bits(), s.speed_mm_min.to_bits()))
                         .or_default()
@@ -568,7 +669,9 @@ impl Dataset {
             SplitKind::Random => {
                 // The paper's split of windows: 10 % test, 10 % validation (a ninth of the
                 // paper's training part, for early stopping), 80 % training.
+                let column = |w: &WindowRef| self.series[w.series as usize].column;
                 let mut all = self.windows(stride.min(eval_stride));
+                all.retain(|w| !column(w));
                 shuffle(&mut all, &mut rng);
                 let n_test = all.len() / 10;
                 let test = all[..n_test].to_vec();
@@ -579,6 +682,7 @@ impl Dataset {
                         .iter()
                         .filter(|w| keep(w, stride))
                         .copied()
+                        .chain(self.windows(stride).into_iter().filter(column))
                         .collect(),
                     val: val
                         .iter()
@@ -878,6 +982,59 @@ mod tests {
             .split(SplitKind::Trial, 4, 2, 1)
             .expect_err("two trials per configuration are too few");
         assert!(e.to_string().contains("has 2"), "{e}");
+    }
+
+    /// A column's trial is labelled with x alone from the end of the spin-up, and its windows
+    /// train in every split, never validate or test. (A sweep trial stands in for the column:
+    /// what is tested is the labelling and the split, not the motion.)
+    #[test]
+    fn column_trials_train_x_alone_and_never_validate_or_test() {
+        let spec = paper_labels();
+        let column = short_trial(600.0, 1, 40);
+        let s = Series::from_column_trial(&column, &spec, &InputStage::recommended(), 5.0)
+            .expect("labels");
+        let on = column
+            .events
+            .iter()
+            .find(|e| e.kind == TrialEventKind::PropellerOn)
+            .expect("propeller on")
+            .host_time_ns;
+        let from = on + 5_000_000_000;
+        for i in 0..s.len() {
+            let inside = s.x_mm[i].is_finite() && s.x_mm[i].abs() <= 120.0;
+            let want = s.host_ns[i] >= from && inside;
+            assert_eq!(s.labels[i].is_some(), want, "sample {i}");
+            if let Some(l) = s.labels[i] {
+                assert!(!l.motion && l.in_range && !l.trains_motion());
+                assert_eq!(l.x_norm, s.x_mm[i] / 120.0);
+            }
+        }
+        // Every sample the passes label (inside the range at constant velocity) has the same x.
+        let passes = Series::from_trial(&column, &spec).expect("labels");
+        for (c, p) in s.labels.iter().zip(&passes.labels) {
+            if let Some(p) = p {
+                assert_eq!(c.map(|c| c.x_norm), Some(p.x_norm));
+            }
+        }
+
+        let trials: Vec<Trial> = (0..4).map(|k| short_trial(800.0, 1, 30 + k)).collect();
+        let mut d = Dataset::new(&trials, spec, 64).expect("dataset");
+        d.add_column_trials(std::slice::from_ref(&column), 5.0)
+            .expect("column");
+        assert!(d.series[4].column && !d.series[3].column);
+        let of_column = |ws: &[WindowRef]| ws.iter().filter(|w| w.series == 4).count();
+        let all = of_column(&d.windows(4));
+        assert!(all > 100);
+        for kind in [SplitKind::Trial, SplitKind::Random] {
+            let split = d.split(kind, 4, 2, 1).expect("split");
+            assert_eq!(of_column(&split.train), all, "{kind:?}");
+            assert_eq!(
+                of_column(&split.val) + of_column(&split.test),
+                0,
+                "{kind:?}"
+            );
+            assert!(!split.val.is_empty() && !split.test.is_empty());
+        }
     }
 
     #[test]

@@ -4,7 +4,7 @@
 //! builder by one code path.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use wakeline_edge::acquire::{AcqConfig, Acquisition, VecSink};
 use wakeline_schema::keys::{parse_robot_key, RobotTopic};
@@ -234,6 +234,39 @@ impl Trial {
     pub fn channels(&self) -> usize {
         self.pressure.first().map_or(0, |p| p.sensors.len())
     }
+}
+
+/// Every trial file under `dir` (a storage directory, or a directory of them), in path order,
+/// with the files that hold no trial (the storage's session files) left out and named.
+pub fn trials_under(dir: &Path) -> Result<(Vec<Trial>, Vec<PathBuf>), TrialError> {
+    fn walk(d: &Path, out: &mut Vec<PathBuf>) -> Result<(), TrialError> {
+        let io = |e| TrialError::Io(d.display().to_string(), e);
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(d)
+            .map_err(io)?
+            .map(|e| e.map(|e| e.path()))
+            .collect::<Result<_, _>>()
+            .map_err(io)?;
+        entries.sort();
+        for p in entries {
+            if p.is_dir() {
+                walk(&p, out)?;
+            } else if p.extension().is_some_and(|e| e == "mcap") {
+                out.push(p);
+            }
+        }
+        Ok(())
+    }
+    let mut files = Vec::new();
+    walk(dir, &mut files)?;
+    let (mut trials, mut not_trials) = (Vec::new(), Vec::new());
+    for f in files {
+        match Trial::from_mcap_file(&f) {
+            Ok(t) => trials.push(t),
+            Err(TrialError::NoStart(_) | TrialError::Empty(_)) => not_trials.push(f),
+            Err(e) => return Err(e),
+        }
+    }
+    Ok((trials, not_trials))
 }
 
 /// Decodes a stored message as `M` and keeps it if it can be true.

@@ -13,8 +13,9 @@ use wakeline_estimate::pass::PassConfig;
 pub use wakeline_model::cpu;
 use wakeline_model::kernels::{Adam, DropoutRng, FusedNet};
 use wakeline_model::metrics::{Metrics, Scored};
-pub use wakeline_model::model::targets;
-use wakeline_model::model::{losses, predict_burn, to_vec, ModelConfig, Net, Prediction, WakeNet};
+use wakeline_model::model::{
+    losses, predict_burn, to_vec, ModelConfig, Net, Prediction, Targets, WakeNet,
+};
 use wakeline_model::modelfile::{self, ModelFileError, ModelMeta};
 pub use wakeline_model::recipe::{TrainConfig, TrainEngine};
 use wakeline_rng::Rng;
@@ -394,7 +395,7 @@ pub fn train_resumable<N: Net>(
                     TensorData::new(std::mem::take(&mut inputs), [chunk.len(), c, sl]),
                     &dev,
                 );
-                let targets = targets(&labels, ns, nd, &dev);
+                let targets = Targets::new(&labels, ns, nd, &dev);
                 // burn's dropout draws from its process-wide generator: a training on another
                 // thread would otherwise shift this one's masks.
                 let out = wakeline_model::with_burn_rng(|| model.forward(x));

@@ -728,6 +728,7 @@ mod tests {
                 dir,
                 pass: u32::from(back),
                 in_range: true,
+                motion: true,
             }));
         }
         r.restart[0] = true;

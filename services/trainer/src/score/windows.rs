@@ -122,3 +122,51 @@ pub fn evaluate_model(
         fcfg,
     )
 }
+
+/// x̂ on one closed-loop column trial: every labelled window, the trial one stretch.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ColumnScore {
+    pub origin: String,
+    pub windows: usize,
+    pub single_rmse_mm: f64,
+    pub fused_rmse_mm: f64,
+    /// Mean of fused x̂ − x over every 10th window, mm: the part of the error a link keeps.
+    pub fused_bias_mm: f64,
+}
+
+/// Each column series of `ds` (`Dataset::columns_for_model`) scored on x̂ alone (a column's
+/// windows have no speed or direction label), single-window and through the live chain.
+pub fn column_scores<N: Net>(
+    model: &N,
+    ds: &Dataset,
+    norm: &Norm,
+    cfg: &ModelConfig,
+    fcfg: &FusionConfig,
+) -> Vec<ColumnScore> {
+    let clip = f64::from(ds.spec.x_clip_mm);
+    let all = ds.windows(1);
+    (0..ds.series.len())
+        .filter(|&si| ds.series[si].column)
+        .map(|si| {
+            let ws: Vec<WindowRef> = all
+                .iter()
+                .copied()
+                .filter(|w| w.series as usize == si)
+                .collect();
+            let e = evaluate_fused(model, ds, norm, cfg, SplitKind::Trial, &ws, fcfg);
+            let bias = e
+                .samples
+                .iter()
+                .map(|s| f64::from(s[2] - s[0]))
+                .sum::<f64>()
+                / e.samples.len().max(1) as f64;
+            ColumnScore {
+                origin: ds.series[si].origin.clone(),
+                windows: ws.len(),
+                single_rmse_mm: e.single.rmse * clip,
+                fused_rmse_mm: e.fused.rmse * clip,
+                fused_bias_mm: bias * clip,
+            }
+        })
+        .collect()
+}

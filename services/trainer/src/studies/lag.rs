@@ -257,6 +257,7 @@ mod tests {
                 wake: vec![true; n],
                 speed_mm_min: 600.0,
                 y_mm: 250.0,
+                column: false,
             };
             let lag = side_lag(&s, 0, n - 1, &LagConfig::default()).expect("a lag");
             assert!((lag - sign * 5.66).abs() < 0.3, "{sign}: {lag}");

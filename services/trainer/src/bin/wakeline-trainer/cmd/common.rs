@@ -220,3 +220,27 @@ pub fn over(rows: &[&RunResult], f: &Metric<'_>) -> String {
 pub fn fresh_of(r: &RunResult) -> &wakeline_trainer::score::windows::Evaluation {
     r.fresh.as_ref().unwrap_or(&r.test)
 }
+
+/// The closed-loop column trials under `dir` (`tools/column-trials`), the storage's session
+/// files beside them left out (said once).
+pub fn load_column_trials(dir: &Path) -> Result<Vec<wakeline_trainer::Trial>> {
+    let (trials, not_trials) = wakeline_trainer::data::trial::trials_under(dir)?;
+    if let Some(f) = not_trials.first() {
+        println!(
+            "{}: {} files hold no trial (session files, as {}), left out",
+            dir.display(),
+            not_trials.len(),
+            f.display()
+        );
+    }
+    if trials.is_empty() {
+        bail!("{}: no trial file under it", dir.display());
+    }
+    Ok(trials)
+}
+
+/// A column trial is labelled from this long after the propeller is commanded on: the
+/// testbed's spin-up, after which the wake is on the cylinder.
+pub fn column_settle_s() -> f64 {
+    TestbedParams::default().trial.spinup_s
+}

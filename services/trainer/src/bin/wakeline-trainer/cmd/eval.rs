@@ -6,15 +6,16 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use wakeline_estimate::FusionConfig;
+use wakeline_model::metrics::mean_ci95;
 use wakeline_trainer::data::csv;
 use wakeline_trainer::data::dataset::InputStage;
 use wakeline_trainer::fit::train::cpu;
 use wakeline_trainer::score::recordings::judge;
-use wakeline_trainer::score::windows::evaluate_model;
+use wakeline_trainer::score::windows::{column_scores, evaluate_model, ColumnScore};
 use wakeline_trainer::Dataset;
 
 use super::args::DataArgs;
-use super::common::{load_model, PASS_HOP};
+use super::common::{column_settle_s, load_column_trials, load_model, PASS_HOP};
 use super::csv::print_judged;
 
 /// Score a model on freshly simulated trials (every labelled window), single and fused.
@@ -35,6 +36,11 @@ pub struct Eval {
     /// The recordings' label specification (JSON, see examples/).
     #[arg(long, requires = "csv")]
     labels: Option<PathBuf>,
+    /// Score x̂ on closed-loop column trials instead (every trial file under DIR,
+    /// `tools/column-trials`): per trial, single-window and fused RMSE and the fused bias, then
+    /// their means over the trials with 95 % intervals.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["trials", "csv"])]
+    column_trials: Option<PathBuf>,
 }
 
 impl Eval {
@@ -48,6 +54,9 @@ impl Eval {
         if let Some(labels) = &self.labels {
             return on_recordings(&m, labels, &self.csv);
         }
+        if let Some(dir) = &self.column_trials {
+            return on_columns(&m, dir, &fcfg);
+        }
         let (trials, what) = self.data.load()?;
         let ds = Dataset::for_model(&trials, &m)?;
         let e = evaluate_model(&m, &ds, 1, &fcfg);
@@ -60,6 +69,43 @@ impl Eval {
         );
         Ok(())
     }
+}
+
+/// The model's x̂ on closed-loop column trials, trial by trial, and over the trials.
+fn on_columns(
+    m: &wakeline_model::modelfile::LoadedModel,
+    dir: &std::path::Path,
+    fcfg: &FusionConfig,
+) -> Result<()> {
+    let trials = load_column_trials(dir)?;
+    let ds = Dataset::columns_for_model(&trials, m, column_settle_s())?;
+    let scores = column_scores(&m.net, &ds, &m.norm, m.cfg(), fcfg);
+    println!(
+        "model {} on {} column trials under {}",
+        m.id(),
+        scores.len(),
+        dir.display()
+    );
+    println!("| trial | windows | single RMSE mm | fused RMSE mm | fused bias mm |");
+    println!("|---|---|---|---|---|");
+    for c in &scores {
+        println!(
+            "| {} | {} | {:.2} | {:.2} | {:+.2} |",
+            c.origin, c.windows, c.single_rmse_mm, c.fused_rmse_mm, c.fused_bias_mm
+        );
+    }
+    let over = |f: fn(&ColumnScore) -> f64| {
+        let v: Vec<f64> = scores.iter().map(f).collect();
+        mean_ci95(&v)
+    };
+    for (what, (mean, half)) in [
+        ("single RMSE", over(|c| c.single_rmse_mm)),
+        ("fused RMSE", over(|c| c.fused_rmse_mm)),
+        ("|fused bias|", over(|c| c.fused_bias_mm.abs())),
+    ] {
+        println!("mean over trials, {what}: {mean:.2} ± {half:.2} mm (95 %)");
+    }
+    Ok(())
 }
 
 /// The model on CSV recordings: every labelled window of each, single-window, fused and the

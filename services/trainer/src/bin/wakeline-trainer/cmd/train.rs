@@ -14,7 +14,7 @@ use wakeline_trainer::score::passes;
 use wakeline_trainer::{Dataset, SplitKind, Trial};
 
 use super::args::{CheckpointArgs, DataArgs, TrainArgs};
-use super::common::{print_run, read_signer, seal, PASS_HOP};
+use super::common::{column_settle_s, load_column_trials, print_run, read_signer, seal, PASS_HOP};
 
 /// Train a model on simulated trials of the paper grid, recorded trial files, a storage node's
 /// trials or trials collected live; save it, and publish it when the trials came over zenoh.
@@ -44,6 +44,12 @@ pub struct Train {
     /// windows it puts beyond out of the speed's fit; `PassConfig::in_range_min`).
     #[arg(long)]
     in_range: bool,
+    /// Closed-loop column trials (`tools/column-trials`: every trial file under DIR, recorded by
+    /// `wakeline formation`): a follower that moves as it is commanded. Their windows train x̂
+    /// and the in-range head (a column's relative motion has no passes, so no speed or
+    /// direction), at the training stride, and never validate or test.
+    #[arg(long, value_name = "DIR")]
+    column_trials: Option<PathBuf>,
     /// Model name (in the file and on wakeline/models/<name>).
     #[arg(long, default_value = "paper-grid")]
     name: String,
@@ -180,7 +186,24 @@ impl Train {
         tc: &TrainConfig,
         what: &str,
     ) -> Result<(wakeline_schema::ModelRecord, RunResult)> {
-        let ds = Dataset::new(trials, wakeline_model::paper_labels(), self.data.sl)?;
+        let mut ds = Dataset::new(trials, wakeline_model::paper_labels(), self.data.sl)?;
+        let mut what = what.to_owned();
+        if let Some(dir) = &self.column_trials {
+            let columns = load_column_trials(dir)?;
+            ds.add_column_trials(&columns, column_settle_s())?;
+            let n = ds.series.iter().filter(|s| s.column).count();
+            let windows = ds
+                .windows(tc.stride)
+                .iter()
+                .filter(|w| ds.series[w.series as usize].column)
+                .count();
+            tracing::info!(trials = n, windows, "closed-loop column trials train x̂");
+            what = format!(
+                "{what} and {n} closed-loop column trials from {}",
+                dir.display()
+            );
+        }
+        let what = what.as_str();
         let model_cfg = ModelConfig::reference(
             ds.channels,
             self.data.sl,
