@@ -132,6 +132,28 @@ pub struct ColumnScore {
     pub fused_rmse_mm: f64,
     /// Mean of fused x̂ − x over every 10th window, mm: the part of the error a link keeps.
     pub fused_bias_mm: f64,
+    /// (x, fused x̂) of those windows about their trial's means, mm (for a fit over trials:
+    /// [`gain_and_noise`]).
+    #[serde(skip)]
+    pub centred_mm: Vec<(f64, f64)>,
+}
+
+/// The least-squares slope of fused x̂ on x over every trial's windows about its own means, and
+/// the scatter about that line referred to x (the residual RMS over the slope), mm. A slope
+/// below 1 is x̂ shrinking the offset towards 0: a lower RMSE where the offsets are small (a
+/// column's), and less signal for the loop; the scatter is the noise a controller that knew
+/// the slope would still see.
+pub fn gain_and_noise(scores: &[ColumnScore]) -> (f64, f64) {
+    let pairs = scores.iter().flat_map(|c| c.centred_mm.iter());
+    let (mut sxy, mut sxx, mut n) = (0.0, 0.0, 0usize);
+    for &(x, y) in pairs.clone() {
+        sxy += x * y;
+        sxx += x * x;
+        n += 1;
+    }
+    let gain = sxy / sxx;
+    let resid: f64 = pairs.map(|&(x, y)| (y - gain * x).powi(2)).sum();
+    (gain, (resid / n.max(1) as f64).sqrt() / gain)
 }
 
 /// Each column series of `ds` (`Dataset::columns_for_model`) scored on x̂ alone (a column's
@@ -154,19 +176,57 @@ pub fn column_scores<N: Net>(
                 .filter(|w| w.series as usize == si)
                 .collect();
             let e = evaluate_fused(model, ds, norm, cfg, SplitKind::Trial, &ws, fcfg);
-            let bias = e
+            let n = e.samples.len().max(1) as f64;
+            let mean = |k: usize| e.samples.iter().map(|s| f64::from(s[k])).sum::<f64>() / n;
+            let (mx, my) = (mean(0), mean(2));
+            let centred_mm = e
                 .samples
                 .iter()
-                .map(|s| f64::from(s[2] - s[0]))
-                .sum::<f64>()
-                / e.samples.len().max(1) as f64;
+                .map(|s| ((f64::from(s[0]) - mx) * clip, (f64::from(s[2]) - my) * clip))
+                .collect();
             ColumnScore {
                 origin: ds.series[si].origin.clone(),
                 windows: ws.len(),
                 single_rmse_mm: e.single.rmse * clip,
                 fused_rmse_mm: e.fused.rmse * clip,
-                fused_bias_mm: bias * clip,
+                fused_bias_mm: (my - mx) * clip,
+                centred_mm,
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn score(pairs: Vec<(f64, f64)>) -> ColumnScore {
+        ColumnScore {
+            origin: "t".into(),
+            windows: pairs.len(),
+            single_rmse_mm: 0.0,
+            fused_rmse_mm: 0.0,
+            fused_bias_mm: 0.0,
+            centred_mm: pairs,
+        }
+    }
+
+    /// x̂ = 0.5·x ± 1 mm over two trials: the slope is 0.5 and the scatter referred to x 2 mm;
+    /// an x̂ that copies x has gain 1 and no noise.
+    #[test]
+    fn the_gain_is_the_slope_and_the_noise_is_referred_to_x() {
+        let pairs = |sign: f64| -> Vec<(f64, f64)> {
+            (-10..=10)
+                .map(|i| {
+                    let x = f64::from(i);
+                    (x, 0.5 * x + sign * if i % 2 == 0 { 1.0 } else { -1.0 })
+                })
+                .collect()
+        };
+        let (g, n) = gain_and_noise(&[score(pairs(1.0)), score(pairs(-1.0))]);
+        assert!((g - 0.5).abs() < 1e-9, "{g}");
+        assert!((n - 2.0).abs() < 1e-9, "{n}");
+        let exact: Vec<(f64, f64)> = (-5..=5).map(|i| (f64::from(i), f64::from(i))).collect();
+        assert_eq!(gain_and_noise(&[score(exact)]), (1.0, 0.0));
+    }
 }

@@ -11,7 +11,9 @@ use wakeline_trainer::data::csv;
 use wakeline_trainer::data::dataset::InputStage;
 use wakeline_trainer::fit::train::cpu;
 use wakeline_trainer::score::recordings::judge;
-use wakeline_trainer::score::windows::{column_scores, evaluate_model, ColumnScore};
+use wakeline_trainer::score::windows::{
+    column_scores, evaluate_model, gain_and_noise, ColumnScore,
+};
 use wakeline_trainer::Dataset;
 
 use super::args::DataArgs;
@@ -86,11 +88,12 @@ fn on_columns(
         scores.len(),
         dir.display()
     );
-    println!("| trial | windows | single RMSE mm | fused RMSE mm | fused bias mm |");
-    println!("|---|---|---|---|---|");
+    println!("| trial | windows | single RMSE mm | fused RMSE mm | fused bias mm | fused gain |");
+    println!("|---|---|---|---|---|---|");
     for c in &scores {
+        let (gain, _) = gain_and_noise(std::slice::from_ref(c));
         println!(
-            "| {} | {} | {:.2} | {:.2} | {:+.2} |",
+            "| {} | {} | {:.2} | {:.2} | {:+.2} | {gain:.3} |",
             c.origin, c.windows, c.single_rmse_mm, c.fused_rmse_mm, c.fused_bias_mm
         );
     }
@@ -105,6 +108,10 @@ fn on_columns(
     ] {
         println!("mean over trials, {what}: {mean:.2} ± {half:.2} mm (95 %)");
     }
+    let (gain, noise) = gain_and_noise(&scores);
+    println!(
+        "over every trial's windows (about its means): fused gain (slope of x̂ on x) {gain:.3}, noise referred to x {noise:.2} mm"
+    );
     Ok(())
 }
 
