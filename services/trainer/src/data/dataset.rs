@@ -44,6 +44,8 @@ pub enum DatasetError {
     },
     #[error("split by trial needs at least 3 trials per configuration; y = {y} mm, {speed} mm/min has {found}")]
     TooFewTrials { y: f32, speed: f32, found: usize },
+    #[error("{0}: no PropellerOn event (a column trial is labelled from the propeller's spin-up)")]
+    NoPropellerOn(String),
     #[error("the dataset has no trials")]
     Empty,
 }
@@ -320,7 +322,7 @@ impl Series {
             .events
             .iter()
             .find(|e| e.kind == TrialEventKind::PropellerOn)
-            .ok_or_else(|| DatasetError::NoLabels(s.origin.clone()))?;
+            .ok_or_else(|| DatasetError::NoPropellerOn(s.origin.clone()))?;
         let from = on
             .host_time_ns
             .saturating_add((settle_s.max(0.0) * 1e9) as u64);
@@ -1016,6 +1018,14 @@ mod tests {
                 assert_eq!(c.map(|c| c.x_norm), Some(p.x_norm));
             }
         }
+
+        let mut no_on = column.clone();
+        no_on
+            .events
+            .retain(|e| e.kind != TrialEventKind::PropellerOn);
+        let e = Series::from_column_trial(&no_on, &spec, &InputStage::recommended(), 5.0)
+            .expect_err("no PropellerOn");
+        assert!(e.to_string().contains("PropellerOn"), "{e}");
 
         let trials: Vec<Trial> = (0..4).map(|k| short_trial(800.0, 1, 30 + k)).collect();
         let mut d = Dataset::new(&trials, spec, 64).expect("dataset");

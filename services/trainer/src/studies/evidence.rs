@@ -150,6 +150,36 @@ pub fn class_speeds_mm_s(ds: &Dataset) -> Vec<f64> {
         .collect()
 }
 
+/// Class log-likelihoods of a speed v̂ (mm/s) of relative spread `rel_sigma`: normal around each
+/// class, mixed with a uniform over 0–2 × the fastest of weight `outlier` (a wrong v̂ must not
+/// overrule the slope).
+pub fn speed_log_likelihoods(speeds: &[f64], v: f64, rel_sigma: f64, outlier: f64) -> Vec<f64> {
+    let top = 2.0 * speeds.iter().copied().fold(0.0, f64::max);
+    speeds
+        .iter()
+        .map(|&vk| {
+            let sd = rel_sigma * vk;
+            let n = (-(v - vk).powi(2) / (2.0 * sd * sd)).exp()
+                / (sd * (2.0 * std::f64::consts::PI).sqrt());
+            ((1.0 - outlier) * n + outlier / top).ln()
+        })
+        .collect()
+}
+
+/// A calibration constant from its values over passes: the median, and the relative spread
+/// around it (1.4826 × the median absolute relative deviation, at least 0.02); None with fewer
+/// than four values.
+pub fn median_and_spread(mut k: Vec<f64>) -> Option<(f64, f64)> {
+    if k.len() < 4 {
+        return None;
+    }
+    k.sort_by(f64::total_cmp);
+    let km = k[k.len() / 2];
+    let mut dev: Vec<f64> = k.iter().map(|x| (x / km - 1.0).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    Some((km, (1.4826 * dev[dev.len() / 2]).max(0.02)))
+}
+
 /// Scores an evidence alone, the slope alone and the two combined on these replays.
 pub fn score(
     replays: &[Replay],

@@ -158,14 +158,7 @@ pub fn calibrate(
             }
         }
     }
-    if k.len() < 4 {
-        return (58.4, 0.2);
-    }
-    k.sort_by(f64::total_cmp);
-    let km = k[k.len() / 2];
-    let mut dev: Vec<f64> = k.iter().map(|x| (x / km - 1.0).abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    (km, (1.4826 * dev[dev.len() / 2]).max(0.02))
+    evidence::median_and_spread(k).unwrap_or((58.4, 0.2))
 }
 
 /// What the lag says at one checkpoint, with K and its spread from [`calibrate`]: a Gaussian
@@ -180,19 +173,8 @@ pub fn evidence(
     let l = lag_at(r, ds, at, cfg)?;
     let speeds = evidence::class_speeds_mm_s(ds);
     let v = k_mm / l.abs();
-    // Normal around each class, mixed with a uniform over 0–2 × the fastest.
-    let top = 2.0 * speeds.iter().copied().fold(0.0, f64::max);
-    let speed_ll = speeds
-        .iter()
-        .map(|&vk| {
-            let sd = rel_sigma * vk;
-            let n = (-(v - vk).powi(2) / (2.0 * sd * sd)).exp()
-                / (sd * (2.0 * std::f64::consts::PI).sqrt());
-            ((1.0 - cfg.outlier) * n + cfg.outlier / top).ln()
-        })
-        .collect();
     Some(Evidence {
-        speed_ll,
+        speed_ll: evidence::speed_log_likelihoods(&speeds, v, rel_sigma, cfg.outlier),
         dir: if l > 0.0 { 0 } else { 1 },
         dir_logodds: None,
         v_mm_s: Some(v),

@@ -64,6 +64,8 @@ enum Cmd {
     Fingerprint(cmd::fingerprint::Fingerprint),
     /// Research probe: the side-sensor lag as per-pass evidence of speed and direction.
     Lag(cmd::lag::Lag),
+    /// Research probe: the wake's rise at a sensor as per-pass evidence of speed.
+    Rise(cmd::rise::Rise),
     /// Research probe: pressure templates as per-pass evidence of speed and direction.
     Templates(cmd::templates::Templates),
 }
@@ -92,6 +94,7 @@ fn main() {
             Cmd::Benchmark(c) => c.run(),
             Cmd::Fingerprint(c) => c.run(),
             Cmd::Lag(c) => c.run(),
+            Cmd::Rise(c) => c.run(),
             Cmd::Templates(c) => c.run(),
         }
     });

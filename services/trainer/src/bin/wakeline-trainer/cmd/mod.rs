@@ -1,5 +1,5 @@
 //! One file per subcommand: its clap struct and its `run`. `args` and `common` hold what several
-//! share; `fingerprint`, `lag` and `templates` run the research probes of `studies`.
+//! share; `fingerprint`, `lag`, `rise` and `templates` run the research probes of `studies`.
 
 pub mod args;
 pub mod baselines;
@@ -18,6 +18,7 @@ pub mod plan;
 pub mod pool;
 pub mod publish;
 pub mod report;
+pub mod rise;
 pub mod seqlen;
 pub mod sign;
 pub mod study;
