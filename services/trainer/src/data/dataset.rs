@@ -94,6 +94,30 @@ impl Series {
         self.seq.len()
     }
 
+    /// Pressures alone (`channels` per sample, on the board clock `device_s`), one contiguous
+    /// run with no labels: a synthetic signal for the probes' tests.
+    #[cfg(test)]
+    pub(crate) fn of_pressures(channels: usize, p: Vec<f32>, device_s: Vec<f64>) -> Self {
+        let n = device_s.len();
+        Self {
+            origin: "test".into(),
+            channels,
+            p,
+            x_mm: vec![0.0; n],
+            seq: (0..n as u64).collect(),
+            epoch: vec![0; n],
+            host_ns: vec![0; n],
+            device_s,
+            run_start: vec![0; n],
+            labels: vec![None; n],
+            beyond: vec![None; n],
+            wake: vec![true; n],
+            speed_mm_min: 600.0,
+            y_mm: 250.0,
+            column: false,
+        }
+    }
+
     pub fn is_empty(&self) -> bool {
         self.seq.is_empty()
     }

@@ -124,7 +124,7 @@ pub fn evaluate_model(
 }
 
 /// x̂ on one closed-loop column trial: every labelled window, the trial one stretch.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone)]
 pub struct ColumnScore {
     pub origin: String,
     pub windows: usize,
@@ -134,7 +134,6 @@ pub struct ColumnScore {
     pub fused_bias_mm: f64,
     /// (x, fused x̂) of those windows about their trial's means, mm (for a fit over trials:
     /// [`gain_and_noise`]).
-    #[serde(skip)]
     pub centred_mm: Vec<(f64, f64)>,
 }
 

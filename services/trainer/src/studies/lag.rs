@@ -224,23 +224,7 @@ mod tests {
                 }
                 device_s.push(t);
             }
-            let s = Series {
-                origin: "test".into(),
-                channels: 3,
-                p,
-                x_mm: vec![0.0; n],
-                seq: (0..n as u64).collect(),
-                epoch: vec![0; n],
-                host_ns: vec![0; n],
-                device_s,
-                run_start: vec![0; n],
-                labels: vec![None; n],
-                beyond: vec![None; n],
-                wake: vec![true; n],
-                speed_mm_min: 600.0,
-                y_mm: 250.0,
-                column: false,
-            };
+            let s = Series::of_pressures(3, p, device_s);
             let lag = side_lag(&s, 0, n - 1, &LagConfig::default()).expect("a lag");
             assert!((lag - sign * 5.66).abs() < 0.3, "{sign}: {lag}");
             // Too short a span gives none.

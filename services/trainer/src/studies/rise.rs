@@ -226,23 +226,7 @@ mod tests {
                 p.push((height * (-u * u / 2.0).exp() + 0.5 * rng.normal()) as f32);
                 device_s.push(t);
             }
-            let s = Series {
-                origin: "test".into(),
-                channels: 1,
-                p,
-                x_mm: vec![0.0; n],
-                seq: (0..n as u64).collect(),
-                epoch: vec![0; n],
-                host_ns: vec![0; n],
-                device_s,
-                run_start: vec![0; n],
-                labels: vec![None; n],
-                beyond: vec![None; n],
-                wake: vec![true; n],
-                speed_mm_min: 600.0,
-                y_mm: 250.0,
-                column: false,
-            };
+            let s = Series::of_pressures(1, p, device_s);
             let want = v / (sigma * 2f64.sqrt());
             let whole = log_curvature(&s, 0, 0, n - 1, &RiseConfig::default()).expect("a top");
             assert!(

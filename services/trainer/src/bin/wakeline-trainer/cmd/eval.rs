@@ -39,8 +39,9 @@ pub struct Eval {
     #[arg(long, requires = "csv")]
     labels: Option<PathBuf>,
     /// Score x̂ on closed-loop column trials instead (every trial file under DIR,
-    /// `tools/column-trials`): per trial, single-window and fused RMSE and the fused bias, then
-    /// their means over the trials with 95 % intervals.
+    /// `tools/column-trials`): per trial, single-window and fused RMSE, the fused bias and gain
+    /// (the slope of x̂ on x), then the means over the trials with 95 % intervals and the gain
+    /// over every trial's windows.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["trials", "csv"])]
     column_trials: Option<PathBuf>,
 }

@@ -83,7 +83,8 @@ impl Rise {
             &header,
             |ds, reps| {
                 let y = ds.series.first().map_or(f32::NAN, |s| s.y_mm);
-                let k = k_of(y).unwrap_or((f64::NAN, 1.0));
+                // The cases scored are the cases calibrated above (both from --y).
+                let k = k_of(y).expect("every case scored was calibrated");
                 rise::score(reps, ds, &pcfg, &cfg, k)
             },
             self.out.as_deref(),
