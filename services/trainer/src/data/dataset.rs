@@ -328,6 +328,38 @@ impl Series {
         Ok(s)
     }
 
+    /// Thins the labels so that no 2 mm bin of |x| holds more of them than the bin at the 90th
+    /// percentile of |x| does (each label of a fuller bin kept with the ratio's probability). A
+    /// closed loop keeps its offsets near 0, and a network trained on that share with squared
+    /// error learns it as a prior: it shrinks x̂ towards 0 (docs/figures.md, Formations). A flat
+    /// share keeps what the offsets show without the prior.
+    pub fn flatten_offsets(&mut self, rng: &mut Rng) {
+        const BIN_MM: f32 = 2.0;
+        let bin = |x: f32| (x.abs() / BIN_MM) as usize;
+        let mut xs: Vec<f32> = (0..self.len())
+            .filter(|&i| self.labels[i].is_some())
+            .map(|i| self.x_mm[i].abs())
+            .collect();
+        if xs.is_empty() {
+            return;
+        }
+        xs.sort_by(f32::total_cmp);
+        let b90 = bin(xs[(xs.len() * 9 / 10).min(xs.len() - 1)]);
+        let mut counts = vec![0usize; bin(xs[xs.len() - 1]) + 1];
+        for &x in &xs {
+            counts[bin(x)] += 1;
+        }
+        let target = counts[b90].max(1);
+        for i in 0..self.len() {
+            if self.labels[i].is_some() {
+                let c = counts[bin(self.x_mm[i])];
+                if c > target && rng.uniform() >= target as f64 / c as f64 {
+                    self.labels[i] = None;
+                }
+            }
+        }
+    }
+
     /// A closed-loop column's trial (`wakeline formation`, recorded): the follower moves as it is
     /// commanded, so its ALL sees the wake of the robot ahead from a moving robot. The laser
     /// reads the true relative offset; every sample from `settle_s` after the propeller is
@@ -522,19 +554,25 @@ impl Dataset {
             channels: first.channels(),
             input: model.meta.input.clone(),
         };
-        d.add_column_trials(trials, settle_s)?;
+        d.add_column_trials(trials, settle_s, false)?;
         Ok(d)
     }
 
     /// Adds closed-loop column trials (`Series::from_column_trial`, through this dataset's input
-    /// stage): training windows for x̂ and the in-range head, never validation or test.
+    /// stage): training windows for x̂ and the in-range head, never validation or test. With
+    /// `flat`, each trial's labels are thinned to a flat share of offsets
+    /// (`Series::flatten_offsets`, seeded by the trial's place).
     pub fn add_column_trials(
         &mut self,
         trials: &[Trial],
         settle_s: f64,
+        flat: bool,
     ) -> Result<(), DatasetError> {
-        for t in trials {
-            let s = Series::from_column_trial(t, &self.spec, &self.input, settle_s)?;
+        for (k, t) in trials.iter().enumerate() {
+            let mut s = Series::from_column_trial(t, &self.spec, &self.input, settle_s)?;
+            if flat {
+                s.flatten_offsets(&mut Rng::fork(0xf1a7, k as u64));
+            }
             if s.channels != self.channels {
                 return Err(DatasetError::Channels {
                     origin: s.origin,
@@ -1053,7 +1091,7 @@ mod tests {
 
         let trials: Vec<Trial> = (0..4).map(|k| short_trial(800.0, 1, 30 + k)).collect();
         let mut d = Dataset::new(&trials, spec, 64).expect("dataset");
-        d.add_column_trials(std::slice::from_ref(&column), 5.0)
+        d.add_column_trials(std::slice::from_ref(&column), 5.0, false)
             .expect("column");
         assert!(d.series[4].column && !d.series[3].column);
         let of_column = |ws: &[WindowRef]| ws.iter().filter(|w| w.series == 4).count();
@@ -1069,6 +1107,47 @@ mod tests {
             );
             assert!(!split.val.is_empty() && !split.test.is_empty());
         }
+    }
+
+    /// Offsets piled near 0 (as a closed loop keeps them) come out flat up to the 90th
+    /// percentile; the tail keeps every label.
+    #[test]
+    fn flattening_thins_the_piled_offsets_and_keeps_the_tail() {
+        let mut rng = Rng::new(4);
+        let n = 20_000;
+        // Normal offsets, σ 3 mm: most within ±6 mm, a tail to ±12.
+        let x: Vec<f32> = (0..n).map(|_| (3.0 * rng.normal()) as f32).collect();
+        let mut s =
+            Series::of_pressures(1, vec![0.0; n], (0..n).map(|i| i as f64 * 0.02).collect());
+        s.x_mm = x.clone();
+        for (i, l) in s.labels.iter_mut().enumerate() {
+            *l = Some(Label {
+                x_norm: x[i] / 120.0,
+                speed: 0,
+                dir: 0,
+                pass: 0,
+                in_range: true,
+                motion: false,
+            });
+        }
+        let count = |s: &Series, lo: f32, hi: f32| {
+            (0..n)
+                .filter(|&i| s.labels[i].is_some() && (lo..hi).contains(&s.x_mm[i].abs()))
+                .count()
+        };
+        let tail = count(&s, 6.0, 100.0);
+        s.flatten_offsets(&mut Rng::new(5));
+        // The 90th percentile of |x| is 4.9 mm: the 4–6 mm bin sets the level.
+        let level = count(&s, 4.0, 6.0) as f64;
+        for lo in [0.0f32, 2.0] {
+            let c = count(&s, lo, lo + 2.0) as f64;
+            assert!(
+                (c / level - 1.0).abs() < 0.1,
+                "bin {lo}: {c} against {level}"
+            );
+        }
+        assert_eq!(count(&s, 6.0, 100.0), tail);
+        assert!(count(&s, 0.0, 100.0) < n * 6 / 10);
     }
 
     #[test]

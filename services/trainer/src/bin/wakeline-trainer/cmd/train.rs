@@ -50,6 +50,10 @@ pub struct Train {
     /// direction), at the training stride, and never validate or test.
     #[arg(long, value_name = "DIR")]
     column_trials: Option<PathBuf>,
+    /// With --column-trials: thin each column trial's labels to a flat share of offsets (a
+    /// closed loop piles them near 0, and the network would learn that as a prior).
+    #[arg(long, requires = "column_trials")]
+    column_flat: bool,
     /// Model name (in the file and on wakeline/models/<name>).
     #[arg(long, default_value = "paper-grid")]
     name: String,
@@ -190,7 +194,7 @@ impl Train {
         let mut what = what.to_owned();
         if let Some(dir) = &self.column_trials {
             let columns = load_column_trials(dir)?;
-            ds.add_column_trials(&columns, column_settle_s())?;
+            ds.add_column_trials(&columns, column_settle_s(), self.column_flat)?;
             let n = ds.series.iter().filter(|s| s.column).count();
             let windows = ds
                 .windows(tc.stride)
@@ -199,7 +203,8 @@ impl Train {
                 .count();
             tracing::info!(trials = n, windows, "closed-loop column trials train x̂");
             what = format!(
-                "{what} and {n} closed-loop column trials from {}",
+                "{what} and {n} closed-loop column trials{} from {}",
+                if self.column_flat { " (flattened)" } else { "" },
                 dir.display()
             );
         }
