@@ -517,27 +517,42 @@ impl Dataset {
         sl: usize,
         input: InputStage,
     ) -> Result<Self, DatasetError> {
-        let first = trials.first().ok_or(DatasetError::Empty)?;
-        let channels = first.channels();
-        let mut series = Vec::with_capacity(trials.len());
+        let mut d = Self::empty(trials, spec, sl, input)?;
         for t in trials {
-            let s = Series::from_trial_with(t, &spec, &input)?;
-            if s.channels != channels {
-                return Err(DatasetError::Channels {
-                    origin: s.origin,
-                    found: s.channels,
-                    expected: channels,
-                });
-            }
-            series.push(s);
+            let s = Series::from_trial_with(t, &d.spec, &d.input)?;
+            d.push(s)?;
         }
+        Ok(d)
+    }
+
+    /// No series yet, with the channels of the first of `trials`.
+    fn empty(
+        trials: &[Trial],
+        spec: LabelSpec,
+        sl: usize,
+        input: InputStage,
+    ) -> Result<Self, DatasetError> {
+        let first = trials.first().ok_or(DatasetError::Empty)?;
         Ok(Self {
-            series,
+            series: Vec::with_capacity(trials.len()),
             spec,
             sl,
-            channels,
+            channels: first.channels(),
             input,
         })
+    }
+
+    /// Adds a series with this dataset's channels.
+    fn push(&mut self, s: Series) -> Result<(), DatasetError> {
+        if s.channels != self.channels {
+            return Err(DatasetError::Channels {
+                origin: s.origin,
+                found: s.channels,
+                expected: self.channels,
+            });
+        }
+        self.series.push(s);
+        Ok(())
     }
 
     /// Closed-loop column trials alone, as `model` takes them (to score its x̂ on them).
@@ -546,14 +561,12 @@ impl Dataset {
         model: &wakeline_model::modelfile::LoadedModel,
         settle_s: f64,
     ) -> Result<Self, DatasetError> {
-        let first = trials.first().ok_or(DatasetError::Empty)?;
-        let mut d = Self {
-            series: Vec::with_capacity(trials.len()),
-            spec: model.header.labels.clone(),
-            sl: model.cfg().sl,
-            channels: first.channels(),
-            input: model.meta.input.clone(),
-        };
+        let mut d = Self::empty(
+            trials,
+            model.header.labels.clone(),
+            model.cfg().sl,
+            model.meta.input.clone(),
+        )?;
         d.add_column_trials(trials, settle_s, false)?;
         Ok(d)
     }
@@ -573,14 +586,7 @@ impl Dataset {
             if flat {
                 s.flatten_offsets(&mut Rng::fork(0xf1a7, k as u64));
             }
-            if s.channels != self.channels {
-                return Err(DatasetError::Channels {
-                    origin: s.origin,
-                    found: s.channels,
-                    expected: self.channels,
-                });
-            }
-            self.series.push(s);
+            self.push(s)?;
         }
         Ok(())
     }

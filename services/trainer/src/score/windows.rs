@@ -165,15 +165,16 @@ pub fn column_scores<N: Net>(
     fcfg: &FusionConfig,
 ) -> Vec<ColumnScore> {
     let clip = f64::from(ds.spec.x_clip_mm);
-    let all = ds.windows(1);
+    let mut by_series: BTreeMap<usize, Vec<WindowRef>> = BTreeMap::new();
+    for w in ds.windows(1) {
+        if ds.series[w.series as usize].column {
+            by_series.entry(w.series as usize).or_default().push(w);
+        }
+    }
     (0..ds.series.len())
         .filter(|&si| ds.series[si].column)
         .map(|si| {
-            let ws: Vec<WindowRef> = all
-                .iter()
-                .copied()
-                .filter(|w| w.series as usize == si)
-                .collect();
+            let ws = by_series.remove(&si).unwrap_or_default();
             let e = evaluate_fused(model, ds, norm, cfg, SplitKind::Trial, &ws, fcfg);
             let n = e.samples.len().max(1) as f64;
             let mean = |k: usize| e.samples.iter().map(|s| f64::from(s[k])).sum::<f64>() / n;

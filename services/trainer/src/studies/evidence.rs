@@ -166,10 +166,29 @@ pub fn speed_log_likelihoods(speeds: &[f64], v: f64, rel_sigma: f64, outlier: f6
         .collect()
 }
 
-/// A calibration constant from its values over passes: the median, and the relative spread
-/// around it (1.4826 × the median absolute relative deviation, at least 0.02); None with fewer
-/// than four values.
-pub fn median_and_spread(mut k: Vec<f64>) -> Option<(f64, f64)> {
+/// A calibration constant K of an evidence, from the end of every pass of these replays:
+/// `k_at(replay, at, v)` is K's value at a pass whose true speed is v mm/s (None where the
+/// evidence has nothing there); the median, and the relative spread around it (1.4826 × the
+/// median absolute relative deviation, at least 0.02). None with fewer than four values.
+pub fn calibrate(
+    replays: &[Replay],
+    ds: &Dataset,
+    pcfg: &PassConfig,
+    k_at: &dyn Fn(&Replay, At, f64) -> Option<f64>,
+) -> Option<(f64, f64)> {
+    let mut k = Vec::new();
+    for r in replays {
+        for (t, _) in checkpoints(r, ds, pcfg, &[f64::INFINITY]) {
+            let v = f64::from(ds.spec.speed_classes_mm_min[t.speed as usize]) / 60.0;
+            if let Some(x) = t.at[0].and_then(|a| k_at(r, a, v)) {
+                k.push(x);
+            }
+        }
+    }
+    median_and_spread(k)
+}
+
+fn median_and_spread(mut k: Vec<f64>) -> Option<(f64, f64)> {
     if k.len() < 4 {
         return None;
     }

@@ -18,7 +18,7 @@ use wakeline_estimate::pass::PassConfig;
 
 use crate::data::dataset::{Dataset, Series};
 use crate::score::passes::Replay;
-use crate::studies::evidence::{self, checkpoints, At, Evidence, EvidenceReport};
+use crate::studies::evidence::{self, At, Evidence, EvidenceReport};
 
 /// How the lag is measured.
 #[derive(Debug, Clone, Serialize)]
@@ -149,16 +149,10 @@ pub fn calibrate(
     pcfg: &PassConfig,
     cfg: &LagConfig,
 ) -> (f64, f64) {
-    let mut k = Vec::new();
-    for r in replays {
-        for (t, _) in checkpoints(r, ds, pcfg, &[f64::INFINITY]) {
-            let v = f64::from(ds.spec.speed_classes_mm_min[t.speed as usize]) / 60.0;
-            if let Some(lag) = t.at[0].and_then(|a| lag_at(r, ds, a, cfg)) {
-                k.push(v * lag.abs());
-            }
-        }
-    }
-    evidence::median_and_spread(k).unwrap_or((58.4, 0.2))
+    evidence::calibrate(replays, ds, pcfg, &|r, at, v| {
+        lag_at(r, ds, at, cfg).map(|lag| v * lag.abs())
+    })
+    .unwrap_or((58.4, 0.2))
 }
 
 /// What the lag says at one checkpoint, with K and its spread from [`calibrate`]: a Gaussian

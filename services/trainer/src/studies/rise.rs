@@ -21,7 +21,7 @@ use wakeline_estimate::pass::PassConfig;
 
 use crate::data::dataset::{Dataset, Series};
 use crate::score::passes::Replay;
-use crate::studies::evidence::{self, checkpoints, At, Evidence, EvidenceReport};
+use crate::studies::evidence::{self, At, Evidence, EvidenceReport};
 
 /// How the rise is measured.
 #[derive(Debug, Clone, Serialize)]
@@ -154,16 +154,9 @@ pub fn calibrate(
     pcfg: &PassConfig,
     cfg: &RiseConfig,
 ) -> Option<(f64, f64)> {
-    let mut k = Vec::new();
-    for r in replays {
-        for (t, _) in checkpoints(r, ds, pcfg, &[f64::INFINITY]) {
-            let v = f64::from(ds.spec.speed_classes_mm_min[t.speed as usize]) / 60.0;
-            if let Some(c) = t.at[0].and_then(|a| rise_at(r, ds, a, cfg)) {
-                k.push(v / (-c).sqrt());
-            }
-        }
-    }
-    evidence::median_and_spread(k)
+    evidence::calibrate(replays, ds, pcfg, &|r, at, v| {
+        rise_at(r, ds, at, cfg).map(|c| v / (-c).sqrt())
+    })
 }
 
 /// What the rise says at one checkpoint, with K and its spread from [`calibrate`].
