@@ -8,12 +8,13 @@
 //! For each batch size, the median over the rounds of each round's mean µs per window (enough
 //! calls for about 1 500 windows after 5 untimed calls; the sizes interleaved within a round),
 //! and its ratio to the last size's (batch 256 by default). Inputs are standard normal (the
-//! house generator), prepared before the timers start.
+//! house generator), prepared before the timers start. On a CPU with AVX-512 each figure is
+//! given for it and for the AVX2 path as well (`kernels::cap_isa`), interleaved in each round.
 
 use std::time::Instant;
 
 use burn::tensor::Device;
-use wakeline_model::kernels::FusedNet;
+use wakeline_model::kernels::{cap_isa, isa, FusedNet, Isa};
 use wakeline_model::model::{ModelConfig, WakeNet};
 
 const SIZES: [usize; 11] = [1, 2, 4, 8, 16, 25, 32, 50, 64, 128, 256];
@@ -63,36 +64,54 @@ fn main() {
     let x: Vec<f32> = (0..sizes.iter().max().copied().unwrap_or(1) * per)
         .map(|_| rng.normal() as f32)
         .collect();
+    let paths: Vec<Isa> = if isa() == Isa::Avx512 {
+        vec![Isa::Avx512, Isa::Avx2]
+    } else {
+        vec![isa()]
+    };
     println!("reference model, fused inference, {threads} thread(s), {rounds} rounds");
-    let mut us: Vec<Vec<f64>> = vec![Vec::new(); sizes.len()];
+    let mut us: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); sizes.len()]; paths.len()];
     for _ in 0..rounds {
         for (i, &b) in sizes.iter().enumerate() {
             let input = &x[..b * per];
-            for _ in 0..5 {
-                let _ = e.predict(input);
+            for (p, &path) in paths.iter().enumerate() {
+                cap_isa(path);
+                for _ in 0..5 {
+                    let _ = e.predict(input);
+                }
+                let calls = (1500 / b).max(20);
+                let t = Instant::now();
+                for _ in 0..calls {
+                    let _ = e.predict(input);
+                }
+                us[p][i].push(t.elapsed().as_secs_f64() * 1e6 / (calls * b) as f64);
             }
-            let calls = (1500 / b).max(20);
-            let t = Instant::now();
-            for _ in 0..calls {
-                let _ = e.predict(input);
-            }
-            us[i].push(t.elapsed().as_secs_f64() * 1e6 / (calls * b) as f64);
         }
     }
+    cap_isa(isa());
     let med = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let meds: Vec<f64> = us.iter_mut().map(med).collect();
-    let base = meds[sizes.len() - 1];
     let last = sizes[sizes.len() - 1];
-    println!(
-        "{:>6} {:>12} {:>10}",
-        "batch",
-        "µs/window",
-        format!("÷ b{last}")
-    );
-    for (b, m) in sizes.iter().zip(&meds) {
-        println!("{b:>6} {m:>12.1} {:>10.2}", m / base);
+    let meds: Vec<Vec<f64>> = us
+        .iter_mut()
+        .map(|per_size| per_size.iter_mut().map(med).collect())
+        .collect();
+    print!("{:>6}", "batch");
+    for path in &paths {
+        print!(
+            " {:>22} {:>8}",
+            format!("{} µs/window", path.name()),
+            format!("÷ b{last}")
+        );
+    }
+    println!();
+    for (i, b) in sizes.iter().enumerate() {
+        print!("{b:>6}");
+        for m in &meds {
+            print!(" {:>22.1} {:>8.2}", m[i], m[i] / m[sizes.len() - 1]);
+        }
+        println!();
     }
 }

@@ -6,7 +6,11 @@
 //!
 //!     tools/bench-vs-torch                  # installs torch into its own venv, then runs this
 //!     cargo bench -p wakeline-model --bench model_speed -- [--torch PYTHON] [--rounds 3]
-//!         [--engine burn|fused]...   # only these (e.g. under `perf record`)
+//!         [--engine burn|fused|fused-avx2]...   # only these (e.g. under `perf record`)
+//!
+//! On a CPU with AVX-512, `fused-avx2` is the fused engine with its own kernels held to their
+//! AVX2 paths (`kernels::cap_isa`; `gemm`, which runs training's products, still picks its
+//! AVX-512 kernel), and the run first checks that both paths predict the same bits.
 //!
 //! The statistics are torch_ref.py's, for every engine: training windows/s at batch 64 is the
 //! mean over 200 timed steps (forward, loss, backward, Adam; 20 untimed first), batch-1 latency
@@ -23,7 +27,7 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
-use wakeline_model::kernels::{DropoutRng, FusedNet};
+use wakeline_model::kernels::{cap_isa, isa, DropoutRng, FusedNet, Isa};
 use wakeline_model::labels::Label;
 use wakeline_model::model::{losses, predict_burn, to_vec, ModelConfig, Targets, WakeNet};
 
@@ -209,6 +213,41 @@ fn fused_round(cfg: &ModelConfig, d: &Data) -> Figures {
     }
 }
 
+/// The fused engine's predictions on the AVX2 path and on the AVX-512 one, bit for bit, for
+/// batches of 1, 7 and 256.
+fn same_bits_on_both_paths(cfg: &ModelConfig, d: &Data) -> Result<(), String> {
+    let dev = Device::flex();
+    dev.seed(2);
+    let e = FusedNet::from_net(&WakeNet::new(cfg, &dev), cfg);
+    let per = cfg.channels * cfg.sl;
+    for x in [&d.x1[..], &d.x256[..7 * per], &d.x256[..]] {
+        cap_isa(Isa::Avx2);
+        let narrow = e.predict(x);
+        cap_isa(Isa::Avx512);
+        let wide = e.predict(x);
+        let bits = |p: &wakeline_model::model::Prediction| {
+            let mut v = vec![p.x_norm.to_bits()];
+            v.extend(
+                p.speed_probs
+                    .iter()
+                    .chain(&p.direction_probs)
+                    .chain(&p.in_range)
+                    .map(|q| q.to_bits()),
+            );
+            v
+        };
+        if let Some(i) = (0..wide.len()).find(|&i| bits(&wide[i]) != bits(&narrow[i])) {
+            return Err(format!(
+                "window {i} of {}: {:?} on the avx512 path, {:?} on the avx2 path",
+                wide.len(),
+                wide[i],
+                narrow[i]
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn torch_round(python: &PathBuf, script: &PathBuf, threads: usize) -> Result<Figures, String> {
     let out = Command::new(python)
         .arg(script)
@@ -266,7 +305,7 @@ fn main() {
             "--bench" => {}
             other => {
                 eprintln!(
-                    "unknown argument {other:?}; usage: model_speed [--torch PYTHON] [--rounds N] [--engine burn|fused]..."
+                    "unknown argument {other:?}; usage: model_speed [--torch PYTHON] [--rounds N] [--engine burn|fused|fused-avx2]..."
                 );
                 std::process::exit(2)
             }
@@ -282,6 +321,18 @@ fn main() {
         WakeNet::new(&cfg, &Device::flex()).num_params()
     );
     let mut all: Vec<(&str, Vec<Figures>)> = vec![("burn", vec![]), ("fused", vec![])];
+    if isa() == Isa::Avx512 {
+        if let Err(e) = same_bits_on_both_paths(&cfg, &d) {
+            eprintln!("the fused engine's avx512 and avx2 paths differ: {e}");
+            std::process::exit(1)
+        }
+        println!(
+            "fused engine: avx512f path, the same bits as its avx2 path on batches of 1, 7 and 256"
+        );
+        all.push(("fused-avx2", vec![]));
+    } else {
+        println!("fused engine: {} path", isa().name());
+    }
     if !only.is_empty() {
         all.retain(|(name, _)| only.iter().any(|o| o == name));
     }
@@ -302,6 +353,12 @@ fn main() {
                     }
                 }
                 "burn" => burn_round(&cfg, &d),
+                "fused-avx2" => {
+                    cap_isa(Isa::Avx2);
+                    let f = fused_round(&cfg, &d);
+                    cap_isa(Isa::Avx512);
+                    f
+                }
                 _ => fused_round(&cfg, &d),
             };
             println!(

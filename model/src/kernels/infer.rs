@@ -7,18 +7,7 @@
 #![allow(unsafe_code)]
 
 use super::mm::{Kernel, Mm, M};
-use super::{channel_last, im2col, pooled_at, simd, FusedNet};
-
-/// `slot`'s vector holding `n` values for the caller to overwrite every one of: kept as it is
-/// when it already holds `n` (zeroing a buffer the next product overwrites cost 5 % of a pass).
-fn sized(slot: &mut Vec<f32>, n: usize) -> Vec<f32> {
-    let mut v = std::mem::take(slot);
-    if v.len() != n {
-        v.clear();
-        v.resize(n, 0.0);
-    }
-    v
-}
+use super::{channel_last, im2col, pooled_at, simd, sized, FusedNet};
 
 /// The buffers of one inference pass, kept between calls for their capacity.
 #[derive(Debug, Default)]
@@ -58,9 +47,10 @@ pub(super) struct Heads {
 }
 
 impl FusedNet {
-    /// Compiled twice, like `simd::lstm_step`: for the baseline target and, picked at run time,
-    /// for AVX2 + FMA, where the element-wise loops (layout changes, the folded bias, ReLU and
-    /// pool) vectorise 8 lanes wide. No arithmetic differs between the two.
+    /// Compiled three times, like `simd::lstm_step`: for the baseline target and, picked at run
+    /// time, for AVX2 + FMA and AVX-512, where the element-wise loops (layout changes, the
+    /// folded bias, ReLU and pool) vectorise 8 and 16 lanes wide. No arithmetic differs
+    /// between them.
     pub(super) fn infer(
         &self,
         input: &[f32],
@@ -68,12 +58,20 @@ impl FusedNet {
         bufs: &mut InferBufs,
         threads: usize,
     ) -> Heads {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above: the only requirement
-            // of a `target_feature` function.
-            return unsafe { self.infer_avx2(input, b, bufs, threads) };
+        match super::simd::isa() {
+            // SAFETY: `isa()` found these features on this CPU: the only requirement of a
+            // `target_feature` function.
+            #[cfg(target_arch = "x86_64")]
+            super::simd::Isa::Avx512 => unsafe { self.infer_avx512(input, b, bufs, threads) },
+            #[cfg(target_arch = "x86_64")]
+            super::simd::Isa::Avx2 => unsafe { self.infer_avx2(input, b, bufs, threads) },
+            _ => self.infer_body(input, b, bufs, threads),
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    fn infer_avx512(&self, input: &[f32], b: usize, bufs: &mut InferBufs, threads: usize) -> Heads {
         self.infer_body(input, b, bufs, threads)
     }
 

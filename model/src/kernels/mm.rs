@@ -169,35 +169,113 @@ pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
     }
 }
 
-/// The rows kernel: rows in blocks of up to six, columns in blocks of 16–64 (the accumulator,
-/// eight to twelve AVX2 registers, held over the inner dimension), both operands read in place
-/// (row-major rows, any row stride). Every element, in a block or in the column tail, is
+/// The rows kernel: rows in blocks of up to six, columns in blocks of 16–128 (the accumulator,
+/// eight to twelve vector registers, held over the inner dimension), both operands read in
+/// place (row-major rows, any row stride). Every element, in a block or in the column tail, is
 /// `((0 + a₀b₀) + a₁b₁) + …` in the order of the inner index, then added to the destination
-/// with `acc`: nothing depends on the rows around it. Compiled for the baseline target
-/// (multiply, then add) and, picked at run time, for AVX2 + FMA (fused); aarch64's baseline has
-/// NEON and the fused multiply-add, so its build is the vector one.
+/// with `acc`: nothing depends on the rows around it, nor on the vector width. Compiled for the
+/// baseline target (multiply, then add) and, picked at run time, for AVX2 + FMA and for
+/// AVX-512 (both fused, so the two give the same bits); aarch64's baseline has NEON and the
+/// fused multiply-add, so its build is the vector one.
 pub(super) mod rows {
+    use super::super::simd::{isa, Isa};
     use super::{Mm, M};
 
     const NR: usize = 16;
     const MR: usize = 4;
     const CHUNK: usize = 48;
 
+    /// The vector widths `body` is built for.
+    const SCALAR: u8 = 0;
+    const AVX2: u8 = 1;
+    const AVX512: u8 = 2;
+
     pub fn product(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above: the only requirement
-            // of a `target_feature` function.
-            unsafe { product_avx2(dst, a, b, acc) };
-            return;
+        product_on(isa(), dst, a, b, acc);
+    }
+
+    /// The product on the path of `on`, which this CPU must support (`isa()` or below it).
+    pub fn product_on(on: Isa, dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        assert!(on <= isa(), "{on:?} is not supported by this CPU");
+        match on {
+            // SAFETY: `on` is at most what `isa()` found on this CPU (asserted just above), and
+            // each `target_feature` function's features are what that level of `Isa` means:
+            // their only requirement.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { product_avx512(dst, a, b, acc) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { product_avx2(dst, a, b, acc) },
+            _ => body::<{ cfg!(target_arch = "aarch64") }, SCALAR>(dst, a, b, acc),
         }
-        body::<{ cfg!(target_arch = "aarch64") }, false>(dst, a, b, acc);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn product_avx2(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
-        body::<true, true>(dst, a, b, acc);
+        body::<true, AVX2>(dst, a, b, acc);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    fn product_avx512(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+        body::<true, AVX512>(dst, a, b, acc);
+    }
+
+    /// Rows `i..i + R`, columns `j..j + 16·V` in AVX-512 intrinsics: R·V accumulators, each
+    /// element `fma(a, b, acc)` over the inner index in order, as `block6_avx2` and `block`
+    /// compute it (`block` compiled for AVX-512 kept its accumulators on the stack).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    fn block_avx512<const R: usize, const V: usize>(
+        dst: &mut Mm<'_>,
+        a: M<'_>,
+        b: M<'_>,
+        i: usize,
+        j: usize,
+        acc: bool,
+    ) {
+        use std::arch::x86_64::*;
+        let (k, w) = (a.c, 16 * V);
+        assert!(
+            R > 0 && k > 0 && (i + R - 1) * a.rs + k <= a.d.len(),
+            "left operand rows"
+        );
+        assert!((k - 1) * b.rs + j + w <= b.d.len(), "right operand columns");
+        assert!(
+            (i + R - 1) * dst.rs + j + w <= dst.d.len(),
+            "destination rows"
+        );
+        let (ap, bp) = (a.d.as_ptr(), b.d.as_ptr());
+        // SAFETY: AVX-512F is enabled for this function, which only `product_avx512`'s body
+        // calls (after checking the CPU); every pointer read or written lies inside its slice,
+        // by the three bounds checked above (rows i..i+R, inner index < k, columns j..j+16·V).
+        unsafe {
+            let mut c = [[_mm512_setzero_ps(); V]; R];
+            for kk in 0..k {
+                let mut bv = [_mm512_setzero_ps(); V];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = _mm512_loadu_ps(bp.add(kk * b.rs + j + 16 * v));
+                }
+                for (r, cr) in c.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*ap.add((i + r) * a.rs + kk));
+                    for (cv, x) in cr.iter_mut().zip(&bv) {
+                        *cv = _mm512_fmadd_ps(av, *x, *cv);
+                    }
+                }
+            }
+            let dp = dst.d.as_mut_ptr();
+            for (r, cr) in c.iter().enumerate() {
+                for (v, cv) in cr.iter().enumerate() {
+                    let o = dp.add((i + r) * dst.rs + j + 16 * v);
+                    let out = if acc {
+                        _mm512_add_ps(_mm512_loadu_ps(o), *cv)
+                    } else {
+                        *cv
+                    };
+                    _mm512_storeu_ps(o, out);
+                }
+            }
+        }
     }
 
     /// Rows `i..i + 6`, columns `j..j + 16` in AVX2 intrinsics: twelve accumulators, each
@@ -258,23 +336,34 @@ pub(super) mod rows {
     }
 
     #[inline(always)]
-    fn body<const FMA: bool, const AVX2: bool>(mut dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
+    fn body<const FMA: bool, const LEVEL: u8>(mut dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool) {
         let m = dst.r;
-        let mr = if AVX2 { 6 } else { MR };
+        let mr = if LEVEL >= AVX2 { 6 } else { MR };
         let mut i = 0;
-        // Chunks of CHUNK rows in blocks of six with AVX2 (twelve accumulators), else four
-        // (eight), the column panels outside the blocks, so that a panel of the right operand
-        // (inner dimension × 16, 4–8 KB) stays in L1 over the chunk's blocks, and the chunk's
-        // rows (12–24 KB) over the panels.
+        // Chunks of CHUNK rows in blocks of six with AVX2 or AVX-512 (twelve accumulators),
+        // else four (eight), the column panels outside the blocks, so that a panel of the right
+        // operand (inner dimension × 16 or 32, 4–16 KB) stays in L1 over the chunk's blocks,
+        // and the chunk's rows (12–24 KB) over the panels.
         while i + mr <= m && a.c > 0 {
             let end = (i + CHUNK).min(m - (m - i) % mr);
             let mut j = 0;
+            #[cfg(target_arch = "x86_64")]
+            if LEVEL >= AVX512 {
+                while j + 2 * NR <= dst.c {
+                    for r in (i..end).step_by(mr) {
+                        // SAFETY: `LEVEL` is AVX512 only in `product_avx512`, which runs after
+                        // the CPU's AVX-512F, AVX2 and FMA were checked.
+                        unsafe { block_avx512::<6, 2>(&mut dst, a, b, r, j, acc) };
+                    }
+                    j += 2 * NR;
+                }
+            }
             while j + NR <= dst.c {
                 for r in (i..end).step_by(mr) {
                     #[cfg(target_arch = "x86_64")]
-                    if AVX2 {
-                        // SAFETY: `AVX2` is set only by `product_avx2`, which runs after the
-                        // CPU's AVX2 and FMA were checked.
+                    if LEVEL >= AVX2 {
+                        // SAFETY: `LEVEL` is AVX2 or more only in `product_avx2` and
+                        // `product_avx512`, which run after the CPU's AVX2 and FMA were checked.
                         unsafe { block6_avx2(&mut dst, a, b, r, j, acc) };
                         continue;
                     }
@@ -286,21 +375,52 @@ pub(super) mod rows {
             i = end;
         }
         // The last rows (fewer than a block: a small batch's all), each block as wide as eight
-        // or more accumulators allow: one row takes 64 columns at a time, two or three 32,
-        // four or five 16 (the fused multiply-adds of one inner step must not wait on the
-        // last step's, a latency of 4–5 cycles).
+        // or more accumulators allow: with AVX2 one row takes 64 columns at a time, two or
+        // three 32, four or five 16; AVX-512's registers are twice as wide (the fused
+        // multiply-adds of one inner step must not wait on the last step's, a latency of 4–5
+        // cycles). Where the columns left are fewer, the widest block that fits.
         let rows = m - i;
         if rows == 0 {
             return;
         }
-        let wide = match rows {
-            1 => 64,
-            2 | 3 => 32,
-            _ => NR,
-        };
+        let lanes = if LEVEL >= AVX512 { 2 } else { 1 };
+        let wide = lanes
+            * match rows {
+                1 => 64,
+                2 | 3 => 32,
+                _ => NR,
+            };
         let mut j = 0;
         while j + NR <= dst.c {
-            let w = if j + wide <= dst.c { wide } else { NR };
+            let mut w = wide;
+            while j + w > dst.c {
+                w /= 2;
+            }
+            #[cfg(target_arch = "x86_64")]
+            if LEVEL >= AVX512 {
+                // SAFETY: `LEVEL` is AVX512 only in `product_avx512`, which runs after the
+                // CPU's AVX-512F, AVX2 and FMA were checked.
+                unsafe {
+                    match (rows, w) {
+                        (5, 32) => block_avx512::<5, 2>(&mut dst, a, b, i, j, acc),
+                        (5, _) => block_avx512::<5, 1>(&mut dst, a, b, i, j, acc),
+                        (4, 32) => block_avx512::<4, 2>(&mut dst, a, b, i, j, acc),
+                        (4, _) => block_avx512::<4, 1>(&mut dst, a, b, i, j, acc),
+                        (3, 64) => block_avx512::<3, 4>(&mut dst, a, b, i, j, acc),
+                        (3, 32) => block_avx512::<3, 2>(&mut dst, a, b, i, j, acc),
+                        (3, _) => block_avx512::<3, 1>(&mut dst, a, b, i, j, acc),
+                        (2, 64) => block_avx512::<2, 4>(&mut dst, a, b, i, j, acc),
+                        (2, 32) => block_avx512::<2, 2>(&mut dst, a, b, i, j, acc),
+                        (2, _) => block_avx512::<2, 1>(&mut dst, a, b, i, j, acc),
+                        (_, 128) => block_avx512::<1, 8>(&mut dst, a, b, i, j, acc),
+                        (_, 64) => block_avx512::<1, 4>(&mut dst, a, b, i, j, acc),
+                        (_, 32) => block_avx512::<1, 2>(&mut dst, a, b, i, j, acc),
+                        _ => block_avx512::<1, 1>(&mut dst, a, b, i, j, acc),
+                    }
+                }
+                j += w;
+                continue;
+            }
             match (rows, w) {
                 (5, _) => block::<5, NR, FMA>(&mut dst, a, b, i, j, acc),
                 (4, _) => block::<4, NR, FMA>(&mut dst, a, b, i, j, acc),
@@ -309,6 +429,7 @@ pub(super) mod rows {
                 (2, 32) => block::<2, 32, FMA>(&mut dst, a, b, i, j, acc),
                 (2, _) => block::<2, NR, FMA>(&mut dst, a, b, i, j, acc),
                 (_, 64) => block::<1, 64, FMA>(&mut dst, a, b, i, j, acc),
+                (_, 32) => block::<1, 32, FMA>(&mut dst, a, b, i, j, acc),
                 _ => block::<1, NR, FMA>(&mut dst, a, b, i, j, acc),
             }
             j += w;
@@ -459,6 +580,59 @@ mod tests {
                             assert!(
                                 (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
                                 "{r}×{k}·{k}×{c} acc {acc}: element {i} {g} against {w}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_fused_path_of_the_rows_kernel_gives_the_same_bits() {
+        // AVX2 and AVX-512 (where this CPU has them) compute each element as the same chain of
+        // fused multiply-adds, so their products agree bit for bit at every shape: a model
+        // scores the same on a laptop with either.
+        use super::super::simd::{isa, Isa};
+        let paths: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|&p| p <= isa())
+            .collect();
+        if paths.len() < 2 {
+            eprintln!(
+                "this CPU has one fused path ({:?}): nothing to compare",
+                isa()
+            );
+            return;
+        }
+        for r in (1..=13).chain([40, 97]) {
+            for c in [1, 16, 17, 32, 48, 64, 80, 100, 128, 256] {
+                for k in [1, 7, 64, 96] {
+                    let (ars, brs) = (k + 1, c + 3);
+                    let a: Vec<f32> = (0..r * ars).map(|i| (i as f32 * 0.37).sin()).collect();
+                    let b: Vec<f32> = (0..k * brs).map(|i| (i as f32 * 0.11).cos()).collect();
+                    for acc in [false, true] {
+                        let outs: Vec<Vec<f32>> = paths
+                            .iter()
+                            .map(|&p| {
+                                let mut o: Vec<f32> = (0..r * c).map(|i| i as f32 * 0.25).collect();
+                                rows::product_on(
+                                    p,
+                                    Mm::new(&mut o, r, c),
+                                    M::strided(&a, r, k, ars, 1),
+                                    M::strided(&b, k, c, brs, 1),
+                                    acc,
+                                );
+                                o
+                            })
+                            .collect();
+                        for (i, (x, y)) in outs[0].iter().zip(&outs[1]).enumerate() {
+                            assert_eq!(
+                                x.to_bits(),
+                                y.to_bits(),
+                                "{r}×{k}·{k}×{c} acc {acc}: element {i}, {x:e} on {:?}, {y:e} on {:?}",
+                                paths[0],
+                                paths[1]
                             );
                         }
                     }

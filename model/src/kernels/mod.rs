@@ -23,6 +23,9 @@
 mod infer;
 mod mm;
 mod simd;
+mod step;
+
+pub use simd::{cap as cap_isa, isa, Isa};
 
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -200,6 +203,7 @@ impl Adam {
     }
 
     /// One update, in burn's arithmetic: θ −= lr · m·√(1−β2ᵗ)/(1−β1ᵗ) / (√v + ε·√(1−β2ᵗ)).
+    #[inline(always)]
     fn step(&mut self, lr: f32, w: &mut [f32], g: &[f32]) {
         self.t += 1;
         let bc2 = (1.0 - Self::B2.powi(self.t)).sqrt();
@@ -289,6 +293,8 @@ struct Scratch {
     g: Vec<f32>,
     back: [DirBack; 2],
     dy: Vec<f32>,
+    /// A conv block's weights in tap-major order, and the gradient of its im2col matrix in it.
+    wt: Vec<f32>,
     dcol: Vec<f32>,
     da: Vec<f32>,
     dnext: Vec<f32>,
@@ -324,6 +330,17 @@ impl std::fmt::Debug for Arena {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str("Arena")
     }
+}
+
+/// `slot`'s vector holding `n` values for the caller to overwrite every one of: kept as it is
+/// when it already holds `n` (zeroing a buffer the next product overwrites cost 5 % of a pass).
+fn sized<T: Copy + Default>(slot: &mut Vec<T>, n: usize) -> Vec<T> {
+    let mut v = std::mem::take(slot);
+    if v.len() != n {
+        v.clear();
+        v.resize(n, T::default());
+    }
+    v
 }
 
 /// `slot`'s vector (its capacity) holding `n` zeros.
@@ -460,23 +477,27 @@ pub struct FusedNet {
 /// What [`check_this_cpu`] found.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CpuCheck {
-    /// The LSTM step's path on this CPU: `avx2+fma`, `neon` or `scalar`.
+    /// The LSTM step's path on this CPU: `avx512f+fma`, `avx2+fma`, `neon` or `scalar`.
     pub path: &'static str,
     /// Values of the LSTM step compared bit for bit with the scalar path.
     pub lstm_values: usize,
+    /// Values of the rows kernel's products on the AVX-512 path compared bit for bit with the
+    /// AVX2 path's (0 where the CPU has only one fused path).
+    pub product_values: usize,
     /// The rows kernel's largest error against the definition (in f64), relative to
     /// the sum of the terms' magnitudes.
     pub product_rel_err: f64,
 }
 
 /// Checks that this CPU's vector paths compute what the scalar code does: the LSTM step bit for
-/// bit, the rows kernel (rows 1–17 and 64, the recurrent shape `[r × 64]·[64 × 256]`, column
+/// bit, the rows kernel's AVX-512 path bit for bit its AVX2 path (where the CPU has both), the
+/// rows kernel (rows 1–17 and 64, the recurrent shape `[r × 64]·[64 × 256]`, column
 /// tails) to 1e-6 of the terms' magnitudes (it fuses multiply and add where the CPU can,
 /// so it is not bitwise the scalar order). For a target the tests do not run on (the Pi's
 /// aarch64, under qemu or on the robot): `wakeline-estimator check`.
 pub fn check_this_cpu() -> Result<CpuCheck, String> {
     let lstm_values = simd::check(97, 64, 0x5eed)?;
-    let mut worst = 0.0f64;
+    let (mut worst, mut product_values) = (0.0f64, 0);
     for (r, c) in (1..=17)
         .map(|r| (r, 256))
         .chain([(5, 80), (3, 5), (64, 32)])
@@ -495,6 +516,23 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
             M::new(&b, k, c),
             false,
         );
+        if isa() == Isa::Avx512 {
+            let mut narrow = vec![0.0; r * c];
+            mm::rows::product_on(
+                Isa::Avx2,
+                Mm::new(&mut narrow, r, c),
+                M::new(&a, r, k),
+                M::new(&b, k, c),
+                false,
+            );
+            if let Some(at) = (0..r * c).find(|&i| got[i].to_bits() != narrow[i].to_bits()) {
+                return Err(format!(
+                    "the rows kernel's product [{r} × {k}]·[{k} × {c}] at {at} is {:e} on the avx512 path, {:e} on the avx2 path",
+                    got[at], narrow[at]
+                ));
+            }
+            product_values += r * c;
+        }
         for i in 0..r {
             for j in 0..c {
                 let (mut want, mut mag) = (0.0f64, 0.0f64);
@@ -517,8 +555,20 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
     Ok(CpuCheck {
         path: simd::path(),
         lstm_values,
+        product_values,
         product_rel_err: worst,
     })
+}
+
+fn exp_flag(bit: u32) -> bool {
+    static F: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
+    *F.get_or_init(|| {
+        std::env::var("WEXP")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    }) & bit
+        != 0
 }
 
 fn pool_threads() -> usize {
@@ -710,6 +760,7 @@ impl FusedNet {
     /// The training forward pass over `[b, channels, sl]` inputs (row-major): BatchNorm on the
     /// batch's statistics, dropout when `dropout` is given, and the record the backward pass
     /// reads. Inference has its own pass (`infer`), on the running statistics.
+    #[inline(always)]
     fn forward(
         &self,
         input: &[f32],
@@ -722,7 +773,7 @@ impl FusedNet {
         let (c0, l0, k) = (cfg.channels, cfg.sl, cfg.kernel);
         assert_eq!(input.len(), b * c0 * l0, "input size");
         let nb = cfg.conv.len();
-        let mut first = reuse(&mut old.input, b * l0 * c0);
+        let mut first = sized(&mut old.input, b * l0 * c0);
         channel_last(input, c0, l0, &mut first);
         let mut pooled = std::mem::take(&mut old.pooled);
         pooled.resize_with(nb, Vec::new);
@@ -742,10 +793,12 @@ impl FusedNet {
                 std::mem::take(&mut pooled[j])
             };
             let a: &[f32] = if j == 0 { &first } else { &pooled[j - 1] };
-            let mut col = reuse(&mut ob.col, n * ck);
+            // Zeros where it is new, else as the last step of this size left it: the padding
+            // taps (never written, the same for the same size) are still zero.
+            let mut col = sized(&mut ob.col, n * ck);
             im2col(a, b, l, c_in, k, &mut col);
             // y = col · Wᵀ, W `[c_out, c_in·k]`.
-            let mut y = reuse(&mut ob.r, n * c_out);
+            let mut y = sized(&mut ob.r, n * c_out);
             mm(
                 Mm::new(&mut y, n, c_out),
                 M::new(&col, n, ck),
@@ -775,28 +828,30 @@ impl FusedNet {
             let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + self.bn_eps).sqrt()).collect();
             let (gamma, beta) = (self.p(self.lay.bn_g[j]), self.p(self.lay.bn_b[j]));
             let mut r = y; // reused: xhat is written to `xhat`, the activation in place
-            let mut xhat = reuse(&mut ob.xhat, n * c_out);
+            let mut xhat = sized(&mut ob.xhat, n * c_out);
             for (row, xr) in r.chunks_exact_mut(c_out).zip(xhat.chunks_exact_mut(c_out)) {
-                for c in 0..c_out {
-                    let xh = (row[c] - mean[c]) * inv_std[c];
-                    xr[c] = xh;
-                    row[c] = (gamma[c] * xh + beta[c]).max(0.0);
+                let per_channel = mean.iter().zip(&inv_std).zip(gamma.iter().zip(beta));
+                for ((v, x), ((m, is), (g, be))) in row.iter_mut().zip(xr).zip(per_channel) {
+                    let xh = (*v - m) * is;
+                    *x = xh;
+                    *v = (g * xh + be).max(0.0);
                 }
             }
             // Max-pool by pairs; the last block writes the LSTM's time-major layout.
             let lh = l / 2;
-            let mut out = reuse(&mut out_slot, b * lh * c_out);
-            let mut arg = reuse(&mut ob.arg, b * lh * c_out);
+            let mut out = sized(&mut out_slot, b * lh * c_out);
+            let mut arg = sized(&mut ob.arg, b * lh * c_out);
             for bi in 0..b {
                 for t2 in 0..lh {
                     let r0 = &r[(bi * l + 2 * t2) * c_out..(bi * l + 2 * t2 + 1) * c_out];
                     let r1 = &r[(bi * l + 2 * t2 + 1) * c_out..(bi * l + 2 * t2 + 2) * c_out];
                     let o = pooled_at(j + 1 == nb, b, lh, bi, t2) * c_out;
                     let ai = (bi * lh + t2) * c_out;
-                    for c in 0..c_out {
-                        let second = r1[c] > r0[c];
-                        out[o + c] = if second { r1[c] } else { r0[c] };
-                        arg[ai + c] = u8::from(second);
+                    let (out, arg) = (&mut out[o..o + c_out], &mut arg[ai..ai + c_out]);
+                    for (((o, a), x0), x1) in out.iter_mut().zip(arg).zip(r0).zip(r1) {
+                        let second = x1 > x0;
+                        *o = if second { *x1 } else { *x0 };
+                        *a = u8::from(second);
                     }
                 }
             }
@@ -947,6 +1002,7 @@ impl FusedNet {
     }
 
     /// One LSTM direction over the time-major sequence: its record and its final state `[b, h]`.
+    #[inline(always)]
     fn lstm_forward(
         &self,
         seq: &[f32],
@@ -960,17 +1016,27 @@ impl FusedNet {
         let h = self.cfg.hidden;
         let g4 = 4 * h;
         let rows = t_steps * b;
-        let mut gates = reuse(&mut old.gates, rows * g4);
+        let mut gates = sized(&mut old.gates, rows * g4);
         self.lstm_project(seq, rows, d, dir, &mut gates, Kernel::Packed(threads));
-        let mut tc = reuse(&mut old.tc, rows * h);
-        let mut cprev = reuse(&mut old.cprev, rows * h);
-        let mut hprev = reuse(&mut old.hprev, rows * h);
+        let mut tc = sized(&mut old.tc, rows * h);
+        let mut cprev = sized(&mut old.cprev, rows * h);
+        let mut hprev = sized(&mut old.hprev, rows * h);
         let mut hcur = vec![0.0; b * h];
         let mut ccur = vec![0.0; b * h];
         for s in 0..t_steps {
             let t = if dir == 0 { s } else { t_steps - 1 - s };
             let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-            self.lstm_recur(dir, &hcur, b, g, Kernel::Packed(threads));
+            self.lstm_recur(
+                dir,
+                &hcur,
+                b,
+                g,
+                if exp_flag(1) {
+                    Kernel::Rows
+                } else {
+                    Kernel::Packed(threads)
+                },
+            );
             hprev[t * b * h..(t + 1) * b * h].copy_from_slice(&hcur);
             cprev[t * b * h..(t + 1) * b * h].copy_from_slice(&ccur);
             let tct = &mut tc[t * b * h..(t + 1) * b * h];
@@ -990,6 +1056,7 @@ impl FusedNet {
     /// One LSTM direction's backward: gradients of its input weights, bias and recurrent
     /// weights (in that order, concatenated) and of its input sequence `[t·b, d]`.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn lstm_backward(
         &self,
         tape: &DirTape,
@@ -1007,7 +1074,7 @@ impl FusedNet {
         let wi = &self.p(self.lay.wi)[dir * d * g4..(dir + 1) * d * g4];
         let wr = &self.p(self.lay.wr)[dir * h * g4..(dir + 1) * h * g4];
         let rows = t_steps * b;
-        let mut dg = reuse(&mut bufs.dg, rows * g4);
+        let mut dg = sized(&mut bufs.dg, rows * g4);
         let mut dh = dh_final;
         let mut dc = vec![0.0; b * h];
         for s in (0..t_steps).rev() {
@@ -1016,20 +1083,33 @@ impl FusedNet {
             let tct = &tape.tc[t * b * h..(t + 1) * b * h];
             let cp = &tape.cprev[t * b * h..(t + 1) * b * h];
             let dgt = &mut dg[t * b * g4..(t + 1) * b * g4];
-            for bi in 0..b {
-                let gr = &gates[bi * g4..(bi + 1) * g4];
-                let dr = &mut dgt[bi * g4..(bi + 1) * g4];
-                for j in 0..h {
-                    let (i, f, o, cand) = (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]);
-                    let q = bi * h + j;
-                    let tcv = tct[q];
-                    let dhv = dh[q];
-                    let dcv = dc[q] + dhv * o * (1.0 - tcv * tcv);
-                    dr[j] = dcv * cand * i * (1.0 - i);
-                    dr[h + j] = dcv * cp[q] * f * (1.0 - f);
-                    dr[2 * h + j] = dhv * tcv * o * (1.0 - o);
-                    dr[3 * h + j] = dcv * i * (1.0 - cand * cand);
-                    dc[q] = dcv * f;
+            let per_row = gates
+                .chunks_exact(g4)
+                .zip(dgt.chunks_exact_mut(g4))
+                .zip(tct.chunks_exact(h).zip(cp.chunks_exact(h)))
+                .zip(dh.chunks_exact(h).zip(dc.chunks_exact_mut(h)));
+            for (((gr, dr), (tcr, cpr)), (dhr, dcr)) in per_row {
+                let (gi, rest) = gr.split_at(h);
+                let (gf, rest) = rest.split_at(h);
+                let (go, gc) = rest.split_at(h);
+                let (di, rest) = dr.split_at_mut(h);
+                let (df, rest) = rest.split_at_mut(h);
+                let (dout, dcand) = rest.split_at_mut(h);
+                let gate = gi.iter().zip(gf).zip(go.iter().zip(gc));
+                let grad = di
+                    .iter_mut()
+                    .zip(df.iter_mut())
+                    .zip(dout.iter_mut().zip(dcand));
+                let state = tcr.iter().zip(cpr).zip(dhr.iter().zip(dcr.iter_mut()));
+                for ((((i, f), (o, cand)), ((d_i, d_f), (d_o, d_c))), ((tcv, cpv), (dhv, dcq))) in
+                    gate.zip(grad).zip(state)
+                {
+                    let dcv = *dcq + dhv * o * (1.0 - tcv * tcv);
+                    *d_i = dcv * cand * i * (1.0 - i);
+                    *d_f = dcv * cpv * f * (1.0 - f);
+                    *d_o = dhv * tcv * o * (1.0 - o);
+                    *d_c = dcv * i * (1.0 - cand * cand);
+                    *dcq = dcv * f;
                 }
             }
             if s > 0 {
@@ -1062,7 +1142,7 @@ impl FusedNet {
             false,
             threads,
         );
-        let mut dseq = reuse(&mut bufs.dseq, rows * d);
+        let mut dseq = sized(&mut bufs.dseq, rows * d);
         mm(
             Mm::new(&mut dseq, rows, d),
             M::new(&dg, rows, g4),
@@ -1075,7 +1155,20 @@ impl FusedNet {
 
     /// Losses and the gradient of the weighted loss for one batch (training mode), and the
     /// batch statistics the step would fold into the running ones.
+    #[cfg(test)]
     fn loss_and_grad(
+        &self,
+        input: &[f32],
+        labels: &[Label],
+        lambda: [f64; 3],
+        dropout: Option<&mut DropoutRng>,
+        s: Scratch,
+    ) -> (StepLoss, Scratch) {
+        self.loss_and_grad_body(input, labels, lambda, dropout, s)
+    }
+
+    #[inline(always)]
+    fn loss_and_grad_body(
         &self,
         input: &[f32],
         labels: &[Label],
@@ -1248,7 +1341,7 @@ impl FusedNet {
             g[lay.lb.at + dir * g4..lay.lb.at + (dir + 1) * g4].copy_from_slice(gb);
             g[lay.wr.at + dir * h * g4..lay.wr.at + (dir + 1) * h * g4].copy_from_slice(gwr);
         }
-        let mut dnext = reuse(&mut s.dnext, bf_.dseq.len());
+        let mut dnext = sized(&mut s.dnext, bf_.dseq.len());
         for ((o, a), b) in dnext.iter_mut().zip(&bf_.dseq).zip(&br.dseq) {
             *o = a + b;
         }
@@ -1267,17 +1360,23 @@ impl FusedNet {
             let l = bt.l;
             let lh = l / 2;
             let n = b * l;
-            // Un-pool and ReLU.
-            let mut dy = reuse(&mut s.dy, n * c_out);
+            // Un-pool and ReLU: each pair's gradient to the position that won the max, where its
+            // activation is positive; zero elsewhere. Every position is written: the length is
+            // even (`ModelConfig::check`: sl is a multiple of 2 per block).
+            assert_eq!(l % 2, 0, "a block's length is even");
+            let mut dy = sized(&mut s.dy, n * c_out);
             for bi in 0..b {
                 for t2 in 0..lh {
                     let src = pooled_at(j + 1 == nbk, b, lh, bi, t2) * c_out;
-                    let ai = (bi * lh + t2) * c_out;
-                    for c in 0..c_out {
-                        let t = 2 * t2 + usize::from(bt.arg[ai + c]);
-                        let q = (bi * l + t) * c_out + c;
-                        if bt.r[q] > 0.0 {
-                            dy[q] = dnext[src + c];
+                    let (dn, arg) = (
+                        &dnext[src..src + c_out],
+                        &bt.arg[(bi * lh + t2) * c_out..(bi * lh + t2 + 1) * c_out],
+                    );
+                    for second in 0..2u8 {
+                        let q = (bi * l + 2 * t2 + usize::from(second)) * c_out;
+                        let (dyr, rr) = (&mut dy[q..q + c_out], &bt.r[q..q + c_out]);
+                        for (((d, r), a), g) in dyr.iter_mut().zip(rr).zip(arg).zip(dn) {
+                            *d = if *a == second && *r > 0.0 { *g } else { 0.0 };
                         }
                     }
                 }
@@ -1287,18 +1386,24 @@ impl FusedNet {
             let mut sum_dz = vec![0.0f32; c_out];
             let mut sum_dzx = vec![0.0f32; c_out];
             for (row, xr) in dy.chunks_exact(c_out).zip(bt.xhat.chunks_exact(c_out)) {
-                for c in 0..c_out {
-                    sum_dz[c] += row[c];
-                    sum_dzx[c] += row[c] * xr[c];
+                for (((sz, szx), v), x) in sum_dz.iter_mut().zip(&mut sum_dzx).zip(row).zip(xr) {
+                    *sz += v;
+                    *szx += v * x;
                 }
             }
             g[lay.bn_g[j].range()].copy_from_slice(&sum_dzx);
             g[lay.bn_b[j].range()].copy_from_slice(&sum_dz);
             let nf = n as f32;
+            // γ·σ⁻¹/n per channel, computed as the per-element expression did: the same bits.
+            let scale: Vec<f32> = gamma
+                .iter()
+                .zip(&bt.inv_std)
+                .map(|(g, is)| g * is / nf)
+                .collect();
             for (row, xr) in dy.chunks_exact_mut(c_out).zip(bt.xhat.chunks_exact(c_out)) {
-                for c in 0..c_out {
-                    row[c] = gamma[c] * bt.inv_std[c] / nf
-                        * (nf * row[c] - sum_dz[c] - xr[c] * sum_dzx[c]);
+                let per_channel = scale.iter().zip(&sum_dz).zip(&sum_dzx);
+                for ((v, x), ((sc, sz), szx)) in row.iter_mut().zip(xr).zip(per_channel) {
+                    *v = sc * (nf * *v - sz - x * szx);
                 }
             }
             // Conv: dW = dyᵀ · col, db = Σ dy, dcol = dy · W.
@@ -1315,26 +1420,38 @@ impl FusedNet {
                 s.dy = dy;
                 break;
             }
-            let mut dcol = reuse(&mut s.dcol, n * ck);
+            // dcol = dy · W with W's columns in tap-major order (`[c_out, k, c_in]`, not burn's
+            // `[c_out, c_in, k]`), so that each tap's gradient is a contiguous row of c_in.
+            let w = self.p(lay.conv_w[j]);
+            let mut wt = sized(&mut s.wt, c_out * ck);
+            for (to, from) in wt.chunks_exact_mut(ck).zip(w.chunks_exact(ck)) {
+                for (i, taps) in from.chunks_exact(k).enumerate() {
+                    for (kk, v) in taps.iter().enumerate() {
+                        to[kk * c_in + i] = *v;
+                    }
+                }
+            }
+            let mut dcol = sized(&mut s.dcol, n * ck);
             mm(
                 Mm::new(&mut dcol, n, ck),
                 M::new(&dy, n, c_out),
-                M::new(self.p(lay.conv_w[j]), c_out, ck),
+                M::new(&wt, c_out, ck),
                 false,
                 self.threads,
             );
+            s.wt = wt;
             // col2im into the previous block's pooled output, channel-last [b, l, c_in].
             let mut da = reuse(&mut s.da, n * c_in);
             for bi in 0..b {
                 for t in 0..l {
                     let row = &dcol[(bi * l + t) * ck..(bi * l + t + 1) * ck];
-                    for kk in 0..k {
+                    for (kk, from) in row.chunks_exact(c_in).enumerate() {
                         let Some(src) = tap(t, kk, pad, l) else {
                             continue;
                         };
                         let to = &mut da[(bi * l + src) * c_in..(bi * l + src + 1) * c_in];
-                        for (i, v) in to.iter_mut().enumerate() {
-                            *v += row[i * k + kk];
+                        for (v, d) in to.iter_mut().zip(from) {
+                            *v += d;
                         }
                     }
                 }
@@ -1349,9 +1466,9 @@ impl FusedNet {
         (loss, s)
     }
 
-    /// One training step: forward and backward on the batch, burn's running-statistic update,
-    /// and an Adam update at `lr`. Returns the batch's losses (before the update).
-    pub fn train_step(
+    /// The step `train_step` runs (`step.rs` picks the build for this CPU).
+    #[inline(always)]
+    fn train_step_body(
         &mut self,
         input: &[f32],
         labels: &[Label],
@@ -1361,7 +1478,8 @@ impl FusedNet {
         dropout: &mut DropoutRng,
     ) -> StepLoss {
         let scratch = self.arena.take();
-        let (loss, scratch) = self.loss_and_grad(input, labels, lambda, Some(dropout), scratch);
+        let (loss, scratch) =
+            self.loss_and_grad_body(input, labels, lambda, Some(dropout), scratch);
         let m = self.bn_momentum;
         for (run, bt) in self.running.iter_mut().zip(&scratch.tape.blocks) {
             for (r, v) in run.0.iter_mut().zip(&bt.mean) {

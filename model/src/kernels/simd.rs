@@ -1,6 +1,6 @@
 //! The LSTM's element-wise step (σ of three gates, tanh of the candidate, the cell update). On
-//! x86-64 it is compiled twice: for the baseline target and, picked at run time, for AVX2 + FMA,
-//! where the same loops vectorise 8 lanes wide. On aarch64 (the robots' Raspberry Pi) it is
+//! x86-64 it is compiled three times: for the baseline target and, picked at run time, for
+//! AVX2 + FMA and for AVX-512, where the same loops vectorise 8 and 16 lanes wide. On aarch64 (the robots' Raspberry Pi) it is
 //! written in NEON intrinsics, 4 lanes wide, operation for operation the scalar arithmetic
 //! (multiply, then add: no fused multiply-add). No arithmetic differs between any two paths
 //! (Rust never contracts a·b + c into an FMA by itself), so the results are identical bit for
@@ -11,16 +11,70 @@
 
 use super::{sigmoid, tanh};
 
-/// The vector path `lstm_step` takes on this CPU.
-pub fn path() -> &'static str {
+/// The instruction sets the engine has paths for, in the order of their vector width on one
+/// architecture (x86-64: scalar, AVX2 + FMA, AVX-512; aarch64: NEON).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    Scalar,
+    Neon,
+    Avx2,
+    Avx512,
+}
+
+impl Isa {
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Neon => "neon",
+            Isa::Avx2 => "avx2+fma",
+            Isa::Avx512 => "avx512f+fma",
+        }
+    }
+}
+
+/// The widest path this CPU supports (`is_x86_feature_detected!` caches what it finds), or
+/// below it where [`cap`] set a limit.
+pub fn isa() -> Isa {
+    let found = cpu_isa();
+    match CAP.load(std::sync::atomic::Ordering::Relaxed) {
+        1 if found > Isa::Avx2 => Isa::Avx2,
+        2 => Isa::Scalar,
+        _ => found,
+    }
+}
+
+fn cpu_isa() -> Isa {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        return "avx2+fma";
+        if std::is_x86_feature_detected!("avx512f") {
+            return Isa::Avx512;
+        }
+        return Isa::Avx2;
     }
     #[cfg(target_arch = "aarch64")]
-    return "neon";
+    return Isa::Neon;
     #[allow(unreachable_code)]
-    "scalar"
+    Isa::Scalar
+}
+
+/// 0: none; 1: at most AVX2; 2: scalar.
+static CAP: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Limits every later call of the engine in this process to `to` and narrower (benchmarks: the
+/// AVX2 path and the AVX-512 one in one run). `Isa::Neon` or wider lifts the limit. The results
+/// are the same bits on every path.
+pub fn cap(to: Isa) {
+    let v = match to {
+        Isa::Scalar => 2,
+        Isa::Avx2 => 1,
+        Isa::Neon | Isa::Avx512 => 0,
+    };
+    CAP.store(v, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The vector path `lstm_step` takes on this CPU.
+pub fn path() -> &'static str {
+    isa().name()
 }
 
 /// Runs `lstm_step` on this CPU's path and on the scalar one over `rows` rows of pseudo-random
@@ -77,17 +131,17 @@ pub fn check(rows: usize, h: usize, seed: u64) -> Result<usize, String> {
 /// activations (σ(i), σ(f), σ(o), tanh(g)); `c` `[b, h]` the cell (updated in place), `tc` its
 /// tanh and `hout` the hidden state.
 pub fn lstm_step(g: &mut [f32], h: usize, c: &mut [f32], tc: &mut [f32], hout: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports AVX2 and FMA, checked just above: the only requirement of a
+    match isa() {
+        // SAFETY: `isa()` found these features on this CPU: the only requirement of a
         // `target_feature` function.
-        unsafe { lstm_step_avx2(g, h, c, tc, hout) };
-        return;
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { lstm_step_avx512(g, h, c, tc, hout) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { lstm_step_avx2(g, h, c, tc, hout) },
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => neon::lstm_step(g, h, c, tc, hout),
+        _ => lstm_step_body(g, h, c, tc, hout),
     }
-    #[cfg(target_arch = "aarch64")]
-    return neon::lstm_step(g, h, c, tc, hout);
-    #[allow(unreachable_code)]
-    lstm_step_body(g, h, c, tc, hout);
 }
 
 /// The step in NEON intrinsics, lane for lane `lstm_step_body`'s arithmetic: `exp` as
@@ -196,6 +250,12 @@ mod neon {
             }
         }
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn lstm_step_avx512(g: &mut [f32], h: usize, c: &mut [f32], tc: &mut [f32], hout: &mut [f32]) {
+    lstm_step_body(g, h, c, tc, hout);
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -400,12 +400,20 @@ fn the_exponential_and_its_activations_are_accurate() {
 
 #[test]
 fn this_cpus_vector_paths_compute_what_the_scalar_code_does() {
-    // On x86-64 with AVX2 the LSTM step's vector build against its scalar build, bit for bit
-    // (on aarch64 the NEON intrinsics, which `wakeline-estimator check` runs under qemu), and
+    // On x86-64 with AVX2 (or AVX-512) the LSTM step's vector build against its scalar build,
+    // bit for bit (on aarch64 the NEON intrinsics, which `wakeline-estimator check` runs under qemu), and
     // the rows kernel against the definition.
     let c = check_this_cpu().expect("the vector paths agree with the scalar one");
     assert_eq!(c.lstm_values, 97 * 64 * 7, "{c:?}");
     assert!(c.product_rel_err < 1e-6, "{c:?}");
+    // With AVX-512, the rows kernel's products on it against the AVX2 path's, bit for bit.
+    let products = (1..=17).map(|r| r * 256).sum::<usize>() + 5 * 80 + 3 * 5 + 64 * 32;
+    let want = if crate::kernels::isa() == crate::kernels::Isa::Avx512 {
+        products
+    } else {
+        0
+    };
+    assert_eq!(c.product_values, want, "{c:?}");
 }
 
 #[test]

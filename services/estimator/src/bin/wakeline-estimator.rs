@@ -250,6 +250,12 @@ fn check(path: Option<&Path>, calls: usize) -> Result<()> {
         "lstm step: {} path, {} values equal to the scalar path bit for bit",
         c.path, c.lstm_values
     );
+    if c.product_values > 0 {
+        println!(
+            "rows kernel: avx512 path, {} values equal to the avx2 path bit for bit",
+            c.product_values
+        );
+    }
     println!(
         "rows kernel: largest relative error {:.1e} against the definition",
         c.product_rel_err
