@@ -560,17 +560,6 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
     })
 }
 
-fn exp_flag(bit: u32) -> bool {
-    static F: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
-    *F.get_or_init(|| {
-        std::env::var("WEXP")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0)
-    }) & bit
-        != 0
-}
-
 fn pool_threads() -> usize {
     rayon::current_num_threads().max(1)
 }
@@ -1026,17 +1015,7 @@ impl FusedNet {
         for s in 0..t_steps {
             let t = if dir == 0 { s } else { t_steps - 1 - s };
             let g = &mut gates[t * b * g4..(t + 1) * b * g4];
-            self.lstm_recur(
-                dir,
-                &hcur,
-                b,
-                g,
-                if exp_flag(1) {
-                    Kernel::Rows
-                } else {
-                    Kernel::Packed(threads)
-                },
-            );
+            self.lstm_recur(dir, &hcur, b, g, Kernel::Packed(threads));
             hprev[t * b * h..(t + 1) * b * h].copy_from_slice(&hcur);
             cprev[t * b * h..(t + 1) * b * h].copy_from_slice(&ccur);
             let tct = &mut tc[t * b * h..(t + 1) * b * h];
