@@ -4,6 +4,7 @@
 //!
 //!     cargo bench -p wakeline-estimator --bench e2e_latency -- [--every N]... [--robots N]...
 //!         [--knee-step 50] [--secs 8] [--staggered] [--tokens] [--subscriber-declares]
+//!         [--isa avx2]
 //!
 //! For each `--every` (default: 1 and 5) it runs the `--robots` loads (default 1, 100, 500,
 //! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
@@ -23,6 +24,8 @@
 //! peer's routing tables then hold a resource per robot, which a sample on an undeclared key is
 //! matched against; with `--subscriber-declares` the subscriber's session declares each robot's
 //! estimate key expression before the run, as a consumer that wants cached routes would.
+//! `--isa avx2` holds the fused engine to its AVX2 path on a CPU with AVX-512
+//! (`kernels::cap_isa`; the same bits, narrower vectors), for both in one session.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -364,6 +367,16 @@ async fn main() {
             "--staggered" => opts.staggered = true,
             "--tokens" => opts.tokens = true,
             "--subscriber-declares" => opts.subscriber_declares = true,
+            "--isa" => match args.next().as_deref() {
+                Some("avx2") => {
+                    wakeline_model::kernels::cap_isa(wakeline_model::kernels::Isa::Avx2)
+                }
+                Some("avx512") => {}
+                other => {
+                    eprintln!("--isa takes avx2 or avx512, not {other:?}");
+                    std::process::exit(2)
+                }
+            },
             "--bench" => {}
             other => {
                 eprintln!("unknown argument {other:?}");
@@ -382,6 +395,10 @@ async fn main() {
         port += 1;
         port
     };
+    println!(
+        "fused engine: {} path",
+        wakeline_model::kernels::isa().name()
+    );
     for &every in &everies {
         let (sps, eps) = engine_alone(1000, every as usize, 400);
         println!(
