@@ -375,21 +375,26 @@ pub(super) mod rows {
             i = end;
         }
         // The last rows (fewer than a block: a small batch's all), each block as wide as eight
-        // or more accumulators allow: with AVX2 one row takes 64 columns at a time, two or
-        // three 32, four or five 16; AVX-512's registers are twice as wide (the fused
-        // multiply-adds of one inner step must not wait on the last step's, a latency of 4–5
-        // cycles). Where the columns left are fewer, the widest block that fits.
+        // or more accumulators allow (the fused multiply-adds of one inner step must not wait
+        // on the last step's, a latency of 4–5 cycles): with AVX2 one row takes 64 columns at a
+        // time, two or three 32, four or five 16. AVX-512 has twice the width and twice the
+        // registers: one row takes 256 (the LSTM's whole gate row, so each row of the weights
+        // is read once, in order: batch 1 cost 36–43 µs a window instead of 53–55 with 128),
+        // two 128, three 64, four or five 32. Where the columns left are fewer, the widest block
+        // that fits.
         let rows = m - i;
         if rows == 0 {
             return;
         }
-        let lanes = if LEVEL >= AVX512 { 2 } else { 1 };
-        let wide = lanes
-            * match rows {
-                1 => 64,
-                2 | 3 => 32,
-                _ => NR,
-            };
+        let wide = match (LEVEL >= AVX512, rows) {
+            (true, 1) => 256,
+            (true, 2) => 128,
+            (true, 3) => 64,
+            (true, _) => 32,
+            (false, 1) => 64,
+            (false, 2 | 3) => 32,
+            (false, _) => NR,
+        };
         let mut j = 0;
         while j + NR <= dst.c {
             let mut w = wide;
@@ -409,9 +414,11 @@ pub(super) mod rows {
                         (3, 64) => block_avx512::<3, 4>(&mut dst, a, b, i, j, acc),
                         (3, 32) => block_avx512::<3, 2>(&mut dst, a, b, i, j, acc),
                         (3, _) => block_avx512::<3, 1>(&mut dst, a, b, i, j, acc),
+                        (2, 128) => block_avx512::<2, 8>(&mut dst, a, b, i, j, acc),
                         (2, 64) => block_avx512::<2, 4>(&mut dst, a, b, i, j, acc),
                         (2, 32) => block_avx512::<2, 2>(&mut dst, a, b, i, j, acc),
                         (2, _) => block_avx512::<2, 1>(&mut dst, a, b, i, j, acc),
+                        (_, 256) => block_avx512::<1, 16>(&mut dst, a, b, i, j, acc),
                         (_, 128) => block_avx512::<1, 8>(&mut dst, a, b, i, j, acc),
                         (_, 64) => block_avx512::<1, 4>(&mut dst, a, b, i, j, acc),
                         (_, 32) => block_avx512::<1, 2>(&mut dst, a, b, i, j, acc),

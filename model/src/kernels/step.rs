@@ -6,7 +6,7 @@
 
 #![allow(unsafe_code)]
 
-use super::simd::{self, Isa};
+use super::simd;
 use super::{Adam, DropoutRng, FusedNet, StepLoss};
 use crate::labels::Label;
 
@@ -26,11 +26,13 @@ impl FusedNet {
             // SAFETY: `isa()` found these features on this CPU: the only requirement of a
             // `target_feature` function.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe {
+            simd::Isa::Avx512 => unsafe {
                 self.train_step_avx512(input, labels, lambda, lr, adam, dropout)
             },
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { self.train_step_avx2(input, labels, lambda, lr, adam, dropout) },
+            simd::Isa::Avx2 => unsafe {
+                self.train_step_avx2(input, labels, lambda, lr, adam, dropout)
+            },
             _ => self.train_step_body(input, labels, lambda, lr, adam, dropout),
         }
     }
