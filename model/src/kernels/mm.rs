@@ -169,8 +169,8 @@ pub fn mm(dst: Mm<'_>, a: M<'_>, b: M<'_>, acc: bool, threads: usize) {
     }
 }
 
-/// The rows kernel: rows in blocks of up to six, columns in blocks of 16–128 (the accumulator,
-/// eight to twelve vector registers, held over the inner dimension), both operands read in
+/// The rows kernel: rows in blocks of up to six, columns in blocks of 16–256 (the accumulator,
+/// eight to sixteen vector registers, held over the inner dimension), both operands read in
 /// place (row-major rows, any row stride). Every element, in a block or in the column tail, is
 /// `((0 + a₀b₀) + a₁b₁) + …` in the order of the inner index, then added to the destination
 /// with `acc`: nothing depends on the rows around it, nor on the vector width. Compiled for the
