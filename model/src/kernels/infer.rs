@@ -151,11 +151,13 @@ impl FusedNet {
         bufs.input = first;
         // The BiLSTM: final states [b, 2h], forward then backward. A batch of two or more is
         // already split in two halves, one per core, by `predict`; a single window runs its
-        // two directions on two threads.
+        // two directions on two threads, except on AVX-512, where both on one thread cost
+        // less than handing one to the other core (`batch_sweep --sizes 1`, three interleaved
+        // pairs: 34–37 µs on one thread, 40–49 on two; on AVX2 54–61 against 47–56).
         let (t_steps, d, h) = (l, c_in, cfg.hidden);
         let seq = &pooled[nb - 1];
         let [mut d0, mut d1] = std::mem::take(&mut bufs.dirs);
-        if threads > 1 && b == 1 {
+        if threads > 1 && b == 1 && simd::isa() != simd::Isa::Avx512 {
             rayon::join(
                 || self.lstm_infer(seq, b, t_steps, d, 0, &mut d0),
                 || self.lstm_infer(seq, b, t_steps, d, 1, &mut d1),
