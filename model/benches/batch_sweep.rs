@@ -88,7 +88,6 @@ fn main() {
             }
         }
     }
-    cap_isa(isa());
     let med = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]

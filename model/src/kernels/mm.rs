@@ -516,6 +516,14 @@ mod tests {
         o
     }
 
+    /// An `r × k` left operand with rows `ars` apart and a `k`-row right one with rows `brs`
+    /// apart (views into wider matrices), filled with smooth non-repeating values.
+    fn strided_operands(r: usize, k: usize, ars: usize, brs: usize) -> (Vec<f32>, Vec<f32>) {
+        let a = (0..r * ars).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b = (0..k * brs).map(|i| (i as f32 * 0.11).cos()).collect();
+        (a, b)
+    }
+
     #[test]
     fn products_and_transposes_match_the_definition() {
         let (r, k, c) = (7, 5, 3);
@@ -565,8 +573,7 @@ mod tests {
             for c in [1, 5, 16, 17, 48, 64, 80, 100, 256] {
                 for k in [1, 7, 64] {
                     let (ars, brs) = (k + 3, c + 2);
-                    let a: Vec<f32> = (0..r * ars).map(|i| (i as f32 * 0.37).sin()).collect();
-                    let b: Vec<f32> = (0..k * brs).map(|i| (i as f32 * 0.11).cos()).collect();
+                    let (a, b) = strided_operands(r, k, ars, brs);
                     let dense = |m: &[f32], rows: usize, cols: usize, rs: usize| -> Vec<f32> {
                         (0..rows)
                             .flat_map(|i| m[i * rs..i * rs + cols].to_vec())
@@ -616,8 +623,7 @@ mod tests {
             for c in [1, 16, 17, 32, 48, 64, 80, 100, 128, 256] {
                 for k in [1, 7, 64, 96] {
                     let (ars, brs) = (k + 1, c + 3);
-                    let a: Vec<f32> = (0..r * ars).map(|i| (i as f32 * 0.37).sin()).collect();
-                    let b: Vec<f32> = (0..k * brs).map(|i| (i as f32 * 0.11).cos()).collect();
+                    let (a, b) = strided_operands(r, k, ars, brs);
                     for acc in [false, true] {
                         let outs: Vec<Vec<f32>> = paths
                             .iter()

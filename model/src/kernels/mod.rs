@@ -553,7 +553,7 @@ pub fn check_this_cpu() -> Result<CpuCheck, String> {
         }
     }
     Ok(CpuCheck {
-        path: simd::path(),
+        path: isa().name(),
         lstm_values,
         product_values,
         product_rel_err: worst,

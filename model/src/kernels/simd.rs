@@ -33,14 +33,16 @@ impl Isa {
 }
 
 /// The widest path this CPU supports (`is_x86_feature_detected!` caches what it finds), or
-/// below it where [`cap`] set a limit.
+/// [`cap`]'s limit where that is narrower.
 pub fn isa() -> Isa {
     let found = cpu_isa();
-    match CAP.load(std::sync::atomic::Ordering::Relaxed) {
-        1 if found > Isa::Avx2 => Isa::Avx2,
-        2 => Isa::Scalar,
-        _ => found,
-    }
+    let limit = match CAP.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => Isa::Scalar,
+        1 => Isa::Neon,
+        2 => Isa::Avx2,
+        _ => Isa::Avx512,
+    };
+    found.min(limit)
 }
 
 fn cpu_isa() -> Isa {
@@ -57,24 +59,14 @@ fn cpu_isa() -> Isa {
     Isa::Scalar
 }
 
-/// 0: none; 1: at most AVX2; 2: scalar.
-static CAP: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+/// The limit [`cap`] set, as `Isa`'s discriminant (none: the widest).
+static CAP: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(Isa::Avx512 as u8);
 
 /// Limits every later call of the engine in this process to `to` and narrower (benchmarks: the
-/// AVX2 path and the AVX-512 one in one run). `Isa::Neon` or wider lifts the limit. The results
-/// are the same bits on every path.
+/// AVX2 path and the AVX-512 one in one run); `Isa::Avx512` lifts the limit. The results are
+/// the same bits on every fused path.
 pub fn cap(to: Isa) {
-    let v = match to {
-        Isa::Scalar => 2,
-        Isa::Avx2 => 1,
-        Isa::Neon | Isa::Avx512 => 0,
-    };
-    CAP.store(v, std::sync::atomic::Ordering::Relaxed);
-}
-
-/// The vector path `lstm_step` takes on this CPU.
-pub fn path() -> &'static str {
-    isa().name()
+    CAP.store(to as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// Runs `lstm_step` on this CPU's path and on the scalar one over `rows` rows of pseudo-random
@@ -116,7 +108,7 @@ pub fn check(rows: usize, h: usize, seed: u64) -> Result<usize, String> {
             if x.to_bits() != y.to_bits() {
                 return Err(format!(
                     "the {} path's {name} [{i}] is {x:e} ({:#010x}), the scalar path's {y:e} ({:#010x})",
-                    path(),
+                    isa().name(),
                     x.to_bits(),
                     y.to_bits()
                 ));

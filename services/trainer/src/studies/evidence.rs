@@ -82,6 +82,19 @@ pub struct Evidence {
     pub v_mm_s: Option<f64>,
 }
 
+impl Evidence {
+    /// What a speed v̂ (mm/s) of relative spread `rel_sigma` says of the dataset's classes
+    /// ([`speed_log_likelihoods`]), with direction `dir` and no direction log-odds.
+    pub fn of_speed(ds: &Dataset, v: f64, rel_sigma: f64, outlier: f64, dir: u8) -> Self {
+        Self {
+            speed_ll: speed_log_likelihoods(&class_speeds_mm_s(ds), v, rel_sigma, outlier),
+            dir,
+            dir_logodds: None,
+            v_mm_s: Some(v),
+        }
+    }
+}
+
 /// The evidence's accuracy, alone and with the slope, over a set of trials.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvidenceReport {

@@ -165,14 +165,14 @@ pub fn evidence(
     (k_mm, rel_sigma): (f64, f64),
 ) -> Option<Evidence> {
     let l = lag_at(r, ds, at, cfg)?;
-    let speeds = evidence::class_speeds_mm_s(ds);
-    let v = k_mm / l.abs();
-    Some(Evidence {
-        speed_ll: evidence::speed_log_likelihoods(&speeds, v, rel_sigma, cfg.outlier),
-        dir: if l > 0.0 { 0 } else { 1 },
-        dir_logodds: None,
-        v_mm_s: Some(v),
-    })
+    let dir = if l > 0.0 { 0 } else { 1 };
+    Some(Evidence::of_speed(
+        ds,
+        k_mm / l.abs(),
+        rel_sigma,
+        cfg.outlier,
+        dir,
+    ))
 }
 
 /// Scores the lag alone and with the slope on these replays.

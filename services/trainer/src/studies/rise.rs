@@ -168,20 +168,15 @@ pub fn evidence(
     (k, rel_sigma): (f64, f64),
 ) -> Option<Evidence> {
     let c = rise_at(r, ds, at, cfg)?;
-    let v = k * (-c).sqrt();
-    Some(Evidence {
-        speed_ll: evidence::speed_log_likelihoods(
-            &evidence::class_speeds_mm_s(ds),
-            v,
-            rel_sigma,
-            cfg.outlier,
-        ),
-        // The rise has no direction: the combination keeps the slope's, and alone it says
-        // the slope's class 0 (its direction row is not a figure of the rise).
-        dir: 0,
-        dir_logodds: None,
-        v_mm_s: Some(v),
-    })
+    // The rise has no direction: the combination keeps the slope's, and alone it says class 0
+    // (its direction row is not a figure of the rise).
+    Some(Evidence::of_speed(
+        ds,
+        k * (-c).sqrt(),
+        rel_sigma,
+        cfg.outlier,
+        0,
+    ))
 }
 
 /// Scores the rise alone and with the slope on these replays.
