@@ -14,7 +14,7 @@ use wakeline_estimate::pass::PassConfig;
 use wakeline_model::metrics::{argmax, argmax_f64};
 use wakeline_schema::PassEstimate;
 
-use crate::data::dataset::Dataset;
+use crate::data::dataset::{Dataset, Series};
 use crate::score::passes::{ci_rows, walk, Replay, CHECKPOINTS};
 
 /// Where one true pass stood at one checkpoint.
@@ -152,6 +152,54 @@ pub fn all_checkpoints() -> Vec<f64> {
     let mut cps = CHECKPOINTS.to_vec();
     cps.push(f64::INFINITY);
     cps
+}
+
+/// Samples `from..=to` of a series cut into blocks of about `block_s`.
+#[derive(Debug, Clone, Copy)]
+pub struct Blocks {
+    /// Samples per block.
+    pub per: usize,
+    /// A block's duration, s.
+    pub dt_s: f64,
+    /// Whole blocks in the range.
+    pub n: usize,
+    /// The range's duration, s.
+    pub span_s: f64,
+}
+
+/// [`Blocks`] over samples `from..=to`; None where the range is not inside the series or spans
+/// less than `min_span_s`.
+pub fn blocks(s: &Series, from: usize, to: usize, block_s: f64, min_span_s: f64) -> Option<Blocks> {
+    if to <= from || to >= s.len() {
+        return None;
+    }
+    let span_s = s.device_s[to] - s.device_s[from];
+    if !(span_s >= min_span_s) {
+        return None;
+    }
+    let n = to - from + 1;
+    let dt = span_s / (n - 1) as f64;
+    let per = ((block_s / dt).round() as usize).max(1);
+    Some(Blocks {
+        per,
+        dt_s: per as f64 * dt,
+        n: n / per,
+        span_s,
+    })
+}
+
+/// Channel `ch`'s mean over each block of `bl`, whose range begins at sample `from`.
+pub fn block_means(s: &Series, ch: usize, from: usize, bl: Blocks) -> Vec<f64> {
+    let (c, per) = (s.channels, bl.per);
+    (0..bl.n)
+        .map(|b| {
+            let a = from + b * per;
+            (a..a + per)
+                .map(|i| f64::from(s.p[i * c + ch]))
+                .sum::<f64>()
+                / per as f64
+        })
+        .collect()
 }
 
 /// The speed of each class, mm/s.

@@ -60,31 +60,13 @@ impl Default for LagConfig {
 /// The right sensor's delay behind the left one over samples `from..=to` of a series, s
 /// (positive: the jet swept towards +x), where the correlation has a clear peak.
 pub fn side_lag(s: &Series, from: usize, to: usize, cfg: &LagConfig) -> Option<f64> {
-    let c = s.channels;
-    if cfg.left >= c || cfg.right >= c || to <= from || to >= s.len() {
+    if cfg.left >= s.channels || cfg.right >= s.channels {
         return None;
     }
-    let span = s.device_s[to] - s.device_s[from];
-    if !(span >= cfg.min_span_s) {
-        return None;
-    }
-    let n = to - from + 1;
-    let dt = span / (n - 1) as f64;
-    let per = ((cfg.block_s / dt).round() as usize).max(1);
-    let blocks = n / per;
-    let block = |ch: usize| -> Vec<f64> {
-        (0..blocks)
-            .map(|b| {
-                let a = from + b * per;
-                (a..a + per)
-                    .map(|i| f64::from(s.p[i * c + ch]))
-                    .sum::<f64>()
-                    / per as f64
-            })
-            .collect()
-    };
+    let bl = evidence::blocks(s, from, to, cfg.block_s, cfg.min_span_s)?;
+    let (bdt, blocks, span) = (bl.dt_s, bl.n, bl.span_s);
     let smooth = |v: Vec<f64>| -> Vec<f64> {
-        let h = ((cfg.smooth_s / (per as f64 * dt)) / 2.0).round() as usize;
+        let h = ((cfg.smooth_s / bdt) / 2.0).round() as usize;
         (0..v.len())
             .map(|i| {
                 let (a, b) = (i.saturating_sub(h), (i + h).min(v.len() - 1));
@@ -92,8 +74,10 @@ pub fn side_lag(s: &Series, from: usize, to: usize, cfg: &LagConfig) -> Option<f
             })
             .collect()
     };
-    let (l, r) = (smooth(block(cfg.left)), smooth(block(cfg.right)));
-    let bdt = per as f64 * dt;
+    let (l, r) = (
+        smooth(evidence::block_means(s, cfg.left, from, bl)),
+        smooth(evidence::block_means(s, cfg.right, from, bl)),
+    );
     let max_k = ((cfg.max_lag_s / bdt).round() as usize).min(blocks / 2);
     let corr = |k: isize| -> Option<f64> {
         // corr(l[i], r[i + k]) over the overlap.

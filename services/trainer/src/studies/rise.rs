@@ -59,28 +59,12 @@ pub fn log_curvature(
     to: usize,
     cfg: &RiseConfig,
 ) -> Option<(f64, f64)> {
-    let c = s.channels;
-    if ch >= c || to <= from || to >= s.len() {
+    if ch >= s.channels {
         return None;
     }
-    let span = s.device_s[to] - s.device_s[from];
-    if !(span >= cfg.min_span_s) {
-        return None;
-    }
-    let n = to - from + 1;
-    let dt = span / (n - 1) as f64;
-    let per = ((cfg.block_s / dt).round() as usize).max(1);
-    let blocks = n / per;
-    let bdt = per as f64 * dt;
-    let raw: Vec<f64> = (0..blocks)
-        .map(|b| {
-            let a = from + b * per;
-            (a..a + per)
-                .map(|i| f64::from(s.p[i * c + ch]))
-                .sum::<f64>()
-                / per as f64
-        })
-        .collect();
+    let bl = evidence::blocks(s, from, to, cfg.block_s, cfg.min_span_s)?;
+    let bdt = bl.dt_s;
+    let raw = evidence::block_means(s, ch, from, bl);
     let w = ((cfg.smooth_s / bdt).round() as usize).max(1);
     if raw.len() < w + 3 {
         return None;
