@@ -62,6 +62,50 @@ impl Replay {
         }
     }
 
+    /// This replay with the network's x̂ replaced by what an estimator that saw the wake's axis
+    /// exactly would say (the other outputs kept): the laser's x `delay_s` earlier (the wake at
+    /// the cylinder left the propeller one transport delay before), plus the jet axis's
+    /// meandering, a fresh Ornstein–Uhlenbeck realisation of `meander_mm` RMS and time scale
+    /// `meander_tau_s` (the testbed's process, independent of everything else, so equal in
+    /// distribution to the one the trial had), clipped to ±`clip_mm` as the labels are. With
+    /// `meander_mm` 0 and `delay_s` 0 it is the laser itself. A bound, not an estimator: no
+    /// estimator of the wake's axis can do better than the axis.
+    pub fn with_axis_oracle(
+        mut self,
+        clip_mm: f32,
+        delay_s: f64,
+        meander_mm: f64,
+        meander_tau_s: f64,
+        rng: &mut wakeline_rng::Rng,
+    ) -> Self {
+        let mut meander = wakeline_rng::Ou::new(rng, meander_tau_s.max(1e-6));
+        let mut prev_t: Option<f64> = None;
+        for i in 0..self.t.len() {
+            let t = self.t[i];
+            let m = match prev_t {
+                Some(p) if t > p => meander.step(rng, t - p),
+                _ => meander.value,
+            };
+            prev_t = Some(t);
+            let x = self.x_at(t - delay_s) + meander_mm * m;
+            self.pred[i].x_norm = (x as f32).clamp(-clip_mm, clip_mm) / clip_mm;
+        }
+        self
+    }
+
+    /// The laser's x at `t` (linear between windows; the first or last outside them), mm.
+    fn x_at(&self, t: f64) -> f64 {
+        let i = self.t.partition_point(|&u| u <= t);
+        match (i.checked_sub(1), self.t.get(i)) {
+            (Some(a), Some(&tb)) if tb > self.t[a] => {
+                let u = (t - self.t[a]) / (tb - self.t[a]);
+                f64::from(self.x_mm[a]) + u * f64::from(self.x_mm[i] - self.x_mm[a])
+            }
+            (Some(a), _) => f64::from(self.x_mm[a]),
+            (None, _) => self.x_mm.first().map_or(0.0, |&x| f64::from(x)),
+        }
+    }
+
     /// What the live estimator's chain says at each window: `track` (see [`scorer_track`]) fed
     /// every prediction in order, restarted where the live estimator restarts.
     pub fn steps<'a>(&'a self, track: &'a mut Track) -> impl Iterator<Item = TrackStep> + 'a {
@@ -818,5 +862,43 @@ mod tests {
         let right = |k: u32| u8::from(walked.last[&k].speed_class() == Some(2));
         let want = f64::from(right(1) + right(2)) / 2.0;
         assert!((rep.speed_after_pass.0 - want).abs() < 1e-12, "{rep:?}");
+    }
+
+    #[test]
+    fn the_axis_bound_is_the_laser_delayed_plus_a_meander_of_its_size_and_time_scale() {
+        let (_, r) = two_passes(140.0, 175.0);
+        let clip = 120.0;
+        let mut rng = wakeline_rng::Rng::new(5);
+        // The laser bound: x̂ is the laser, clipped as the labels are; the rest untouched.
+        let laser = r.clone().with_axis_oracle(clip, 0.0, 0.0, 3.0, &mut rng);
+        for (p, x) in laser.pred.iter().zip(&r.x_mm) {
+            assert!((p.x_norm * clip - x.clamp(-clip, clip)).abs() < 1e-4);
+        }
+        assert_eq!(laser.pred[3].direction_probs, r.pred[3].direction_probs);
+        // Delayed: on the ramp (10 mm/s) x̂ is the laser 0.3 s earlier, 3 mm behind.
+        let late = r.clone().with_axis_oracle(clip, 0.3, 0.0, 3.0, &mut rng);
+        for i in 20..300 {
+            let want = r.x_mm[i] - 3.0;
+            if want.abs() < clip {
+                assert!((late.pred[i].x_norm * clip - want).abs() < 1e-3, "{i}");
+            }
+        }
+        // The meander alone (the leader held at 0): its RMS and its correlation one step on.
+        let n = 200_000;
+        let still = Replay {
+            t: (0..n).map(|k| f64::from(k) * 0.1).collect(),
+            pred: vec![r.pred[0].clone(); n as usize],
+            x_mm: vec![0.0; n as usize],
+            ..r.clone()
+        };
+        let m = still.with_axis_oracle(clip, 0.0, 5.0, 3.0, &mut rng);
+        let x: Vec<f64> = m.pred.iter().map(|p| f64::from(p.x_norm * clip)).collect();
+        let var = x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64;
+        let lag1 = x.windows(2).map(|w| w[0] * w[1]).sum::<f64>() / (x.len() - 1) as f64 / var;
+        assert!((var.sqrt() - 5.0).abs() < 0.25, "RMS {}", var.sqrt());
+        assert!(
+            (lag1 - (-0.1f64 / 3.0).exp()).abs() < 0.01,
+            "lag-1 correlation {lag1}"
+        );
     }
 }

@@ -21,10 +21,22 @@ pub struct Passes {
     /// Per-pass parameters as JSON (fields of PassConfig over the model's own).
     #[arg(long)]
     pass: Option<String>,
+    /// Replace the network's x̂ by a bound: `laser` (the guide's x itself) or `axis` (the wake's
+    /// axis at the cylinder: the x one transport delay earlier plus the jet's meandering, the
+    /// testbed's constants); the other outputs stay the network's. What an estimator that saw
+    /// the wake's axis exactly would score, so what no estimator of the axis can beat.
+    #[arg(long, value_enum)]
+    x_oracle: Option<XOracle>,
     /// Also write the report (Markdown), the curves (CSV: case, seconds, accuracy, passes) and
     /// every figure (JSON) beside it.
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum XOracle {
+    Laser,
+    Axis,
 }
 
 impl Passes {
@@ -54,9 +66,29 @@ impl Passes {
         let mut reports = Vec::new();
         for &y in &self.fresh.y {
             let t0 = std::time::Instant::now();
-            let (grid, ds, reps) =
+            let (grid, ds, mut reps) =
                 self.fresh
                     .replay(&m, &[y], self.fresh.per_config, self.fresh.seed)?;
+            if let Some(o) = self.x_oracle {
+                let (delay_s, meander_mm, tau_s) = axis_noise(y, o);
+                md += &format!(
+                    "y = {y:.0} mm: x̂ replaced by the {o:?} bound: the laser {delay_s:.3} s \
+                     earlier plus a meander of {meander_mm:.2} mm RMS over {tau_s} s\n\n"
+                );
+                if o == XOracle::Axis {
+                    md += &gls_bound(&m.header.labels.speed_classes_mm_min, meander_mm, tau_s);
+                }
+                let clip = ds.spec.x_clip_mm;
+                reps = reps
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, r)| {
+                        let mut rng =
+                            wakeline_rng::Rng::fork(self.fresh.seed, 0x0a15_0000 + i as u64);
+                        r.with_axis_oracle(clip, delay_s, meander_mm, tau_s, &mut rng)
+                    })
+                    .collect();
+            }
             let rep = passes::score(&reps, &ds, &FusionConfig::default(), &pcfg, self.fresh.hop);
             tracing::info!(secs = t0.elapsed().as_secs_f64(), "replayed");
             md += &format!("## y = {y:.0} mm ({})\n\n", grid.describe());
@@ -74,4 +106,38 @@ impl Passes {
         }
         Ok(())
     }
+}
+
+/// The wake's axis at a cylinder `y_mm` behind the propeller, from the testbed's constants:
+/// the transport delay to the cylinder's front (s), the meander's RMS (mm) and time scale (s);
+/// all zero for the laser bound.
+fn axis_noise(y_mm: f64, o: XOracle) -> (f64, f64, f64) {
+    if o == XOracle::Laser {
+        return (0.0, 0.0, 0.0);
+    }
+    let p = wakeline_testbed::TestbedParams::default();
+    let jet = wakeline_testbed::jet::Jet::new(&p.propeller, &p.jet);
+    let y = y_mm * 1e-3;
+    (
+        jet.transport_delay(y - p.cylinder.radius_m),
+        p.jet.meander_frac * jet.half_width(y) * 1e3,
+        p.jet.meander_tau_s,
+    )
+}
+
+/// The slope's GLS bound on the axis for windows every 0.2 s from the range's edge on
+/// (`studies::bound`), at the report's checkpoints.
+fn gls_bound(classes: &[f32], meander_mm: f64, tau_s: f64) -> String {
+    use wakeline_trainer::studies::bound;
+    let speeds: Vec<f64> = classes.iter().map(|&c| f64::from(c)).collect();
+    let mut s = String::from(
+        "The axis's GLS bound (every point from the range's edge on, one each 0.2 s; the nearest \
+         class):\n\n| after | slope s.e. [mm/s] | speed accuracy |\n|---|---|---|\n",
+    );
+    for span in passes::CHECKPOINTS {
+        let se = bound::gls_slope_se(meander_mm, tau_s, 0.2, span);
+        let acc = bound::nearest_class_accuracy(&speeds, se);
+        s += &format!("| {span} s | {se:.3} | {acc:.3} |\n");
+    }
+    s + "\n"
 }
