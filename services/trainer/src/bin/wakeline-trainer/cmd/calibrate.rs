@@ -9,7 +9,7 @@ use wakeline_trainer::fit::train::cpu;
 use wakeline_trainer::score::experiment::FRESH_SEED;
 use wakeline_trainer::score::passes;
 
-use super::common::{load_model, read_signer, replay_grid, seal, PASS_HOP};
+use super::common::{load_model, pass_over, read_signer, replay_grid, seal, PASS_HOP};
 
 /// Calibrate a model's per-pass stage on simulated calibration trials (seeds kept apart from
 /// training and from the fresh test trials) and write the model with it.
@@ -32,6 +32,10 @@ pub struct Calibrate {
     /// Start from the default per-pass parameters rather than the model's own.
     #[arg(long)]
     reset: bool,
+    /// Per-pass parameters as JSON (fields of PassConfig over the starting ones), calibrated
+    /// with them.
+    #[arg(long)]
+    pass: Option<String>,
     /// Sign the calibrated model with this secret key.
     #[arg(long)]
     sign: Option<PathBuf>,
@@ -59,6 +63,7 @@ impl Calibrate {
         } else {
             m.meta.pass.clone()
         };
+        let base = pass_over(&base, self.pass.as_deref())?;
         meta.pass = passes::calibrate(&reps, &ds, &base, PASS_HOP);
         // A recalibrated model names only its latest calibration.
         const CALIBRATED: &str = "; per-pass stage calibrated on ";

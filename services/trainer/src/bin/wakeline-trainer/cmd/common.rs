@@ -85,6 +85,30 @@ pub fn print_run(r: &RunResult) {
 }
 
 /// A flag that must be a positive, finite number.
+/// `base` with the fields of `json` (an object of `PassConfig` fields, `--pass`) over it,
+/// checked.
+pub fn pass_over(
+    base: &wakeline_estimate::pass::PassConfig,
+    json: Option<&str>,
+) -> Result<wakeline_estimate::pass::PassConfig> {
+    let mut pcfg = base.clone();
+    if let Some(j) = json {
+        let mut v = serde_json::to_value(&pcfg)?;
+        let over: serde_json::Value = serde_json::from_str(j).context("--pass")?;
+        let Some(over) = over.as_object() else {
+            anyhow::bail!("--pass: a JSON object of per-pass fields, not {j}");
+        };
+        if let Some(a) = v.as_object_mut() {
+            for (k, x) in over {
+                a.insert(k.clone(), x.clone());
+            }
+        }
+        pcfg = serde_json::from_value(v).context("--pass")?;
+    }
+    pcfg.check().map_err(anyhow::Error::msg).context("--pass")?;
+    Ok(pcfg)
+}
+
 pub fn positive(flag: &str, v: f64) -> Result<()> {
     if !(v.is_finite() && v > 0.0) {
         bail!("{flag} must be positive");

@@ -2,14 +2,14 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use wakeline_estimate::FusionConfig;
 use wakeline_trainer::fit::train::cpu;
 use wakeline_trainer::score::passes;
 
 use super::args::FreshArgs;
-use super::common::{load_model, write_report};
+use super::common::{load_model, pass_over, write_report};
 
 /// Score a model's running estimates per pass on fresh trials: speed and direction after 5, 10
 /// and 20 s in range and at the end of each pass (single window, fused, per pass), the x̂ table
@@ -43,18 +43,7 @@ impl Passes {
     pub fn run(self) -> Result<()> {
         let dev = cpu();
         let m = load_model(self.fresh.model.as_deref(), &dev)?;
-        let mut pcfg = m.meta.pass.clone();
-        if let Some(j) = &self.pass {
-            let mut v = serde_json::to_value(&pcfg)?;
-            let over: serde_json::Value = serde_json::from_str(j).context("--pass")?;
-            if let (Some(a), Some(b)) = (v.as_object_mut(), over.as_object()) {
-                for (k, x) in b {
-                    a.insert(k.clone(), x.clone());
-                }
-            }
-            pcfg = serde_json::from_value(v).context("--pass")?;
-        }
-        pcfg.check().map_err(anyhow::Error::msg).context("--pass")?;
+        let pcfg = pass_over(&m.meta.pass, self.pass.as_deref())?;
         let mut md = format!(
             "model {} ({}), input: {}; per-pass stage {}\n\n",
             m.id(),
