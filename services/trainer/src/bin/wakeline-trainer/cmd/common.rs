@@ -268,3 +268,21 @@ pub fn load_column_trials(dir: &Path) -> Result<Vec<wakeline_trainer::Trial>> {
 pub fn column_settle_s() -> f64 {
     TestbedParams::default().trial.spinup_s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::pass_over;
+    use wakeline_estimate::pass::PassConfig;
+
+    #[test]
+    fn a_pass_override_sets_its_fields_and_refuses_what_is_not_a_valid_stage() {
+        let base = PassConfig::default();
+        let p = pass_over(&base, Some(r#"{"ar_tau_s": 2.0}"#)).expect("a field");
+        assert_eq!(p.ar_tau_s, 2.0);
+        assert_eq!(p.fit_range_mm, base.fit_range_mm);
+        assert_eq!(pass_over(&base, None).expect("none"), base);
+        for bad in ["[1]", r#"{"no_such_field": 1}"#, r#"{"ar_tau_s": -1}"#, "{"] {
+            assert!(pass_over(&base, Some(bad)).is_err(), "{bad}");
+        }
+    }
+}
