@@ -58,6 +58,10 @@ pub struct FormationArgs {
     /// The formation service's control configuration (JSON; `wakeline-formation defaults`).
     #[arg(long)]
     control: Option<PathBuf>,
+    /// The testbed's parameters for every robot's simulator (JSON over the defaults; see
+    /// `wakeline-testbed params`): another tank, turbulence, drift.
+    #[arg(long)]
+    testbed_params: Option<PathBuf>,
     /// Estimators: 1, or a pool of N (`wakeline-estimator run --pool column`) sharing the
     /// followers, so that a killed member's links are taken over by another.
     #[arg(long, default_value_t = 1)]
@@ -218,6 +222,9 @@ pub async fn run(a: FormationArgs) -> Result<()> {
         "--report".into(),
         column_json.display().to_string(),
     ];
+    if let Some(p) = &a.testbed_params {
+        tb_args.extend(["--params".into(), p.display().to_string()]);
+    }
     tb_args.extend(connect.iter().cloned());
     let mut tb = Service::spawn("testbed", &sibling("wakeline-testbed")?, &tb_args)?;
     let t0 = Instant::now();

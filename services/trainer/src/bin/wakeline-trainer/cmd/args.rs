@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use clap::Args;
 use wakeline_model::modelfile::LoadedModel;
+use wakeline_model::recipe::Augment;
 use wakeline_testbed::TestbedParams;
 use wakeline_trainer::fit::train::{Checkpointing, TrainConfig, TrainEngine};
 use wakeline_trainer::score::experiment::{Grid, FRESH_SEED};
@@ -100,6 +101,12 @@ pub struct TrainArgs {
     /// kept for comparison).
     #[arg(long, default_value = "fused")]
     pub engine: TrainEngine,
+    /// Each training window plus a per-channel offset drawn from N(0, PA²), as a sensor's
+    /// drift since its last baseline would add (0: none). A follower in a column never leaves
+    /// the wake, so its input stage never re-baselines and its sensors drift (the testbed's
+    /// 10 Pa RMS over 120 s).
+    #[arg(long, default_value_t = 0.0)]
+    pub augment_offset: f32,
 }
 
 impl TrainArgs {
@@ -115,6 +122,9 @@ impl TrainArgs {
             bail!("--batch must be ≥ 2 and --epochs, --stride, --eval-stride ≥ 1");
         }
         positive("--lr", self.lr)?;
+        if !(self.augment_offset.is_finite() && self.augment_offset >= 0.0) {
+            bail!("--augment-offset must be a finite number of Pa ≥ 0");
+        }
         Ok(TrainConfig {
             lr: self.lr,
             batch: self.batch,
@@ -127,6 +137,10 @@ impl TrainArgs {
             eval_stride: self.eval_stride,
             max_windows_per_epoch: self.max_windows,
             engine: self.engine,
+            augment: (self.augment_offset != 0.0).then_some(Augment {
+                gain: 1.0,
+                offset_pa: self.augment_offset,
+            }),
             ..TrainConfig::default()
         })
     }
@@ -235,5 +249,30 @@ impl Budget {
             seed,
             ..TrainConfig::default()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        train: super::TrainArgs,
+    }
+
+    fn config(args: &[&str]) -> anyhow::Result<wakeline_trainer::fit::train::TrainConfig> {
+        let cli = Cli::try_parse_from(std::iter::once("t").chain(args.iter().copied()))?;
+        cli.train.config()
+    }
+
+    #[test]
+    fn an_offset_augmentation_is_a_per_channel_offset_alone_and_never_negative() {
+        assert_eq!(config(&[]).expect("defaults").augment, None);
+        let a = config(&["--augment-offset", "10"]).expect("10 Pa").augment;
+        assert_eq!(a.map(|a| (a.gain, a.offset_pa)), Some((1.0, 10.0)));
+        assert!(config(&["--augment-offset", "-1"]).is_err());
+        assert!(config(&["--augment-offset", "NaN"]).is_err());
     }
 }
