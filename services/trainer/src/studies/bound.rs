@@ -60,8 +60,8 @@ pub fn nearest_class_accuracy(speeds_mm_min: &[f64], se_mm_s: f64) -> f64 {
 mod tests {
     use super::*;
 
-    /// The GLS slope's variance the long way: (Xᵀ Σ⁻¹ X)⁻¹ with Σ the OU covariance, by
-    /// Gauss–Jordan elimination.
+    /// The GLS slope's standard error the long way: from (Xᵀ Σ⁻¹ X)⁻¹ with Σ the OU
+    /// covariance, by Gauss–Jordan elimination.
     fn brute(sigma: f64, tau: f64, dt: f64, span: f64) -> f64 {
         let n = (span / dt).floor() as usize + 1;
         let t: Vec<f64> = (0..n).map(|k| k as f64 * dt).collect();

@@ -84,7 +84,6 @@ pub fn print_run(r: &RunResult) {
     }
 }
 
-/// A flag that must be a positive, finite number.
 /// `base` with the fields of `json` (an object of `PassConfig` fields, `--pass`) over it,
 /// checked.
 pub fn pass_over(
@@ -109,6 +108,7 @@ pub fn pass_over(
     Ok(pcfg)
 }
 
+/// A flag that must be a positive, finite number.
 pub fn positive(flag: &str, v: f64) -> Result<()> {
     if !(v.is_finite() && v > 0.0) {
         bail!("{flag} must be positive");
