@@ -166,11 +166,16 @@ mod tests {
     fn the_baselines_have_the_three_heads() {
         let dev = Device::flex();
         let cfg = ModelConfig::reference(3, 64, 5, 2);
-        let x: Tensor<3> = Tensor::random([4, 3, 64], burn::tensor::Distribution::Default, &dev);
-        for out in [
-            Cnn1dNet::build(&cfg, &dev).forward(x.clone()),
-            StftNet::build(&cfg, &dev).forward(x),
-        ] {
+        // burn's one generator, under its lock like every draw in this crate.
+        let outs = crate::with_burn_rng(|| {
+            let x: Tensor<3> =
+                Tensor::random([4, 3, 64], burn::tensor::Distribution::Default, &dev);
+            [
+                Cnn1dNet::build(&cfg, &dev).forward(x.clone()),
+                StftNet::build(&cfg, &dev).forward(x),
+            ]
+        });
+        for out in outs {
             assert_eq!(out.x.dims(), [4]);
             assert_eq!(out.speed.dims(), [4, 5]);
             assert_eq!(out.direction.dims(), [4, 2]);

@@ -525,7 +525,7 @@ mod tests {
 
     #[test]
     fn reference_size_is_about_82k_parameters() {
-        let m = WakeNet::new(&cfg(), &Device::flex());
+        let m = crate::seeded::<WakeNet>(&cfg(), &Device::flex(), 1);
         let n = parameter_count(&m);
         assert!((80_000..84_000).contains(&n), "{n} parameters");
     }
@@ -533,7 +533,7 @@ mod tests {
     #[test]
     fn shapes_of_the_heads() {
         let dev = Device::flex();
-        let m = WakeNet::new(&cfg(), &dev);
+        let m = crate::seeded::<WakeNet>(&cfg(), &dev, 2);
         let out = m.forward(Tensor::zeros([4, 3, 64], &dev));
         assert_eq!(out.x.dims(), [4]);
         assert_eq!(out.speed.dims(), [4, 5]);

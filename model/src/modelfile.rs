@@ -511,8 +511,7 @@ mod tests {
     #[test]
     fn a_model_round_trips_through_its_record() {
         let dev = Device::flex();
-        dev.seed(4);
-        let net = WakeNet::new(&meta().model, &dev);
+        let net = crate::seeded::<WakeNet>(&meta().model, &dev, 4);
         let rec = pack(&net, "roundtrip", &paper_labels(), &norm(), &meta()).expect("packs");
         let bytes = codec::encode(&rec);
         let loaded = load(decode(&bytes).expect("decodes"), &dev).expect("loads");
@@ -536,7 +535,7 @@ mod tests {
     #[test]
     fn a_changed_record_is_refused_and_only_trusted_signatures_pass() {
         let dev = Device::flex();
-        let net = WakeNet::new(&meta().model, &dev);
+        let net = crate::seeded::<WakeNet>(&meta().model, &dev, 20);
         let rec = pack(&net, "signed", &paper_labels(), &norm(), &meta()).expect("packs");
         assert_eq!(rec.header.model_id, content_id(&rec));
         // The digest is that of the record encoded with id, signer and signature emptied.
@@ -581,7 +580,7 @@ mod tests {
     #[test]
     fn admission_checks_id_then_signature_then_header() {
         let dev = Device::flex();
-        let net = WakeNet::new(&meta().model, &dev);
+        let net = crate::seeded::<WakeNet>(&meta().model, &dev, 21);
         let rec = pack(&net, "admitted", &paper_labels(), &norm(), &meta()).expect("packs");
         let trainer = Signer::generate("trainer").expect("key");
         let trust = TrustSet::of(&[&trainer]);
@@ -623,7 +622,7 @@ mod tests {
     #[test]
     fn a_v1_record_is_migrated_when_its_id_holds() {
         let dev = Device::flex();
-        let net = WakeNet::new(&meta().model, &dev);
+        let net = crate::seeded::<WakeNet>(&meta().model, &dev, 22);
         let v2 = pack(&net, "old", &paper_labels(), &norm(), &meta()).expect("packs");
         let mut v1 = ModelRecordV1 {
             header: v2.header.clone(),
@@ -645,7 +644,7 @@ mod tests {
     #[test]
     fn mismatches_are_named() {
         let dev = Device::flex();
-        let net = WakeNet::new(&meta().model, &dev);
+        let net = crate::seeded::<WakeNet>(&meta().model, &dev, 23);
         let mut rec = pack(&net, "bad", &paper_labels(), &norm(), &meta()).expect("packs");
         rec.header.sl = 48;
         rec.header.labels.speed_classes_mm_min.pop();
@@ -659,7 +658,7 @@ mod tests {
         // Weights of another architecture.
         let mut other = meta();
         other.model.hidden = 32;
-        let small = WakeNet::new(&other.model, &dev);
+        let small = crate::seeded::<WakeNet>(&other.model, &dev, 11);
         let mut rec2 = pack(&small, "bad", &paper_labels(), &norm(), &other).expect("packs");
         rec2.header.config_json = serde_json::to_string(&meta()).expect("json");
         rec2.header.model_id = content_id(&rec2);

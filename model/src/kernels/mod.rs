@@ -1133,21 +1133,10 @@ impl FusedNet {
     }
 
     /// Losses and the gradient of the weighted loss for one batch (training mode), and the
-    /// batch statistics the step would fold into the running ones.
-    #[cfg(test)]
-    fn loss_and_grad(
-        &self,
-        input: &[f32],
-        labels: &[Label],
-        lambda: [f64; 3],
-        dropout: Option<&mut DropoutRng>,
-        s: Scratch,
-    ) -> (StepLoss, Scratch) {
-        self.loss_and_grad_body(input, labels, lambda, dropout, s)
-    }
-
+    /// batch statistics the step would fold into the running ones. Inlined into
+    /// `train_step_body`, so each of `train_step`'s builds has its own copy.
     #[inline(always)]
-    fn loss_and_grad_body(
+    fn loss_and_grad(
         &self,
         input: &[f32],
         labels: &[Label],
@@ -1457,8 +1446,7 @@ impl FusedNet {
         dropout: &mut DropoutRng,
     ) -> StepLoss {
         let scratch = self.arena.take();
-        let (loss, scratch) =
-            self.loss_and_grad_body(input, labels, lambda, Some(dropout), scratch);
+        let (loss, scratch) = self.loss_and_grad(input, labels, lambda, Some(dropout), scratch);
         let m = self.bn_momentum;
         for (run, bt) in self.running.iter_mut().zip(&scratch.tape.blocks) {
             for (r, v) in run.0.iter_mut().zip(&bt.mean) {

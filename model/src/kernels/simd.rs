@@ -1,8 +1,8 @@
 //! The LSTM's element-wise step (σ of three gates, tanh of the candidate, the cell update). On
 //! x86-64 it is compiled three times: for the baseline target and, picked at run time, for
 //! AVX2 + FMA and for AVX-512, where the same loops vectorise 8 and 16 lanes wide. On aarch64
-//! (the robots' Raspberry Pi) it is written in NEON intrinsics, 4 lanes wide, operation for operation the scalar arithmetic
-//! (multiply, then add: no fused multiply-add). No arithmetic differs between any two paths
+//! (the robots' Raspberry Pi) it is written in NEON intrinsics, 4 lanes wide, operation for
+//! operation the scalar arithmetic (multiply, then add: no fused multiply-add). No arithmetic differs between any two paths
 //! (Rust never contracts a·b + c into an FMA by itself), so the results are identical bit for
 //! bit on every CPU: [`check`] compares the path this CPU takes with the scalar one, and
 //! `wakeline-estimator check` runs it on the target (under qemu in `deploy/pi/build --smoke`).
@@ -22,6 +22,9 @@ pub enum Isa {
 }
 
 impl Isa {
+    /// Every variant, in discriminant order.
+    const ALL: [Isa; 4] = [Isa::Scalar, Isa::Neon, Isa::Avx2, Isa::Avx512];
+
     pub fn name(self) -> &'static str {
         match self {
             Isa::Scalar => "scalar",
@@ -36,12 +39,11 @@ impl Isa {
 /// [`cap`]'s limit where that is narrower.
 pub fn isa() -> Isa {
     let found = cpu_isa();
-    let limit = match CAP.load(std::sync::atomic::Ordering::Relaxed) {
-        0 => Isa::Scalar,
-        1 => Isa::Neon,
-        2 => Isa::Avx2,
-        _ => Isa::Avx512,
-    };
+    let cap = CAP.load(std::sync::atomic::Ordering::Relaxed);
+    let limit = Isa::ALL
+        .get(usize::from(cap))
+        .copied()
+        .unwrap_or(Isa::Avx512);
     found.min(limit)
 }
 

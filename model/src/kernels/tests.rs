@@ -84,8 +84,7 @@ fn burn_input(x: &[f32], b: usize, cfg: &ModelConfig, dev: &Device) -> Tensor<3>
 fn weights_survive_the_round_trip_through_burn() {
     for cfg in [cfg(), cfg().with_in_range_head()] {
         let dev = Device::flex();
-        dev.seed(3);
-        let net = WakeNet::new(&cfg, &dev);
+        let net = crate::seeded::<WakeNet>(&cfg, &dev, 3);
         let e = FusedNet::from_net(&net, &cfg);
         let back = FusedNet::from_net(&e.to_net(&dev), &cfg);
         assert_eq!(e.w, back.w);
@@ -108,8 +107,7 @@ fn inference_of_the_in_range_head_matches_burn() {
 
 fn inference_of(cfg: &ModelConfig) {
     let dev = Device::flex().autodiff();
-    dev.seed(5);
-    let mut net = WakeNet::new(cfg, &dev);
+    let mut net = crate::seeded::<WakeNet>(cfg, &dev, 5);
     // One training-mode pass so the running statistics are not the initial 0 / 1.
     let (x, _) = batch(16, cfg, 1);
     let _ = net.forward(burn_input(&x, 16, cfg, &dev));
@@ -170,8 +168,7 @@ fn windows_without_a_known_motion_train_x_alone_as_burn_does() {
         l.in_range = i % 5 != 3;
     });
     let dev = Device::flex().autodiff();
-    dev.seed(8);
-    let e = FusedNet::from_net(&WakeNet::new(&cfg, &dev).valid(), &cfg);
+    let e = FusedNet::from_net(&crate::seeded::<WakeNet>(&cfg, &dev, 8).valid(), &cfg);
     let (x, mut labels) = batch(16, &cfg, 3);
     for l in &mut labels {
         l.motion = false;
@@ -187,8 +184,7 @@ fn windows_without_a_known_motion_train_x_alone_as_burn_does() {
 
 fn loss_and_gradients_match_burn(cfg: &ModelConfig, mark: &dyn Fn(usize, &mut Label)) {
     let dev = Device::flex().autodiff();
-    dev.seed(7);
-    let net = WakeNet::new(cfg, &dev);
+    let net = crate::seeded::<WakeNet>(cfg, &dev, 7);
     let e = FusedNet::from_net(&net.valid(), cfg);
     let b = 24;
     let (x, mut labels) = batch(b, cfg, 2);
@@ -269,8 +265,7 @@ fn named(lay: &Layout) -> Vec<(String, Span)> {
 fn training_steps_match_burn_with_adam_and_running_statistics() {
     let cfg = cfg();
     let dev = Device::flex().autodiff();
-    dev.seed(11);
-    let mut net = WakeNet::new(&cfg, &dev);
+    let mut net = crate::seeded::<WakeNet>(&cfg, &dev, 11);
     let mut e = FusedNet::from_net(&net.valid(), &cfg);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut adam = e.adam(1e-8);
@@ -323,8 +318,7 @@ fn dropout_drops_at_its_rate_and_rescales() {
     let mut c = cfg();
     c.dropout = 0.25;
     let dev = Device::flex();
-    dev.seed(13);
-    let e = FusedNet::from_net(&WakeNet::new(&c, &dev), &c);
+    let e = FusedNet::from_net(&crate::seeded::<WakeNet>(&c, &dev, 13), &c);
     let (x, _) = batch(64, &c, 4);
     let mut rng = DropoutRng::new(9);
     let tape = e.forward(&x, 64, Some(&mut rng), Tape::default(), 2);
@@ -346,8 +340,7 @@ fn training_is_deterministic_under_a_seed() {
     c.dropout = 0.2;
     let run = || {
         let dev = Device::flex();
-        dev.seed(21);
-        let mut e = FusedNet::from_net(&WakeNet::new(&c, &dev), &c);
+        let mut e = FusedNet::from_net(&crate::seeded::<WakeNet>(&c, &dev, 21), &c);
         let mut adam = e.adam(1e-8);
         let mut rng = DropoutRng::new(5);
         for s in 0..3 {
@@ -367,8 +360,7 @@ fn the_reference_size_matches_burn_too() {
     let mut c = ModelConfig::reference(3, 64, 5, 2);
     c.dropout = 0.0;
     let dev = Device::flex().autodiff();
-    dev.seed(17);
-    let net = WakeNet::new(&c, &dev);
+    let net = crate::seeded::<WakeNet>(&c, &dev, 17);
     let e = FusedNet::from_net(&net.valid(), &c);
     let b = 32;
     let (x, labels) = batch(b, &c, 3);
@@ -426,8 +418,7 @@ fn a_window_gets_the_same_bits_in_any_batch() {
     reference.dropout = 0.0;
     for cfg in [cfg(), reference] {
         let dev = Device::flex().autodiff();
-        dev.seed(9);
-        let net = WakeNet::new(&cfg, &dev);
+        let net = crate::seeded::<WakeNet>(&cfg, &dev, 9);
         let (x, _) = batch(16, &cfg, 3);
         let _ = net.forward(burn_input(&x, 16, &cfg, &dev));
         let valid = net.valid();
