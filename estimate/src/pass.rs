@@ -294,39 +294,78 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64, ar_tau_s: f64) -> Option<Lin
     fit
 }
 
-/// The slope b of the generalised least-squares line x = a + b·t under errors that are an
-/// Ornstein–Uhlenbeck process of time scale `tau_s` (exact for irregular times: each point's
-/// innovation over the one before is independent), through the Prais–Winsten transform.
-fn ou_gls_slope(mut pts: impl Iterator<Item = (f64, f64)>, tau_s: f64) -> Option<f64> {
-    // Normal equations of the transformed rows (u·a + v·b ≈ z).
-    let (mut suu, mut suv, mut svv, mut suz, mut svz) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    let mut add = |u: f64, v: f64, z: f64| {
-        suu += u * u;
-        suv += u * v;
-        svv += v * v;
-        suz += u * z;
-        svz += v * z;
-    };
-    let mut p = pts.next()?;
-    add(1.0, p.0, p.1);
-    let mut n = 1;
-    for q in pts {
-        let phi = (-(q.0 - p.0).max(0.0) / tau_s).exp();
-        let s = (1.0 - phi * phi).max(1e-9).sqrt();
-        add(
-            (1.0 - phi) / s,
-            (q.0 - phi * p.0) / s,
-            (q.1 - phi * p.1) / s,
-        );
-        p = q;
-        n += 1;
+/// The generalised least-squares line x = a + b·t under errors that are an Ornstein–Uhlenbeck
+/// process of time scale `tau_s` (exact for irregular times: each point's innovation over the one
+/// before is independent), through the Prais–Winsten transform: the normal equations of the
+/// transformed rows (u·a + v·b ≈ z), every row after the first the point minus φ times the one
+/// before over √(1 − φ²), φ = e^(−Δt/τ), so that every row's error has the process's variance.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct OuLine {
+    suu: f64,
+    suv: f64,
+    svv: f64,
+    suz: f64,
+    svz: f64,
+    n: usize,
+}
+
+impl OuLine {
+    pub fn fit(mut pts: impl Iterator<Item = (f64, f64)>, tau_s: f64) -> Self {
+        let mut l = Self::default();
+        let Some(mut p) = pts.next() else {
+            return l;
+        };
+        l.add(1.0, p.0, p.1);
+        for q in pts {
+            let phi = (-(q.0 - p.0).max(0.0) / tau_s).exp();
+            let s = (1.0 - phi * phi).max(1e-9).sqrt();
+            l.add(
+                (1.0 - phi) / s,
+                (q.0 - phi * p.0) / s,
+                (q.1 - phi * p.1) / s,
+            );
+            p = q;
+        }
+        l
     }
-    let det = suu * svv - suv * suv;
-    if n < 3 || !(det.abs() > 1e-12) {
-        return None;
+
+    fn add(&mut self, u: f64, v: f64, z: f64) {
+        self.suu += u * u;
+        self.suv += u * v;
+        self.svv += v * v;
+        self.suz += u * z;
+        self.svz += v * z;
+        self.n += 1;
     }
-    let b = (suu * svz - suv * suz) / det;
-    b.is_finite().then_some(b)
+
+    fn det(&self) -> f64 {
+        self.suu * self.svv - self.suv * self.suv
+    }
+
+    /// The slope b, from three points on.
+    pub fn slope(&self) -> Option<f64> {
+        let det = self.det();
+        if self.n < 3 || !(det.abs() > 1e-12) {
+            return None;
+        }
+        let b = (self.suu * self.svz - self.suv * self.suz) / det;
+        b.is_finite().then_some(b)
+    }
+
+    /// The slope's variance where the process's variance is `var` (infinite without two
+    /// distinct times).
+    pub fn slope_var(&self, var: f64) -> f64 {
+        let det = self.det();
+        if self.n < 2 || !(det.abs() > 1e-12) {
+            return f64::INFINITY;
+        }
+        var * self.suu / det
+    }
+}
+
+/// The GLS slope of [`OuLine`].
+fn ou_gls_slope(pts: impl Iterator<Item = (f64, f64)>, tau_s: f64) -> Option<f64> {
+    OuLine::fit(pts, tau_s).slope()
 }
 
 /// The running pass estimate of one robot's leader.

@@ -2,42 +2,27 @@
 //! entered the range (issue 37): the jet's axis meanders (an Ornstein–Uhlenbeck process, the
 //! testbed's `jet.meander_frac` of the half-width, time scale `jet.meander_tau_s`), so even
 //! x̂ equal to the axis at every window is a line plus correlated noise. Its best linear unbiased
-//! slope is the generalised least-squares one; sampled every `dt` the OU error is an AR(1)
-//! process, so that slope is ordinary least squares on the prewhitened series (Prais–Winsten),
-//! and its standard error is exact. The speed's class is then the nearest class to a normal
-//! slope of that spread, the most any speed estimate from the axis can be right.
+//! slope is the generalised least-squares one, ordinary least squares on the prewhitened series
+//! (Prais–Winsten, as the live per-pass stage fits it), and its standard error is exact. The
+//! speed's class is then the nearest class to a normal slope of that spread, the most any speed
+//! estimate from the axis can be right.
 //!
 //! `wakeline-trainer passes --x-oracle axis` gives the same bound through the live per-pass
 //! stage; this one assumes every window from the range's edge on is used, which the stage's
 //! fit range and pass detection do not allow, so it is the looser of the two.
 
+use wakeline_estimate::pass::OuLine;
+
 /// Standard error (mm/s) of the GLS slope of a line observed every `dt_s` for `span_s`, with
-/// an Ornstein–Uhlenbeck error of `sigma_mm` RMS and time scale `tau_s` (intercept unknown).
+/// an Ornstein–Uhlenbeck error of `sigma_mm` RMS and time scale `tau_s` (intercept unknown):
+/// the live stage's own prewhitening ([`OuLine`]), whose slope's variance does not depend on
+/// the values.
 pub fn gls_slope_se(sigma_mm: f64, tau_s: f64, dt_s: f64, span_s: f64) -> f64 {
     let n = (span_s / dt_s).floor() as usize + 1;
-    if n < 2 {
-        return f64::INFINITY;
-    }
-    let rho = (-dt_s / tau_s.max(1e-9)).exp();
-    let scale = (1.0 - rho * rho).sqrt();
-    // Prewhitened regressors of [1, t]: the first row scaled, each later one minus ρ times the
-    // row before; the prewhitened error is white with the innovation variance σ²(1 − ρ²).
-    let (mut s11, mut s12, mut s22) = (0.0, 0.0, 0.0);
-    for k in 0..n {
-        let t = k as f64 * dt_s;
-        let (a, b) = if k == 0 {
-            (scale, scale * t)
-        } else {
-            (1.0 - rho, t - rho * (t - dt_s))
-        };
-        s11 += a * a;
-        s12 += a * b;
-        s22 += b * b;
-    }
-    let innovation_var = sigma_mm * sigma_mm * scale * scale;
-    // The slope's entry of (XᵀX)⁻¹ times the innovation variance (the first row is scaled by
-    // √(1 − ρ²), so its error has the same variance).
-    (innovation_var * s11 / (s11 * s22 - s12 * s12)).sqrt()
+    let times = (0..n).map(|k| (k as f64 * dt_s, 0.0));
+    OuLine::fit(times, tau_s.max(1e-9))
+        .slope_var(sigma_mm * sigma_mm)
+        .sqrt()
 }
 
 /// Accuracy of the nearest class (`speeds_mm_min`, ascending) to a normal estimate of the true
