@@ -94,6 +94,11 @@ pub struct TrainConfig {
     /// Training windows drawn with a random gain and offset (absent: as recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub augment: Option<Augment>,
+    /// The decay of an exponential moving average of the weights, updated after every step
+    /// (the fused engine only): validation, the best epoch and the model are the average's
+    /// (absent: the weights as the last step left them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub average: Option<f32>,
 }
 
 /// Each training window (not validation or test ones) is changed as a source at another
@@ -137,6 +142,7 @@ impl Default for TrainConfig {
             engine: TrainEngine::Fused,
             window_norm: WindowNorm::None,
             augment: None,
+            average: None,
         }
     }
 }

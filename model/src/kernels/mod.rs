@@ -731,6 +731,29 @@ impl FusedNet {
         self.lay.total
     }
 
+    /// Moves this network (an average of weights) toward `now` by one step of an exponential
+    /// moving average: every weight and BatchNorm statistic becomes `decay·self + (1 − decay)·now`.
+    /// Both must be networks of one configuration; `decay` lies in [0, 1].
+    pub fn average_toward(&mut self, now: &FusedNet, decay: f32) -> Result<(), String> {
+        if self.cfg != now.cfg || self.w.len() != now.w.len() {
+            return Err("an average of weights needs two networks of one configuration".into());
+        }
+        if !(0.0..=1.0).contains(&decay) {
+            return Err(format!("the average's decay {decay} is not in [0, 1]"));
+        }
+        let mix = |a: &mut [f32], b: &[f32]| {
+            for (a, b) in a.iter_mut().zip(b) {
+                *a = decay * *a + (1.0 - decay) * b;
+            }
+        };
+        mix(&mut self.w, &now.w);
+        for ((m, v), (nm, nv)) in self.running.iter_mut().zip(&now.running) {
+            mix(m, nm);
+            mix(v, nv);
+        }
+        Ok(())
+    }
+
     /// Caps the threads products are split over (default: the rayon pool's size).
     pub fn with_threads(mut self, threads: usize) -> Self {
         self.threads = threads.max(1);

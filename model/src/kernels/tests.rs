@@ -355,6 +355,47 @@ fn training_is_deterministic_under_a_seed() {
 }
 
 #[test]
+fn an_average_of_weights_mixes_every_weight_and_statistic_by_its_decay() {
+    let c = cfg();
+    let dev = Device::flex();
+    let start = FusedNet::from_net(&crate::seeded::<WakeNet>(&c, &dev, 21), &c);
+    let mut now = start.clone();
+    let mut adam = now.adam(1e-8);
+    let mut rng = DropoutRng::new(5);
+    let (x, labels) = batch(64, &c, 0);
+    now.train_step(&x, &labels, [1.0; 3], 1e-3, &mut adam, &mut rng);
+    assert_ne!(now.running, start.running, "a step moves the statistics");
+    let mut avg = start.clone();
+    avg.average_toward(&now, 0.75).expect("one configuration");
+    let mixed = |a: f32, b: f32| 0.75 * a + 0.25 * b;
+    for ((got, a), b) in avg.w.iter().zip(&start.w).zip(&now.w) {
+        assert_eq!(*got, mixed(*a, *b));
+    }
+    for (((gm, gv), (am, av)), (bm, bv)) in avg.running.iter().zip(&start.running).zip(&now.running)
+    {
+        for k in 0..gm.len() {
+            assert_eq!((gm[k], gv[k]), (mixed(am[k], bm[k]), mixed(av[k], bv[k])));
+        }
+    }
+    // Decay 0 is the network now; 1 leaves the average alone.
+    let mut zero = start.clone();
+    zero.average_toward(&now, 0.0).expect("decay 0");
+    assert_eq!((zero.w, zero.running), (now.w.clone(), now.running.clone()));
+    let mut one = start.clone();
+    one.average_toward(&now, 1.0).expect("decay 1");
+    assert_eq!(one, start);
+    // Another configuration, or a decay outside [0, 1], is refused and changes nothing.
+    let mut other_cfg = c.clone();
+    other_cfg.hidden = 8;
+    let other = FusedNet::from_net(&crate::seeded::<WakeNet>(&other_cfg, &dev, 21), &other_cfg);
+    let mut kept = start.clone();
+    assert!(kept.average_toward(&other, 0.5).is_err());
+    assert!(kept.average_toward(&now, 1.5).is_err());
+    assert!(kept.average_toward(&now, f32::NAN).is_err());
+    assert_eq!(kept, start);
+}
+
+#[test]
 fn the_reference_size_matches_burn_too() {
     // The shipped architecture (conv 32, 64; hidden 64), a batch on both threads.
     let mut c = ModelConfig::reference(3, 64, 5, 2);

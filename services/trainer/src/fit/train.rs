@@ -158,7 +158,8 @@ pub struct Checkpointing {
 }
 
 /// 2: the model configuration's `in_range_head`, the epochs' in-range loss.
-const CHECKPOINT_FORMAT: u32 = 2;
+/// 3: the average of weights and its step count.
+const CHECKPOINT_FORMAT: u32 = 3;
 
 /// Everything a fused training needs to go on exactly where it stopped.
 #[derive(Debug, Serialize, Deserialize)]
@@ -176,6 +177,8 @@ struct Checkpoint {
     adam: Adam,
     dropout: DropoutRng,
     best: Option<(f64, usize, FusedNet, Metrics)>,
+    /// The average of weights (`TrainConfig::average`) and the steps it has taken.
+    average: Option<(FusedNet, u64)>,
     history: Vec<EpochLog>,
     elapsed_s: f64,
 }
@@ -216,6 +219,10 @@ impl Checkpoint {
             if !g.is_finite() {
                 return Err(bad("best fitness is not finite".into()));
             }
+        }
+        if let Some((a, _)) = &c.average {
+            a.check()
+                .map_err(|e| bad(format!("averaged weights: {e}")))?;
         }
         if !c.adam.fits(c.engine.num_params()) {
             return Err(bad("the optimiser state does not fit the weights".into()));
@@ -261,6 +268,18 @@ pub fn train_resumable<N: Net>(
     if let Some(a) = &tc.augment {
         a.check().map_err(TrainError::Config)?;
     }
+    if let Some(d) = tc.average {
+        if !(d > 0.0 && d < 1.0) {
+            return Err(TrainError::Config(format!(
+                "the average of weights needs a decay in (0, 1), not {d}"
+            )));
+        }
+        if tc.engine != TrainEngine::Fused {
+            return Err(TrainError::Config(
+                "only the fused engine keeps an average of weights".into(),
+            ));
+        }
+    }
     let t_start = Instant::now();
     let dev = cpu().autodiff();
     let mut model: N = wakeline_model::seeded(model_cfg, &dev, tc.seed);
@@ -275,6 +294,18 @@ pub fn train_resumable<N: Net>(
         let adam = e.adam(tc.adam_epsilon);
         (e, adam, DropoutRng::new(tc.seed))
     });
+    // The average starts at the initial weights; its decay ramps up over the first steps
+    // ((1 + n) / (10 + n) after n steps, as TensorFlow's moving average does), so the start
+    // does not weigh on it for long.
+    let mut average: Option<(FusedNet, u64)> = match (tc.average, &fused) {
+        (Some(_), Some((e, _, _))) => Some((e.clone(), 0)),
+        (Some(_), None) => {
+            return Err(TrainError::Config(
+                "this network has no fused engine to average".into(),
+            ))
+        }
+        _ => None,
+    };
     let mut rng = Rng::fork(tc.seed, 0x7a11);
     let (ns, nd) = (model_cfg.speed_classes, model_cfg.direction_classes);
     // A network with the in-range head trains on the windows beyond the range too (only that
@@ -348,6 +379,10 @@ pub fn train_resumable<N: Net>(
                     best = Some((*g, *at, net, m.clone()));
                     best_engine = Some(e.clone());
                 }
+                if saved.average.is_some() != average.is_some() {
+                    return Err(other("average of weights"));
+                }
+                average = saved.average;
                 fused = Some((saved.engine, saved.adam, saved.dropout));
                 order = saved.order;
                 rng = saved.rng;
@@ -389,6 +424,12 @@ pub fn train_resumable<N: Net>(
             let labels: Vec<Label> = chunk.iter().map(|w| ds.label(*w)).collect();
             let parts = if let Some((engine, adam, drop)) = fused.as_mut() {
                 let l = engine.train_step(&inputs, &labels, tc.lambda, tc.lr, adam, drop);
+                if let (Some((avg, n)), Some(decay)) = (average.as_mut(), tc.average) {
+                    let ramp = (1.0 + *n as f32) / (10.0 + *n as f32);
+                    avg.average_toward(engine, decay.min(ramp))
+                        .map_err(TrainError::Config)?;
+                    *n += 1;
+                }
                 [l.total, l.mse, l.ce_speed, l.ce_dir, l.bce_in]
             } else {
                 let x: Tensor<3> = Tensor::from_data(
@@ -425,8 +466,13 @@ pub fn train_resumable<N: Net>(
             batches += 1;
         }
         let train_s = t0.elapsed().as_secs_f64();
-        let valid = match &fused {
-            Some((engine, _, _)) => N::from_engine(engine, &cpu())
+        // What this epoch yields: the average of weights where there is one.
+        let yielded = average
+            .as_ref()
+            .map(|a| &a.0)
+            .or(fused.as_ref().map(|f| &f.0));
+        let valid = match yielded {
+            Some(engine) => N::from_engine(engine, &cpu())
                 .ok_or(TrainError::Config("the network lost its engine".into()))?,
             None => model.valid(),
         };
@@ -434,7 +480,7 @@ pub fn train_resumable<N: Net>(
         let better = best.as_ref().is_none_or(|b| val.fitness < b.0);
         if better {
             best = Some((val.fitness, epoch, valid, val.clone()));
-            best_engine = fused.as_ref().map(|f| f.0.clone());
+            best_engine = yielded.cloned();
         }
         let (best_g, best_epoch) = best.as_ref().map_or((f64::NAN, 0), |b| (b.0, b.1));
         let epoch_s = t0.elapsed().as_secs_f64();
@@ -474,6 +520,7 @@ pub fn train_resumable<N: Net>(
                     .as_ref()
                     .zip(best_engine.as_ref())
                     .map(|(b, e)| (b.0, b.1, e.clone(), b.3.clone())),
+                average: average.clone(),
                 history: history.clone(),
                 elapsed_s: elapsed_before + t_start.elapsed().as_secs_f64(),
             }
@@ -641,7 +688,7 @@ mod tests {
         std::fs::write(&path, &bytes).expect("writes");
         let e = Checkpoint::read(&path).expect_err("format 1");
         assert!(
-            e.to_string().contains("format 1 (this trainer writes 2)"),
+            e.to_string().contains("format 1 (this trainer writes 3)"),
             "{e}"
         );
         assert!(Checkpoint::read(&dir.join("none.ckpt"))
@@ -650,8 +697,66 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
+    /// The average of weights leaves the training itself alone (the same losses step for step)
+    /// and yields other weights than the last step's, validated as such.
+    #[test]
+    fn an_average_of_weights_is_validated_and_kept_without_steering_the_training() {
+        let ds = tiny_dataset();
+        let tc = TrainConfig {
+            lr: 3e-3,
+            max_epochs: 2,
+            patience: 10,
+            stride: 4,
+            eval_stride: 4,
+            max_windows_per_epoch: Some(600),
+            ..TrainConfig::default()
+        };
+        let averaged = TrainConfig {
+            average: Some(0.99),
+            ..tc.clone()
+        };
+        let plain: Trained = train(&ds, &small_model(), &tc, &mut |_| {}).expect("trains");
+        let avg: Trained = train(&ds, &small_model(), &averaged, &mut |_| {}).expect("trains");
+        for (a, b) in avg.history.iter().zip(&plain.history) {
+            assert_eq!(a.loss, b.loss, "epoch {}: the same steps", a.epoch);
+            assert_ne!(
+                a.val.fitness, b.val.fitness,
+                "epoch {}: other weights",
+                a.epoch
+            );
+        }
+        let cfg = small_model();
+        assert_ne!(
+            FusedNet::from_net(&avg.model, &cfg),
+            FusedNet::from_net(&plain.model, &cfg)
+        );
+        for bad in [0.0, 1.0, f32::NAN] {
+            let tc = TrainConfig {
+                average: Some(bad),
+                ..tc.clone()
+            };
+            let e = train::<WakeNet>(&ds, &small_model(), &tc, &mut |_| {}).expect_err("refused");
+            assert!(e.to_string().contains("decay in (0, 1)"), "{e}");
+        }
+        let burn = TrainConfig {
+            engine: TrainEngine::Burn,
+            ..averaged
+        };
+        let e = train::<WakeNet>(&ds, &small_model(), &burn, &mut |_| {}).expect_err("refused");
+        assert!(e.to_string().contains("only the fused engine"), "{e}");
+    }
+
     #[test]
     fn an_interrupted_training_resumes_to_the_same_model() {
+        resumes_to_the_same_model(None);
+    }
+
+    #[test]
+    fn an_interrupted_training_with_an_average_of_weights_resumes_to_the_same_model() {
+        resumes_to_the_same_model(Some(0.99));
+    }
+
+    fn resumes_to_the_same_model(average: Option<f32>) {
         let ds = tiny_dataset();
         let tc = TrainConfig {
             lr: 3e-3,
@@ -660,10 +765,14 @@ mod tests {
             stride: 4,
             eval_stride: 4,
             max_windows_per_epoch: Some(600),
+            average,
             ..TrainConfig::default()
         };
-        let path =
-            std::env::temp_dir().join(format!("wakeline-resume-{}.ckpt", std::process::id()));
+        let path = std::env::temp_dir().join(format!(
+            "wakeline-resume-{}-{}.ckpt",
+            std::process::id(),
+            average.is_some()
+        ));
         let _ = std::fs::remove_file(&path);
         let ck = |resume, stop_after| Checkpointing {
             path: path.clone(),

@@ -107,6 +107,11 @@ pub struct TrainArgs {
     /// 10 Pa RMS over 120 s).
     #[arg(long, default_value_t = 0.0)]
     pub augment_offset: f32,
+    /// Keep an exponential moving average of the weights with this decay per step (0: none;
+    /// 0.999 averages over about a thousand steps); validation, the best epoch and the model
+    /// are the average's. The fused engine only.
+    #[arg(long, default_value_t = 0.0)]
+    pub average: f32,
 }
 
 impl TrainArgs {
@@ -125,6 +130,9 @@ impl TrainArgs {
         if !(self.augment_offset.is_finite() && self.augment_offset >= 0.0) {
             bail!("--augment-offset must be a finite number of Pa ≥ 0");
         }
+        if !(self.average >= 0.0 && self.average < 1.0) {
+            bail!("--average must be a decay in [0, 1) (0: no average)");
+        }
         Ok(TrainConfig {
             lr: self.lr,
             batch: self.batch,
@@ -141,6 +149,7 @@ impl TrainArgs {
                 gain: 1.0,
                 offset_pa: self.augment_offset,
             }),
+            average: (self.average != 0.0).then_some(self.average),
             ..TrainConfig::default()
         })
     }
@@ -274,5 +283,15 @@ mod tests {
         assert_eq!(a.map(|a| (a.gain, a.offset_pa)), Some((1.0, 10.0)));
         assert!(config(&["--augment-offset", "-1"]).is_err());
         assert!(config(&["--augment-offset", "NaN"]).is_err());
+    }
+
+    #[test]
+    fn an_average_of_weights_takes_a_decay_below_one() {
+        assert_eq!(config(&[]).expect("defaults").average, None);
+        let a = config(&["--average", "0.999"]).expect("0.999").average;
+        assert_eq!(a, Some(0.999));
+        for bad in ["1", "1.5", "-0.1", "NaN"] {
+            assert!(config(&["--average", bad]).is_err(), "{bad}");
+        }
     }
 }
