@@ -12,13 +12,13 @@ use wakeline_trainer::score::windows::evaluate_model;
 
 // Floors, with a margin below what the model reaches on these trials (see docs/figures.md,
 // "Estimates on trials the model never saw"): about 0.1 below each accuracy and 0.03 above each
-// RMSE, rounded. Measured here with paper-grid-f348d7907bfd (the in-range head): single RMSE
-// 0.0955, ACC2 0.908; fused RMSE 0.0981, ACC1 0.638, ACC2 0.991; per pass at the end of the pass
-// speed 23 of 24, direction 24 of 24, direction on every window from 5 s into the range 1.000, at
-// 5 s 24 of 24 (0.998 on 800 fresh passes), x̂ RMSE inside ±100 mm 0.0703 for the single window,
-// over ±120 mm 0.0860 for the single window and 0.0757 with the pass's context. (With
-// paper-grid-3250a6d0586d, the model before: single 0.1081 / 0.912, fused 0.1098 / 0.625 / 0.992,
-// the same pass counts, x̂ 0.0731, 0.1078 and 0.0880.)
+// RMSE, rounded. Measured here with paper-grid-dde61ca43161 (the in-range head, trained with an
+// average of weights): single RMSE 0.0845, ACC2 0.918; fused RMSE 0.0887, ACC1 0.605, ACC2
+// 0.986; per pass at the end of the pass speed 23 of 24, direction 24 of 24, direction on every
+// window from 5 s into the range 1.000, at 5 s 24 of 24, x̂ RMSE inside ±100 mm 0.0685 for the
+// single window, over ±120 mm 0.0952 for the single window and 0.0744 with the pass's context.
+// (With paper-grid-f348d7907bfd, the model before: single 0.0955 / 0.908, fused 0.0981 / 0.638 /
+// 0.991, the same pass counts, x̂ 0.0703, 0.0860 and 0.0757.)
 // No floor for the single-window speed: one 1.28 s window carries little of it (0.30 on 200
 // fresh trials, chance 0.20).
 const SINGLE_RMSE: f64 = 0.14;
