@@ -618,18 +618,23 @@ mod tests {
         m
     }
 
-    #[test]
-    fn a_tiny_training_learns_and_is_deterministic() {
-        let ds = tiny_dataset();
-        let tc = TrainConfig {
+    /// A short training of the tiny model: `epochs` epochs of at most `windows` windows.
+    fn tiny_config(epochs: usize, windows: usize) -> TrainConfig {
+        TrainConfig {
             lr: 3e-3,
-            max_epochs: 6,
+            max_epochs: epochs,
             patience: 10,
             stride: 4,
             eval_stride: 4,
-            max_windows_per_epoch: Some(2000),
+            max_windows_per_epoch: Some(windows),
             ..TrainConfig::default()
-        };
+        }
+    }
+
+    #[test]
+    fn a_tiny_training_learns_and_is_deterministic() {
+        let ds = tiny_dataset();
+        let tc = tiny_config(6, 2000);
         let mut lines = Vec::new();
         let t: Trained =
             train(&ds, &small_model(), &tc, &mut |l| lines.push(l.line())).expect("trains");
@@ -702,15 +707,7 @@ mod tests {
     #[test]
     fn an_average_of_weights_is_validated_and_kept_without_steering_the_training() {
         let ds = tiny_dataset();
-        let tc = TrainConfig {
-            lr: 3e-3,
-            max_epochs: 2,
-            patience: 10,
-            stride: 4,
-            eval_stride: 4,
-            max_windows_per_epoch: Some(600),
-            ..TrainConfig::default()
-        };
+        let tc = tiny_config(2, 600);
         let averaged = TrainConfig {
             average: Some(0.99),
             ..tc.clone()
@@ -759,14 +756,8 @@ mod tests {
     fn resumes_to_the_same_model(average: Option<f32>) {
         let ds = tiny_dataset();
         let tc = TrainConfig {
-            lr: 3e-3,
-            max_epochs: 4,
-            patience: 10,
-            stride: 4,
-            eval_stride: 4,
-            max_windows_per_epoch: Some(600),
             average,
-            ..TrainConfig::default()
+            ..tiny_config(4, 600)
         };
         let path = std::env::temp_dir().join(format!(
             "wakeline-resume-{}-{}.ckpt",
