@@ -286,7 +286,7 @@ pub fn robust_line(pts: &[(f64, f64)], corr_s: f64, ar_tau_s: f64) -> Option<Lin
                 .zip(&w)
                 .filter(|(_, w)| **w > 0.0)
                 .map(|(p, _)| (p.0 - t0, p.1));
-            if let Some(b) = ou_gls_slope(kept, ar_tau_s) {
+            if let Some(b) = OuLine::fit(kept, ar_tau_s).slope() {
                 f.speed_slope = b;
             }
         }
@@ -361,11 +361,6 @@ impl OuLine {
         }
         var * self.suu / det
     }
-}
-
-/// The GLS slope of [`OuLine`].
-fn ou_gls_slope(pts: impl Iterator<Item = (f64, f64)>, tau_s: f64) -> Option<f64> {
-    OuLine::fit(pts, tau_s).slope()
 }
 
 /// The running pass estimate of one robot's leader.

@@ -125,6 +125,18 @@ impl Augment {
     }
 }
 
+impl TrainConfig {
+    /// Why the average of weights cannot be kept, if it cannot: its decay must lie in (0, 1).
+    pub fn check_average(&self) -> Result<(), String> {
+        match self.average {
+            Some(d) if !(d > 0.0 && d < 1.0) => Err(format!(
+                "the average of weights needs a decay in (0, 1), not {d}"
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {

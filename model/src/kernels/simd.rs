@@ -2,9 +2,9 @@
 //! x86-64 it is compiled three times: for the baseline target and, picked at run time, for
 //! AVX2 + FMA and for AVX-512, where the same loops vectorise 8 and 16 lanes wide. On aarch64
 //! (the robots' Raspberry Pi) it is written in NEON intrinsics, 4 lanes wide, operation for
-//! operation the scalar arithmetic (multiply, then add: no fused multiply-add). No arithmetic differs between any two paths
-//! (Rust never contracts a·b + c into an FMA by itself), so the results are identical bit for
-//! bit on every CPU: [`check`] compares the path this CPU takes with the scalar one, and
+//! operation the scalar arithmetic (multiply, then add: no fused multiply-add). No arithmetic
+//! differs between any two paths (Rust never contracts a·b + c into an FMA by itself), so the
+//! results are identical bit for bit on every CPU: [`check`] compares the path this CPU takes with the scalar one, and
 //! `wakeline-estimator check` runs it on the target (under qemu in `deploy/pi/build --smoke`).
 
 #![allow(unsafe_code)]

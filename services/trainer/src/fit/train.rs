@@ -268,17 +268,11 @@ pub fn train_resumable<N: Net>(
     if let Some(a) = &tc.augment {
         a.check().map_err(TrainError::Config)?;
     }
-    if let Some(d) = tc.average {
-        if !(d > 0.0 && d < 1.0) {
-            return Err(TrainError::Config(format!(
-                "the average of weights needs a decay in (0, 1), not {d}"
-            )));
-        }
-        if tc.engine != TrainEngine::Fused {
-            return Err(TrainError::Config(
-                "only the fused engine keeps an average of weights".into(),
-            ));
-        }
+    tc.check_average().map_err(TrainError::Config)?;
+    if tc.average.is_some() && tc.engine != TrainEngine::Fused {
+        return Err(TrainError::Config(
+            "only the fused engine keeps an average of weights".into(),
+        ));
     }
     let t_start = Instant::now();
     let dev = cpu().autodiff();

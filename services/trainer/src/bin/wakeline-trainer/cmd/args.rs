@@ -130,10 +130,7 @@ impl TrainArgs {
         if !(self.augment_offset.is_finite() && self.augment_offset >= 0.0) {
             bail!("--augment-offset must be a finite number of Pa ≥ 0");
         }
-        if !(self.average >= 0.0 && self.average < 1.0) {
-            bail!("--average must be a decay in [0, 1) (0: no average)");
-        }
-        Ok(TrainConfig {
+        let tc = TrainConfig {
             lr: self.lr,
             batch: self.batch,
             max_epochs: self.epochs,
@@ -151,7 +148,10 @@ impl TrainArgs {
             }),
             average: (self.average != 0.0).then_some(self.average),
             ..TrainConfig::default()
-        })
+        };
+        tc.check_average()
+            .map_err(|e| anyhow::anyhow!("--average (0: no average): {e}"))?;
+        Ok(tc)
     }
 }
 
