@@ -1,6 +1,7 @@
 //! The estimator service end to end over loopback zenoh: two simulated edges at once, the shipped
 //! model, estimates per robot; a sequence gap restarts that robot's window; a malformed payload is
-//! counted and dropped.
+//! counted and dropped; the edges' liveliness tokens announce their robots, a reserved id's is
+//! refused.
 
 use std::time::Duration;
 
@@ -58,6 +59,19 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
         )
         .await;
     }
+
+    // Edge tokens: one of a robot that never sends (its keys declared, the robot not tracked),
+    // one under a reserved id (refused and counted).
+    let ghost = client
+        .liveliness()
+        .declare_token("wakeline/eghost/alive/edge")
+        .await
+        .expect("token");
+    let reserved = client
+        .liveliness()
+        .declare_token("wakeline/models/alive/edge")
+        .await
+        .expect("token");
 
     // A malformed payload on a pressure key: counted and dropped.
     client
@@ -117,6 +131,7 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
         "estimates for robot b up to its last sample"
     );
     let report = stop_service(&flag, task, "estimator").await;
+    drop((ghost, reserved));
     let (ea, eb) = (est_a.take(), est_b.take());
     assert!(
         !ea.is_empty() && !eb.is_empty(),
@@ -124,7 +139,12 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
         ea.len(),
         eb.len()
     );
-    assert_eq!(report.robots, 2);
+    assert_eq!(report.robots, 2, "an announced robot is not tracked");
+    assert_eq!(
+        (report.robots_announced, report.announcements_refused),
+        (3, 1),
+        "the two edges and the ghost announced, the reserved id refused"
+    );
     assert!(ea.iter().chain(&eb).all(|e| e.model_id == model_id));
     for e in ea.iter().chain(&eb) {
         for p in [&e.fused, &e.single] {

@@ -270,6 +270,8 @@ pub fn farm_job(name: &str, node: &str) -> Result<String, KeyError> {
 
 /// Every robot's liveliness tokens, of every service.
 pub const ALL_ALIVE: &str = "wakeline/*/alive/*";
+/// Every robot's edge token (an edge holds it while it runs).
+pub const ALL_EDGE_TOKENS: &str = "wakeline/*/alive/edge";
 /// Every robot's laser samples.
 pub const ALL_RANGES: &str = "wakeline/*/all/range";
 /// Every key of the keyspace.

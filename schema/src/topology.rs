@@ -370,6 +370,8 @@ const ESTIMATOR_FLOWS: &[Flow] = &[
     flow(Publish, &ESTIMATE),
     of_service(Publish, &STATUS, "estimator"),
     of_service(Token, &ALIVE, "estimator"),
+    // The edges' tokens announce the robots, whose keys it declares before their samples come.
+    of_service(Subscribe, &ALIVE, "edge"),
     // A pool's members see one another.
     flow(Token, &POOL_MEMBER),
     flow(Subscribe, &POOL_MEMBER),

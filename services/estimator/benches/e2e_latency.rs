@@ -4,7 +4,7 @@
 //!
 //!     cargo bench -p wakeline-estimator --bench e2e_latency -- [--every N]... [--robots N]...
 //!         [--knee-step 50] [--secs 8] [--staggered] [--tokens] [--subscriber-declares]
-//!         [--isa avx2]
+//!         [--isa avx2] [--timeline]
 //!
 //! For each `--every` (default: 1 and 5) it runs the `--robots` loads (default 1, 100, 500,
 //! 1000), then searches the knee: the most robots, in steps of `--knee-step`, for which every
@@ -26,6 +26,8 @@
 //! estimate key expression before the run, as a consumer that wants cached routes would.
 //! `--isa avx2` holds the fused engine to its AVX2 path on a CPU with AVX-512
 //! (`kernels::cap_isa`; the same bits, narrower vectors), for both in one session.
+//! `--timeline` prints each load's p50 and p99 second by second of the run (by the sample's
+//! send time), which tells a start-up's transient from a steady state that falls behind.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -86,6 +88,8 @@ struct Outcome {
     inside_p50_ms: f64,
     inside_p99_ms: f64,
     report: Option<service::EstimatorReport>,
+    /// Per second of the run, by the sample's send time: the latency's p50 and p99, ms.
+    timeline: Vec<(f64, f64)>,
     /// The estimator's lifetime in this run, s.
     wall_s: f64,
 }
@@ -98,10 +102,11 @@ impl Outcome {
 }
 
 /// How the bench's fleet and subscriber behave (`--staggered`, `--tokens`,
-/// `--subscriber-declares`).
+/// `--subscriber-declares`), and what it prints (`--timeline`).
 #[derive(Debug, Clone, Copy, Default)]
 struct Opts {
     staggered: bool,
+    timeline: bool,
     tokens: bool,
     subscriber_declares: bool,
 }
@@ -119,6 +124,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, opts: Opts) -> Out
         staggered,
         tokens,
         subscriber_declares,
+        ..
     } = opts;
     let ep = format!("tcp/127.0.0.1:{port}");
     let est_session = ZenohArgs::loopback(vec![ep.clone()], vec![])
@@ -135,8 +141,9 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, opts: Opts) -> Out
         .expect("connect");
     let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::new(Mutex::new(HashMap::new()));
     // (latency ms, whether it is among its robot's first `STARTUP` estimates, the part of it
-    // spent in the estimator ms), and the estimates received per robot so far.
-    type Received = (Vec<(f64, bool, f64)>, HashMap<usize, u32>);
+    // spent in the estimator ms, when its sample was sent), and the estimates received per
+    // robot so far.
+    type Received = (Vec<(f64, bool, f64, Instant)>, HashMap<usize, u32>);
     let lat: Arc<Mutex<Received>> = Arc::new(Mutex::new((Vec::new(), HashMap::new())));
     let (s2, l2) = (sent_at.clone(), lat.clone());
     let _sub = sub_session
@@ -164,6 +171,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, opts: Opts) -> Out
                     (now - t).as_secs_f64() * 1e3,
                     *count <= STARTUP,
                     f64::from(e.latency_us) * 1e-3,
+                    t,
                 ));
             }
         })
@@ -248,12 +256,25 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, opts: Opts) -> Out
     let received = l.len() as u64;
     let of = |startup: Option<bool>| -> Vec<f64> {
         l.iter()
-            .filter(|(_, s, _)| startup.is_none_or(|w| *s == w))
-            .map(|(ms, _, _)| *ms)
+            .filter(|(_, s, _, _)| startup.is_none_or(|w| *s == w))
+            .map(|(ms, _, _, _)| *ms)
             .collect()
     };
     let mut all = of(None);
-    let mut inside: Vec<f64> = l.iter().map(|(_, _, ms)| *ms).collect();
+    let mut inside: Vec<f64> = l.iter().map(|(_, _, ms, _)| *ms).collect();
+    // Each second of the run (by the sample's send time): p50 and p99 of the latency.
+    let mut by_second: Vec<Vec<f64>> = Vec::new();
+    for (ms, _, _, sent) in &l {
+        let s = sent.saturating_duration_since(t_run).as_secs() as usize;
+        if by_second.len() <= s {
+            by_second.resize_with(s + 1, Vec::new);
+        }
+        by_second[s].push(*ms);
+    }
+    let timeline = by_second
+        .iter_mut()
+        .map(|v| (pct(v, 0.5), pct(v, 0.99)))
+        .collect();
     let out = Outcome {
         due: sent,
         received,
@@ -264,6 +285,7 @@ async fn run(robots: usize, secs: f64, port: u16, every: u64, opts: Opts) -> Out
         inside_p50_ms: pct(&mut inside, 0.5),
         inside_p99_ms: pct(&mut inside, 0.99),
         report,
+        timeline,
         wall_s,
     };
     for s in [est_session, pub_session, sub_session] {
@@ -284,6 +306,23 @@ fn line(robots: usize, every: u64, o: &Outcome) -> String {
         o.steady_p99_ms,
         o.inside_p50_ms,
         o.inside_p99_ms,
+    )
+}
+
+/// The latency second by second: `s: p50/p99` in ms.
+fn timeline(o: &Outcome) -> String {
+    let secs: Vec<String> = o
+        .timeline
+        .iter()
+        .enumerate()
+        .map(|(s, (p50, p99))| match (p50.is_finite(), p99.is_finite()) {
+            (true, true) => format!("{s}: {p50:.1}/{p99:.1}"),
+            _ => format!("{s}: none"),
+        })
+        .collect();
+    format!(
+        "by second of the run (of the samples' sending), p50/p99 ms: {}",
+        secs.join(", ")
     )
 }
 
@@ -365,6 +404,7 @@ async fn main() {
             "--knee-step" => step = num("--knee-step") as usize,
             "--secs" => secs = num("--secs"),
             "--staggered" => opts.staggered = true,
+            "--timeline" => opts.timeline = true,
             "--tokens" => opts.tokens = true,
             "--subscriber-declares" => opts.subscriber_declares = true,
             "--isa" => match args.next().as_deref() {
@@ -428,6 +468,9 @@ async fn main() {
         let trial = |robots: usize, o: &Outcome| {
             println!("{}", line(robots, every, o));
             println!("        {}", where_time_went(o));
+            if opts.timeline {
+                println!("        {}", timeline(o));
+            }
             o.keeps_up()
         };
         for &robots in &loads {

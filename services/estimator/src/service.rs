@@ -3,8 +3,9 @@
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
 use std::collections::HashMap;
+use std::collections::HashSet;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -19,7 +20,7 @@ use zenoh::Wait;
 use crate::engine::{Delivery, Engine, EngineCounters};
 use crate::gate::ModelGate;
 use crate::pool::Shares;
-use crate::routes::{self, RobotKeys};
+use crate::routes::{self, Announcements, Met, RobotKeys};
 use wakeline_estimate::fusion::FusionConfig;
 use wakeline_model::modelfile::LoadedModel;
 
@@ -88,17 +89,28 @@ pub struct EstimatorReport {
     pub publish_us: u64,
     /// Time the declarer thread spent declaring new robots' keys, µs.
     pub declare_us: u64,
+    /// Robots whose edge's liveliness token announced them, and token keys refused.
+    pub robots_announced: u64,
+    pub announcements_refused: u64,
 }
 
-fn status(
-    presence: &Presence,
-    state: &str,
-    engine: &Engine,
+/// What the status counts beside the engine's counters.
+struct Beside<'a> {
     publish_errors: u64,
-    last_refusal: &Option<String>,
+    last_refusal: &'a Option<String>,
     trusted: bool,
-    pool: Option<&Membership>,
-) -> ServiceStatus {
+    pool: Option<&'a Membership>,
+    announced: &'a Announcements,
+}
+
+fn status(presence: &Presence, state: &str, engine: &Engine, beside: &Beside<'_>) -> ServiceStatus {
+    let Beside {
+        publish_errors,
+        last_refusal,
+        trusted,
+        pool,
+        announced,
+    } = *beside;
     let pool_refused = pool.map_or(0, |p| p.refused.load(Ordering::Relaxed));
     let k = engine.counters;
     let owned = engine.owned_robots() as u64;
@@ -158,6 +170,13 @@ fn status(
             ("pool_warmup_dropped", warm_dropped),
             ("robots_handed_over", k.robots_handed_over),
             ("pool_refused", pool_refused),
+            // Robots their edge's token announced (their keys declared before their samples
+            // come), and token keys that named no robot.
+            ("robots_announced", announced.robots.load(Ordering::Relaxed)),
+            (
+                "announcements_refused",
+                announced.refused.load(Ordering::Relaxed),
+            ),
         ],
     )
 }
@@ -176,6 +195,19 @@ pub async fn run(
     shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     let (tx, rx) = sync_channel::<Delivery>(cfg.queue);
+    // The robots the edges' tokens announce go to the declarer before their samples do.
+    let (to_declarer, from_worker) = std::sync::mpsc::channel::<Vec<Met>>();
+    let announced = Arc::new(Announcements::default());
+    let announcing: routes::ToDeclarer = Arc::new(std::sync::Mutex::new(Some(to_declarer.clone())));
+    let announcer =
+        routes::announce_robots(session, &cfg.key, announcing.clone(), announced.clone()).await?;
+    let declarer = DeclarerInput {
+        tx: to_declarer,
+        rx: from_worker,
+        announcing,
+        announcer,
+        announced,
+    };
     let pool_gate = cfg.pool.as_ref().map(|_| Arc::new(PoolGate::default()));
     let sub_gate = pool_gate.clone();
     let _sub = session
@@ -334,7 +366,7 @@ pub async fn run(
             }
         });
         worker(
-            cfg, model, device, session, presence, rx, models, pool, shutdown,
+            cfg, model, device, session, presence, rx, models, pool, declarer, shutdown,
         )
     })
     .await
@@ -348,32 +380,61 @@ pub async fn run(
 /// before it inherits the robot, so a takeover declares nothing.
 type Declared = Arc<std::sync::Mutex<HashMap<String, Option<KeyExpr<'static>>>>>;
 
+/// The declarer thread's input: robots the worker began to track and robots the edges' tokens
+/// announced (the announcer's sender is taken from it before the declarer is joined).
+struct DeclarerInput {
+    tx: Sender<Vec<Met>>,
+    rx: Receiver<Vec<Met>>,
+    announcing: routes::ToDeclarer,
+    announcer: zenoh::pubsub::Subscriber<()>,
+    announced: Arc<Announcements>,
+}
+
 /// Declares to the session the pressure key and the estimate key of every robot the worker has
-/// begun to track, for zenoh's cached routes (see [`crate::routes`]), while the robot's window
-/// fills. Each declaration takes zenoh's routing tables for a time that grows with the keys
-/// they hold, so it runs on its own thread: with a thousand robots starting together, declaring
-/// from the worker held the worker for 0.4–1 s while samples queued. Ends when the worker drops
-/// its sender, or at `shutdown` (what is left undeclared is only a cache).
+/// begun to track or an edge's token announced, for zenoh's cached routes (see
+/// [`crate::routes`]), while the robot's window fills. Each declaration takes zenoh's routing
+/// tables for a time that grows with the keys they hold, so it runs on its own thread: with a
+/// thousand robots starting together, declaring from the worker held the worker for 0.4–1 s
+/// while samples queued. Each robot is declared once, announced robots up to `MAX_KNOWN_KEYS`
+/// (made-up tokens fill a bounded table); `done` counts the tracked ones. Ends when every
+/// sender is dropped, or at `shutdown` (what is left undeclared is only a cache).
 fn declare_loop(
     session: &zenoh::Session,
-    rx: Receiver<Vec<(RobotId, String)>>,
+    rx: Receiver<Vec<Met>>,
     declared: &Declared,
     busy_us: &AtomicU64,
     done: &AtomicU64,
     shutdown: &Shutdown,
 ) {
     let mut keys = RobotKeys::new(MAX_KNOWN_KEYS);
+    // Robots whose keys were declared (or refused), at most `MAX_KNOWN_KEYS`.
+    let mut answered: HashSet<String> = HashSet::new();
     for robots in rx {
         let t0 = Instant::now();
-        for (robot, key) in robots {
+        for met in robots {
             if shutdown.is_set() {
                 return;
             }
-            let (ke, _) = keys.declare(session, &robot, &key);
-            if let Ok(mut d) = declared.lock() {
-                d.insert(robot.as_str().to_owned(), ke);
+            let (robot, key, tracked) = match met {
+                Met::Tracked(robot, key) => (robot, key, true),
+                Met::Announced(robot) => {
+                    let key = robot.pressure();
+                    (robot, key, false)
+                }
+            };
+            let room = answered.len() < MAX_KNOWN_KEYS;
+            if !answered.contains(robot.as_str()) && (tracked || room) {
+                let (ke, _) = keys.declare(session, &robot, &key);
+                if let Ok(mut d) = declared.lock() {
+                    d.insert(robot.as_str().to_owned(), ke);
+                }
+                if room {
+                    answered.insert(robot.as_str().to_owned());
+                }
             }
-            done.fetch_add(1, Ordering::Relaxed);
+            if tracked {
+                done.fetch_add(1, Ordering::Relaxed);
+            }
         }
         busy_us.fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
     }
@@ -571,6 +632,7 @@ fn worker(
     rx: Receiver<Delivery>,
     mut models: Models,
     mut pool: Option<Membership>,
+    declarer: DeclarerInput,
     shutdown: Shutdown,
 ) -> Result<EstimatorReport> {
     // Estimates are encoded and put by their own thread, so inference never waits on zenoh
@@ -590,7 +652,13 @@ fn worker(
     // New robots' keys go to the declarer unbounded, so the worker never waits on it: each robot
     // is sent once, and the declarer's tables stop at `MAX_KNOWN_KEYS`.
     let declare_us = Arc::new(AtomicU64::new(0));
-    let (new_tx, new_rx) = std::sync::mpsc::channel::<Vec<(RobotId, String)>>();
+    let DeclarerInput {
+        tx: new_tx,
+        rx: new_rx,
+        announcing,
+        announcer,
+        announced,
+    } = declarer;
     // Robots handed to the declarer, and robots it has declared: a pool member declares its
     // token only once they are equal (a takeover then finds every route declared).
     let (mut handed, declared_robots) = (0u64, Arc::new(AtomicU64::new(0)));
@@ -660,7 +728,11 @@ fn worker(
         let estimates = engine.process(&batch);
         // Only keys of robots the engine took a valid sample from: made-up keys fill no table.
         // The declarer declares a new robot's pressure and estimate keys while its window fills.
-        let new_robots = engine.take_new_robots();
+        let new_robots: Vec<Met> = engine
+            .take_new_robots()
+            .into_iter()
+            .map(|(robot, key)| Met::Tracked(robot, key))
+            .collect();
         handed += new_robots.len() as u64;
         if !new_robots.is_empty() && new_tx.send(new_robots).is_err() {
             anyhow::bail!("the declarer thread stopped");
@@ -674,10 +746,13 @@ fn worker(
                 &presence,
                 "running",
                 &engine,
-                publish_errors,
-                &last_refusal,
-                cfg.trust.is_some(),
-                pool.as_ref(),
+                &Beside {
+                    publish_errors,
+                    last_refusal: &last_refusal,
+                    trusted: cfg.trust.is_some(),
+                    pool: pool.as_ref(),
+                    announced: &announced,
+                },
             );
             presence.publish(&st);
         }
@@ -690,6 +765,12 @@ fn worker(
     }
     drop(out_tx);
     drop(new_tx);
+    if let Ok(mut t) = announcing.lock() {
+        t.take();
+    }
+    if let Err(e) = announcer.undeclare().wait() {
+        tracing::warn!(error = %e, "undeclaring the edge tokens' subscriber");
+    }
     if publisher.join().is_err() {
         tracing::error!("the publisher thread panicked");
     }
@@ -701,10 +782,13 @@ fn worker(
         &presence,
         "stopped",
         &engine,
-        publish_errors,
-        &last_refusal,
-        cfg.trust.is_some(),
-        pool.as_ref(),
+        &Beside {
+            publish_errors,
+            last_refusal: &last_refusal,
+            trusted: cfg.trust.is_some(),
+            pool: pool.as_ref(),
+            announced: &announced,
+        },
     );
     presence.publish(&st);
     Ok(EstimatorReport {
@@ -713,5 +797,7 @@ fn worker(
         publish_errors,
         publish_us: publish_us.load(Ordering::Relaxed),
         declare_us: declare_us.load(Ordering::Relaxed),
+        robots_announced: announced.robots.load(Ordering::Relaxed),
+        announcements_refused: announced.refused.load(Ordering::Relaxed),
     })
 }
