@@ -107,8 +107,8 @@ pub enum Met {
     Announced(RobotId),
 }
 
-/// What the edges' tokens told the estimator: robots announced, and token keys refused (not a
-/// robot's edge token: a robot id the keyspace refuses).
+/// What the edges' tokens told the estimator: tokens that announced a robot (each appearance),
+/// and token keys refused (not a robot's edge token: a robot id the keyspace refuses).
 #[derive(Debug, Default)]
 pub struct Announcements {
     pub robots: AtomicU64,

@@ -89,7 +89,8 @@ pub struct EstimatorReport {
     pub publish_us: u64,
     /// Time the declarer thread spent declaring new robots' keys, µs.
     pub declare_us: u64,
-    /// Robots whose edge's liveliness token announced them, and token keys refused.
+    /// Edge tokens seen that announced a robot (each appearance of a token counts), and token
+    /// keys refused.
     pub robots_announced: u64,
     pub announcements_refused: u64,
 }
@@ -170,8 +171,8 @@ fn status(presence: &Presence, state: &str, engine: &Engine, beside: &Beside<'_>
             ("pool_warmup_dropped", warm_dropped),
             ("robots_handed_over", k.robots_handed_over),
             ("pool_refused", pool_refused),
-            // Robots their edge's token announced (their keys declared before their samples
-            // come), and token keys that named no robot.
+            // Edge tokens that announced a robot (its keys declared before its samples come;
+            // each appearance counts), and token keys that named no robot.
             ("robots_announced", announced.robots.load(Ordering::Relaxed)),
             (
                 "announcements_refused",
