@@ -2,8 +2,7 @@
 //! bounded queue (a full queue back-pressures zenoh rather than dropping), publishes
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
-use std::collections::HashMap;
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
