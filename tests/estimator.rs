@@ -62,16 +62,10 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
 
     // Edge tokens: one of a robot that never sends (its keys declared, the robot not tracked),
     // one under a reserved id (refused and counted).
-    let ghost = client
-        .liveliness()
-        .declare_token("wakeline/eghost/alive/edge")
-        .await
-        .expect("token");
-    let reserved = client
-        .liveliness()
-        .declare_token("wakeline/models/alive/edge")
-        .await
-        .expect("token");
+    let mut tokens = Vec::new();
+    for key in ["wakeline/eghost/alive/edge", "wakeline/models/alive/edge"] {
+        tokens.push(client.liveliness().declare_token(key).await.expect("token"));
+    }
 
     // A malformed payload on a pressure key: counted and dropped.
     client
@@ -131,7 +125,7 @@ async fn two_robots_get_estimates_and_a_gap_restarts_the_window() {
         "estimates for robot b up to its last sample"
     );
     let report = stop_service(&flag, task, "estimator").await;
-    drop((ghost, reserved));
+    drop(tokens);
     let (ea, eb) = (est_a.take(), est_b.take());
     assert!(
         !ea.is_empty() && !eb.is_empty(),

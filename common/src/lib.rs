@@ -326,7 +326,7 @@ impl KnownKeys {
         if let Some(k) = self.declared.get(key) {
             return Some(k.clone());
         }
-        if self.declared.len() >= self.max {
+        if self.is_full() {
             return None;
         }
         match session.declare_keyexpr(key.to_owned()).wait() {
@@ -348,6 +348,11 @@ impl KnownKeys {
 
     pub fn len(&self) -> usize {
         self.declared.len()
+    }
+
+    /// Whether the table is full: a new key is then no longer declared.
+    pub fn is_full(&self) -> bool {
+        self.declared.len() >= self.max
     }
 
     pub fn is_empty(&self) -> bool {

@@ -4,8 +4,9 @@
 //! (the robots' Raspberry Pi) it is written in NEON intrinsics, 4 lanes wide, operation for
 //! operation the scalar arithmetic (multiply, then add: no fused multiply-add). No arithmetic
 //! differs between any two paths (Rust never contracts a·b + c into an FMA by itself), so the
-//! results are identical bit for bit on every CPU: [`check`] compares the path this CPU takes with the scalar one, and
-//! `wakeline-estimator check` runs it on the target (under qemu in `deploy/pi/build --smoke`).
+//! results are identical bit for bit on every CPU: [`check`] compares the path this CPU takes
+//! with the scalar one, and `wakeline-estimator check` runs it on the target (under qemu in
+//! `deploy/pi/build --smoke`).
 
 #![allow(unsafe_code)]
 

@@ -95,6 +95,16 @@ impl RobotKeys {
         };
         (ke, times)
     }
+
+    /// Whether the robot's estimate key is declared already.
+    pub fn knows(&self, robot: &RobotId) -> bool {
+        self.estimate.knows(&robot.estimate())
+    }
+
+    /// Whether the estimate keys' table is full.
+    pub fn is_full(&self) -> bool {
+        self.estimate.is_full()
+    }
 }
 
 /// How the declarer met a robot.
@@ -127,16 +137,13 @@ pub enum Token {
 }
 
 /// The edge tokens an estimator subscribed to `subscribed` watches: one robot's where the
-/// subscription names one (`wakeline/R/...`: all a lab's `estimator-R` identity may see),
+/// subscription is one of its keys (`wakeline/R/all/pressure`: all a lab's `estimator-R`
+/// identity may see),
 /// every robot's ([`keys::ALL_EDGE_TOKENS`]) otherwise.
 pub fn edge_tokens_for(subscribed: &str) -> String {
-    let mut parts = subscribed.split('/');
-    match (parts.next(), parts.next().map(RobotId::new)) {
-        (Some(keys::ROOT), Some(Ok(robot))) => robot
-            .alive("edge")
-            .unwrap_or_else(|_| keys::ALL_EDGE_TOKENS.to_owned()),
-        _ => keys::ALL_EDGE_TOKENS.to_owned(),
-    }
+    keys::parse_robot_key(subscribed)
+        .and_then(|(robot, _)| robot.alive("edge"))
+        .unwrap_or_else(|_| keys::ALL_EDGE_TOKENS.to_owned())
 }
 
 /// Reads the key of a token seen under [`edge_tokens_for`] against the estimator's

@@ -2,7 +2,7 @@
 //! bounded queue (a full queue back-pressures zenoh rather than dropping), publishes
 //! `wakeline/<robot>/estimate`, a status every second and a liveliness token.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
@@ -104,13 +104,7 @@ struct Beside<'a> {
 }
 
 fn status(presence: &Presence, state: &str, engine: &Engine, beside: &Beside<'_>) -> ServiceStatus {
-    let Beside {
-        publish_errors,
-        last_refusal,
-        trusted,
-        pool,
-        announced,
-    } = *beside;
+    let (pool, announced) = (beside.pool, beside.announced);
     let pool_refused = pool.map_or(0, |p| p.refused.load(Ordering::Relaxed));
     let k = engine.counters;
     let owned = engine.owned_robots() as u64;
@@ -124,7 +118,7 @@ fn status(presence: &Presence, state: &str, engine: &Engine, beside: &Beside<'_>
         )
     });
     // The last refused model and why, so an operator sees it without the log.
-    let state = match last_refusal {
+    let state = match beside.last_refusal {
         Some(why) => format!("{state} model={} last_refused={why}", engine.model().id()),
         None => format!("{state} model={}", engine.model().id()),
     };
@@ -151,8 +145,8 @@ fn status(presence: &Presence, state: &str, engine: &Engine, beside: &Beside<'_>
             ("models_refused", k.models_refused),
             // 1: published models are swapped in unsigned (no --trust): anyone allowed on the
             // model key chooses what this estimator runs.
-            ("trust_off", u64::from(!trusted)),
-            ("publish_errors", publish_errors),
+            ("trust_off", u64::from(!beside.trusted)),
+            ("publish_errors", beside.publish_errors),
             ("prepare_us", k.prepare_us),
             ("infer_us", k.infer_us),
             ("fuse_us", k.fuse_us),
@@ -407,8 +401,6 @@ fn declare_loop(
     shutdown: &Shutdown,
 ) {
     let mut keys = RobotKeys::new(MAX_KNOWN_KEYS);
-    // Robots whose keys were declared (or refused), at most `MAX_KNOWN_KEYS`.
-    let mut answered: HashSet<String> = HashSet::new();
     for robots in rx {
         let t0 = Instant::now();
         for met in robots {
@@ -422,14 +414,11 @@ fn declare_loop(
                     (robot, key, false)
                 }
             };
-            let room = answered.len() < MAX_KNOWN_KEYS;
-            if !answered.contains(robot.as_str()) && (tracked || room) {
+            // An announced robot only while the tables have room: made-up tokens fill nothing.
+            if !keys.knows(&robot) && (tracked || !keys.is_full()) {
                 let (ke, _) = keys.declare(session, &robot, &key);
                 if let Ok(mut d) = declared.lock() {
                     d.insert(robot.as_str().to_owned(), ke);
-                }
-                if room {
-                    answered.insert(robot.as_str().to_owned());
                 }
             }
             if tracked {
